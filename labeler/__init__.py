@@ -1,0 +1,1 @@
+"""The Viser web UI for preference labelling."""
