@@ -1,0 +1,195 @@
+"""Discrete soft actor-critic on embeddings (twin Q, exact expectations over actions).
+
+Structure follows the discrete SAC of Christodoulou (2019) as laid out in CleanRL's
+``sac_atari.py``: the critic target and the actor loss take the expectation over the policy's
+action distribution exactly (there are only |A| actions), the two Q heads are one fused module
+(``EnsembleMLP`` with 2 members, output (B, 2, A)), and the entropy temperature is tuned towards
+``target_entropy_ratio * log|A|``. One update does one forward of the online Q, one of the target
+Q and two of the actor (one without gradient, for the next embeddings).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pydantic
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from dip_core.nets import EnsembleMLP, seeded_generator
+
+
+class SACConfig(pydantic.BaseModel):
+    """Discrete SAC settings (defaults: CleanRL ``sac_atari.py`` and the prototype in DESIGN.md)."""
+
+    model_config = pydantic.ConfigDict(frozen=True, extra="forbid")
+
+    lr: float = pydantic.Field(3e-4, gt=0)
+    """Adam learning rate of actor, critic and temperature."""
+    adam_eps: float = pydantic.Field(1e-4, gt=0)
+    """Adam epsilon (1e-4 as in CleanRL's discrete SAC; the default 1e-8 is less stable)."""
+    gamma: float = pydantic.Field(0.99, ge=0, lt=1)
+    """Discount factor."""
+    tau: float = pydantic.Field(0.005, gt=0, le=1)
+    """Polyak rate of the target Q network (1.0 = hard copy)."""
+    target_update_interval: int = pydantic.Field(1, ge=1)
+    """Updates between target-network Polyak steps."""
+    batch_size: int = pydantic.Field(256, ge=1)
+    """Transitions per update (the trainer samples them; replay + demos)."""
+    hidden: int = pydantic.Field(256, ge=1)
+    """Width of the hidden layers of actor and critic."""
+    n_hidden: int = pydantic.Field(2, ge=1)
+    """Number of hidden layers of actor and critic."""
+    autotune: bool = True
+    """Tune the entropy temperature alpha towards the target entropy."""
+    alpha: float = pydantic.Field(0.2, gt=0)
+    """Initial (autotune) or fixed temperature."""
+    target_entropy_ratio: float = pydantic.Field(0.5, gt=0, le=1)
+    """Target entropy = ratio * log|A|. DESIGN.md: 0.5 worked, 0.3 hurt, 0.89 is CleanRL's."""
+    max_grad_norm: float | None = pydantic.Field(None, gt=0)
+    """Clip gradient norm of actor and critic (None: no clipping)."""
+
+
+class DiscreteSAC:
+    """Actor, fused twin Q, target twin Q and temperature, with their optimisers."""
+
+    def __init__(
+        self,
+        emb_dim: int,
+        n_actions: int,
+        cfg: SACConfig | None = None,
+        device: str | torch.device = "cpu",
+        *,
+        seed: int = 0,
+    ):
+        self.cfg = cfg or SACConfig()
+        self.emb_dim = emb_dim
+        self.n_actions = n_actions
+        self.device = torch.device(device)
+        c, g = self.cfg, seeded_generator(seed)
+        self.actor = EnsembleMLP(1, emb_dim, c.hidden, n_actions, c.n_hidden, g).to(self.device)
+        self.q = EnsembleMLP(2, emb_dim, c.hidden, n_actions, c.n_hidden, g).to(self.device)
+        self.q_target = EnsembleMLP(2, emb_dim, c.hidden, n_actions, c.n_hidden, g).to(self.device)
+        self.q_target.load_state_dict(self.q.state_dict())
+        self.q_target.requires_grad_(False)
+        self.log_alpha = torch.tensor(math.log(c.alpha), device=self.device, requires_grad=True)
+        self.target_entropy = c.target_entropy_ratio * math.log(n_actions)
+        adam = {"lr": c.lr, "eps": c.adam_eps}
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), **adam)
+        self.q_opt = torch.optim.Adam(self.q.parameters(), **adam)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], **adam)
+        self.updates = 0
+
+    @property
+    def alpha(self) -> float:
+        return self.log_alpha.detach().exp().item()
+
+    def _logits(self, z: torch.Tensor) -> torch.Tensor:
+        return self.actor(z)[0]
+
+    def _qs(self, net: nn.Module, z: torch.Tensor) -> torch.Tensor:
+        """Twin Q values (B, 2, A)."""
+        return net(z).transpose(0, 1)
+
+    def update(self, batch: Any) -> dict[str, float]:
+        """One critic, actor and temperature step on ``batch`` (fields ``z, a, r, z_next, done``:
+        float (B, D), int64 (B,), float (B,), float (B, D), float (B,) tensors on ``device``).
+        """
+        c = self.cfg
+        z, a, r = batch.z, batch.a, batch.r
+        logp = F.log_softmax(self._logits(z), dim=-1)
+        alpha = self.log_alpha.exp().detach()
+        with torch.no_grad():
+            logp_next = F.log_softmax(self._logits(batch.z_next), dim=-1)
+            q_next = self._qs(self.q_target, batch.z_next).min(dim=1).values
+            v_next = (logp_next.exp() * (q_next - alpha * logp_next)).sum(-1)
+            target = r + c.gamma * (1.0 - batch.done) * v_next
+        q = self._qs(self.q, z)  # (B, 2, A)
+        q_taken = q.gather(2, a.view(-1, 1, 1).expand(-1, 2, 1)).squeeze(2)
+        qf_loss = F.mse_loss(q_taken, target.unsqueeze(1).expand(-1, 2), reduction="none")
+        qf_loss = qf_loss.sum(1).mean()
+        self._step(self.q_opt, qf_loss, self.q)
+
+        probs = logp.exp()
+        q_min = q.detach().min(dim=1).values
+        actor_loss = (probs * (alpha * logp - q_min)).sum(-1).mean()
+        self._step(self.actor_opt, actor_loss, self.actor)
+        entropy = -(probs.detach() * logp.detach()).sum(-1)
+
+        metrics = {"losses/qf": qf_loss.item(), "losses/actor": actor_loss.item()}
+        if c.autotune:
+            alpha_loss = self.log_alpha * (entropy - self.target_entropy).mean()
+            self.alpha_opt.zero_grad(set_to_none=True)
+            alpha_loss.backward()
+            self.alpha_opt.step()
+            metrics["losses/alpha"] = alpha_loss.item()
+        self.updates += 1
+        if self.updates % c.target_update_interval == 0:
+            with torch.no_grad():
+                torch._foreach_lerp_(
+                    list(self.q_target.parameters()), list(self.q.parameters()), c.tau
+                )
+        metrics |= {
+            "charts/alpha": self.alpha,
+            "charts/entropy": float(entropy.mean()),
+            "charts/q_mean": float(q_taken.detach().mean()),
+        }
+        return metrics
+
+    def _step(self, opt: torch.optim.Optimizer, loss: torch.Tensor, net: nn.Module) -> None:
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.cfg.max_grad_norm is not None:
+            nn.utils.clip_grad_norm_(net.parameters(), self.cfg.max_grad_norm)
+        opt.step()
+
+    def bc_update(self, z: torch.Tensor, a: torch.Tensor) -> dict[str, float]:
+        """One cross-entropy step of the actor towards actions ``a`` (the BC baseline)."""
+        logits = self._logits(z)
+        loss = F.cross_entropy(logits, a)
+        self._step(self.actor_opt, loss, self.actor)
+        acc = (logits.argmax(-1) == a).float().mean()
+        return {"losses/bc": loss.item(), "charts/bc_accuracy": acc.item()}
+
+    def probs(self, z: np.ndarray) -> np.ndarray:
+        """Action probabilities, float32 (B, A), for embeddings ``z`` (B, D)."""
+        with torch.inference_mode():
+            zt = torch.as_tensor(np.asarray(z, np.float32), device=self.device)
+            return torch.softmax(self._logits(zt), -1).cpu().numpy()
+
+    def act(self, z: np.ndarray, *, greedy: bool, rng: np.random.Generator) -> np.ndarray:
+        """Actions int64 (B,) for embeddings ``z`` (B, D): argmax or a sample of the policy."""
+        p = self.probs(z).astype(np.float64)
+        if greedy:
+            return p.argmax(-1).astype(np.int64)
+        u = rng.random(p.shape[0])[:, None]
+        cdf = np.cumsum(p, axis=-1)
+        return np.minimum((u > cdf).sum(-1), self.n_actions - 1).astype(np.int64)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to resume: networks, optimisers, temperature, update count."""
+        return {
+            "actor": self.actor.state_dict(),
+            "q": self.q.state_dict(),
+            "q_target": self.q_target.state_dict(),
+            "log_alpha": self.log_alpha.detach().clone(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "q_opt": self.q_opt.state_dict(),
+            "alpha_opt": self.alpha_opt.state_dict(),
+            "updates": torch.tensor(self.updates),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a ``state_dict()`` (e.g. read with ``torch.load(weights_only=True)``)."""
+        self.actor.load_state_dict(state["actor"])
+        self.q.load_state_dict(state["q"])
+        self.q_target.load_state_dict(state["q_target"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.q_opt.load_state_dict(state["q_opt"])
+        self.alpha_opt.load_state_dict(state["alpha_opt"])
+        self.updates = int(state["updates"])

@@ -1,0 +1,96 @@
+"""Discrete SAC solves a tiny chain; BC on expert data matches the expert; resume round trip."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from dip_core.mixing import env_reward, relabel, sample_mixed
+from dip_core.replay import EmbeddingReplay
+from dip_core.sac import DiscreteSAC, SACConfig
+
+torch.set_num_threads(1)
+N_STATES, GOAL, N_ACTIONS, HORIZON = 8, 7, 4, 20  # actions: left, right, stay, stay
+
+
+def embed(states: np.ndarray) -> np.ndarray:
+    return np.eye(N_STATES, dtype=np.float32)[states]
+
+
+def step(s: np.ndarray, a: np.ndarray) -> np.ndarray:
+    move = np.where(a == 0, -1, np.where(a == 1, 1, 0))
+    return np.clip(s + move, 0, N_STATES - 1)
+
+
+def greedy_rollout(agent: DiscreteSAC, start: int) -> int:
+    """Steps the greedy policy needs to reach the goal from ``start`` (HORIZON + 1: never)."""
+    s = np.array([start])
+    for t in range(HORIZON):
+        s = step(s, agent.act(embed(s), greedy=True, rng=np.random.default_rng(0)))
+        if s[0] == GOAL:
+            return t + 1
+    return HORIZON + 1
+
+
+def test_sac_solves_chain() -> None:
+    rng = np.random.default_rng(0)
+    num_envs = 4
+    agent = DiscreteSAC(N_STATES, N_ACTIONS, SACConfig(hidden=64, batch_size=128), seed=0)
+    rb = EmbeddingReplay(capacity=20_000, emb_dim=N_STATES, num_envs=num_envs)
+    s = rng.integers(0, GOAL, num_envs)
+    t = np.zeros(num_envs, int)
+    start = time.perf_counter()
+    for it in range(2500):
+        a = agent.act(embed(s), greedy=False, rng=rng) if it > 100 else rng.integers(0, 4, 4)
+        s2 = step(s, a)
+        # reward 1 for every step at the goal; episodes end by time limit only (a terminal goal
+        # would be worth less than the entropy bonus of wandering on: see DESIGN.md)
+        term = np.zeros(num_envs, bool)
+        t += 1
+        trunc = t >= HORIZON
+        rb.add(embed(s), a, embed(s2), term, trunc, (s2 == GOAL).astype(np.float32))
+        reset = term | trunc
+        s = np.where(reset, rng.integers(0, GOAL, num_envs), s2)
+        t[reset] = 0
+        if it >= 100:
+            batch = relabel(sample_mixed(rb, None, 128, 0.0, rng), env_reward)
+            metrics = agent.update(batch)
+    assert set(metrics) >= {"losses/qf", "losses/actor", "losses/alpha", "charts/alpha"}
+    steps = [greedy_rollout(agent, s0) for s0 in range(GOAL)]
+    assert steps == [GOAL - s0 for s0 in range(GOAL)], f"greedy steps to goal: {steps}"
+    assert time.perf_counter() - start < 20
+
+
+def test_bc_matches_expert() -> None:
+    rng = np.random.default_rng(1)
+    agent = DiscreteSAC(N_STATES, N_ACTIONS, SACConfig(hidden=64), seed=1)
+    expert = np.array([1, 1, 0, 3, 2, 1, 0, 3])  # an arbitrary state -> action table
+    for _ in range(600):
+        s = rng.integers(0, N_STATES, 128)
+        metrics = agent.bc_update(torch.from_numpy(embed(s)), torch.from_numpy(expert[s]))
+    states = np.arange(N_STATES)
+    assert np.array_equal(agent.act(embed(states), greedy=True, rng=rng), expert)
+    assert metrics["charts/bc_accuracy"] == 1.0
+    probs = agent.probs(embed(states))
+    assert np.all(probs[states, expert] > 0.9)
+
+
+def test_state_dict_round_trip(tmp_path) -> None:
+    rng = np.random.default_rng(2)
+    a1 = DiscreteSAC(N_STATES, N_ACTIONS, SACConfig(hidden=32), seed=3)
+    rb = EmbeddingReplay(capacity=500, emb_dim=N_STATES, num_envs=1)
+    for _ in range(200):
+        s = rng.integers(0, N_STATES, 1)
+        a = rng.integers(0, N_ACTIONS, 1)
+        rb.add(embed(s), a, embed(step(s, a)), step(s, a) == GOAL, np.array([False]))
+    batch = relabel(sample_mixed(rb, None, 64, 0.0, rng), env_reward)
+    for _ in range(5):
+        a1.update(batch)
+    torch.save(a1.state_dict(), tmp_path / "agent.pt")
+    a2 = DiscreteSAC(N_STATES, N_ACTIONS, SACConfig(hidden=32), seed=99)
+    a2.load_state_dict(torch.load(tmp_path / "agent.pt", weights_only=True))
+    assert a2.alpha == a1.alpha and a2.updates == 5
+    m1, m2 = a1.update(batch), a2.update(batch)
+    assert m1 == m2, "resumed agent must continue identically (optimiser state included)"
