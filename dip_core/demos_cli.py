@@ -1,0 +1,153 @@
+"""``dip-rl demos ...``: record, import and show demonstration datasets."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from dip_core.crafter_import import import_crafter
+from dip_core.demos import DemoDataset, load_dataset
+from dip_core.env import TreeChopConfig
+from dip_core.recording import record_demos, record_diverse
+
+DEFAULT_DEMOS = Path("datasets/treechop_demos")
+DEFAULT_DIVERSE = Path("datasets/diverse_frames")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    demos = subparsers.add_parser("demos", help="record, import and show demonstrations")
+    sub = demos.add_subparsers(dest="demos_command", required=True, metavar="ACTION")
+
+    rec = sub.add_parser("record", help="record scripted-expert demos of TreeChop")
+    rec.add_argument("--out", type=Path, default=DEFAULT_DEMOS, help="dataset folder")
+    rec.add_argument("--episodes", type=int, default=25, help="number of demos (paper: 25)")
+    rec.add_argument("--noise", type=float, default=0.1, help="random-action rate of the expert")
+    rec.add_argument("--world-seed", type=int, default=TreeChopConfig().world_seed)
+    rec.add_argument("--max-steps", type=int, default=TreeChopConfig().max_steps)
+    rec.add_argument("--size", type=int, choices=(64, 128), default=64)
+    rec.add_argument("--seed", type=int, default=0)
+    rec.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    rec.set_defaults(func=_record)
+
+    div = sub.add_parser(
+        "record-diverse", help="record non-task frames on many worlds (for the AE)"
+    )
+    div.add_argument("--out", type=Path, default=DEFAULT_DIVERSE)
+    div.add_argument("--worlds", type=int, default=40, help="episodes, each on a new world")
+    div.add_argument("--max-steps", type=int, default=200)
+    div.add_argument("--size", type=int, choices=(64, 128), default=64)
+    div.add_argument("--seed", type=int, default=1000)
+    div.add_argument("--overwrite", action="store_true")
+    div.set_defaults(func=_record_diverse)
+
+    show = sub.add_parser("show", help="summarise a dataset and write a contact sheet PNG")
+    show.add_argument("dataset", type=Path, nargs="?", default=DEFAULT_DEMOS)
+    show.add_argument("--png", type=Path, default=None, help="default: DATASET/contact_sheet.png")
+    show.add_argument("--rows", type=int, default=6, help="episodes shown")
+    show.set_defaults(func=_show)
+
+    imp = sub.add_parser("import-crafter", help="convert crafter.Recorder .npz files to a dataset")
+    imp.add_argument("src", type=Path, help="folder of .npz files written by crafter.Recorder")
+    imp.add_argument("--out", type=Path, default=Path("datasets/crafter_import"))
+    imp.add_argument(
+        "--unmapped",
+        choices=("refuse", "noop", "drop-episode"),
+        default="refuse",
+        help="steps whose action is not in the six-action set: refuse the import (default),"
+        " replace by noop, or skip the episode",
+    )
+    imp.add_argument("--logs-target", type=int, default=4)
+    imp.add_argument("--overwrite", action="store_true")
+    imp.set_defaults(func=_import)
+
+
+def _record(args: argparse.Namespace) -> int:
+    cfg = TreeChopConfig(world_seed=args.world_seed, max_steps=args.max_steps, size=args.size)
+    record_demos(
+        args.out,
+        episodes=args.episodes,
+        config=cfg,
+        noise=args.noise,
+        seed=args.seed,
+        overwrite=args.overwrite,
+    )
+    print(summary_table(load_dataset(args.out)))
+    return 0
+
+
+def _record_diverse(args: argparse.Namespace) -> int:
+    record_diverse(
+        args.out,
+        worlds=args.worlds,
+        max_steps=args.max_steps,
+        size=args.size,
+        seed=args.seed,
+        overwrite=args.overwrite,
+    )
+    ds = load_dataset(args.out)
+    print(f"{args.out}: {len(ds)} episodes, {ds.manifest.total_steps + len(ds)} frames")
+    return 0
+
+
+def _show(args: argparse.Namespace) -> int:
+    ds = load_dataset(args.dataset)
+    print(summary_table(ds))
+    png = args.png or args.dataset / "contact_sheet.png"
+    contact_sheet(ds, png, rows=args.rows)
+    print(f"contact sheet: {png}")
+    return 0
+
+
+def _import(args: argparse.Namespace) -> int:
+    report = import_crafter(
+        args.src,
+        args.out,
+        logs_target=args.logs_target,
+        on_unmapped=args.unmapped,
+        overwrite=args.overwrite,
+    )
+    print(f"imported {report.imported} episodes into {args.out}")
+    if report.dropped:
+        print(f"dropped {len(report.dropped)} files with unmapped actions: {list(report.dropped)}")
+    if report.unmapped_steps:
+        print(f"unmapped actions seen: {report.unmapped_steps}")
+    if report.replaced_with_noop:
+        print(f"steps replaced with noop: {report.replaced_with_noop}")
+    print(summary_table(load_dataset(args.out)))
+    return 0
+
+
+def summary_table(ds: DemoDataset) -> str:
+    """A text table of a dataset's episodes."""
+    m = ds.manifest
+    lines = [
+        f"{ds.root}  kind={m.kind}  env={m.env_id}  frames={m.obs_shape}  episodes={len(m.episodes)}",
+        f"{'episode':>7} {'steps':>6} {'logs':>5} {'success':>8}  source",
+    ]
+    for e in m.episodes:
+        lines.append(f"{e.index:>7} {e.length:>6} {e.logs:>5} {e.success!s:>8}  {e.source}")
+    if m.episodes:
+        lengths = np.array([e.length for e in m.episodes])
+        wins = sum(e.success for e in m.episodes)
+        lines.append(
+            f"steps mean {lengths.mean():.1f} (min {lengths.min()}, max {lengths.max()}),"
+            f" success {wins}/{len(m.episodes)}"
+        )
+    return "\n".join(lines)
+
+
+def contact_sheet(ds: DemoDataset, path: Path, *, rows: int = 6, cols: int = 8) -> None:
+    """A PNG grid: one row per episode, ``cols`` frames evenly spaced from reset to end."""
+    tiles = []
+    for i in range(min(rows, len(ds))):
+        frames = ds.episode(i).frames
+        idx = np.linspace(0, len(frames) - 1, cols).round().astype(int)
+        tiles.append(np.concatenate([np.pad(frames[j], ((2, 2), (2, 2), (0, 0))) for j in idx], 1))
+    if not tiles:
+        raise ValueError(f"{ds.root}: the dataset has no episodes to show")
+    image = Image.fromarray(np.concatenate(tiles, 0))
+    scale = max(1, 512 // image.width)
+    image.resize((image.width * scale, image.height * scale), Image.NEAREST).save(path)
