@@ -9,6 +9,7 @@ The expert needs ``info["semantic"]`` and ``info["player_pos"]``: build the env 
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -29,21 +30,31 @@ class TreeChopExpert:
     """Breadth-first search from the player to a cell next to a tree, then face it and chop.
 
     Args:
-        env: the env the expert acts in (for the material ids); its ``semantic_info`` must be on.
+        material_ids: material name -> id in the semantic map (``TreeChopEnv.material_ids``;
+            Crafter's own ``Env`` uses the same ids).
         noise: probability of a uniformly random action instead of the planned one.
         rng: random generator for the noise.
     """
 
-    def __init__(self, env: TreeChopEnv, *, noise: float = 0.0, rng: np.random.Generator) -> None:
-        if not env.semantic_info:
-            raise ValueError("TreeChopExpert needs an env built with semantic_info=True")
+    def __init__(
+        self, material_ids: Mapping[str, int], *, noise: float = 0.0, rng: np.random.Generator
+    ) -> None:
         if not 0.0 <= noise <= 1.0:
             raise ValueError(f"noise={noise}: expected a probability in [0, 1]")
-        ids = env.material_ids
+        ids = material_ids
         self._tree = ids["tree"]
         self._walkable = np.array([ids["grass"], ids["sand"], ids["path"]])
         self.noise = noise
         self.rng = rng
+
+    @classmethod
+    def for_env(
+        cls, env: TreeChopEnv, *, noise: float = 0.0, rng: np.random.Generator
+    ) -> TreeChopExpert:
+        """An expert for ``env``, which must be built with ``semantic_info=True``."""
+        if not env.semantic_info:
+            raise ValueError("TreeChopExpert needs an env built with semantic_info=True")
+        return cls(env.material_ids, noise=noise, rng=rng)
 
     def act(self, info: dict[str, Any]) -> int:
         """The next action given the latest ``info`` (from ``reset`` or ``step``)."""

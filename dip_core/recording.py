@@ -78,7 +78,7 @@ def record_demos(
     while len(writer) < episodes:
         i = len(writer)
         rng = np.random.default_rng([seed, i])
-        expert = TreeChopExpert(env, noise=noise, rng=rng)
+        expert = TreeChopExpert.for_env(env, noise=noise, rng=rng)
         episode = rollout(env, expert, seed=seed + i, rng=rng)
         source = "noisy-expert" if noise > 0 else "expert"
         entries.append(writer.append(episode, source=source, world_seed=cfg.world_seed))
@@ -113,7 +113,7 @@ def record_diverse(
     while len(writer) < worlds:
         i = len(writer)
         rng = np.random.default_rng([seed, i])
-        policy = None if i % 2 == 0 else TreeChopExpert(env, noise=0.5, rng=rng)
+        policy = None if i % 2 == 0 else TreeChopExpert.for_env(env, noise=0.5, rng=rng)
         episode = rollout(env, policy, seed=seed + i, rng=rng)
         source = "random" if policy is None else "noisy-expert"
         entries.append(writer.append(episode, source=source, world_seed=env.current_world_seed))

@@ -1,0 +1,98 @@
+"""Import of files written by ``crafter.Recorder`` itself."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import crafter
+import numpy as np
+import pytest
+
+from dip_core.crafter_import import import_crafter
+from dip_core.demos import DatasetError, load_dataset
+from dip_core.expert import TreeChopExpert
+
+SLEEP = crafter.constants.actions.index("sleep")
+PLACE_STONE = crafter.constants.actions.index("place_stone")
+
+
+def _record(directory: Path, seed: int, extra_actions: dict[int, int], length: int) -> None:
+    """Play Crafter (full game) with our expert, injecting full-game actions at given steps."""
+    env = crafter.Recorder(
+        crafter.Env(seed=seed, length=length), directory, save_stats=False, save_video=False
+    )
+    env.reset()
+    world = env._env._env._world  # Recorder -> EpisodeRecorder -> EpisodeName -> Env
+    ids = {k: v for k, v in world._mat_ids.items() if k is not None}
+    expert = TreeChopExpert(ids, rng=np.random.default_rng(seed))
+    info = None
+    for t in range(length):
+        if t in extra_actions:
+            action = extra_actions[t]
+        elif info is None:
+            action = 0
+        else:
+            action = expert.plan(info["semantic"], info["player_pos"], env._env._env._player.facing)
+        _, _, done, info = env.step(action)
+        if done:
+            break
+
+
+@pytest.fixture()
+def recordings(tmp_path: Path) -> Path:
+    src = tmp_path / "crafter"
+    _record(src / "clean", seed=1, extra_actions={}, length=150)
+    _record(src / "dirty", seed=2, extra_actions={3: SLEEP, 5: PLACE_STONE}, length=60)
+    return src
+
+
+def test_import_clean_recording(recordings: Path, tmp_path: Path) -> None:
+    report = import_crafter(recordings / "clean", tmp_path / "out", progress=False)
+    assert report.imported == 1 and not report.unmapped_steps
+    ds = load_dataset(tmp_path / "out")
+    ep = ds.episode(0)
+    raw = np.load(next((recordings / "clean").glob("*.npz")))
+    wood = raw["achievement_collect_wood"]
+    # cut at the step of the 4th log, frames and actions line up with the recording
+    end = int(np.flatnonzero(wood >= 4)[0]) if wood.max() >= 4 else len(wood) - 1
+    assert ep.length == end
+    np.testing.assert_array_equal(ep.frames, raw["image"][: end + 1])
+    np.testing.assert_array_equal(ep.actions, raw["action"][1 : end + 1])
+    assert ep.logs == min(4, int(wood[end]))
+    assert ep.terminated == (wood.max() >= 4)
+
+
+def test_unmapped_actions_refused_by_default(recordings: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    with pytest.raises(DatasetError, match=r"sleep.*place_stone|place_stone.*sleep"):
+        import_crafter(recordings / "dirty", out, progress=False)
+    assert not out.exists()
+
+
+def test_unmapped_actions_noop_or_drop(recordings: Path, tmp_path: Path) -> None:
+    report = import_crafter(
+        recordings / "dirty", tmp_path / "noop", on_unmapped="noop", progress=False
+    )
+    assert report.replaced_with_noop == 2 and report.unmapped_steps == {
+        "sleep": 1,
+        "place_stone": 1,
+    }
+    ep = load_dataset(tmp_path / "noop").episode(0)
+    assert ep.actions[3] == 0 and ep.actions[5] == 0  # the injected steps became noop
+    for f in (recordings / "clean").glob("*.npz"):
+        (recordings / "dirty" / f.name).write_bytes(f.read_bytes())
+    report = import_crafter(
+        recordings / "dirty", tmp_path / "drop", on_unmapped="drop-episode", progress=False
+    )
+    assert report.imported == 1 and len(report.dropped) == 1
+
+
+def test_not_a_recording(tmp_path: Path) -> None:
+    src = tmp_path / "bad"
+    src.mkdir()
+    np.savez(src / "x.npz", image=np.zeros((3, 8, 8, 3), np.uint8))
+    with pytest.raises(DatasetError, match="'action' is missing"):
+        import_crafter(src, tmp_path / "out", progress=False)
+    (src / "x.npz").write_bytes(b"garbage")
+    with pytest.raises(DatasetError, match="not a readable Crafter recording"):
+        import_crafter(src, tmp_path / "out", progress=False)

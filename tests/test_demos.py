@@ -1,0 +1,160 @@
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dip_core.demos import DatasetError, load_dataset, load_manifest
+from dip_core.env import TreeChopConfig
+from dip_core.recording import record_demos, record_diverse
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("demos") / "treechop"
+    record_demos(out, episodes=25, progress=False)
+    return out
+
+
+def _tree_digest(root: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_expert_succeeds_in_all_25_demos(demos: Path) -> None:
+    ds = load_dataset(demos, kind="task", env_config=TreeChopConfig().model_dump())
+    assert len(ds) == 25
+    assert all(e.success and e.logs == 4 for e in ds.manifest.episodes)
+    assert max(e.length for e in ds.manifest.episodes) < TreeChopConfig().max_steps
+
+
+def test_round_trip(demos: Path) -> None:
+    ds = load_dataset(demos)
+    ep = ds.episode(3)
+    entry = ds.manifest.episodes[3]
+    assert ep.frames.shape == (entry.length + 1, 64, 64, 3) and ep.frames.dtype == np.uint8
+    assert ep.actions.dtype == np.int64 and ep.task_reward.dtype == np.float32
+    assert ep.logs == 4 and ep.terminated and not ep.truncated
+    assert ds.frames().shape[0] == ds.manifest.total_steps + len(ds)
+    # recording is reproducible: same seed, same episode
+    again = load_dataset(record_again(demos.parent / "again"))
+    np.testing.assert_array_equal(again.episode(0).actions, ds.episode(0).actions)
+
+
+def record_again(out: Path) -> Path:
+    record_demos(out, episodes=1, progress=False)
+    return out
+
+
+def test_resume_appends_and_mismatch_refuses(tmp_path: Path) -> None:
+    out = tmp_path / "d"
+    record_demos(out, episodes=2, progress=False)
+    record_demos(out, episodes=3, progress=False)
+    assert len(load_dataset(out)) == 3
+    before = _tree_digest(out)
+    with pytest.raises(DatasetError, match="env_config.world_seed"):
+        record_demos(out, episodes=4, config=TreeChopConfig(world_seed=3), progress=False)
+    assert _tree_digest(out) == before
+
+
+@pytest.mark.parametrize(
+    ("damage", "match"),
+    [
+        ("truncate", "truncated"),
+        ("flip", "sha256"),
+        ("delete", "missing"),
+        ("manifest-json", "not valid JSON"),
+        ("schema", "schema_version"),
+        ("ill-typed", "episodes.0.length"),
+        ("no-manifest", "no dataset manifest"),
+    ],
+)
+def test_corrupt_files_raise_named_errors(
+    demos: Path, tmp_path: Path, damage: str, match: str
+) -> None:
+    root = _copy(demos, tmp_path / "copy")
+    ep_file = root / "episodes" / "episode_000000.npz"
+    manifest = root / "manifest.json"
+    if damage == "truncate":
+        ep_file.write_bytes(ep_file.read_bytes()[:-100])
+    elif damage == "flip":
+        data = bytearray(ep_file.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        ep_file.write_bytes(bytes(data))
+    elif damage == "delete":
+        ep_file.unlink()
+    elif damage == "manifest-json":
+        manifest.write_text(manifest.read_text()[:50])
+    elif damage in ("schema", "ill-typed"):
+        raw = json.loads(manifest.read_text())
+        if damage == "schema":
+            raw["schema_version"] = 99
+        else:
+            raw["episodes"][0]["length"] = "long"
+        manifest.write_text(json.dumps(raw))
+    else:
+        manifest.unlink()
+    before = _tree_digest(root)
+    with pytest.raises(DatasetError, match=match) as err:
+        ds = load_dataset(root)
+        ds.episode(0)
+    assert str(root) in str(err.value)
+    assert _tree_digest(root) == before
+
+
+def test_mismatched_expectations(demos: Path) -> None:
+    with pytest.raises(DatasetError, match="'kind' is 'task', expected 'diverse'"):
+        load_dataset(demos, kind="diverse")
+    with pytest.raises(DatasetError, match="obs_shape"):
+        load_dataset(demos, obs_shape=(128, 128, 3))
+    with pytest.raises(DatasetError, match="env_config.max_steps"):
+        load_dataset(demos, env_config={"max_steps": 100})
+
+
+def test_diverse_frames(tmp_path: Path) -> None:
+    entries = record_diverse(tmp_path / "div", worlds=2, max_steps=30, progress=False)
+    assert len({e.world_seed for e in entries}) == 2
+    ds = load_dataset(tmp_path / "div", kind="diverse")
+    assert ds.frames().shape == (62, 64, 64, 3)
+    assert load_manifest(tmp_path / "div").env_config["world_seed"] is None
+
+
+def test_cli_record_and_show(tmp_path: Path) -> None:
+    out = tmp_path / "cli"
+    cmd = [
+        sys.executable,
+        "-m",
+        "dip_core.cli",
+        "demos",
+        "record",
+        "--out",
+        str(out),
+        "--episodes",
+        "2",
+    ]
+    run = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    assert "success 2/2" in run.stdout
+    show = [sys.executable, "-m", "dip_core.cli", "demos", "show", str(out), "--rows", "2"]
+    run = subprocess.run(show, capture_output=True, text=True, check=True)
+    assert (out / "contact_sheet.png").stat().st_size > 0
+    bad = subprocess.run(
+        [sys.executable, "-m", "dip_core.cli", "demos", "show", str(tmp_path / "nope")],
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 2 and "no dataset manifest" in bad.stderr

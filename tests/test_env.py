@@ -1,0 +1,164 @@
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import dip_core  # noqa: F401  (registers the env)
+from dip_core.env import ACTION_NAMES, TreeChopConfig, TreeChopEnv, make_vector_env
+from dip_core.expert import TreeChopExpert
+from dip_core.recording import rollout
+
+
+def test_make_and_check_env() -> None:
+    env = gym.make("dip_core/TreeChop-v0")
+    check_env(env.unwrapped, skip_render_check=False)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (64, 64, 3) and obs.dtype == np.uint8
+    assert env.action_space == gym.spaces.Discrete(6)
+    assert ACTION_NAMES == ("noop", "left", "right", "up", "down", "do")
+
+
+def test_size_128_and_overrides() -> None:
+    env = gym.make("dip_core/TreeChop-v0", size=128, max_steps=7)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (128, 128, 3)
+    for t in range(7):
+        _, _, terminated, truncated, _ = env.step(0)
+        assert not terminated
+        assert truncated == (t == 6)
+
+
+def test_bad_config_is_rejected() -> None:
+    with pytest.raises(ValueError, match="size"):
+        TreeChopEnv(size=96)
+    with pytest.raises(ValueError, match="action"):
+        env = TreeChopEnv()
+        env.reset(seed=0)
+        env.step(6)
+
+
+def _play(env: TreeChopEnv, seed: int, actions: np.ndarray) -> list[np.ndarray]:
+    obs, _ = env.reset(seed=seed)
+    frames = [obs]
+    for a in actions:
+        obs, _, terminated, truncated, _ = env.step(int(a))
+        frames.append(obs)
+        if terminated or truncated:
+            obs, _ = env.reset()
+            frames.append(obs)
+    return frames
+
+
+def test_reset_restores_fresh_world_and_is_deterministic() -> None:
+    env = TreeChopEnv()
+    fresh = env.generate_world(env.config.world_seed)
+    obs, _ = env.reset(seed=3)
+    np.testing.assert_array_equal(obs, fresh)
+    actions = np.random.default_rng(0).integers(0, 6, 300)
+    a = _play(env, 5, actions)
+    b = _play(TreeChopEnv(), 5, actions)
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    # the second reset of one env restores the same first frame
+    obs2, _ = env.reset(seed=11)
+    np.testing.assert_array_equal(obs2, fresh)
+
+
+_CHILD = """
+import hashlib, sys
+import numpy as np
+from dip_core.env import TreeChopEnv
+env = TreeChopEnv()
+digest = hashlib.sha256()
+obs, _ = env.reset(seed=4)
+digest.update(obs.tobytes())
+for a in np.random.default_rng(1).integers(0, 6, 400):
+    obs, _, term, trunc, info = env.step(int(a))
+    digest.update(obs.tobytes())
+    if term or trunc:
+        obs, _ = env.reset()
+        digest.update(obs.tobytes())
+print(digest.hexdigest())
+"""
+
+
+def test_identical_across_processes() -> None:
+    digests = []
+    for hash_seed in ("1", "2"):
+        env = dict(os.environ, PYTHONHASHSEED=hash_seed)
+        out = subprocess.run(
+            [sys.executable, "-c", _CHILD], capture_output=True, text=True, env=env, check=True
+        )
+        digests.append(out.stdout.strip())
+    assert len(digests[0]) == 64
+    assert digests[0] == digests[1]
+
+
+def test_reward_hidden_and_task_reward_in_info() -> None:
+    env = TreeChopEnv(semantic_info=True)
+    expert = TreeChopExpert.for_env(env, rng=np.random.default_rng(0))
+    obs, info = env.reset(seed=0)
+    assert info["task_reward"] == 0.0 and info["logs"] == 0
+    total = 0.0
+    while True:
+        obs, reward, terminated, truncated, info = env.step(expert.act(info))
+        assert reward == 0.0
+        total += info["task_reward"]
+        assert info["logs"] == total
+        if terminated or truncated:
+            break
+    assert terminated and info["logs"] == 4 and info["success"]
+
+
+def test_peaceful_has_no_hostiles() -> None:
+    from crafter import objects
+
+    env = TreeChopEnv()
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        env.step(int(rng.integers(6)))
+        hostile = [
+            o for o in env._world.objects if isinstance(o, objects.Zombie | objects.Skeleton)
+        ]
+        assert not hostile
+    assert env._player.inventory["food"] == 9
+
+
+def test_expert_and_random_on_default_world() -> None:
+    env = TreeChopEnv(semantic_info=True)
+    rng = np.random.default_rng(0)
+    expert = TreeChopExpert.for_env(env, noise=0.1, rng=rng)
+    episodes = [rollout(env, expert, seed=i, rng=rng) for i in range(5)]
+    assert all(ep.terminated and ep.logs == 4 for ep in episodes)
+    random_success = [rollout(env, None, seed=100 + i, rng=rng).logs >= 4 for i in range(20)]
+    assert sum(random_success) <= 6  # the benchmark measures the rate over many more episodes
+
+
+def test_vector_env_sync() -> None:
+    venv = make_vector_env(2, TreeChopConfig(max_steps=5), mode="sync")
+    obs, info = venv.reset(seed=0)
+    assert obs.shape == (2, 64, 64, 3)
+    for _ in range(5):
+        obs, rew, term, trunc, info = venv.step(np.zeros(2, np.int64))
+    assert trunc.all() and (rew == 0).all()
+    assert "task_reward" in info
+    venv.close()
+
+
+def test_digest_helper_is_sensitive() -> None:
+    # guard for the cross-process test: different actions give different digests
+    env = TreeChopEnv()
+    a = _play(env, 0, np.full(30, 1))
+    b = _play(env, 0, np.full(30, 2))
+    ha = hashlib.sha256(b"".join(x.tobytes() for x in a)).hexdigest()
+    hb = hashlib.sha256(b"".join(x.tobytes() for x in b)).hexdigest()
+    assert ha != hb
