@@ -1,0 +1,328 @@
+"""Reward model on (embedding, action), trained with Bradley-Terry on segment returns.
+
+``P(left > right) = sigmoid(R_left - R_right)`` with ``R = sum_t r(z_t, a_t)`` (Christiano et al.
+2017; PEBBLE; the paper's eq. 1). Targets are soft: 1 (left preferred), 0 (right), 0.5 (equal);
+each pair has a weight. Regularisation as in the paper: AdamW weight decay plus an L2 penalty on
+the predicted rewards, ``reward_l2 * mean over pairs of sum_t r_t^2`` (both segments). DESIGN.md:
+a coefficient of 0.1 gave per-step rewards no bigger than the entropy bonus and collapsed; 1.0
+rose steadily, hence the default.
+
+An optional ensemble of ``k`` members is one fused ``EnsembleMLP``; each member sees its own
+bootstrap resample of every minibatch. ``reward`` returns the ensemble mean, standardised with
+statistics of the transitions seen in the preference data (agent and demo segments), so the
+scale the agent sees does not drift between refits (``fit_normaliser`` to use other samples).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import logging
+import time
+from typing import Protocol
+
+import numpy as np
+import pydantic
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from dip_core.nets import EnsembleMLP, seeded_generator
+
+logger = logging.getLogger(__name__)
+
+
+class RewardConfig(pydantic.BaseModel):
+    """Reward model and reward training settings."""
+
+    model_config = pydantic.ConfigDict(frozen=True, extra="forbid")
+
+    hidden: int = pydantic.Field(256, ge=1)
+    """Width of the hidden layers."""
+    n_hidden: int = pydantic.Field(2, ge=1)
+    """Number of hidden layers."""
+    ensemble_size: int = pydantic.Field(3, ge=1)
+    """Members of the ensemble (1: a single model, no disagreement estimate)."""
+    lr: float = pydantic.Field(3e-4, gt=0)
+    """AdamW learning rate (NotYourRL / PEBBLE)."""
+    weight_decay: float = pydantic.Field(1e-4, ge=0)
+    """AdamW weight decay (the paper's weight regularisation)."""
+    reward_l2: float = pydantic.Field(1.0, ge=0)
+    """Coefficient of the L2 penalty: mean over pairs of sum over both segments' steps of r^2."""
+    batch_size: int = pydantic.Field(64, ge=1)
+    """Pairs per gradient step."""
+    max_iters: int = pydantic.Field(2000, ge=1)
+    """Upper bound on gradient steps per ``train_reward`` call."""
+    eval_every: int = pydantic.Field(50, ge=1)
+    """Gradient steps between held-out evaluations (early stopping checks)."""
+    patience: int = pydantic.Field(5, ge=1)
+    """Stop after this many evaluations without a held-out loss improvement; keep the best."""
+    normalise: bool = True
+    """Standardise ``reward`` with the mean/std of the raw reward over the training transitions."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PreferencePairs:
+    """Labelled segment pairs (the store's ``PreferenceData`` has the same fields)."""
+
+    left_emb: np.ndarray
+    """Left segments' embeddings, float32 (N, L, D)."""
+    left_act: np.ndarray
+    """Left segments' actions, int64 (N, L)."""
+    right_emb: np.ndarray
+    """Right segments' embeddings, float32 (N, L, D)."""
+    right_act: np.ndarray
+    """Right segments' actions, int64 (N, L)."""
+    target: np.ndarray
+    """P(left preferred): 1.0, 0.0 or 0.5 for equal; float32 (N,)."""
+    weight: np.ndarray
+    """Per-pair loss weight, float32 (N,)."""
+
+    def __post_init__(self) -> None:
+        n, length, d = self.left_emb.shape
+        checks = {
+            "left_act": (self.left_act.shape, (n, length)),
+            "right_emb": (self.right_emb.shape[::2], (n, d)),
+            "right_act": (self.right_act.shape[:1], (n,)),
+            "target": (self.target.shape, (n,)),
+            "weight": (self.weight.shape, (n,)),
+        }
+        for name, (got, want) in checks.items():
+            if tuple(got) != want:
+                raise ValueError(f"PreferencePairs.{name}: shape {got} does not match {want}")
+
+
+class PreferenceDataLike(Protocol):
+    left_emb: np.ndarray
+    left_act: np.ndarray
+    right_emb: np.ndarray
+    right_act: np.ndarray
+    target: np.ndarray
+    weight: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardTrainReport:
+    """Outcome of one ``train_reward`` call."""
+
+    iterations: int
+    """Gradient steps taken."""
+    train_loss: float
+    """Bradley-Terry loss (weighted, without penalties) on the training pairs."""
+    train_accuracy: float
+    """Share of non-tie training pairs ranked correctly by the ensemble mean."""
+    holdout_loss: float | None
+    """Bradley-Terry loss on the held-out pairs (None without a holdout)."""
+    holdout_accuracy: float | None
+    """Share of non-tie held-out pairs ranked correctly (None without a holdout)."""
+    stopped_early: bool
+    """True when the held-out loss stopped improving before ``max_iters``."""
+    n_train: int
+    """Training pairs."""
+    n_holdout: int
+    """Held-out pairs."""
+    reward_mean: float
+    """Mean raw per-step reward over the training transitions (the normaliser's shift)."""
+    reward_std: float
+    """Std of the raw per-step reward over the training transitions (the normaliser's scale)."""
+    seconds: float
+    """Wall-clock time."""
+
+
+class RewardModel(nn.Module):
+    """Ensemble MLP ``r(z, a)`` on embeddings and one-hot actions."""
+
+    def __init__(self, emb_dim: int, n_actions: int, cfg: RewardConfig | None = None, *, seed=0):
+        super().__init__()
+        self.cfg = cfg or RewardConfig()
+        self.emb_dim, self.n_actions = emb_dim, n_actions
+        c = self.cfg
+        g = seeded_generator(seed)
+        self.net = EnsembleMLP(c.ensemble_size, emb_dim + n_actions, c.hidden, 1, c.n_hidden, g)
+        self.register_buffer("norm_mean", torch.zeros(()))
+        self.register_buffer("norm_std", torch.ones(()))
+
+    def raw_members(
+        self, z: torch.Tensor, a: torch.Tensor, *, per_member: bool = False
+    ) -> torch.Tensor:
+        """Unnormalised per-member rewards (k, *batch) for ``z`` (*batch, D), ``a`` (*batch,).
+
+        With ``per_member`` the inputs carry a leading member axis, (k, *batch, D) and
+        (k, *batch), and member ``i`` scores its own rows.
+        """
+        x = torch.cat([z, F.one_hot(a.long(), self.n_actions).to(z.dtype)], dim=-1)
+        k = self.cfg.ensemble_size
+        if per_member:
+            return self.net(x.reshape(k, -1, x.shape[-1])).reshape(k, *x.shape[1:-1])
+        return self.net(x.reshape(-1, x.shape[-1])).reshape(k, *x.shape[:-1])
+
+    def _normalise(self, r: torch.Tensor) -> torch.Tensor:
+        if not self.cfg.normalise:
+            return r
+        return (r - self.norm_mean) / self.norm_std
+
+    @torch.no_grad()
+    def reward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Normalised ensemble-mean reward (B,) for ``z`` (B, D) float and ``a`` (B,) int."""
+        return self._normalise(self.raw_members(z, a).mean(0))
+
+    @torch.no_grad()
+    def segment_returns(
+        self, emb: torch.Tensor | np.ndarray, act: torch.Tensor | np.ndarray, *, members=False
+    ) -> torch.Tensor:
+        """Sum of normalised rewards over segments: (N,) ensemble mean, or (k, N) per member."""
+        emb_t, act_t = torch.as_tensor(emb, dtype=torch.float32), torch.as_tensor(act)
+        r = self._normalise(self.raw_members(emb_t, act_t)).sum(-1)  # (k, N)
+        return r if members else r.mean(0)
+
+    @torch.no_grad()
+    def disagreement(self, left_emb, left_act, right_emb, right_act) -> torch.Tensor:
+        """Ensemble std of ``R_left - R_right`` per pair (N,); zeros for a single model."""
+        diff = self.segment_returns(left_emb, left_act, members=True) - self.segment_returns(
+            right_emb, right_act, members=True
+        )
+        if diff.shape[0] < 2:
+            return torch.zeros(diff.shape[1])
+        return diff.std(0)
+
+    @torch.no_grad()
+    def fit_normaliser(self, z: torch.Tensor, a: torch.Tensor) -> tuple[float, float]:
+        """Set the reward standardisation from transitions ``z`` (B, D), ``a`` (B,)."""
+        r = self.raw_members(z, a).mean(0)
+        mean, std = float(r.mean()), float(r.std()) if r.numel() > 1 else 1.0
+        self.norm_mean.fill_(mean)
+        self.norm_std.fill_(max(std, 1e-6))
+        return mean, std
+
+
+def _bt_terms(model: RewardModel, data: _Tensors, idx: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Per-member raw segment returns and summed squared rewards for pair indices ``idx``.
+
+    ``idx`` is (B,) (all members see the same pairs) or (k, B) (one bootstrap per member).
+    Returns ``(diff (k, B), sq (k, B))``.
+    """
+    per_member = idx.dim() == 2
+    r_left = model.raw_members(data.left_emb[idx], data.left_act[idx], per_member=per_member)
+    r_right = model.raw_members(data.right_emb[idx], data.right_act[idx], per_member=per_member)
+    sq = (r_left**2).sum(-1) + (r_right**2).sum(-1)
+    return r_left.sum(-1) - r_right.sum(-1), sq
+
+
+@dataclasses.dataclass(frozen=True)
+class _Tensors:
+    left_emb: torch.Tensor
+    left_act: torch.Tensor
+    right_emb: torch.Tensor
+    right_act: torch.Tensor
+    target: torch.Tensor
+    weight: torch.Tensor
+
+    @classmethod
+    def of(cls, data: PreferenceDataLike, rows: np.ndarray) -> _Tensors:
+        def t(x: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
+            return torch.as_tensor(np.asarray(x)[rows], dtype=dtype)
+
+        return cls(
+            left_emb=t(data.left_emb, torch.float32),
+            left_act=t(data.left_act, torch.int64),
+            right_emb=t(data.right_emb, torch.float32),
+            right_act=t(data.right_act, torch.int64),
+            target=t(data.target, torch.float32),
+            weight=t(data.weight, torch.float32),
+        )
+
+    def __len__(self) -> int:
+        return int(self.target.shape[0])
+
+
+@torch.no_grad()
+def _evaluate(model: RewardModel, data: _Tensors) -> tuple[float, float]:
+    """(weighted BT loss, accuracy on non-tie pairs) of the ensemble mean."""
+    diff, _ = _bt_terms(model, data, torch.arange(len(data)))
+    diff = diff.mean(0)
+    loss = F.binary_cross_entropy_with_logits(diff, data.target, reduction="none")
+    loss = float((loss * data.weight).sum() / data.weight.sum().clamp_min(1e-8))
+    decided = data.target != 0.5
+    if not bool(decided.any()):
+        return loss, float("nan")
+    correct = (diff[decided] > 0) == (data.target[decided] > 0.5)
+    return loss, float(correct.float().mean())
+
+
+def _split(n: int, holdout_fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+    perm = rng.permutation(n)
+    n_hold = int(round(n * holdout_fraction)) if n >= 10 else 0
+    return perm[n_hold:], perm[:n_hold]
+
+
+def train_reward(
+    model: RewardModel,
+    data: PreferenceDataLike,
+    cfg: RewardConfig | None = None,
+    rng: np.random.Generator | None = None,
+    *,
+    holdout_fraction: float = 0.1,
+) -> RewardTrainReport:
+    """Fit ``model`` to preference pairs ``data`` with Bradley-Terry, early-stopping on a holdout.
+
+    Keeps the parameters with the best held-out loss; refits the normaliser on all transitions of
+    the training pairs. ``model`` is updated in place.
+    """
+    cfg = cfg or model.cfg
+    rng = rng if rng is not None else np.random.default_rng(0)
+    t0 = time.perf_counter()
+    train_rows, hold_rows = _split(len(data.target), holdout_fraction, rng)
+    if train_rows.size == 0:
+        raise ValueError("train_reward needs at least one training pair")
+    train, hold = _Tensors.of(data, train_rows), _Tensors.of(data, hold_rows)
+    opt = torch.optim.AdamW(model.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator().manual_seed(int(rng.integers(2**31)))
+    best = (float("inf"), copy.deepcopy(model.net.state_dict()))
+    bad_evals, it, stopped = 0, 0, False
+    k, n = cfg.ensemble_size, len(train)
+    model.train()
+    for it in range(1, cfg.max_iters + 1):
+        idx = torch.randint(0, n, (k, min(cfg.batch_size, n)), generator=gen)
+        diff, sq = _bt_terms(model, train, idx)
+        bce = F.binary_cross_entropy_with_logits(diff, train.target[idx], reduction="none")
+        w = train.weight[idx]
+        loss = (bce * w).sum(-1) / w.sum(-1).clamp_min(1e-8) + cfg.reward_l2 * sq.mean(-1)
+        opt.zero_grad(set_to_none=True)
+        loss.sum().backward()
+        opt.step()
+        if len(hold) and it % cfg.eval_every == 0:
+            hold_loss, _ = _evaluate(model, hold)
+            if hold_loss < best[0] - 1e-4:
+                best, bad_evals = (hold_loss, copy.deepcopy(model.net.state_dict())), 0
+            else:
+                bad_evals += 1
+                if bad_evals >= cfg.patience:
+                    stopped = True
+                    break
+    if len(hold) and best[0] < float("inf"):
+        model.net.load_state_dict(best[1])
+    model.eval()
+    return _report(model, train, hold, it, stopped, time.perf_counter() - t0)
+
+
+def _report(model, train: _Tensors, hold: _Tensors, it: int, stopped: bool, secs: float):
+    z = torch.cat([train.left_emb, train.right_emb]).reshape(-1, model.emb_dim)
+    a = torch.cat([train.left_act, train.right_act]).reshape(-1)
+    mean, std = model.fit_normaliser(z, a) if model.cfg.normalise else (0.0, 1.0)
+    train_loss, train_acc = _evaluate(model, train)
+    hold_loss, hold_acc = _evaluate(model, hold) if len(hold) else (None, None)
+    report = RewardTrainReport(
+        iterations=it,
+        train_loss=train_loss,
+        train_accuracy=train_acc,
+        holdout_loss=hold_loss,
+        holdout_accuracy=hold_acc,
+        stopped_early=stopped,
+        n_train=len(train),
+        n_holdout=len(hold),
+        reward_mean=mean,
+        reward_std=std,
+        seconds=secs,
+    )
+    logger.info("reward model: %s", report)
+    return report

@@ -1,0 +1,113 @@
+"""Reward model: ranks demo over random segments, ensemble disagreement, L2 penalty on rewards."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dip_core.mixing import learned_reward, relabel, sample_mixed
+from dip_core.replay import DemoBuffer
+from dip_core.reward_model import PreferencePairs, RewardConfig, RewardModel, train_reward
+
+torch.set_num_threads(1)
+D, A, L = 8, 6, 10
+RULE = np.random.default_rng(123).normal(size=(D, A))  # good action = argmax(z @ RULE)
+
+
+def segments(n: int, good: bool, rng: np.random.Generator, scale: float = 1.0):
+    emb = (rng.normal(size=(n, L, D)) * scale).astype(np.float32)
+    act = rng.integers(0, A, size=(n, L))
+    if good:  # demos follow the rule 90% of the time
+        follow = rng.random((n, L)) < 0.9
+        act = np.where(follow, (emb @ RULE).argmax(-1), act)
+    return emb, act.astype(np.int64)
+
+
+def demo_vs_random(n: int, rng: np.random.Generator, scale: float = 1.0) -> PreferencePairs:
+    demo, rand = segments(n, True, rng, scale), segments(n, False, rng, scale)
+    left_is_demo = rng.random(n) < 0.5
+    pick = left_is_demo[:, None, None]
+    return PreferencePairs(
+        left_emb=np.where(pick, demo[0], rand[0]),
+        left_act=np.where(pick[..., 0], demo[1], rand[1]),
+        right_emb=np.where(pick, rand[0], demo[0]),
+        right_act=np.where(pick[..., 0], rand[1], demo[1]),
+        target=left_is_demo.astype(np.float32),
+        weight=np.ones(n, np.float32),
+    )
+
+
+CFG = RewardConfig(hidden=64, ensemble_size=3, max_iters=600, eval_every=25, batch_size=64)
+
+
+@pytest.fixture(scope="module")
+def trained() -> tuple[RewardModel, object]:
+    data = demo_vs_random(500, np.random.default_rng(0))
+    model = RewardModel(D, A, CFG, seed=0)
+    report = train_reward(model, data, CFG, np.random.default_rng(1), holdout_fraction=0.2)
+    return model, report
+
+
+def test_ranks_demo_over_random(trained) -> None:
+    model, report = trained
+    assert report.n_holdout == 100 and report.iterations > 0
+    assert report.holdout_accuracy > 0.9, report
+    fresh = demo_vs_random(200, np.random.default_rng(7))
+    diff = model.segment_returns(fresh.left_emb, fresh.left_act) - model.segment_returns(
+        fresh.right_emb, fresh.right_act
+    )
+    assert float(((diff > 0).numpy() == (fresh.target > 0.5)).mean()) > 0.9
+    # normalised per-step reward has unit scale over the training transitions
+    z = torch.from_numpy(fresh.left_emb.reshape(-1, D))
+    r = model.reward(z, torch.from_numpy(fresh.left_act.reshape(-1)))
+    assert 0.5 < float(r.std()) < 2.0 and abs(float(r.mean())) < 0.5
+
+
+def test_disagreement_larger_off_distribution(trained) -> None:
+    model, _ = trained
+    near = demo_vs_random(200, np.random.default_rng(8))
+    far = demo_vs_random(200, np.random.default_rng(8), scale=6.0)
+    with torch.no_grad():
+        d_near = model.disagreement(near.left_emb, near.left_act, near.right_emb, near.right_act)
+        d_far = model.disagreement(far.left_emb, far.left_act, far.right_emb, far.right_act)
+    assert float(d_far.mean()) > 2 * float(d_near.mean())
+
+
+def test_l2_penalty_bounds_reward_magnitude() -> None:
+    data = demo_vs_random(300, np.random.default_rng(2))
+    peak = {}
+    for l2 in (0.0, 1.0):
+        cfg = CFG.model_copy(update={"reward_l2": l2, "ensemble_size": 1, "normalise": False})
+        model = RewardModel(D, A, cfg, seed=0)
+        train_reward(model, data, cfg, np.random.default_rng(3), holdout_fraction=0.0)
+        with torch.no_grad():
+            raw = model.raw_members(
+                torch.from_numpy(data.left_emb), torch.from_numpy(data.left_act)
+            )
+        peak[l2] = float(raw.abs().max())
+    assert peak[1.0] < 0.5 * peak[0.0], peak
+
+
+def test_soft_targets_and_relabel_hook(trained) -> None:
+    model, _ = trained
+    ties = demo_vs_random(40, np.random.default_rng(4))
+    ties = PreferencePairs(
+        ties.left_emb,
+        ties.left_act,
+        ties.left_emb,
+        ties.left_act,
+        np.full(40, 0.5, np.float32),
+        np.ones(40, np.float32),
+    )
+    report = train_reward(RewardModel(D, A, CFG, seed=1), ties, CFG, np.random.default_rng(5))
+    assert np.isnan(report.train_accuracy) and report.train_loss == pytest.approx(np.log(2), 1e-3)
+    emb, act = segments(3, True, np.random.default_rng(6))
+    demos = DemoBuffer.from_episodes([e for e in emb], [a[:-1] for a in act])
+    batch = relabel(
+        sample_mixed(None, demos, 32, 1.0, np.random.default_rng(0)), learned_reward(model)
+    )
+    with torch.no_grad():
+        assert torch.allclose(batch.r, model.reward(batch.z, batch.a))
+    with pytest.raises(ValueError, match="right_act"):
+        PreferencePairs(emb, act, emb, act[:2], np.ones(3, np.float32), np.ones(3, np.float32))
