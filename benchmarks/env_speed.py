@@ -1,0 +1,118 @@
+"""TreeChop env speed and difficulty on the default world.
+
+Prints, in one run: fresh world generation time, fast reset time (target: median <= 5 ms, first
+frame identical to a fresh generation), env steps/s in one process and with the vector env, the
+uniform random policy's success rate (target <= 10%) and the scripted expert's steps to 4 logs.
+The last stdout line is one JSON object with the figures.
+
+    python benchmarks/env_speed.py                 # defaults: ~1-2 minutes on 2 cores
+    python benchmarks/env_speed.py --random-episodes 1000 --expert-episodes 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from dip_core.env import TreeChopConfig, TreeChopEnv, make_vector_env
+from dip_core.expert import TreeChopExpert
+from dip_core.recording import rollout
+
+
+def _timed(fn, repeats: int) -> np.ndarray:
+    out = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return np.array(out)
+
+
+def _steps_per_s(env: TreeChopEnv, steps: int, rng: np.random.Generator) -> float:
+    env.reset(seed=0)
+    t = time.perf_counter()
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(int(rng.integers(6)))
+        if term or trunc:
+            env.reset()
+    return steps / (time.perf_counter() - t)
+
+
+def _vector_steps_per_s(cfg: TreeChopConfig, num_envs: int, steps: int) -> float:
+    venv = make_vector_env(num_envs, cfg, mode="async")
+    venv.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(20):  # warm up the worker processes
+        venv.step(rng.integers(0, 6, num_envs))
+    t = time.perf_counter()
+    for _ in range(steps):
+        venv.step(rng.integers(0, 6, num_envs))
+    rate = steps * num_envs / (time.perf_counter() - t)
+    venv.close()
+    return rate
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--world-seed", type=int, default=TreeChopConfig().world_seed)
+    p.add_argument("--max-steps", type=int, default=TreeChopConfig().max_steps)
+    p.add_argument("--size", type=int, choices=(64, 128), default=64)
+    p.add_argument("--random-episodes", type=int, default=300)
+    p.add_argument("--expert-episodes", type=int, default=25)
+    p.add_argument("--expert-noise", type=float, default=0.1)
+    p.add_argument("--steps", type=int, default=3000, help="steps for the speed figures")
+    p.add_argument("--num-envs", type=int, default=2, help="vector env size")
+    args = p.parse_args()
+    cfg = TreeChopConfig(world_seed=args.world_seed, max_steps=args.max_steps, size=args.size)
+    env = TreeChopEnv(cfg, semantic_info=True)
+    rng = np.random.default_rng(0)
+
+    gen = _timed(lambda: env.generate_world(cfg.world_seed), 3)
+    fresh = env.generate_world(cfg.world_seed)
+    env.reset(seed=0)
+    resets = _timed(lambda: env.reset(), 200)
+    first_equal = bool(np.array_equal(env.reset(seed=1)[0], fresh))
+    plain = TreeChopEnv(cfg)
+    single = _steps_per_s(plain, args.steps, rng)
+    vector = _vector_steps_per_s(cfg, args.num_envs, args.steps // args.num_envs)
+
+    rand = [rollout(env, None, seed=10_000 + i, rng=rng) for i in range(args.random_episodes)]
+    rand_success = float(np.mean([ep.logs >= cfg.logs_target for ep in rand]))
+    rand_logs = float(np.mean([ep.logs for ep in rand]))
+    expert = TreeChopExpert.for_env(env, noise=args.expert_noise, rng=rng)
+    demos = [rollout(env, expert, seed=i, rng=rng) for i in range(args.expert_episodes)]
+    exp_success = float(np.mean([ep.logs >= cfg.logs_target for ep in demos]))
+    exp_steps = np.array([ep.length for ep in demos])
+
+    figures = {
+        "world_seed": cfg.world_seed,
+        "max_steps": cfg.max_steps,
+        "size": cfg.size,
+        "fresh_generation_ms_median": round(1000 * float(np.median(gen)), 1),
+        "fast_reset_ms_median": round(1000 * float(np.median(resets)), 3),
+        "fast_reset_ms_p95": round(1000 * float(np.percentile(resets, 95)), 3),
+        "fast_reset_first_frame_identical": first_equal,
+        "steps_per_s_single": round(single, 1),
+        f"steps_per_s_vector_{args.num_envs}": round(vector, 1),
+        "random_episodes": args.random_episodes,
+        "random_success_rate": round(rand_success, 4),
+        "random_mean_logs": round(rand_logs, 3),
+        "expert_episodes": args.expert_episodes,
+        "expert_noise": args.expert_noise,
+        "expert_success_rate": exp_success,
+        "expert_steps_mean": round(float(exp_steps.mean()), 1),
+        "expert_steps_min": int(exp_steps.min()),
+        "expert_steps_max": int(exp_steps.max()),
+    }
+    width = max(len(k) for k in figures)
+    print(f"TreeChop env benchmark (world {cfg.world_seed}, {cfg.max_steps}-step limit)")
+    for key, value in figures.items():
+        print(f"  {key:<{width}}  {value}")
+    print(json.dumps(figures))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# Set up .venv and run the main job on the embedded defaults.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+. .venv/bin/activate
+dip-rl demos record
+dip-rl demos show
