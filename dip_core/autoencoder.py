@@ -1,0 +1,393 @@
+"""SAC-AE-style convolutional autoencoder, trained once and frozen as the frame encoder.
+
+Encoder (Yarats et al., SAC-AE): 4 conv layers x 32 filters (3x3, first stride 2), FC -> LayerNorm
+-> tanh, 50-d latent. Decoder: FC -> 3 deconvs (stride 1) -> deconv (stride 2) back to the frame.
+Regularisation as in SAC-AE: L2 on the latent and weight decay on the decoder.
+
+DESIGN.md: with plain MSE the reconstructions blurred the trees away (small, rare objects are a
+tiny share of the pixels). The default loss therefore weights each pixel by the rarity of its
+colour in the batch (``loss_weighting="rarity"``): colours are quantised to 3 bits per channel,
+counted over the batch, and a pixel gets weight ``frequency ** -rarity_power`` (normalised to mean
+1 over the batch, clipped at ``max_weight``). ``"deviation"`` weights by the distance from the
+batch's per-position median frame instead (changing pixels); ``"mse"`` is the plain baseline.
+
+Measured so far (synthetic 64x64 scenes, tiny CPU runs of 150-600 steps): on a textured
+background the rarity weights give tree pixels only ~1.6x the weight of background pixels, and
+none of the three losses reconstructed 6-px blobs within those budgets (blob-pixel MSE ~0.11 for
+all). Whether the weighting keeps Crafter trees needs a full-length run and a look at
+``save_reconstructions``; it is not yet shown.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import pydantic
+import torch
+from PIL import Image
+from torch import nn
+from tqdm.auto import tqdm
+
+logger = logging.getLogger(__name__)
+ENCODER_FILE, DECODER_FILE, CONFIG_FILE = "encoder.pt", "decoder.pt", "config.json"
+AE_SCHEMA_VERSION = 1
+
+
+class AEConfig(pydantic.BaseModel):
+    """Autoencoder architecture and training settings."""
+
+    model_config = pydantic.ConfigDict(frozen=True, extra="forbid")
+
+    image_size: Literal[64, 128] = 64
+    """Frame height = width in pixels (RGB uint8 input)."""
+    num_filters: int = pydantic.Field(32, ge=1)
+    """Filters of every conv layer (SAC-AE: 32)."""
+    num_layers: int = pydantic.Field(4, ge=2)
+    """Conv layers of the encoder (first stride 2, the rest stride 1)."""
+    latent_dim: int = pydantic.Field(50, ge=1)
+    """Embedding size (SAC-AE: 50)."""
+    lr: float = pydantic.Field(1e-3, gt=0)
+    """Adam learning rate (SAC-AE)."""
+    latent_l2: float = pydantic.Field(1e-6, ge=0)
+    """L2 penalty on the latent (SAC-AE)."""
+    decoder_weight_decay: float = pydantic.Field(1e-7, ge=0)
+    """Weight decay of the decoder (SAC-AE)."""
+    batch_size: int = pydantic.Field(64, ge=1)
+    """Frames per step."""
+    steps: int = pydantic.Field(20_000, ge=1)
+    """Gradient steps."""
+    task_fraction: float = pydantic.Field(0.1, ge=0, le=1)
+    """Share of each batch drawn from task frames; the rest from diverse frames (the paper)."""
+    loss_weighting: Literal["rarity", "deviation", "mse"] = "rarity"
+    """Per-pixel weighting of the reconstruction loss (see the module docstring)."""
+    rarity_power: float = pydantic.Field(0.5, ge=0)
+    """Exponent of the colour-rarity weight ``frequency ** -power``."""
+    max_weight: float = pydantic.Field(20.0, ge=1)
+    """Upper bound of a pixel weight (after normalising to mean 1)."""
+    holdout_fraction: float = pydantic.Field(0.05, ge=0, lt=1)
+    """Share of task and of diverse frames held out for the reported reconstruction error."""
+    encode_batch: int = pydantic.Field(256, ge=1)
+    """Frames per forward pass in ``FrozenEncoder.encode``."""
+
+    @property
+    def conv_out(self) -> int:
+        """Spatial size after the conv stack."""
+        size = (self.image_size - 3) // 2 + 1
+        return size - 2 * (self.num_layers - 1)
+
+
+def _to_input(frames: torch.Tensor) -> torch.Tensor:
+    """uint8 (B, H, W, 3) -> float (B, 3, H, W) in [-0.5, 0.5]."""
+    return frames.permute(0, 3, 1, 2).float() / 255.0 - 0.5
+
+
+class Encoder(nn.Module):
+    """Frames (B, H, W, 3) uint8 -> embeddings (B, latent_dim) in (-1, 1)."""
+
+    def __init__(self, cfg: AEConfig):
+        super().__init__()
+        f = cfg.num_filters
+        convs = [nn.Conv2d(3, f, 3, stride=2)]
+        convs += [nn.Conv2d(f, f, 3, stride=1) for _ in range(cfg.num_layers - 1)]
+        self.convs = nn.ModuleList(convs)
+        self.fc = nn.Linear(f * cfg.conv_out**2, cfg.latent_dim)
+        self.ln = nn.LayerNorm(cfg.latent_dim)
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        x = _to_input(frames)
+        for conv in self.convs:
+            x = torch.relu(conv(x))
+        return torch.tanh(self.ln(self.fc(x.flatten(1))))
+
+
+class Decoder(nn.Module):
+    """Embeddings (B, latent_dim) -> reconstructions (B, 3, H, W) in input space ([-0.5, 0.5])."""
+
+    def __init__(self, cfg: AEConfig):
+        super().__init__()
+        f, self.side, self.f = cfg.num_filters, cfg.conv_out, cfg.num_filters
+        self.fc = nn.Linear(cfg.latent_dim, f * cfg.conv_out**2)
+        deconvs = [nn.ConvTranspose2d(f, f, 3, stride=1) for _ in range(cfg.num_layers - 1)]
+        deconvs.append(nn.ConvTranspose2d(f, 3, 3, stride=2, output_padding=1))
+        self.deconvs = nn.ModuleList(deconvs)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        x = torch.relu(self.fc(z)).view(-1, self.f, self.side, self.side)
+        for deconv in self.deconvs[:-1]:
+            x = torch.relu(deconv(x))
+        return self.deconvs[-1](x)
+
+
+class Autoencoder(nn.Module):
+    def __init__(self, cfg: AEConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = Encoder(cfg)
+        self.decoder = Decoder(cfg)
+
+    def forward(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(latent (B, latent_dim), reconstruction (B, 3, H, W) in [-0.5, 0.5])."""
+        z = self.encoder(frames)
+        return z, self.decoder(z)
+
+    @torch.inference_mode()
+    def reconstruct(self, frames: np.ndarray) -> np.ndarray:
+        """uint8 (B, H, W, 3) -> reconstructed uint8 (B, H, W, 3)."""
+        self.eval()
+        _, rec = self(torch.from_numpy(np.ascontiguousarray(frames)))
+        rec = ((rec + 0.5).clamp(0, 1) * 255).round().byte()
+        return rec.permute(0, 2, 3, 1).numpy()
+
+
+def pixel_weights(frames: torch.Tensor, cfg: AEConfig) -> torch.Tensor:
+    """Per-pixel loss weights (B, 1, H, W) for uint8 frames (B, H, W, 3), mean 1."""
+    b, h, w, _ = frames.shape
+    if cfg.loss_weighting == "mse":
+        return torch.ones(b, 1, h, w)
+    if cfg.loss_weighting == "rarity":
+        q = (frames >> 5).long()  # 3 bits per channel -> 512 colour bins
+        codes = (q[..., 0] * 64 + q[..., 1] * 8 + q[..., 2]).reshape(-1)
+        freq = torch.bincount(codes, minlength=512).float() / codes.numel()
+        raw = freq[codes].reshape(b, 1, h, w) ** -cfg.rarity_power
+    else:  # deviation from the batch's per-position median frame
+        x = frames.float() / 255.0
+        dev = (x - x.median(dim=0, keepdim=True).values).abs().sum(-1)
+        raw = (1.0 + 10.0 * dev).reshape(b, 1, h, w)
+    return (raw / raw.mean()).clamp(max=cfg.max_weight)
+
+
+@dataclasses.dataclass(frozen=True)
+class AEReport:
+    """Outcome of ``train_autoencoder``."""
+
+    steps: int
+    """Gradient steps taken."""
+    final_loss: float
+    """Weighted training loss, mean over the last 100 steps."""
+    holdout_mse_task: float | None
+    """Plain MSE (pixels in [0, 1]) on held-out task frames (None without a holdout)."""
+    holdout_mse_diverse: float | None
+    """Plain MSE on held-out diverse frames (None without diverse frames or holdout)."""
+    holdout_rare_mse_task: float | None
+    """MSE on the rarest ~5% pixels (by colour) of the held-out task frames: the trees."""
+    seconds: float
+    """Wall-clock training time."""
+
+
+def _split(frames: np.ndarray, frac: float, rng: np.random.Generator):
+    perm = rng.permutation(len(frames))
+    n_hold = int(round(len(frames) * frac)) if len(frames) >= 20 else 0
+    return frames[perm[n_hold:]], frames[perm[:n_hold]]
+
+
+def _check_frames(frames: np.ndarray, cfg: AEConfig, name: str) -> None:
+    want = (cfg.image_size, cfg.image_size, 3)
+    if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[1:] != want:
+        raise ValueError(
+            f"{name}: expected uint8 frames (N, {want[0]}, {want[1]}, 3), "
+            f"got {frames.dtype} {frames.shape}; set AEConfig.image_size or resize the frames"
+        )
+
+
+def train_autoencoder(
+    task_frames: np.ndarray,
+    diverse_frames: np.ndarray | None,
+    cfg: AEConfig | None = None,
+    *,
+    seed: int,
+    progress: bool = True,
+) -> tuple[Autoencoder, AEReport]:
+    """Train an autoencoder on batches mixing task frames (``cfg.task_fraction``) and diverse frames.
+
+    Both frame sets are uint8 (N, H, W, 3). Without diverse frames every row is a task frame.
+    """
+    cfg = cfg or AEConfig()
+    rng = np.random.default_rng(seed)
+    _check_frames(task_frames, cfg, "task_frames")
+    task, task_hold = _split(task_frames, cfg.holdout_fraction, rng)
+    has_div = diverse_frames is not None and len(diverse_frames) > 0
+    if has_div:
+        _check_frames(diverse_frames, cfg, "diverse_frames")
+        div, div_hold = _split(diverse_frames, cfg.holdout_fraction, rng)
+    n_task = cfg.batch_size if not has_div else int(round(cfg.batch_size * cfg.task_fraction))
+    with torch.random.fork_rng(devices=[]):  # torch's initialisers use the global generator
+        torch.manual_seed(seed)
+        model = Autoencoder(cfg)
+    opt = torch.optim.Adam(
+        [
+            {"params": model.encoder.parameters()},
+            {"params": model.decoder.parameters(), "weight_decay": cfg.decoder_weight_decay},
+        ],
+        lr=cfg.lr,
+    )
+    t0, losses = time.perf_counter(), []
+    model.train()
+    for _ in tqdm(range(cfg.steps), desc="autoencoder", disable=not progress):
+        rows = [task[rng.integers(0, len(task), n_task)]]
+        if has_div:
+            rows.append(div[rng.integers(0, len(div), cfg.batch_size - n_task)])
+        frames = torch.from_numpy(np.concatenate(rows))
+        losses.append(_train_step(model, opt, frames, cfg))
+    report = AEReport(
+        steps=cfg.steps,
+        final_loss=float(np.mean(losses[-100:])),
+        holdout_mse_task=reconstruction_error(model, task_hold) if len(task_hold) else None,
+        holdout_mse_diverse=reconstruction_error(model, div_hold)
+        if has_div and len(div_hold)
+        else None,
+        holdout_rare_mse_task=rare_pixel_error(model, task_hold) if len(task_hold) else None,
+        seconds=time.perf_counter() - t0,
+    )
+    logger.info("autoencoder: %s", report)
+    return model, report
+
+
+def _train_step(model: Autoencoder, opt: torch.optim.Optimizer, frames, cfg: AEConfig) -> float:
+    z, rec = model(frames)
+    target = _to_input(frames)
+    weights = pixel_weights(frames, cfg)
+    rec_loss = (weights * (rec - target) ** 2).mean()
+    loss = rec_loss + cfg.latent_l2 * (0.5 * z.pow(2).sum(1)).mean()
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return rec_loss.item()
+
+
+def _errors(model: Autoencoder, frames: np.ndarray) -> np.ndarray:
+    """Squared error per pixel (N, H, W), pixels in [0, 1], averaged over channels."""
+    out = []
+    for i in range(0, len(frames), 256):
+        chunk = frames[i : i + 256]
+        rec = model.reconstruct(chunk).astype(np.float32) / 255.0
+        out.append(((rec - chunk.astype(np.float32) / 255.0) ** 2).mean(-1))
+    return np.concatenate(out)
+
+
+def reconstruction_error(model: Autoencoder, frames: np.ndarray, mask=None) -> float:
+    """MSE of reconstructions (pixels in [0, 1]); only where ``mask`` (N, H, W) if given."""
+    err = _errors(model, frames)
+    return float(err[mask].mean() if mask is not None else err.mean())
+
+
+def rare_pixel_error(model: Autoencoder, frames: np.ndarray, share: float = 0.05) -> float:
+    """MSE on the ``share`` of pixels whose colour is rarest in ``frames``."""
+    w = pixel_weights(torch.from_numpy(frames), AEConfig(loss_weighting="rarity", max_weight=1e9))
+    w = w[:, 0].numpy()
+    return reconstruction_error(model, frames, w >= np.quantile(w, 1 - share))
+
+
+def save_reconstructions(model: Autoencoder, frames: np.ndarray, path: str | Path) -> Path:
+    """Write a PNG grid: originals on the top row, reconstructions below (up to 16 frames)."""
+    frames = frames[:16]
+    rec = model.reconstruct(frames)
+    grid = np.concatenate([np.concatenate(list(frames), 1), np.concatenate(list(rec), 1)], 0)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(grid).save(path)
+    return path
+
+
+def save_autoencoder(model: Autoencoder, cfg: AEConfig, directory: str | Path) -> Path:
+    """Write ``encoder.pt``, ``decoder.pt`` (state dicts) and ``config.json`` to ``directory``."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    torch.save(model.encoder.state_dict(), d / ENCODER_FILE)
+    torch.save(model.decoder.state_dict(), d / DECODER_FILE)
+    meta = {"schema_version": AE_SCHEMA_VERSION, "config": cfg.model_dump()}
+    (d / CONFIG_FILE).write_text(json.dumps(meta, indent=2))
+    return d
+
+
+def load_config(directory: str | Path) -> AEConfig:
+    """Read and validate ``config.json`` of a saved autoencoder."""
+    path = Path(directory) / CONFIG_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"autoencoder config {path} not found: run save_autoencoder")
+    meta = json.loads(path.read_text())
+    if meta.get("schema_version") != AE_SCHEMA_VERSION:
+        raise ValueError(
+            f"{path}: field 'schema_version' is {meta.get('schema_version')!r}, "
+            f"expected {AE_SCHEMA_VERSION}"
+        )
+    try:
+        return AEConfig.model_validate(meta.get("config", {}))
+    except pydantic.ValidationError as exc:
+        raise ValueError(f"{path}: invalid field in 'config': {exc}") from exc
+
+
+class FrozenEncoder:
+    """A trained encoder in eval mode with frozen parameters: frames -> float32 embeddings."""
+
+    def __init__(self, encoder: Encoder, cfg: AEConfig):
+        self.cfg = cfg
+        self.net = encoder.eval().requires_grad_(False)
+
+    @property
+    def latent_dim(self) -> int:
+        return self.cfg.latent_dim
+
+    def encode(self, frames: np.ndarray) -> np.ndarray:
+        """uint8 (B, H, W, 3) -> float32 (B, latent_dim), in chunks of ``cfg.encode_batch``."""
+        _check_frames(frames, self.cfg, "FrozenEncoder.encode frames")
+        out = np.empty((len(frames), self.cfg.latent_dim), dtype=np.float32)
+        with torch.inference_mode():
+            for i in range(0, len(frames), self.cfg.encode_batch):
+                chunk = torch.from_numpy(
+                    np.ascontiguousarray(frames[i : i + self.cfg.encode_batch])
+                )
+                out[i : i + len(chunk)] = self.net(chunk).numpy()
+        return out
+
+
+def _load_state(path: Path, module: nn.Module, cfg: AEConfig) -> None:
+    if not path.is_file():
+        raise FileNotFoundError(f"autoencoder weights {path} not found")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    want = module.state_dict()
+    for key, tensor in want.items():
+        if key not in state or state[key].shape != tensor.shape:
+            got = tuple(state[key].shape) if key in state else "missing"
+            raise ValueError(
+                f"{path}: weight '{key}' has shape {got}, but config.json (image_size="
+                f"{cfg.image_size}, num_filters={cfg.num_filters}, num_layers={cfg.num_layers}, "
+                f"latent_dim={cfg.latent_dim}) needs {tuple(tensor.shape)}: the config does not "
+                f"match the weights"
+            )
+    module.load_state_dict(state)
+
+
+def load_encoder(directory: str | Path, expected: AEConfig | None = None) -> FrozenEncoder:
+    """Load ``encoder.pt`` + ``config.json`` from ``directory`` as a ``FrozenEncoder``.
+
+    With ``expected``, architecture fields must match it (e.g. the run config's encoder).
+    """
+    d = Path(directory)
+    cfg = load_config(d)
+    if expected is not None:
+        fields = ("image_size", "num_filters", "num_layers", "latent_dim")
+        diff = [f for f in fields if getattr(cfg, f) != getattr(expected, f)]
+        if diff:
+            detail = ", ".join(
+                f"{f}={getattr(cfg, f)} (expected {getattr(expected, f)})" for f in diff
+            )
+            raise ValueError(f"{d / CONFIG_FILE}: encoder config mismatch: {detail}")
+    encoder = Encoder(cfg)
+    _load_state(d / ENCODER_FILE, encoder, cfg)
+    return FrozenEncoder(encoder, cfg)
+
+
+def load_autoencoder(directory: str | Path) -> Autoencoder:
+    """Load encoder and decoder (e.g. to look at reconstructions of a saved model)."""
+    d = Path(directory)
+    cfg = load_config(d)
+    model = Autoencoder(cfg)
+    _load_state(d / ENCODER_FILE, model.encoder, cfg)
+    _load_state(d / DECODER_FILE, model.decoder, cfg)
+    return model.eval()
