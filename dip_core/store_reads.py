@@ -1,0 +1,164 @@
+"""Read-only queries of the preference store: effective labels as arrays, and summary stats."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from dip_core.store_records import (
+    LABEL_PRECEDENCE,
+    TARGET_OF_CHOICE,
+    PreferenceData,
+    StoreError,
+    StoreStats,
+)
+
+LABEL_COLUMNS = (
+    "id, pair_id, kind, choice, source, labeler, shown_at, answered_at, supersedes, undoes"
+)
+PRECEDENCE = (
+    "CASE source "
+    + " ".join(f"WHEN '{s}' THEN {rank}" for rank, s in enumerate(LABEL_PRECEDENCE))
+    + " END, id DESC"
+)
+"""ORDER BY of a pair's live labels for the effective one: human > teacher > auto, newest first."""
+_DATA_SQL = """
+SELECT p.id, e.choice, e.source,
+       ls.emb, ls.emb_dtype, ls.emb_shape, ls.act, ls.act_dtype,
+       rs.emb, rs.emb_dtype, rs.emb_shape, rs.act, rs.act_dtype
+FROM ({effective}) AS e
+JOIN pairs AS p ON p.id = e.pair_id
+JOIN segments AS ls ON ls.id = p.left_id
+JOIN segments AS rs ON rs.id = p.right_id
+{where}
+ORDER BY p.id
+"""
+
+_AGREEMENT_SQL = """
+WITH human AS (
+    SELECT pair_id, choice FROM (
+        SELECT pair_id, choice, ROW_NUMBER() OVER (PARTITION BY pair_id ORDER BY id DESC) AS rank
+        FROM live_labels WHERE source = 'human' AND choice != 'skip'
+    ) WHERE rank = 1
+)
+SELECT count(*), coalesce(sum(human.choice = auto.choice), 0)
+FROM human JOIN live_labels AS auto ON auto.pair_id = human.pair_id AND auto.source = 'auto'
+"""
+
+
+def effective_labels_sql(condition: str = "") -> str:
+    """Effective label rows (as the ``effective_labels`` view), optionally pre-filtered.
+
+    ``condition`` (e.g. ``"AND pair_id IN (...)"``) filters live labels before the window, so a
+    lookup of a few pairs uses the pair index instead of ranking every label in the store.
+    """
+    return (
+        f"SELECT {LABEL_COLUMNS} FROM (SELECT {LABEL_COLUMNS}, ROW_NUMBER() OVER (PARTITION BY"
+        f" pair_id ORDER BY {PRECEDENCE}) AS rank FROM live_labels WHERE choice != 'skip'"
+        f" {condition}) WHERE rank = 1"
+    )
+
+
+def _stack(blobs: list[bytes], dtype: str, shape: tuple[int, ...]) -> np.ndarray:
+    """Concatenate same-shape raw blobs into one writable (N, *shape) array."""
+    joined = bytearray().join(blobs)
+    return np.frombuffer(joined, dtype=np.dtype(dtype)).reshape((len(blobs), *shape))
+
+
+def load_preference_data(
+    conn: sqlite3.Connection,
+    path: Path,
+    human_weight: float,
+    pair_ids: Sequence[int] | None,
+) -> PreferenceData:
+    """Read effective labels and their segments (call inside a read transaction)."""
+    if not np.isfinite(human_weight) or human_weight < 0:
+        raise StoreError(f"preference_data: human_weight must be >= 0, got {human_weight!r}")
+    where, params = "", ()
+    if pair_ids is not None:
+        where = "WHERE p.id IN (SELECT value FROM json_each(?))"
+        params = (json.dumps([int(i) for i in pair_ids]),)
+    rows = conn.execute(
+        _DATA_SQL.format(effective=effective_labels_sql(), where=where), params
+    ).fetchall()
+    if not rows:
+        empty = np.zeros((0, 0, 0), np.float32)
+        return PreferenceData(
+            left_emb=empty,
+            left_act=np.zeros((0, 0), np.int64),
+            right_emb=empty.copy(),
+            right_act=np.zeros((0, 0), np.int64),
+            target=np.zeros(0, np.float32),
+            weight=np.zeros(0, np.float32),
+            pair_ids=np.zeros(0, np.int64),
+            label_source=np.zeros(0, "<U7"),
+        )
+    _check_uniform(rows, path)
+    emb_shape = tuple(int(n) for n in rows[0][5].split(","))
+    source = np.array([r[2] for r in rows], dtype="<U7")
+    return PreferenceData(
+        left_emb=_stack([r[3] for r in rows], "<f4", emb_shape),
+        left_act=_stack([r[6] for r in rows], "<i8", emb_shape[:1]),
+        right_emb=_stack([r[8] for r in rows], "<f4", emb_shape),
+        right_act=_stack([r[11] for r in rows], "<i8", emb_shape[:1]),
+        target=np.array([TARGET_OF_CHOICE[r[1]] for r in rows], dtype=np.float32),
+        weight=np.where(source == "human", np.float32(human_weight), np.float32(1.0)).astype(
+            np.float32
+        ),
+        pair_ids=np.array([r[0] for r in rows], dtype=np.int64),
+        label_source=source,
+    )
+
+
+def _check_uniform(rows: list[tuple], path: Path) -> None:
+    """All segments must be float32/int64 with one (L, D); name the odd pairs otherwise."""
+    shapes: dict[str, list[int]] = {}
+    for r in rows:
+        if (r[4], r[7], r[9], r[12]) != ("<f4", "<i8", "<f4", "<i8"):
+            raise StoreError(
+                f"{path}: pair {r[0]}: segment arrays are stored as {r[4]}/{r[7]}, expected "
+                "<f4 embeddings and <i8 actions; re-add the segments"
+            )
+        for shape in (r[5], r[10]):
+            shapes.setdefault(shape, []).append(r[0])
+    if len(shapes) > 1:
+        found = ", ".join(f"(L, D) = ({s}) in pairs {ids[:5]}" for s, ids in shapes.items())
+        raise StoreError(
+            f"{path}: preference_data needs one segment shape, found {found}; pass pair_ids "
+            "to select pairs of one shape"
+        )
+
+
+def load_stats(conn: sqlite3.Connection) -> StoreStats:
+    """Summary numbers (call inside a read transaction)."""
+
+    def one(sql: str) -> object:
+        return conn.execute(sql).fetchone()[0]
+
+    def by(sql: str) -> dict[str, int]:
+        return dict(conn.execute(sql).fetchall())
+
+    effective = by(f"SELECT source, count(*) FROM ({effective_labels_sql()}) GROUP BY source")
+    n_pairs = int(one("SELECT count(*) FROM pairs"))
+    agree_n, agree_yes = conn.execute(_AGREEMENT_SQL).fetchone()
+    last = one("SELECT (SELECT value FROM meta WHERE key = 'last_update')")
+    return StoreStats(
+        segments=int(one("SELECT count(*) FROM segments")),
+        pairs=n_pairs,
+        pairs_by_kind=by("SELECT kind, count(*) FROM pairs GROUP BY kind"),
+        labels_by_source=by(
+            "SELECT source, count(*) FROM labels WHERE kind = 'label' GROUP BY source"
+        ),
+        undos=int(one("SELECT count(*) FROM labels WHERE kind = 'undo'")),
+        effective_by_source=effective,
+        unlabelled_pairs=n_pairs - sum(effective.values()),
+        agreement=(agree_yes / agree_n) if agree_n else None,
+        agreement_pairs=int(agree_n),
+        clips=int(one("SELECT count(*) FROM clips")),
+        clip_bytes=int(one("SELECT coalesce(sum(nbytes), 0) FROM clips")),
+        last_update=float(last) if last is not None else None,
+    )

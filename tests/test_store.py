@@ -1,0 +1,606 @@
+"""Tests of the preference store: labels, undo, queue, leases, clips, bad files, crash, concurrency."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dip_core import store_schema
+from dip_core.store import PreferenceStore, SegmentIn, StoreError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def seg(
+    rng: np.random.Generator,
+    source: str = "agent",
+    *,
+    length: int = 6,
+    dim: int = 4,
+    clip: bool = False,
+    episode: str = "ep",
+) -> SegmentIn:
+    frames = rng.integers(0, 256, (length, 8, 8, 3), dtype=np.uint8) if clip else None
+    return SegmentIn(
+        source=source,
+        episode=episode,
+        start=int(rng.integers(0, 100)),
+        embeddings=rng.standard_normal((length, dim)),
+        actions=rng.integers(0, 6, length),
+        task_return=float(rng.integers(0, 3)),
+        clip=frames,
+    )
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(0)
+
+
+@pytest.fixture
+def store(tmp_path: Path):
+    with PreferenceStore.open(tmp_path / "run.db") as st:
+        yield st
+
+
+def query_pair(store: PreferenceStore, rng: np.random.Generator, kind: str = "query") -> int:
+    a, b = store.add_segments([seg(rng), seg(rng)])
+    return store.add_pairs([(a, b)], kind)[0]
+
+
+def label(
+    store: PreferenceStore, pair_id: int, choice: str, who: str = "alice", source: str = "human"
+) -> int:
+    return store.submit_label(
+        pair_id, choice, source=source, labeler_id=who, shown_at=time.time(), require_lease=False
+    )
+
+
+def effective(store: PreferenceStore, pair_id: int) -> tuple[str | None, str | None]:
+    eff = store.pair(pair_id).effective
+    return (None, None) if eff is None else (eff.choice, eff.source)
+
+
+# ----------------------------------------------------------------------------- records
+
+
+def test_segment_round_trip_casts_dtypes(store, rng):
+    original = seg(rng, "demo", clip=True)
+    (seg_id,) = store.add_segments([original])
+    got = store.segment(seg_id, with_clip=True)
+    assert got.embeddings.dtype == np.float32 and got.actions.dtype == np.int64
+    np.testing.assert_array_equal(got.embeddings, original.embeddings)
+    np.testing.assert_array_equal(got.actions, original.actions)
+    np.testing.assert_array_equal(got.clip, original.clip)
+    np.testing.assert_array_equal(store.clip(seg_id), original.clip)
+    assert (got.source, got.episode, got.start, got.length) == ("demo", "ep", original.start, 6)
+    assert got.task_return == original.task_return
+    assert store.segment(seg_id).clip is None
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"source": "expert"}, "source must be one of"),
+        ({"actions": np.zeros(5, np.int64)}, r"actions must have shape \(6,\)"),
+        ({"embeddings": np.zeros(6, np.float32)}, r"shape \(L, D\)"),
+        ({"actions": np.zeros(6, np.float32)}, "field 'actions' must hold int64"),
+        ({"clip": np.zeros((6, 8, 8, 3), np.float32)}, "clip must be uint8"),
+        ({"clip": np.zeros((5, 8, 8, 3), np.uint8)}, r"clip must be uint8 of shape \(6, H, W, 3\)"),
+        ({"episode": ""}, "non-empty str"),
+    ],
+)
+def test_segment_in_rejects_bad_fields(kwargs, match):
+    fields = {
+        "source": "agent",
+        "episode": "e",
+        "start": 0,
+        "embeddings": np.zeros((6, 4), np.float32),
+        "actions": np.zeros(6, np.int64),
+    }
+    with pytest.raises(StoreError, match=match):
+        SegmentIn(**{**fields, **kwargs})
+
+
+def test_auto_pairs_alternate_demo_side_and_get_auto_labels(store, rng):
+    ids = store.add_auto_pairs([seg(rng, "demo") for _ in range(4)], [seg(rng) for _ in range(4)])
+    pairs = store.pairs(ids)
+    assert [p.demo_side for p in pairs] == ["left", "right", "left", "right"]
+    assert [p.auto_choice for p in pairs] == ["left", "right", "left", "right"]
+    for p in pairs:
+        demo = p.left_id if p.demo_side == "left" else p.right_id
+        assert store.segment(demo).source == "demo"
+        assert p.effective.source == "auto" and p.effective.choice == p.demo_side
+    data = store.preference_data()
+    np.testing.assert_array_equal(data.target, [1.0, 0.0, 1.0, 0.0])
+    assert list(data.label_source) == ["auto"] * 4
+    ids = store.add_auto_pairs([seg(rng, "demo")], [seg(rng)], demo_side=["right"])
+    assert store.pair(ids[0]).demo_side == "right"
+
+
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (lambda st, a, d: st.add_pairs([(a, d)], "auto", auto_choice="left"), "prefers its demo"),
+        (lambda st, a, d: st.add_pairs([(a, 999)], "query"), "no segment with id 999"),
+        (lambda st, a, d: st.add_pairs([(a, a)], "query"), "two different segments"),
+        (lambda st, a, d: st.add_pairs([(a, d)], "query", auto_choice="left"), "not allowed"),
+        (lambda st, a, d: st.add_pairs([(d, a)], "auto"), "auto_choice is required"),
+        (lambda st, a, d: st.add_pairs([(d, a)], "demo"), "kind must be one of"),
+        (lambda st, a, d: st.add_auto_pairs([seg(np.random.default_rng())], []), "1 demo segments"),
+        (lambda st, a, d: st.set_priorities([42], [1.0]), r"no pairs with ids \[42\]"),
+    ],
+)
+def test_add_pairs_rejects_bad_input(store, rng, call, match):
+    agent, demo = store.add_segments([seg(rng), seg(rng, "demo")])
+    with pytest.raises(StoreError, match=match):
+        call(store, agent, demo)
+    assert store.stats().pairs == 0
+
+
+# ----------------------------------------------------------------------------- labels
+
+
+def test_effective_label_precedence_human_over_teacher_over_auto(store, rng):
+    (pid,) = store.add_auto_pairs([seg(rng, "demo")], [seg(rng)], demo_side=["left"])
+    assert effective(store, pid) == ("left", "auto")
+    label(store, pid, "right", "oracle", "teacher")
+    assert effective(store, pid) == ("right", "teacher")
+    label(store, pid, "equal", "alice")
+    assert effective(store, pid) == ("equal", "human")
+    label(store, pid, "left", "oracle", "teacher")  # newer, but a teacher never beats a human
+    assert effective(store, pid) == ("equal", "human")
+    label(store, pid, "skip", "bob")  # a skip never becomes effective
+    assert effective(store, pid) == ("equal", "human")
+    assert store.undo_last("bob") is not None  # undo bob's skip
+    assert store.undo_last("alice") is not None
+    assert effective(store, pid) == ("left", "teacher")
+    store.undo_last("oracle")
+    assert effective(store, pid) == ("right", "teacher")
+    store.undo_last("oracle")
+    assert effective(store, pid) == ("left", "auto")
+    assert store.undo_last("oracle") is None
+
+
+def test_history_is_append_only_with_supersedes_and_undo(store, rng):
+    (pid,) = store.add_auto_pairs([seg(rng, "demo")], [seg(rng)])
+    auto_id = store.history(pid)[0].id
+    first = label(store, pid, "right")
+    second = label(store, pid, "equal")
+    undo = store.undo_last("alice")
+    hist = store.history(pid)
+    assert [h.id for h in hist] == [auto_id, first, second, undo]
+    assert [h.kind for h in hist] == ["label", "label", "label", "undo"]
+    assert [h.supersedes for h in hist] == [None, auto_id, first, None]
+    assert [h.undone for h in hist] == [False, False, True, False]
+    assert hist[3].undoes == second and hist[3].choice is None
+    assert effective(store, pid) == ("right", "human")
+    # undo rows are appended, nothing is updated or deleted
+    rows = sqlite3.connect(store.path).execute("SELECT count(*) FROM labels").fetchone()[0]
+    assert rows == 4
+
+
+def test_submit_label_rejects_unknown_values_and_writes_nothing(store, rng):
+    pid = query_pair(store, rng)
+    store.next_query("alice")
+    for kwargs, match in [
+        ({"choice": "maybe"}, r"label for pair \d+: field 'choice' must be one of"),
+        ({"choice": "left", "source": "auto"}, "field 'source' must be one of"),
+        ({"choice": "left", "labeler_id": ""}, "labeler_id must be a non-empty str"),
+        ({"choice": "left", "shown_at": float("nan")}, "field 'shown_at'"),
+    ]:
+        args = {"source": "human", "labeler_id": "alice", "shown_at": 1.0, **kwargs}
+        with pytest.raises(StoreError, match=match):
+            store.submit_label(pid, args.pop("choice"), **args)
+    assert store.history(pid) == []
+
+
+def test_preference_data_targets_weights_and_exclusions(store, rng):
+    auto = store.add_auto_pairs([seg(rng, "demo") for _ in range(2)], [seg(rng) for _ in range(2)])
+    q_equal, q_skip, q_none = (query_pair(store, rng) for _ in range(3))
+    label(store, auto[0], "right")
+    label(store, q_equal, "equal", "oracle", "teacher")
+    label(store, q_skip, "skip")
+    data = store.preference_data(human_weight=3.0)
+    assert list(data.pair_ids) == [auto[0], auto[1], q_equal]
+    np.testing.assert_array_equal(data.target, [0.0, 0.0, 0.5])
+    np.testing.assert_array_equal(data.weight, [3.0, 1.0, 1.0])
+    assert list(data.label_source) == ["human", "auto", "teacher"]
+    assert data.left_emb.shape == (3, 6, 4) and data.left_emb.dtype == np.float32
+    assert data.right_act.shape == (3, 6) and data.right_act.dtype == np.int64
+    p0 = store.pair(auto[0])
+    np.testing.assert_array_equal(data.left_emb[0], store.segment(p0.left_id).embeddings)
+    np.testing.assert_array_equal(data.right_act[0], store.segment(p0.right_id).actions)
+    assert list(store.preference_data(pair_ids=[q_equal, q_none]).pair_ids) == [q_equal]
+    a, b = store.add_segments([seg(rng, length=9), seg(rng, length=9)])
+    store.add_pairs([(a, b)], "added")
+    label(store, store.stats().pairs, "left")
+    with pytest.raises(StoreError, match=r"one segment shape.*\(9,4\)"):
+        store.preference_data()
+
+
+# ----------------------------------------------------------------------------- queue
+
+
+def test_queue_serves_queries_first_then_auto_by_priority(store, rng):
+    auto = store.add_auto_pairs([seg(rng, "demo") for _ in range(3)], [seg(rng) for _ in range(3)])
+    store.set_priorities(auto, [0.1, 0.9, 0.5])
+    q_low = query_pair(store, rng)
+    q_high = query_pair(store, rng, "added")
+    store.set_priorities([q_high], [2.0])
+    served = []
+    while (q := store.next_query("alice")) is not None:
+        served.append((q.pair_id, q.tier))
+        store.submit_label(q.pair_id, "left", source="human", labeler_id="alice", shown_at=1.0)
+    assert served == [
+        (q_high, "pending"),
+        (q_low, "pending"),
+        (auto[1], "review"),
+        (auto[2], "review"),
+        (auto[0], "review"),
+    ]
+    assert store.next_query("bob") is None  # every pair has a human label now
+
+
+def test_skipped_pair_goes_to_the_next_labeler_not_back(store, rng):
+    pid = query_pair(store, rng)
+    q = store.next_query("alice")
+    store.submit_label(q.pair_id, "skip", source="human", labeler_id="alice", shown_at=1.0)
+    assert store.next_query("alice") is None
+    assert store.next_query("bob").pair_id == pid
+
+
+def test_lease_is_exclusive_renewable_releasable_and_expires(store, rng):
+    p1, p2 = query_pair(store, rng), query_pair(store, rng)
+    qa = store.next_query("alice")
+    qb = store.next_query("bob")
+    assert {qa.pair_id, qb.pair_id} == {p1, p2}
+    assert store.next_query("carol") is None
+    again = store.next_query("alice")
+    assert again.pair_id == qa.pair_id and again.lease_expires >= qa.lease_expires
+    store.release("alice")
+    assert store.next_query("carol").pair_id == qa.pair_id
+    store.release("carol")
+    short = store.next_query("dave", lease_seconds=0.05)
+    time.sleep(0.1)
+    assert store.next_query("erin").pair_id == short.pair_id  # expired: taken over
+
+
+def test_label_for_a_pair_not_leased_to_the_labeler_is_refused(store, rng):
+    p1, p2 = query_pair(store, rng), query_pair(store, rng)
+    qa = store.next_query("alice")
+    other = p2 if qa.pair_id == p1 else p1
+    kwargs = {"source": "human", "labeler_id": "alice", "shown_at": 1.0}
+    with pytest.raises(StoreError, match="refused, the pair is leased to nobody"):
+        store.submit_label(other, "left", **kwargs)
+    store.next_query("bob")  # bob holds `other`
+    with pytest.raises(StoreError, match="leased to another labeler"):
+        store.submit_label(other, "left", **kwargs, require_lease=False)
+    with pytest.raises(StoreError, match="no pair with id 99"):
+        store.submit_label(99, "left", **kwargs)
+    assert store.history(other) == []
+    label_id = store.submit_label(qa.pair_id, "left", **kwargs)
+    with pytest.raises(StoreError, match="leased to nobody"):  # a double click
+        store.submit_label(qa.pair_id, "right", **kwargs)
+    assert [h.id for h in store.history(qa.pair_id)] == [label_id]
+
+
+def test_undo_leases_the_pair_back_for_relabelling(store, rng):
+    pid, _ = query_pair(store, rng), query_pair(store, rng)
+    q = store.next_query("alice")
+    store.submit_label(q.pair_id, "left", source="human", labeler_id="alice", shown_at=1.0)
+    store.next_query("alice")  # moves on to the other pair
+    store.undo_last("alice")
+    assert store.next_query("alice").pair_id == pid
+    assert store.next_query("bob").pair_id != pid
+    store.submit_label(pid, "right", source="human", labeler_id="alice", shown_at=2.0)
+    assert effective(store, pid) == ("right", "human")
+
+
+def test_query_carries_segments_clips_and_position(store, rng):
+    (pid,) = store.add_auto_pairs(
+        [seg(rng, "demo", clip=True)], [seg(rng, clip=True)], demo_side=["right"]
+    )
+    q = store.next_query("alice", lease_seconds=30)
+    assert (q.pair_id, q.kind, q.auto_choice, q.demo_side) == (pid, "auto", "right", "right")
+    assert q.right.source == "demo" and q.left.clip.shape == (6, 8, 8, 3)
+    assert 29 < q.lease_expires - q.leased_at <= 30
+
+
+# ----------------------------------------------------------------------------- clips, stats
+
+
+def test_clip_cap_evicts_oldest_but_keeps_labelled_and_leased(tmp_path, rng):
+    one = len(zlib.compress(seg(rng, clip=True).clip.tobytes(), 3))  # random frames: ~constant
+    path = tmp_path / "c.db"
+    with PreferenceStore.open(path, clip_cap_bytes=int(6.5 * one)) as st:
+        ids = st.add_segments([seg(rng, clip=True) for _ in range(4)])
+        labelled = st.add_pairs([(ids[0], ids[1])], "query")[0]
+        st.add_pairs([(ids[2], ids[3])], "query")
+        label(st, labelled, "left", "bob")  # a human label protects ids[0], ids[1]
+        assert st.next_query("alice") is not None  # the lease protects ids[2], ids[3]
+        new = st.add_segments([seg(rng, clip=True) for _ in range(3)])
+        kept = [i for i in ids + new if st.clip(i) is not None]
+        assert kept == ids + new[1:]  # 7 clips over a 6.5 cap: the oldest evictable one went
+        assert st.stats().clip_bytes <= 6.5 * one
+        st.undo_last("bob")  # an undone human label still protects its clips
+    with PreferenceStore.open(path, clip_cap_bytes=one) as st:
+        newest = st.add_segments([seg(rng, clip=True)])
+        assert [i for i in ids + new + newest if st.clip(i) is not None] == ids
+        assert st.segment(newest[0]).length == 6  # the segment itself stays
+
+
+def test_stats_counts_and_agreement(store, rng):
+    auto = store.add_auto_pairs([seg(rng, "demo") for _ in range(3)], [seg(rng) for _ in range(3)])
+    query_pair(store, rng)
+    label(store, auto[0], store.pair(auto[0]).auto_choice)  # agrees
+    label(store, auto[1], "equal")  # disagrees
+    label(store, auto[2], "skip")  # not counted
+    stats = store.stats()
+    assert (stats.pairs, stats.segments) == (4, 8)
+    assert stats.pairs_by_kind == {"auto": 3, "query": 1}
+    assert stats.labels_by_source == {"auto": 3, "human": 3}
+    assert stats.effective_by_source == {"auto": 1, "human": 2}
+    assert stats.unlabelled_pairs == 1
+    assert (stats.agreement, stats.agreement_pairs) == (0.5, 2)
+    assert stats.last_update is not None and store.integrity_check() == "ok"
+
+
+# ----------------------------------------------------------------------------- bad files
+
+
+def _sidecars_removed(path: Path) -> None:
+    for suffix in ("-wal", "-shm"):
+        Path(f"{path}{suffix}").unlink(missing_ok=True)
+
+
+def _make_store(path: Path, rng, n: int = 60) -> None:
+    with PreferenceStore.open(path) as st:
+        st.add_auto_pairs([seg(rng, "demo") for _ in range(n)], [seg(rng) for _ in range(n)])
+
+
+def _truncate(path: Path) -> None:
+    with path.open("r+b") as fh:
+        fh.truncate(path.stat().st_size // 2)
+
+
+def _newer(path: Path) -> None:
+    conn = sqlite3.connect(path)
+    conn.execute("PRAGMA user_version = 99")
+    conn.close()
+
+
+def _garbage(path: Path) -> None:
+    path.write_bytes(os.urandom(8192))
+
+
+@pytest.mark.parametrize(
+    ("damage", "match"),
+    [
+        (_truncate, r"corrupt or truncated .*left unchanged"),
+        (_newer, r"schema version 99 was written by a newer dip-rl .*upgrade"),
+        (_garbage, r"not a SQLite preference store .*bad header"),
+    ],
+)
+def test_open_refuses_bad_files_and_leaves_them_unchanged(tmp_path, rng, damage, match):
+    path = tmp_path / "run.db"
+    _make_store(path, rng)
+    damage(path)
+    _sidecars_removed(path)
+    before = path.read_bytes()
+    with pytest.raises(StoreError, match=match) as info:
+        PreferenceStore.open(path)
+    assert str(path) in str(info.value)
+    assert path.read_bytes() == before
+
+
+def test_open_refuses_a_foreign_sqlite_file(tmp_path):
+    path = tmp_path / "other.db"
+    conn = sqlite3.connect(path)
+    conn.execute("CREATE TABLE t (x)")
+    conn.commit()
+    conn.close()
+    with pytest.raises(StoreError, match="not a dip-rl preference store"):
+        PreferenceStore.open(path)
+
+
+def test_older_schema_is_migrated_and_a_failed_migration_changes_nothing(
+    tmp_path, rng, monkeypatch
+):
+    path = tmp_path / "old.db"
+    _make_store(path, rng, n=3)
+
+    def add_note_column(conn: sqlite3.Connection) -> None:
+        conn.execute("ALTER TABLE pairs ADD COLUMN note TEXT")
+
+    def broken(conn: sqlite3.Connection) -> None:
+        conn.execute("ALTER TABLE pairs ADD COLUMN other TEXT")
+        raise RuntimeError("migration bug")
+
+    monkeypatch.setitem(store_schema.MIGRATIONS, 2, broken)
+    with pytest.raises(RuntimeError, match="migration bug"):
+        PreferenceStore.open(path)
+    conn = sqlite3.connect(path)
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == 1
+    assert "other" not in [r[1] for r in conn.execute("PRAGMA table_info(pairs)")]
+    conn.close()
+    monkeypatch.setitem(store_schema.MIGRATIONS, 2, add_note_column)
+    with PreferenceStore.open(path) as st:
+        assert st.stats().pairs == 3 and st.integrity_check() == "ok"
+    conn = sqlite3.connect(path)
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == 2
+    assert "note" in [r[1] for r in conn.execute("PRAGMA table_info(pairs)")]
+    conn.close()
+
+
+# ----------------------------------------------------------------------------- processes
+
+_CRASH_CHILD = """
+import sys, time
+import numpy as np
+from dip_core.store import PreferenceStore, SegmentIn
+rng = np.random.default_rng(1)
+def seg(source):
+    return SegmentIn(source, "e", 0, rng.standard_normal((20, 50)), rng.integers(0, 6, 20))
+store = PreferenceStore.open(sys.argv[1])
+while True:
+    ids = store.add_auto_pairs([seg("demo") for _ in range(50)], [seg("agent") for _ in range(50)])
+    print("P", ids[0], ids[-1], flush=True)
+    for _ in range(5):
+        q = store.next_query("crash")
+        i = store.submit_label(q.pair_id, "right", source="human", labeler_id="crash",
+                               shown_at=time.time())
+        print("L", i, q.pair_id, flush=True)
+"""
+
+
+def _child_env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+
+
+def test_acknowledged_labels_survive_sigkill(tmp_path):
+    path = tmp_path / "crash.db"
+    script = tmp_path / "child.py"
+    script.write_text(_CRASH_CHILD)
+    child = subprocess.Popen(
+        [sys.executable, str(script), str(path)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=_child_env(),
+    )
+    acked: list[list[str]] = []
+    deadline = time.monotonic() + 30
+    while sum(a[0] == "L" for a in acked) < 60 and time.monotonic() < deadline:
+        line = child.stdout.readline()
+        if not line:
+            break
+        acked.append(line.split())
+    child.send_signal(signal.SIGKILL)
+    rest, _ = child.communicate(timeout=10)
+    acked += [line.split() for line in rest.splitlines() if line.strip()]
+    assert child.returncode == -signal.SIGKILL
+    labels = {int(a[1]): int(a[2]) for a in acked if a[0] == "L"}
+    last_pair = max(int(a[2]) for a in acked if a[0] == "P")
+    assert len(labels) >= 60
+    with PreferenceStore.open(path) as st:
+        assert st.integrity_check() == "ok"
+        for label_id, pair_id in labels.items():
+            hist = {h.id: h for h in st.history(pair_id)}
+            assert hist[label_id].labeler == "crash" and hist[label_id].choice == "right"
+        assert st.stats().pairs >= last_pair
+    conn = sqlite3.connect(path)
+    assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    conn.close()
+
+
+_WRITER = """
+import json, sys, time
+import numpy as np
+from dip_core.store import PreferenceStore, SegmentIn
+rng = np.random.default_rng(2)
+def seg(source):
+    return SegmentIn(source, "e", 0, rng.standard_normal((20, 50)), rng.integers(0, 6, 20))
+store = PreferenceStore.open(sys.argv[1])
+pairs, end = [], time.monotonic() + float(sys.argv[2])
+while time.monotonic() < end:
+    pairs += store.add_auto_pairs([seg("demo") for _ in range(20)], [seg("agent") for _ in range(20)])
+    q = store.add_pairs([(store.pair(pairs[-1]).right_id, store.pair(pairs[-2]).left_id)], "query")
+    pairs += q
+print(json.dumps({"pairs": pairs}))
+"""
+
+_LABELER = """
+import json, sys, time
+import numpy as np
+from dip_core.store import PreferenceStore
+me, rng = sys.argv[3], np.random.default_rng(abs(hash(sys.argv[3])) % 1000)
+store = PreferenceStore.open(sys.argv[1])
+events, end = [], time.monotonic() + float(sys.argv[2])
+while time.monotonic() < end:
+    q = store.next_query(me, lease_seconds=60)
+    if q is None:
+        time.sleep(0.01)
+        continue
+    if rng.random() < 0.1:
+        u = store.undo_last(me)
+        events.append({"undo": u})
+        continue
+    choice = str(rng.choice(["left", "right", "equal", "skip"]))
+    answered = time.time()
+    i = store.submit_label(q.pair_id, choice, source="human", labeler_id=me,
+                           shown_at=q.leased_at, answered_at=answered)
+    events.append({"label": i, "pair": q.pair_id, "choice": choice,
+                   "leased_at": q.leased_at, "answered_at": answered})
+print(json.dumps(events))
+"""
+
+
+def test_writer_and_two_labelers_share_one_store(tmp_path):
+    path = tmp_path / "shared.db"
+    PreferenceStore.open(path).close()
+    for name, text in (("writer.py", _WRITER), ("labeler.py", _LABELER)):
+        (tmp_path / name).write_text(text)
+    seconds = "3.0"
+    procs = {
+        who: subprocess.Popen(
+            [sys.executable, str(tmp_path / script), str(path), seconds, who],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=_child_env(),
+        )
+        for who, script in (("writer", "writer.py"), ("ann", "labeler.py"), ("ben", "labeler.py"))
+    }
+    out = {}
+    for who, proc in procs.items():
+        stdout, stderr = proc.communicate(timeout=60)
+        assert proc.returncode == 0, f"{who} failed: {stderr}"
+        assert "locked" not in stderr
+        out[who] = json.loads(stdout)
+    _check_shared_store(path, out)
+
+
+def _check_shared_store(path: Path, out: dict) -> None:
+    with PreferenceStore.open(path) as st:
+        assert st.integrity_check() == "ok"
+        known = {p.id: p for p in st.pairs()}
+        histories = st.histories()
+    assert set(out["writer"]["pairs"]) <= set(known)
+    rows = {h.id: h for hist in histories.values() for h in hist if h.source == "human"}
+    acked, undos, spans = {}, 0, {}
+    for who in ("ann", "ben"):
+        for ev in out[who]:
+            if "label" in ev:
+                assert ev["label"] not in acked, "a label id was acknowledged twice"
+                acked[ev["label"]] = (who, ev)
+                spans.setdefault(ev["pair"], []).append((ev["leased_at"], ev["answered_at"], who))
+            elif ev["undo"] is not None:
+                undos += 1
+                assert rows[ev["undo"]].kind == "undo" and rows[ev["undo"]].labeler == who
+    assert len(acked) > 20, "the labelers made too little progress to test anything"
+    for label_id, (who, ev) in acked.items():  # nothing lost, nothing extra
+        row = rows[label_id]
+        assert (row.pair_id, row.labeler, row.choice) == (ev["pair"], who, ev["choice"])
+    assert sum(r.kind == "label" for r in rows.values()) == len(acked)
+    assert sum(r.kind == "undo" for r in rows.values()) == undos
+    for pair_id, pair_spans in spans.items():  # never leased to two labelers at once
+        pair_spans.sort()
+        for (_, end, who), (start, _, other) in zip(pair_spans, pair_spans[1:], strict=False):
+            assert who == other or end <= start, f"pair {pair_id} leased to {who} and {other}"
+    for pair_id, hist in histories.items():
+        live_people = {
+            h.labeler
+            for h in hist
+            if h.source == "human" and h.kind == "label" and not h.undone and h.choice != "skip"
+        }
+        assert len(live_people) <= 1, f"pair {pair_id} answered by {live_people}"
