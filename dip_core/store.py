@@ -16,23 +16,31 @@ Effective label
     The label the reward trainer reads for a pair: its newest live (not undone) label that is not
     ``skip``, by precedence **human > teacher > auto** (a human label always beats a teacher label,
     which always beats the auto label, whatever their order in time). A pair whose only labels are
-    skips, or undone, has no effective label and is left out of :meth:`PreferenceStore.preference_data`.
+    skips, or undone, has no effective label and is left out of
+    :meth:`PreferenceStore.preference_data`.
     Labels are never updated or deleted: an undo is a row of kind ``undo`` that names the label it
     cancels, and ``supersedes`` records which effective label a new label replaced.
 
 Queue
     :meth:`PreferenceStore.next_query` serves, for labeler X: first ``query``/``added`` pairs that
-    no person (human or teacher) has answered, then ``auto`` pairs no person reviewed, each tier by
-    descending priority then age. Pairs X answered (even with ``skip``) are not served to X again
-    unless undone, and a pair leased to someone is served to nobody else. A labeler holds at most one
-    lease; asking again while holding one renews and returns the same pair (a reloaded browser tab
-    gets its pair back). A lease that expired still counts until another labeler takes the pair.
+    no person (human or teacher) has answered, then ``auto`` pairs no person has reviewed, each
+    tier by descending priority, then oldest first. A skip does not count as an answer for the
+    others: the pair stays in their queue. Pairs X answered (skip included) are not served to X
+    again unless undone, and a pair leased to someone is served to nobody else. A labeler holds at
+    most one lease; asking again while holding one renews and returns the same pair (a reloaded
+    browser tab gets its pair back). An expired lease still counts until another labeler takes
+    the pair. Undo leases the undone pair back to its labeler.
 
 Clip store
     Clips are capped at ``clip_cap_bytes`` compressed bytes. When a write goes over the cap, the
     oldest clips (by segment id) are evicted first, except clips of segments in a pair that has a
     human label (even undone) or a lease; if only such clips remain the cap is exceeded, with a
     warning.
+
+Preference data
+    :meth:`PreferenceStore.preference_data` stacks effective labels into arrays; all selected
+    segments must share one (L, D), else it raises a :class:`StoreError` naming the shapes (no
+    padding: select same-length pairs with ``pair_ids``).
 
 ``task_return`` of a segment is EVALUATION ONLY (simulated teacher, diagnostics): the learner
 never reads it and ``preference_data`` does not return it.
@@ -46,6 +54,7 @@ import contextlib
 import dataclasses
 import json
 import logging
+import sqlite3
 import threading
 import time
 import zlib
@@ -117,7 +126,10 @@ def decode_array(blob: bytes, dtype: str, shape: str, *, where: str) -> np.ndarr
     dims = tuple(int(n) for n in shape.split(",")) if shape else ()
     array = np.frombuffer(blob, dtype=np.dtype(dtype))
     if array.size != int(np.prod(dims)):
-        raise StoreError(f"{where}: blob holds {array.size} values, shape {dims} expects more")
+        raise StoreError(
+            f"{where}: blob holds {array.size} values but its shape column says {dims}; the "
+            "store is damaged, restore it from a backup or an export"
+        )
     return array.reshape(dims)
 
 
@@ -132,7 +144,7 @@ class PreferenceStore(LabelQueue):
     object each). Use as a context manager or call :meth:`close`.
     """
 
-    def __init__(self, conn, path: Path, clip_cap_bytes: int) -> None:
+    def __init__(self, conn: sqlite3.Connection, path: Path, clip_cap_bytes: int) -> None:
         """Use :meth:`open`."""
         self._conn = conn
         self._path = path
@@ -413,8 +425,7 @@ class PreferenceStore(LabelQueue):
         demo_segs = check_segments(demo_segs, "add_auto_pairs demo_segs")
         agent_segs = check_segments(agent_segs, "add_auto_pairs agent_segs")
         n = len(demo_segs)
-        sides = list(demo_side) if demo_side is not None else ["left", "right"] * (n // 2 + 1)
-        sides = sides[:n] if demo_side is None else sides
+        sides = list(demo_side) if demo_side is not None else [SIDES[i % 2] for i in range(n)]
         if len(sides) != n:
             raise StoreError(f"add_auto_pairs: demo_side has {len(sides)} entries, expected {n}")
         for i, (demo, agent, side) in enumerate(zip(demo_segs, agent_segs, sides, strict=True)):

@@ -163,7 +163,7 @@ class Segment:
     task_return: float | None
     """EVALUATION ONLY (simulated teacher, diagnostics); never read by the learner."""
     clip: np.ndarray | None = None
-    """Frames, shape (L, H, W, 3), uint8; ``None`` if not requested, never stored or evicted."""
+    """Frames, shape (L, H, W, 3), uint8; ``None`` if not requested, not stored, or evicted."""
 
 
 @dataclasses.dataclass(frozen=True)

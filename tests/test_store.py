@@ -1,4 +1,4 @@
-"""Tests of the preference store: labels, undo, queue, leases, clips, bad files, crash, concurrency."""
+"""Preference store tests: labels, undo, queue, leases, clips, bad files, crash, concurrency."""
 
 from __future__ import annotations
 
@@ -513,7 +513,8 @@ def seg(source):
 store = PreferenceStore.open(sys.argv[1])
 pairs, end = [], time.monotonic() + float(sys.argv[2])
 while time.monotonic() < end:
-    pairs += store.add_auto_pairs([seg("demo") for _ in range(20)], [seg("agent") for _ in range(20)])
+    demos, agents = [seg("demo") for _ in range(20)], [seg("agent") for _ in range(20)]
+    pairs += store.add_auto_pairs(demos, agents)
     q = store.add_pairs([(store.pair(pairs[-1]).right_id, store.pair(pairs[-2]).left_id)], "query")
     pairs += q
 print(json.dumps({"pairs": pairs}))
