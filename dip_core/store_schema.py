@@ -134,23 +134,12 @@ def is_locked_error(exc: BaseException) -> bool:
     return isinstance(exc, sqlite3.OperationalError) and ("locked" in text or "busy" in text)
 
 
-def run_with_retry(conn: sqlite3.Connection, begin: str, fn: Callable[[], T], path: Path) -> T:
-    """Run ``fn`` inside ``begin`` ... COMMIT, retrying with backoff while the file is locked.
-
-    ``fn`` must only touch the database (it may run more than once). Returns after the commit.
-    """
+def retry_locked(fn: Callable[[], T], path: Path) -> T:
+    """Call ``fn`` until it does not fail with "database is locked", backing off exponentially."""
     delay, deadline = 0.002, time.monotonic() + RETRY_DEADLINE_S
     while True:
         try:
-            conn.execute(begin)
-            try:
-                result = fn()
-                conn.execute("COMMIT")
-                return result
-            except BaseException:
-                if conn.in_transaction:
-                    conn.execute("ROLLBACK")
-                raise
+            return fn()
         except sqlite3.OperationalError as exc:
             if not is_locked_error(exc):
                 raise
@@ -161,6 +150,26 @@ def run_with_retry(conn: sqlite3.Connection, begin: str, fn: Callable[[], T], pa
                 ) from exc
             time.sleep(delay * (0.5 + random.random()))
             delay = min(delay * 2.0, 0.25)
+
+
+def run_with_retry(conn: sqlite3.Connection, begin: str, fn: Callable[[], T], path: Path) -> T:
+    """Run ``fn`` inside ``begin`` ... COMMIT, retrying with backoff while the file is locked.
+
+    ``fn`` must only touch the database (it may run more than once). Returns after the commit.
+    """
+
+    def transaction() -> T:
+        conn.execute(begin)
+        try:
+            result = fn()
+            conn.execute("COMMIT")
+            return result
+        except BaseException:
+            if conn.in_transaction:
+                conn.execute("ROLLBACK")
+            raise
+
+    return retry_locked(transaction, path)
 
 
 def connect(path: Path, *, read_only: bool = False) -> sqlite3.Connection:
@@ -184,11 +193,17 @@ def _inspect(path: Path) -> int:
             "(`dip-rl import`), or choose another path."
         )
     conn = connect(path, read_only=True)
+
+    def facts() -> tuple[list[str], int, int, int]:
+        return (
+            [row[0] for row in conn.execute("PRAGMA quick_check")],
+            conn.execute("PRAGMA user_version").fetchone()[0],
+            conn.execute("PRAGMA application_id").fetchone()[0],
+            conn.execute("SELECT count(*) FROM sqlite_master").fetchone()[0],
+        )
+
     try:
-        problems = [row[0] for row in conn.execute("PRAGMA quick_check")]
-        version = conn.execute("PRAGMA user_version").fetchone()[0]
-        app_id = conn.execute("PRAGMA application_id").fetchone()[0]
-        tables = conn.execute("SELECT count(*) FROM sqlite_master").fetchone()[0]
+        problems, version, app_id, tables = retry_locked(facts, path)
     except sqlite3.DatabaseError as exc:
         raise StoreError(
             f"{path}: the store file is corrupt or truncated ({exc}). Restore it from a backup "
@@ -224,7 +239,7 @@ def open_database(path: Path) -> sqlite3.Connection:
         version = 0
     conn = connect(path)
     try:
-        conn.execute("PRAGMA journal_mode = WAL")
+        retry_locked(lambda: conn.execute("PRAGMA journal_mode = WAL"), path)
         conn.execute("PRAGMA synchronous = FULL")
         if version < schema_version():
             run_with_retry(conn, "BEGIN IMMEDIATE", lambda: _migrate(conn, path), path)

@@ -8,6 +8,7 @@ import signal
 import sqlite3
 import subprocess
 import sys
+import threading
 import time
 import zlib
 from pathlib import Path
@@ -305,6 +306,26 @@ def test_undo_leases_the_pair_back_for_relabelling(store, rng):
     assert store.next_query("bob").pair_id != pid
     store.submit_label(pid, "right", source="human", labeler_id="alice", shown_at=2.0)
     assert effective(store, pid) == ("right", "human")
+
+
+def test_threads_can_share_one_store_object(store, rng):
+    pids = [query_pair(store, rng) for _ in range(40)]
+    answered: dict[str, list[int]] = {}
+
+    def work(who: str) -> None:
+        mine = answered.setdefault(who, [])
+        while (q := store.next_query(who)) is not None:
+            store.submit_label(q.pair_id, "left", source="human", labeler_id=who, shown_at=1.0)
+            mine.append(q.pair_id)
+
+    threads = [threading.Thread(target=work, args=(f"tab{i}",)) for i in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    done = [pid for mine in answered.values() for pid in mine]
+    assert sorted(done) == pids  # every pair answered exactly once
+    assert store.stats().labels_by_source == {"human": 40}
 
 
 def test_query_carries_segments_clips_and_position(store, rng):
