@@ -135,7 +135,6 @@ def export_store(
         stats = store.stats()
     seg_rows = _segment_rows(segments)
     pair_rows = [_pair_row(p, histories.get(p.id, []), seg_rows) for p in pairs]
-    (out / "segments").mkdir(parents=True, exist_ok=True)
     _write_arrays(out, segments, seg_rows)
     write_rows(out / SEGMENTS_FILE.format(fmt=fmt), [r.model_dump() for r in seg_rows.values()])
     write_rows(out / PAIRS_FILE.format(fmt=fmt), [r.model_dump() for r in pair_rows])
@@ -178,6 +177,7 @@ def _write_arrays(out: Path, segments: Sequence[Segment], rows: dict[int, Export
     if len(dims) > 1:
         raise StoreError(f"export: segments have embedding sizes {sorted(dims)}; expected one")
     dim = dims.pop() if dims else 0
+    (out / EMBEDDINGS_FILE).parent.mkdir(parents=True, exist_ok=True)
     emb = np.concatenate([s.embeddings for s in segments]) if segments else np.zeros((0, dim))
     act = np.concatenate([s.actions for s in segments]) if segments else np.zeros(0)
     np.save(out / EMBEDDINGS_FILE, emb.astype("<f4"), allow_pickle=False)
@@ -344,6 +344,8 @@ def _load_segments(
         raise StoreError(
             f"{src / ACTIONS_FILE}: {act.shape[0]} rows but embeddings.npy has {emb.shape[0]}"
         )
+    if len({r.segment_id for r in rows}) != len(rows):
+        raise StoreError(f"{where}: field 'segment_id' repeats a value; ids must be unique")
     out: list[tuple[int, SegmentIn]] = []
     for i, r in enumerate(rows):
         if r.offset + r.length > emb.shape[0]:
@@ -383,7 +385,10 @@ def _records_from_rows(
             )
             for h in row.history
         )
-    ids = [label.id for label in labels]
-    if len(set(ids)) != len(ids):
-        raise StoreError(f"{path}: field 'history.label_id' repeats across pairs; export again")
+    for field, ids in (
+        ("pair_id", [p.id for p in pairs]),
+        ("history.label_id", [r.id for r in labels]),
+    ):
+        if len(set(ids)) != len(ids):
+            raise StoreError(f"{path}: field {field!r} repeats a value; ids must be unique")
     return pairs, labels

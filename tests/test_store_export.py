@@ -198,6 +198,7 @@ def _edit_row(out: Path, number: int, edit) -> None:
         (lambda r: r.update(label="left"), r"field 'label' is 'left' .* history gives 'right'"),
         (lambda r: r["chosen"].update(segment_id=999), r"field 'chosen': segment 999 is missing"),
         (lambda r: r["history"][1].update(supersedes=77), r"'history.supersedes' of label \d+"),
+        (lambda r: r.update(pair_id=1), r"pairs.jsonl: field 'pair_id' repeats a value"),
     ],
 )
 def test_import_rejects_bad_rows_and_writes_nothing(store_path, tmp_path, edit, match):
