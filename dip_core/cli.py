@@ -12,7 +12,11 @@ import logging
 import sys
 
 # Modules that provide ``register(subparsers)``. Add a line here for a new command group.
-COMMAND_MODULES: tuple[str, ...] = ("dip_core.demos_cli", "dip_core.store_cli")
+COMMAND_MODULES: tuple[str, ...] = (
+    "dip_core.demos_cli",
+    "dip_core.store_cli",
+    "dip_core.label_cli",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,51 @@
+"""``dip-rl label``: the labeler web UI on a preference store that another process may write."""
+
+from __future__ import annotations
+
+import argparse
+import threading
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``label`` command."""
+    parser = subparsers.add_parser(
+        "label",
+        help="serve the preference labeler web UI on a store",
+        description=(
+            "Serve the labeler (a Viser web page) on a preference store. Each browser tab is one "
+            "labeler session. The store may be written by a training run at the same time."
+        ),
+    )
+    parser.add_argument("--store", type=Path, required=True, help="preference store file")
+    parser.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="interface to bind (default 127.0.0.1: this machine only; 0.0.0.0 exposes it)",
+    )
+    parser.add_argument("--port", type=int, default=8080, help="TCP port (default 8080)")
+    parser.add_argument(
+        "--metrics", type=Path, default=None, help="the run's metrics JSONL for the status panel"
+    )
+    parser.add_argument("--seed", type=int, default=None, help="seed of the side randomisation")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Serve until interrupted."""
+    from labeler.server import LabelerServer  # viser import is slow: only for this command
+
+    if not args.store.exists():
+        raise FileNotFoundError(
+            f"{args.store}: no preference store here; pass the file a training run writes "
+            "(--store runs/<run>/prefs.sqlite)"
+        )
+    if not 0 <= args.port <= 65535:
+        raise ValueError(f"--port must be in 0..65535, got {args.port}")
+    server = LabelerServer(args.store, args.host, args.port, args.metrics, seed=args.seed)
+    server.start()
+    try:
+        threading.Event().wait()
+    finally:
+        server.stop()
+    return 0

@@ -1,0 +1,112 @@
+"""Reading a training run's metrics JSONL for the labeler's status panel.
+
+The trainer appends one JSON object per line. The labeler reads only these keys (all optional;
+other keys and unparsable lines are ignored):
+
+``step``
+    Env step of the line (int).
+``reward/acc_human``
+    Reward-model accuracy on human-labelled pairs, in [0, 1].
+``reward/retrained_at``
+    Unix seconds when the reward model last finished retraining.
+``episode/logs``
+    Logs collected in a finished training episode: a number (one episode) or a list of numbers
+    (several episodes finished since the last line).
+
+The file is read incrementally (only new complete lines), and read again from the start if it
+was truncated or replaced.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import threading
+from pathlib import Path
+
+logger = logging.getLogger(__name__)
+
+MAX_EPISODES = 5000
+"""Episodes kept for the plot (the oldest are dropped)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainingStatus:
+    """What the metrics file said so far."""
+
+    step: int | None = None
+    """Newest ``step``."""
+    acc_human: float | None = None
+    """Newest ``reward/acc_human``."""
+    retrained_at: float | None = None
+    """Newest ``reward/retrained_at`` (unix seconds)."""
+    episode_logs: tuple[float, ...] = ()
+    """``episode/logs`` per finished training episode, oldest first (at most MAX_EPISODES)."""
+
+
+def _finite(value: object) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    return float(value) if math.isfinite(value) else None
+
+
+class MetricsTail:
+    """Follows a metrics JSONL file; :meth:`poll` returns the status so far."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._lock = threading.Lock()
+        self._offset = 0
+        self._inode: int | None = None
+        self._status = TrainingStatus()
+        self._logs: list[float] = []
+
+    def poll(self) -> TrainingStatus:
+        """Read lines appended since the last call (cheap if none)."""
+        with self._lock:
+            try:
+                stat = self.path.stat()
+            except FileNotFoundError:
+                return self._status
+            if stat.st_ino != self._inode or stat.st_size < self._offset:
+                self._inode, self._offset = stat.st_ino, 0
+                self._status, self._logs = TrainingStatus(), []
+            if stat.st_size > self._offset:
+                self._read_new()
+            return self._status
+
+    def _read_new(self) -> None:
+        with self.path.open("rb") as f:
+            f.seek(self._offset)
+            chunk = f.read()
+        end = chunk.rfind(b"\n") + 1  # a half-written last line waits for the next poll
+        self._offset += end
+        status = dataclasses.asdict(self._status)
+        for raw in chunk[:end].splitlines():
+            try:
+                record = json.loads(raw)
+            except ValueError:
+                logger.debug("%s: skipping a line that is not JSON", self.path)
+                continue
+            if isinstance(record, dict):
+                self._apply(record, status)
+        del self._logs[:-MAX_EPISODES]
+        status["episode_logs"] = tuple(self._logs)
+        self._status = TrainingStatus(**status)
+
+    def _apply(self, record: dict, status: dict) -> None:
+        step = record.get("step")
+        if isinstance(step, int) and not isinstance(step, bool):
+            status["step"] = step
+        for key, field in (
+            ("reward/acc_human", "acc_human"),
+            ("reward/retrained_at", "retrained_at"),
+        ):
+            value = _finite(record.get(key))
+            if value is not None:
+                status[field] = value
+        logs = record.get("episode/logs")
+        values = logs if isinstance(logs, list) else [logs]
+        self._logs.extend(v for v in map(_finite, values) if v is not None)

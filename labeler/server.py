@@ -1,0 +1,185 @@
+"""The labeler's web server: a Viser app serving one labeling session per browser tab.
+
+Two ways to run it, with the same behaviour (the store file is the only channel to the trainer):
+
+* its own process, against a store another process writes::
+
+      dip-rl label --store runs/exp1/prefs.sqlite [--host 127.0.0.1] [--port 8080] \
+          [--metrics runs/exp1/metrics.jsonl]
+
+* inside a training process, in background threads::
+
+      from labeler.server import LabelerServer
+
+      labeler = LabelerServer("runs/exp1/prefs.sqlite", metrics_path="runs/exp1/metrics.jsonl")
+      labeler.start()          # returns at once; prints and returns the URL
+      try:
+          train(...)           # the trainer keeps writing pairs to the same store file
+      finally:
+          labeler.stop()       # releases every tab's lease, stops the web server
+
+  ``LabelerServer`` opens its own :class:`~dip_core.store.PreferenceStore` on the path, so the
+  trainer keeps its own store object; SQLite (WAL) handles the two connections. ``start()`` is
+  also usable as a context manager (``with LabelerServer(...) as labeler:``).
+
+The server binds 127.0.0.1 unless another host is asked for, and hides Viser's share button (the
+only feature that would reach the internet). ``port=0`` takes a free port (see :attr:`url`); a
+port in use makes Viser try the next ones. One background thread plays every tab's clips
+(10 frames/s at 1x), and every ``poll_seconds`` refreshes status panels, shows new pairs to idle
+tabs and renews leases held by tabs left open. What the status panel reads from the metrics
+file is listed in :mod:`labeler.metrics`; how each pair was displayed (mirrored or not, for
+position-bias analysis) goes to ``<store>.views.jsonl`` (:mod:`labeler.viewlog`).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import viser
+
+from dip_core.store import PreferenceStore
+from labeler.metrics import MetricsTail
+from labeler.session import LabelSession, SessionContext
+from labeler.status import LabelerCounts
+from labeler.viewlog import ViewLog, views_path
+
+logger = logging.getLogger(__name__)
+
+TICK_SECONDS = 0.05
+"""Player resolution (frames advance at BASE_FPS x speed; 20 ticks/s suffice for 10 fps)."""
+
+
+class LabelerServer:
+    """The labeler web UI on a preference store (see the module docstring).
+
+    Args:
+        store_path: the run's preference store file (created if missing).
+        host: interface to bind; ``127.0.0.1`` (this machine only) by default.
+        port: TCP port; 0 picks a free one.
+        metrics_path: the run's metrics JSONL (optional): reward-model accuracy on human labels,
+            last retraining time and logs per training episode for the status panel.
+        lease_seconds: how long a shown pair stays reserved for its tab (renewed while open).
+        poll_seconds: period of status refresh, idle-tab polling and lease renewal.
+        seed: seed of the generator that picks which side each pair is displayed on.
+    """
+
+    def __init__(
+        self,
+        store_path: str | Path,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        metrics_path: str | Path | None = None,
+        *,
+        lease_seconds: float = 300.0,
+        poll_seconds: float = 2.0,
+        seed: int | None = None,
+    ) -> None:
+        self.store_path = Path(store_path)
+        self.host = host
+        self.port = int(port)
+        self.metrics_path = None if metrics_path is None else Path(metrics_path)
+        self.lease_seconds = float(lease_seconds)
+        self.poll_seconds = float(poll_seconds)
+        self.seed = seed
+        self._server: viser.ViserServer | None = None
+        self._ctx: SessionContext | None = None
+        self._sessions: dict[int, LabelSession] = {}
+        self._sessions_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def url(self) -> str:
+        """``http://host:port`` of the running server."""
+        if self._server is None:
+            raise RuntimeError("LabelerServer is not running; call start() first")
+        return f"http://{self._server.get_host()}:{self._server.get_port()}"
+
+    def start(self) -> str:
+        """Open the store, start the web server and the player thread; return the URL."""
+        if self._server is not None:
+            return self.url
+        store = PreferenceStore.open(self.store_path)
+        self._ctx = SessionContext(
+            store=store,
+            counts=LabelerCounts(self.store_path),
+            views=ViewLog(views_path(self.store_path)),
+            metrics=None if self.metrics_path is None else MetricsTail(self.metrics_path),
+            rng=np.random.default_rng(self.seed),
+            rng_lock=threading.Lock(),
+            lease_seconds=self.lease_seconds,
+        )
+        server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
+        server.gui.configure_theme(show_share_button=False, control_width="large")
+        server.scene.set_up_direction("+z")
+        server.on_client_connect(self._on_connect)
+        server.on_client_disconnect(self._on_disconnect)
+        self._server = server
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._loop, name="labeler-player", daemon=True)
+        self._thread.start()
+        print(f"labeler: open {self.url} (store {self.store_path})", flush=True)
+        return self.url
+
+    def stop(self) -> None:
+        """Release every tab's lease, stop the web server and close the store (idempotent)."""
+        if self._server is None:
+            return
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        with self._sessions_lock:
+            sessions = list(self._sessions.values())
+            self._sessions.clear()
+        for session in sessions:
+            session.close()
+        self._server.stop()
+        self._server = None
+        assert self._ctx is not None
+        self._ctx.counts.close()
+        self._ctx.store.close()
+        self._ctx = None
+
+    def __enter__(self) -> LabelerServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.stop()
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        assert self._ctx is not None
+        session = LabelSession(self._ctx, client)
+        with self._sessions_lock:
+            self._sessions[client.client_id] = session
+        session.show_next()
+        session.refresh_status()
+
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        with self._sessions_lock:
+            session = self._sessions.pop(client.client_id, None)
+        if session is not None:
+            session.close()
+
+    def _loop(self) -> None:
+        """Play clips every tick; refresh status and poll queues every ``poll_seconds``."""
+        next_poll = time.monotonic() + self.poll_seconds
+        while not self._stop.wait(TICK_SECONDS):
+            now = time.monotonic()
+            with self._sessions_lock:
+                sessions = list(self._sessions.values())
+            for session in sessions:
+                session.tick(now)
+            if now < next_poll:
+                continue
+            next_poll = now + self.poll_seconds
+            for session in sessions:
+                try:
+                    session.poll()
+                    session.refresh_status()
+                except Exception:  # keep the player alive; the next poll retries
+                    logger.exception("labeler: periodic refresh of %s failed", session.labeler_id)

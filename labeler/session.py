@@ -1,0 +1,426 @@
+"""One browser tab's labeling session: its query, its player and its buttons.
+
+Every tab gets its own :class:`LabelSession`, built in ``on_client_connect`` on ``client.gui`` (never
+the shared ``server.gui``), with its own labeler id (a text field, ``tab-<client id>`` by default).
+Viser runs callbacks on a thread pool, so all session state sits behind ``self._lock``.
+
+Each shown query gets a fresh *token* and freshly created answer buttons bound to it; a click whose
+token is not the current one (a double click, a click racing a new query) does nothing. The label is
+committed to the store before the next query is leased and shown.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import html
+import logging
+import re
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+import viser
+
+from dip_core.store import PreferenceStore, Query, StoreError
+from labeler.clips import PairFrames
+from labeler.metrics import MetricsTail
+from labeler.status import LabelerCounts, status_markdown
+from labeler.viewlog import ViewLog, ViewRecord
+
+logger = logging.getLogger(__name__)
+
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.@-]{0,39}")
+"""Labeler names: 1-40 characters, letters, digits and ``_.@-``, starting with a letter or digit."""
+SPEEDS: dict[str, float] = {"1x": 1.0, "0.5x": 0.5, "0.25x": 0.25}
+BASE_FPS = 10.0
+"""Playback rate at speed 1x (the env's ``render_fps``)."""
+CHOICE_BUTTONS: tuple[tuple[str, str], ...] = (
+    ("Left better", "left"),
+    ("Right better", "right"),
+    ("Equal", "equal"),
+    ("Skip", "skip"),
+)
+MAIN_WIDTH_PX = 620
+"""Width of the left panel (clips and answers); the clips scale with it."""
+STATUS_WIDTH_PX = 380
+"""Width of the status panel docked on the right."""
+_MIRROR = {"left": "right", "right": "left", "equal": "equal", "skip": "skip"}
+_KIND_TEXT = {
+    "query": "agent vs agent: only a person can answer",
+    "added": "added pair: only a person can answer",
+    "auto": "demo vs agent: review the auto label",
+}
+
+
+def check_name(value: object) -> str:
+    """Return a valid labeler name or raise ``ValueError`` saying what is allowed."""
+    if not isinstance(value, str) or not NAME_PATTERN.fullmatch(value) or value == "auto":
+        raise ValueError(
+            "a labeler name has 1-40 characters: letters, digits and _ . @ -, starting with a "
+            f"letter or digit (and is not 'auto'); got {str(value)[:60]!r}"
+        )
+    return value
+
+
+@dataclasses.dataclass
+class SessionContext:
+    """What every session of one labeler server shares."""
+
+    store: PreferenceStore
+    counts: LabelerCounts
+    views: ViewLog
+    metrics: MetricsTail | None
+    rng: np.random.Generator
+    rng_lock: threading.Lock
+    lease_seconds: float = 300.0
+
+    def coin(self) -> bool:
+        """A fair coin from the server's generator (thread-safe)."""
+        with self.rng_lock:
+            return bool(self.rng.random() < 0.5)
+
+
+@dataclasses.dataclass
+class Shown:
+    """The query on screen."""
+
+    query: Query
+    token: int
+    flipped: bool
+    frames: PairFrames
+    shown_at: float
+    auto_revealed: bool = False
+
+
+class LabelSession:
+    """The GUI and state of one tab (see the module docstring)."""
+
+    def __init__(self, ctx: SessionContext, client: viser.ClientHandle) -> None:
+        self.ctx = ctx
+        self.client = client
+        self.labeler_id = f"tab-{client.client_id}"
+        self._lock = threading.RLock()
+        self._token = 0
+        self._shown: Shown | None = None
+        self._per_query: list = []
+        self._playing = True
+        self._position = 0.0
+        self._last_tick = time.monotonic()
+        self._closed = False
+        self._last_feedback = ""
+        self._build()
+
+    # ------------------------------------------------------------------ layout
+
+    def _build(self) -> None:
+        gui = self.client.gui
+        gui.configure_theme(show_share_button=False, control_width="large", show_logo=False)
+        gui.main_panel.dock_left()
+        gui.main_panel.set_width(MAIN_WIDTH_PX)
+        gui.add_markdown("## DIP-RL labeler\nWhich clip is closer to chopping trees well?")
+        self.gui_name = gui.add_text("Labeler name", initial_value=self.labeler_id)
+        self.gui_set_name = gui.add_button("Use this name", color="gray")
+        self.gui_set_name.on_click(self._on_rename)
+        self.gui_header = gui.add_html("")
+        self.gui_clip = gui.add_html("")
+        with gui.add_folder("Playback"):
+            self.gui_play = gui.add_button("Pause")
+            self.gui_frame = gui.add_slider("Frame", min=1, max=2, step=1, initial_value=1)
+            self.gui_speed = gui.add_dropdown("Speed", tuple(SPEEDS), initial_value="1x")
+        self.gui_play.on_click(self._on_play)
+        self.gui_frame.on_update(self._on_seek)
+        self.gui_answers = gui.add_folder("Your answer")
+        self._build_status_panel()
+
+    def _build_status_panel(self) -> None:
+        gui = self.client.gui
+        panel = gui.add_panel()
+        with panel.add_tab("Status"):
+            self.gui_status = gui.add_markdown("")
+            self.gui_plot = gui.add_uplot(
+                data=(np.zeros(1), np.zeros(1)),
+                series=({"label": "episode"}, {"label": "logs", "stroke": "#2f9e44", "width": 2}),
+                title="Logs per training episode",
+                aspect=1.6,
+                visible=False,
+            )
+        panel.dock_right()
+        panel.set_width(STATUS_WIDTH_PX)
+
+    # ------------------------------------------------------------------ queries
+
+    def show_next(self) -> None:
+        """Lease the next query for this labeler and show it (or the empty state)."""
+        with self._lock:
+            if self._closed:
+                return
+            try:
+                query = self.ctx.store.next_query(self.labeler_id, self.ctx.lease_seconds)
+            except StoreError as exc:
+                logger.warning("next_query for %s failed: %s", self.labeler_id, exc)
+                query = None
+            self._show(query)
+
+    def _show(self, query: Query | None) -> None:
+        self._token += 1
+        token = self._token
+        flipped = self.ctx.coin() if query is not None else False
+        if query is None:
+            self._shown = None
+        else:
+            first, second = (query.right, query.left) if flipped else (query.left, query.right)
+            frames = PairFrames.build(first.clip, second.clip, first.actions, second.actions)
+            self._shown = Shown(query, token, flipped, frames, time.time())
+            self._position = 0.0
+        with self.client.atomic():
+            for handle in self._per_query:
+                handle.remove()
+            self._per_query = self._make_buttons(token)
+            self._render_header()
+            if self._shown is not None:
+                self.gui_frame.max = max(len(self._shown.frames), 2)
+                self._render_frame(0)
+            else:
+                self.gui_clip.content = ""
+
+    def _make_buttons(self, token: int) -> list:
+        gui = self.client.gui
+        made = []
+        with self.gui_answers:
+            if self._shown is not None:
+                for label, choice in CHOICE_BUTTONS:
+                    button = gui.add_button(label)
+                    button.on_click(self._answer_callback(token, choice))
+                    made.append(button)
+                if self._shown.query.auto_choice is not None:
+                    reveal = gui.add_button("Show auto label", color="gray")
+                    reveal.on_click(self._guarded(token, self._reveal_auto))
+                    made.append(reveal)
+            undo = gui.add_button("Undo last answer", color="gray")
+            undo.on_click(self._guarded(token, self._undo))
+            made.append(undo)
+        return made
+
+    def _guarded(self, token: int, action: Callable[[], None]) -> Callable[[object], None]:
+        """A click handler that runs ``action`` only while ``token`` is the current query."""
+
+        def handler(_event: object) -> None:
+            with self._lock:
+                if token == self._token and not self._closed:
+                    action()
+
+        return handler
+
+    def _answer_callback(self, token: int, choice_shown: str) -> Callable[[object], None]:
+        return self._guarded(token, lambda: self._answer(choice_shown))
+
+    # ------------------------------------------------------------------ answers
+
+    def _answer(self, choice_shown: str) -> None:
+        shown = self._shown
+        if shown is None or choice_shown not in _MIRROR:
+            return
+        choice = _MIRROR[choice_shown] if shown.flipped else choice_shown
+        answered_at = time.time()
+        try:
+            label_id = self.ctx.store.submit_label(
+                shown.query.pair_id,
+                choice,
+                source="human",
+                labeler_id=self.labeler_id,
+                shown_at=shown.shown_at,
+                answered_at=answered_at,
+            )
+        except StoreError as exc:  # e.g. the lease expired and another labeler took the pair
+            logger.info("label refused for %s: %s", self.labeler_id, exc)
+            self.client.add_notification(
+                "Not recorded", "This pair was taken by another labeler.", auto_close_seconds=4
+            )
+            self.show_next()
+            return
+        self._log_view(shown, label_id, choice_shown, choice, answered_at)
+        self._last_feedback = self._feedback(shown, choice_shown)
+        self.show_next()
+        self.refresh_status()
+
+    def _log_view(
+        self, shown: Shown, label_id: int, choice_shown: str, choice: str, answered_at: float
+    ) -> None:
+        demo = shown.query.demo_side
+        demo_shown = None if demo is None else (_MIRROR[demo] if shown.flipped else demo)
+        self.ctx.views.append(
+            ViewRecord(
+                label_id=label_id,
+                pair_id=shown.query.pair_id,
+                labeler=self.labeler_id,
+                kind=shown.query.kind,
+                flipped=shown.flipped,
+                demo_shown=demo_shown,
+                choice_shown=choice_shown,
+                choice=choice,
+                auto_revealed=shown.auto_revealed,
+                shown_at=shown.shown_at,
+                answered_at=answered_at,
+            )
+        )
+
+    def _feedback(self, shown: Shown, choice_shown: str) -> str:
+        text = f"Recorded for pair {shown.query.pair_id}: {choice_shown}"
+        auto = shown.query.auto_choice
+        if auto is not None:
+            auto_shown = _MIRROR[auto] if shown.flipped else auto
+            verdict = "agrees" if auto_shown == choice_shown else "differs"
+            text += f" (the auto label said {auto_shown} is the demo; {verdict})"
+        return text
+
+    def _undo(self) -> None:
+        undone = self.ctx.store.undo_last(self.labeler_id, lease_seconds=self.ctx.lease_seconds)
+        self._last_feedback = (
+            "Undone: the pair is shown again." if undone is not None else "Nothing to undo."
+        )
+        self.show_next()
+        self.refresh_status()
+
+    def _reveal_auto(self) -> None:
+        shown = self._shown
+        if shown is None:
+            return
+        shown.auto_revealed = True
+        self._render_header()
+
+    # ------------------------------------------------------------------ rendering
+
+    def _render_header(self) -> None:
+        note = f'<div style="color:#555;font-size:0.85em">{html.escape(self._last_feedback)}</div>'
+        shown = self._shown
+        if shown is None:
+            self.gui_header.content = (
+                f"{note}<p><b>Nothing to label right now.</b> New pairs appear here as the "
+                "trainer adds them.</p>"
+            )
+            return
+        query = shown.query
+        auto = "Auto label hidden until you answer."
+        if query.auto_choice is None:
+            auto = "No auto label: agent vs agent."
+        elif shown.auto_revealed:
+            auto_shown = _MIRROR[query.auto_choice] if shown.flipped else query.auto_choice
+            auto = f"Auto label: <b>{auto_shown}</b> is better (the demo is on the {auto_shown})."
+        self.gui_header.content = (
+            f'{note}<div data-pair-id="{query.pair_id}" data-token="{shown.token}">'
+            f"<b>Pair {query.pair_id}</b> &middot; {_KIND_TEXT.get(query.kind, query.kind)}"
+            f'<br><span style="font-size:0.9em">{auto}</span></div>'
+        )
+
+    def _render_frame(self, index: int) -> None:
+        shown = self._shown
+        if shown is None:
+            return
+        frames = shown.frames
+        t = frames.clamp(index)
+        left, right = (html.escape(a or "-") for a in frames.actions(t))
+        self.gui_clip.content = (
+            f'<div class="dip-pair" data-pair-id="{shown.query.pair_id}" data-frame="{t}">'
+            f'<img src="{frames.png_uri(t)}" alt="pair {shown.query.pair_id}, step {t + 1}"'
+            ' style="width:100%;image-rendering:pixelated;display:block">'
+            '<div style="display:flex;font-family:monospace;font-size:1.05em">'
+            f'<div style="flex:1;text-align:center">left: <b class="act-left">{left}</b></div>'
+            f'<div style="flex:1;text-align:center">right: <b class="act-right">{right}</b>'
+            f'</div></div><div style="text-align:center;font-size:0.8em;color:#666">'
+            f"step {t + 1} / {len(frames)}</div></div>"
+        )
+        self.gui_frame.value = t + 1
+
+    def tick(self, now: float) -> None:
+        """Advance playback (called by the server's player thread)."""
+        if not self._lock.acquire(blocking=False):
+            return  # an answer is being handled; skip this tick
+        try:
+            elapsed, self._last_tick = now - self._last_tick, now
+            shown = self._shown
+            if shown is None or not self._playing or self._closed:
+                return
+            before = int(self._position)
+            speed = SPEEDS.get(self.gui_speed.value, 1.0)
+            self._position = (self._position + elapsed * BASE_FPS * speed) % len(shown.frames)
+            if int(self._position) != before:
+                self._render_frame(int(self._position))
+        finally:
+            self._lock.release()
+
+    # ------------------------------------------------------------------ controls
+
+    def _on_play(self, _event: object) -> None:
+        with self._lock:
+            self._playing = not self._playing
+            self.gui_play.label = "Pause" if self._playing else "Play"
+            self._last_tick = time.monotonic()
+
+    def _on_seek(self, event: viser.GuiEvent) -> None:
+        if event.client is None:
+            return  # our own update from the player
+        with self._lock:
+            if self._shown is None:
+                return
+            self._playing = False
+            self.gui_play.label = "Play"
+            self._position = float(self.gui_frame.value - 1)
+            self._render_frame(int(self._position))
+
+    def _on_rename(self, _event: object) -> None:
+        with self._lock:
+            try:
+                name = check_name(self.gui_name.value.strip())
+            except ValueError as exc:
+                self.client.add_notification("Name not changed", str(exc), color="red")
+                self.gui_name.value = self.labeler_id
+                return
+            if name == self.labeler_id:
+                return
+            self.ctx.store.release(self.labeler_id)
+            self.labeler_id = name
+            self.show_next()
+            self.refresh_status()
+
+    # ------------------------------------------------------------------ status and lifetime
+
+    def refresh_status(self) -> None:
+        """Redraw the status panel from the store and the metrics file."""
+        training = self.ctx.metrics.poll() if self.ctx.metrics is not None else None
+        person = self.ctx.counts.person(self.labeler_id)
+        text = status_markdown(self.labeler_id, person, self.ctx.store.stats(), training)
+        with self._lock:
+            if self._closed:
+                return
+            self.gui_status.content = text
+            logs = training.episode_logs if training is not None else ()
+            if len(logs) >= 2:
+                x = np.arange(1, len(logs) + 1, dtype=np.float64)
+                self.gui_plot.data = (x, np.asarray(logs, np.float64))
+                self.gui_plot.visible = True
+
+    def poll(self) -> None:
+        """Periodic work: show a query if idle, renew a lease that is getting old."""
+        with self._lock:
+            if self._closed:
+                return
+            shown = self._shown
+            if shown is None:
+                self.show_next()
+            elif time.time() > shown.query.lease_expires - self.ctx.lease_seconds / 2:
+                renewed = self.ctx.store.next_query(self.labeler_id, self.ctx.lease_seconds)
+                if renewed is None or renewed.pair_id != shown.query.pair_id:
+                    self._show(renewed)
+                else:
+                    shown.query = renewed
+
+    def close(self) -> None:
+        """The tab went away: release its lease so another labeler can take the pair."""
+        with self._lock:
+            self._closed = True
+            labeler_id = self.labeler_id
+        try:
+            self.ctx.store.release(labeler_id)
+        except StoreError as exc:
+            logger.warning("release for %s failed: %s", labeler_id, exc)

@@ -1,0 +1,163 @@
+"""Unit tests of the labeler's parts that need no browser: clips, metrics, names, status, views."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from dip_core.store import PreferenceStore, SegmentIn
+from labeler.clips import GAP_PX, PLACEHOLDER, PairFrames, action_name
+from labeler.metrics import MetricsTail
+from labeler.session import check_name
+from labeler.status import LabelerCounts, PersonCounts, status_markdown
+from labeler.viewlog import ViewLog, ViewRecord, views_path
+
+
+def test_pair_frames_compose_both_clips_at_the_same_step() -> None:
+    left = np.zeros((3, 64, 64, 3), np.uint8)
+    right = np.zeros((3, 64, 64, 3), np.uint8)
+    left[1] = 10
+    right[1] = 20
+    pair = PairFrames.build(left, right, [0, 1, 5], [2, 3, 4])
+    frame = pair.composed(1)
+    assert frame.shape == (64, 128 + GAP_PX, 3)
+    assert (frame[:, :64] == 10).all() and (frame[:, 64 + GAP_PX :] == 20).all()
+    assert (frame[:, 64 : 64 + GAP_PX] == 255).all()
+    assert pair.actions(1) == ("left", "up")
+    assert pair.actions(99) == ("do", "down"), "indices past the end clamp to the last step"
+    assert pair.png_uri(1).startswith("data:image/png;base64,")
+    assert pair.png_uri(1) is pair.png_uri(1), "URIs are cached per step"
+
+
+def test_pair_frames_pad_shorter_clip_and_placeholder_for_missing() -> None:
+    left = np.full((2, 64, 64, 3), 7, np.uint8)
+    pair = PairFrames.build(left, None, [0, 1], [5, 5, 5, 5])
+    assert len(pair) == 4
+    assert (pair.composed(3)[:, :64] == 7).all(), "a short clip holds its last frame"
+    assert (pair.composed(0)[:, 64 + GAP_PX :] == PLACEHOLDER).all()
+    assert pair.actions(3) == ("", "do"), "no action is shown past a segment's end"
+
+
+def test_pair_frames_upscale_smaller_clip_to_match() -> None:
+    small = np.zeros((1, 64, 64, 3), np.uint8)
+    big = np.zeros((1, 128, 128, 3), np.uint8)
+    assert PairFrames.build(small, big, [0], [0]).composed(0).shape == (128, 256 + GAP_PX, 3)
+
+
+@pytest.mark.parametrize(("action", "name"), [(0, "noop"), (5, "do"), (9, "a9"), (-1, "a-1")])
+def test_action_name(action: int, name: str) -> None:
+    assert action_name(action) == name
+
+
+@pytest.mark.parametrize("name", ["alice", "tab-3", "B.o_b@lab", "x" * 40])
+def test_check_name_accepts(name: str) -> None:
+    assert check_name(name) == name
+
+
+@pytest.mark.parametrize(
+    "name", ["", "auto", "x" * 41, "has space", "<script>", "-lead", "é", None, 3]
+)
+def test_check_name_rejects(name: object) -> None:
+    with pytest.raises(ValueError, match="labeler name has 1-40 characters"):
+        check_name(name)
+
+
+def test_metrics_tail_reads_new_lines_only_and_handles_partial_and_bad_lines(tmp_path) -> None:
+    path = tmp_path / "metrics.jsonl"
+    tail = MetricsTail(path)
+    assert tail.poll().acc_human is None, "a missing file is not an error"
+    lines = [
+        {"step": 10, "episode/logs": 2},
+        {"step": 20, "reward/acc_human": 0.75, "reward/retrained_at": 1000.0},
+        "not json",
+        {"step": 30, "episode/logs": [1, 3.5, "x", float("nan")]},
+    ]
+    text = "\n".join(x if isinstance(x, str) else json.dumps(x) for x in lines)
+    path.write_text(text + '\n{"step": 40, "reward/acc')  # last line half-written
+    status = tail.poll()
+    assert (status.step, status.acc_human, status.retrained_at) == (30, 0.75, 1000.0)
+    assert status.episode_logs == (2.0, 1.0, 3.5)
+    with path.open("a") as f:
+        f.write('_human": 0.5}\n')
+    assert tail.poll().acc_human == 0.5 and tail.poll().step == 40
+    path.write_text(json.dumps({"step": 1}) + "\n")  # truncated/replaced: start over
+    status = tail.poll()
+    assert status.step == 1 and status.acc_human is None and status.episode_logs == ()
+
+
+def _tiny_store(path) -> tuple[PreferenceStore, int]:
+    store = PreferenceStore.open(path)
+    segs = [
+        SegmentIn(source=s, episode=f"e{i}", start=0, embeddings=np.zeros((2, 3)), actions=[0, 1])
+        for i, s in enumerate(["demo", "agent"])
+    ]
+    (pair_id,) = store.add_auto_pairs(segs[:1], segs[1:])
+    return store, pair_id
+
+
+def test_labeler_counts_and_status_text(tmp_path) -> None:
+    store, pair_id = _tiny_store(tmp_path / "s.sqlite")
+    query = store.next_query("alice")
+    assert query is not None and query.pair_id == pair_id
+    store.submit_label(
+        pair_id, "right", source="human", labeler_id="alice", shown_at=100.0, answered_at=103.0
+    )
+    counts = LabelerCounts(store.path)
+    assert counts.person("alice") == PersonCounts(labels=1, seconds_per_label=3.0)
+    assert counts.person("bob") == PersonCounts(labels=0, seconds_per_label=None)
+    text = status_markdown("alice", counts.person("alice"), store.stats(), None)
+    assert "Labels by alice:** 1" in text and "3.0 s per label" in text
+    assert "0% of 1" in text, "alice disagreed with the auto label"
+    assert "No training run attached" in text
+    store.undo_last("alice")
+    assert counts.person("alice").labels == 0, "undone labels do not count"
+    counts.close()
+    store.close()
+
+
+def test_status_text_with_training(tmp_path) -> None:
+    from labeler.metrics import TrainingStatus
+
+    store, _ = _tiny_store(tmp_path / "s.sqlite")
+    training = TrainingStatus(step=500, acc_human=0.8, retrained_at=1000.0, episode_logs=(1.0,))
+    text = status_markdown("bob", PersonCounts(0, None), store.stats(), training, now=1030.0)
+    assert "accuracy on human labels:** 80%" in text
+    assert "(30 s ago)" in text and "Training step:** 500" in text
+    store.close()
+
+
+def test_view_log_round_trip(tmp_path) -> None:
+    log = ViewLog(views_path(tmp_path / "prefs.sqlite"))
+    assert log.path.name == "prefs.sqlite.views.jsonl"
+    record = ViewRecord(
+        label_id=3,
+        pair_id=2,
+        labeler="alice",
+        kind="auto",
+        flipped=True,
+        demo_shown="right",
+        choice_shown="right",
+        choice="left",
+        auto_revealed=False,
+        shown_at=1.0,
+        answered_at=2.0,
+    )
+    log.append(record)
+    with log.path.open("a") as f:
+        f.write("garbage\n")
+    assert log.read() == [record]
+
+
+def test_label_cli_refuses_missing_store(tmp_path) -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "dip_core.cli", "label", "--store", str(tmp_path / "none.sqlite")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 2
+    assert "no preference store here" in result.stderr

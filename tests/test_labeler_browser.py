@@ -1,0 +1,260 @@
+"""End-to-end tests of the labeler in real headless Chromium (Debian ``chromium``).
+
+Run ``.ci/install_chromium.sh`` first; these tests FAIL (not skip) without /usr/bin/chromium.
+Each test gets a fresh copy of a small store with real TreeChop clips and its own server.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sqlite3
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from dip_core.store import PreferenceStore
+from labeler.sample_store import record_segments
+from labeler.server import LabelerServer
+from labeler.viewlog import ViewLog, views_path
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
+READY_TIMEOUT_MS = 30_000
+VIEWPORT = {"width": 1280, "height": 900}
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[object]:
+    if not CHROMIUM.exists():
+        pytest.fail(f"{CHROMIUM} is missing: run .ci/install_chromium.sh (apt-get chromium)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        yield browser
+        browser.close()
+
+
+@pytest.fixture(scope="module")
+def template(tmp_path_factory) -> dict[str, Path]:
+    """Two store files: 'mixed' (3 agent-vs-agent + 3 auto pairs) and 'auto' (3 auto pairs)."""
+    demos, agents = record_segments(3, 9, seed=1)
+    folder = tmp_path_factory.mktemp("stores")
+    out = {}
+    for name, n_query in (("mixed", 3), ("auto", 0)):
+        with PreferenceStore.open(folder / f"{name}.sqlite") as store:
+            store.add_auto_pairs(demos, agents[:3])
+            ids = store.add_segments(agents[3 : 3 + 2 * n_query])
+            store.add_pairs(list(zip(ids[0::2], ids[1::2], strict=True)), "query")
+        out[name] = folder / f"{name}.sqlite"
+    return out
+
+
+def _serve(template: Path, tmp_path: Path, metrics: Path | None = None) -> LabelerServer:
+    path = tmp_path / "prefs.sqlite"
+    shutil.copy(template, path)
+    server = LabelerServer(path, port=0, metrics_path=metrics, seed=0, poll_seconds=0.5)
+    server.start()
+    return server
+
+
+@pytest.fixture
+def mixed(template, tmp_path) -> Iterator[LabelerServer]:
+    metrics = tmp_path / "metrics.jsonl"
+    now = time.time()
+    lines = [{"step": 100 * i, "episode/logs": i % 4} for i in range(1, 8)]
+    lines.append({"step": 900, "reward/acc_human": 0.625, "reward/retrained_at": now - 5})
+    metrics.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    server = _serve(template["mixed"], tmp_path, metrics)
+    yield server
+    server.stop()
+
+
+@pytest.fixture
+def auto_only(template, tmp_path) -> Iterator[LabelerServer]:
+    server = _serve(template["auto"], tmp_path)
+    yield server
+    server.stop()
+
+
+_CLIP_JS = """() => {
+  const imgs = [...document.querySelectorAll('.dip-pair img')];
+  const e = imgs.find(i => i.getBoundingClientRect().width > 0);
+  return e ? [e.src.slice(0, 30), e.naturalWidth, e.naturalHeight,
+              e.getBoundingClientRect().width] : [imgs.length, 0, 0, 0];
+}"""
+
+
+def _open(browser, url: str, context=None):
+    page = context.new_page() if context is not None else browser.new_page(viewport=VIEWPORT)
+    page.goto(url)
+    _button(page, "Undo last answer").wait_for(timeout=READY_TIMEOUT_MS)
+    return page
+
+
+def _button(page, name: str):
+    return page.get_by_role("button", name=name, exact=True)
+
+
+def _set_name(page, name: str) -> None:
+    _name_field(page).fill(name)
+    _button(page, "Use this name").click()
+
+
+def _name_field(page):
+    row = page.locator(".mantine-Flex-root", has=page.locator("label", has_text="Labeler name"))
+    return row.locator("input").first
+
+
+def _current(page) -> tuple[int, int]:
+    """(pair id, token) of the query on screen."""
+    head = page.locator("[data-token]").first
+    head.wait_for(timeout=READY_TIMEOUT_MS)
+    return int(head.get_attribute("data-pair-id")), int(head.get_attribute("data-token"))
+
+
+def _answer(page, name: str) -> tuple[int, int]:
+    """Click an answer button and wait for the next query; return the new (pair id, token)."""
+    _, token = _current(page)
+    _button(page, name).click()
+    page.locator(f'[data-token="{token + 1}"]').first.wait_for(timeout=READY_TIMEOUT_MS)
+    return _current(page)
+
+
+def _human_labels(store_path: Path) -> list[tuple]:
+    with sqlite3.connect(store_path) as conn:
+        return conn.execute(
+            "SELECT id, pair_id, kind, choice, labeler, shown_at, answered_at FROM labels"
+            " WHERE source = 'human' ORDER BY id"
+        ).fetchall()
+
+
+def _leases(store_path: Path) -> dict[str, int]:
+    with sqlite3.connect(store_path) as conn:
+        return {lab: pid for pid, lab in conn.execute("SELECT pair_id, labeler FROM leases")}
+
+
+def _wait_for(predicate, timeout: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not reached in time")
+        time.sleep(0.05)
+
+
+def test_page_shows_two_clips_and_records_named_label(browser, mixed) -> None:
+    page = _open(browser, mixed.url)
+    pair_id, _ = _current(page)
+    page.locator(".dip-pair img").first.wait_for(timeout=READY_TIMEOUT_MS)
+    src, width, height, shown_width = page.evaluate(_CLIP_JS)  # one read: frames change at 10/s
+    assert src.startswith("data:image/png;base64,")
+    assert (width, height) == (132, 64), "both 64x64 clips side by side in one picture"
+    assert shown_width > 400, "scaled up on the page"
+    assert page.locator(".act-left").inner_text() in {"noop", "left", "right", "up", "down", "do"}
+    assert page.locator(".act-right").inner_text() != ""
+    assert "agent vs agent" in page.locator("[data-token]").inner_text(), "query pairs first"
+    assert page.get_by_role("button", name="Show auto label").count() == 0
+
+    _set_name(page, "alice")
+    _wait_for(lambda: _leases(mixed.store_path).get("alice") == pair_id)
+    before = time.time()
+    next_pair, _ = _answer(page, "Left better")
+    labels = _human_labels(mixed.store_path)  # committed before the next pair was shown
+    assert len(labels) == 1 and next_pair != pair_id
+    _, labelled, kind, choice, labeler, shown_at, answered_at = labels[0]
+    assert (labelled, kind, labeler) == (pair_id, "label", "alice")
+    assert shown_at < answered_at and before - 1 <= answered_at <= time.time()
+    (view,) = ViewLog(views_path(mixed.store_path)).read()
+    assert view.choice_shown == "left"
+    assert choice == ("right" if view.flipped else "left"), "screen side mapped to store side"
+
+    status = page.get_by_text("Labels by alice:").locator("..")
+    status.get_by_text("1").first.wait_for(timeout=10_000)
+    panel = page.locator("body").inner_text()
+    assert "Reward model accuracy on human labels: 62%" in panel
+    assert "Reward model retrained:" in panel and "s ago" in panel
+    assert page.get_by_text("Logs per training episode").count() == 1
+
+
+def test_bad_name_is_refused(browser, mixed) -> None:
+    page = _open(browser, mixed.url)
+    default = _name_field(page).input_value()
+    assert default.startswith("tab-")
+    _set_name(page, "<b>x</b> y")
+    page.get_by_text("Name not changed").wait_for(timeout=10_000)
+    _answer(page, "Equal")
+    assert [row[4] for row in _human_labels(mixed.store_path)] == [default]
+
+
+def test_two_tabs_get_different_pairs_and_disconnect_releases(browser, mixed) -> None:
+    context = browser.new_context(viewport=VIEWPORT)
+    first = _open(browser, mixed.url, context)
+    second = _open(browser, mixed.url, context)
+    pair_a, _ = _current(first)
+    pair_b, _ = _current(second)
+    assert pair_a != pair_b
+    _wait_for(lambda: len(_leases(mixed.store_path)) == 2)
+    second.close()
+    _wait_for(lambda: sorted(_leases(mixed.store_path).values()) == [pair_a])
+    first.reload()  # a reload is a new session: the old one's lease is released, nothing is lost
+    _button(first, "Undo last answer").wait_for(timeout=READY_TIMEOUT_MS)
+    _answer(first, "Skip")
+    _answer(first, "Right better")
+    labels = _human_labels(mixed.store_path)
+    assert len(labels) == 2 and len({row[1] for row in labels}) == 2, "no duplicate labels"
+    context.close()
+
+
+def test_override_auto_label_changes_effective_label(browser, auto_only) -> None:
+    page = _open(browser, auto_only.url)
+    pair_id, _ = _current(page)
+    header = page.locator("[data-token]")
+    assert "hidden until you answer" in header.inner_text()
+    _button(page, "Show auto label").click()
+    page.get_by_text("Auto label:").wait_for(timeout=10_000)
+    auto_shown = header.locator("b").nth(1).inner_text()  # "left" or "right" on screen
+    disagree = "Right better" if auto_shown == "left" else "Left better"
+    with PreferenceStore.open(auto_only.store_path) as store:
+        before = store.preference_data()
+        row = list(before.pair_ids).index(pair_id)
+        assert before.label_source[row] == "auto"
+        _answer(page, disagree)
+        after = store.preference_data()
+        assert after.label_source[row] == "human"
+        assert after.target[row] == 1.0 - before.target[row], "the human override wins"
+        (view,) = ViewLog(views_path(auto_only.store_path)).read()
+        assert view.auto_revealed and view.demo_shown == auto_shown
+
+
+def test_undo_shows_the_pair_again_and_restores_auto_label(browser, auto_only) -> None:
+    page = _open(browser, auto_only.url)
+    pair_id, _ = _current(page)
+    _answer(page, "Equal")
+    again, _ = _answer(page, "Undo last answer")
+    assert again == pair_id
+    with PreferenceStore.open(auto_only.store_path) as store:
+        kinds = [(r.kind, r.source, r.undone) for r in store.history(pair_id)]
+        assert kinds == [
+            ("label", "auto", False),
+            ("label", "human", True),
+            ("undo", "human", False),
+        ]
+        data = store.preference_data()
+        assert data.label_source[list(data.pair_ids).index(pair_id)] == "auto"
+    assert "Undone" in page.locator("body").inner_text()
+
+
+def test_double_click_records_one_label(browser, mixed) -> None:
+    page = _open(browser, mixed.url)
+    pair_id, token = _current(page)
+    _button(page, "Left better").dblclick()
+    page.locator(f'[data-token="{token + 1}"]').first.wait_for(timeout=READY_TIMEOUT_MS)
+    time.sleep(1.0)  # let a stray second click reach the server
+    labels = _human_labels(mixed.store_path)
+    assert [row[1] for row in labels] == [pair_id]
+    assert _current(page)[1] == token + 1, "the second click did not answer the new pair"
