@@ -28,14 +28,22 @@ def make_segments(rng: np.random.Generator, n: int, source: str, length: int, di
 
 
 def bench_inserts(store: PreferenceStore, args: argparse.Namespace) -> dict[str, float]:
-    """Insert ``args.pairs`` auto pairs in batches; the rate includes building SegmentIn."""
+    """Insert ``args.pairs`` auto pairs in batches of ``args.batch``.
+
+    The timed part is what the trainer pays: building the ``SegmentIn`` records from arrays it
+    already holds, and ``add_auto_pairs`` (one committed transaction per batch). Drawing the
+    random arrays is not timed.
+    """
     rng = np.random.default_rng(0)
     done, elapsed = 0, 0.0
+    shape = (args.seg_len, args.dim)
     while done < args.pairs:
         n = min(args.batch, args.pairs - done)
+        emb = rng.standard_normal((2, n, *shape), dtype=np.float32)
+        act = rng.integers(0, 6, (2, n, args.seg_len))
         t0 = time.perf_counter()
-        demo = make_segments(rng, n, "demo", args.seg_len, args.dim)
-        agent = make_segments(rng, n, "agent", args.seg_len, args.dim)
+        demo = [SegmentIn("demo", f"demo-{done + i}", 0, emb[0, i], act[0, i]) for i in range(n)]
+        agent = [SegmentIn("agent", f"env-{done + i}", 0, emb[1, i], act[1, i]) for i in range(n)]
         store.add_auto_pairs(demo, agent)
         elapsed += time.perf_counter() - t0
         done += n
