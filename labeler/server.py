@@ -170,8 +170,10 @@ class LabelerServer:
         next_poll = time.monotonic() + self.poll_seconds
         while not self._stop.wait(TICK_SECONDS):
             now = time.monotonic()
+            assert self._server is not None
+            connected = self._server.get_clients()  # skip tabs already gone, not yet cleaned up
             with self._sessions_lock:
-                sessions = list(self._sessions.values())
+                sessions = [s for cid, s in self._sessions.items() if cid in connected]
             for session in sessions:
                 session.tick(now)
             if now < next_poll:

@@ -41,9 +41,9 @@ CHOICE_BUTTONS: tuple[tuple[str, str], ...] = (
     ("Equal", "equal"),
     ("Skip", "skip"),
 )
-MAIN_WIDTH_PX = 620
+MAIN_WIDTH_PX = 600
 """Width of the left panel (clips and answers); the clips scale with it."""
-STATUS_WIDTH_PX = 380
+STATUS_WIDTH_PX = 420
 """Width of the status panel docked on the right."""
 _MIRROR = {"left": "right", "right": "left", "equal": "equal", "skip": "skip"}
 _KIND_TEXT = {
@@ -118,19 +118,19 @@ class LabelSession:
         gui.configure_theme(show_share_button=False, control_width="large", show_logo=False)
         gui.main_panel.dock_left()
         gui.main_panel.set_width(MAIN_WIDTH_PX)
-        gui.add_markdown("## DIP-RL labeler\nWhich clip is closer to chopping trees well?")
+        gui.add_markdown("**DIP-RL labeler**: which clip is closer to chopping trees well?")
         self.gui_name = gui.add_text("Labeler name", initial_value=self.labeler_id)
         self.gui_set_name = gui.add_button("Use this name", color="gray")
         self.gui_set_name.on_click(self._on_rename)
         self.gui_header = gui.add_html("")
         self.gui_clip = gui.add_html("")
+        self.gui_answers = gui.add_folder("Your answer")
         with gui.add_folder("Playback"):
             self.gui_play = gui.add_button("Pause")
             self.gui_frame = gui.add_slider("Frame", min=1, max=2, step=1, initial_value=1)
             self.gui_speed = gui.add_dropdown("Speed", tuple(SPEEDS), initial_value="1x")
         self.gui_play.on_click(self._on_play)
         self.gui_frame.on_update(self._on_seek)
-        self.gui_answers = gui.add_folder("Your answer")
         self._build_status_panel()
 
     def _build_status_panel(self) -> None:
@@ -142,6 +142,8 @@ class LabelSession:
                 data=(np.zeros(1), np.zeros(1)),
                 series=({"label": "episode"}, {"label": "logs", "stroke": "#2f9e44", "width": 2}),
                 title="Logs per training episode",
+                scales={"x": {"time": False}},
+                axes=({"label": "episode"}, {"label": "logs"}),
                 aspect=1.6,
                 visible=False,
             )
@@ -270,8 +272,8 @@ class LabelSession:
         auto = shown.query.auto_choice
         if auto is not None:
             auto_shown = _MIRROR[auto] if shown.flipped else auto
-            verdict = "agrees" if auto_shown == choice_shown else "differs"
-            text += f" (the auto label said {auto_shown} is the demo; {verdict})"
+            verdict = "agree" if auto_shown == choice_shown else "disagree"
+            text += f" (auto label: {auto_shown}, the demo side; you {verdict})"
         return text
 
     def _undo(self) -> None:
@@ -287,6 +289,9 @@ class LabelSession:
         if shown is None:
             return
         shown.auto_revealed = True
+        for handle in self._per_query:
+            if getattr(handle, "label", None) == "Show auto label":
+                handle.visible = False
         self._render_header()
 
     # ------------------------------------------------------------------ rendering

@@ -1,0 +1,133 @@
+"""Labeler latency in real headless Chromium: page load to ready, and click to next pair visible.
+
+Builds a store of real TreeChop clips (64x64, 20-step segments), serves it with
+:class:`labeler.server.LabelerServer`, and drives Debian's /usr/bin/chromium with Playwright.
+
+* load: ``page.goto`` until the answer buttons and the clip picture are on the page;
+* click: measured inside the page (``performance.now()``), from a button's ``click()`` to the
+  moment the next pair's header and clip are in the DOM (a MutationObserver watches for the next
+  query token), so Playwright's own round trips are not counted. The label is committed to the
+  store before the next pair is sent.
+
+Usage::
+
+    python benchmarks/labeler_latency.py [--clicks 200] [--loads 5]
+
+Prints a table, then as the very last line one JSON object with the figures (milliseconds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from playwright.sync_api import sync_playwright
+
+from dip_core.store import PreferenceStore
+from labeler.sample_store import record_segments
+from labeler.server import LabelerServer
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
+TARGET_P50_MS = 150.0
+
+_CLICK_JS = """async ([name, timeoutMs]) => {
+  const head = document.querySelector('[data-token]');
+  const token = Number(head.dataset.token);
+  const button = [...document.querySelectorAll('button')].find(b => b.innerText.trim() === name);
+  const shown = () => {
+    const h = document.querySelector(`[data-token="${token + 1}"]`);
+    if (!h) return false;
+    const clip = document.querySelector(`.dip-pair[data-pair-id="${h.dataset.pairId}"] img`);
+    return clip !== null;
+  };
+  return await new Promise((resolve, reject) => {
+    const t0 = performance.now();
+    const obs = new MutationObserver(() => {
+      if (shown()) { obs.disconnect(); resolve(performance.now() - t0); }
+    });
+    obs.observe(document.body, {childList: true, subtree: true, attributes: true});
+    setTimeout(() => { obs.disconnect(); reject(new Error('next pair not shown')); }, timeoutMs);
+    button.click();
+  });
+}"""
+
+
+def build_store(path: Path, n_pairs: int, seed: int) -> None:
+    """``n_pairs`` auto pairs reusing a few recorded real segments."""
+    demos, agents = record_segments(6, 12, seed=seed)
+    with PreferenceStore.open(path) as store:
+        for start in range(0, n_pairs, 6):
+            k = min(6, n_pairs - start)
+            store.add_auto_pairs(demos[:k], agents[start % 12 : start % 12 + k])
+
+
+def measure(url: str, clicks: int, loads: int) -> tuple[list[float], list[float]]:
+    load_ms: list[float] = []
+    click_ms: list[float] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        for _ in range(loads):
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            t0 = time.perf_counter()
+            page.goto(url)
+            page.get_by_role("button", name="Left better", exact=True).wait_for(timeout=60_000)
+            page.locator(".dip-pair img").first.wait_for(timeout=60_000)
+            load_ms.append((time.perf_counter() - t0) * 1e3)
+            if len(load_ms) < loads:
+                page.close()
+        for i in range(clicks):
+            name = ("Left better", "Right better", "Equal")[i % 3]
+            click_ms.append(float(page.evaluate(_CLICK_JS, [name, 10_000])))
+        browser.close()
+    return load_ms, click_ms
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--clicks", type=int, default=200, help="answers to time")
+    parser.add_argument("--loads", type=int, default=5, help="page loads to time")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "prefs.sqlite"
+        build_store(path, args.clicks + args.loads + 2, args.seed)
+        server = LabelerServer(path, port=0, seed=args.seed)
+        url = server.start()
+        try:
+            load_ms, click_ms = measure(url, args.clicks, args.loads)
+        finally:
+            server.stop()
+    click = np.asarray(click_ms)
+    load = np.asarray(load_ms)
+    result = {
+        "clip": "64x64, 20 steps",
+        "clicks": len(click_ms),
+        "click_to_next_p50_ms": round(float(np.percentile(click, 50)), 1),
+        "click_to_next_p95_ms": round(float(np.percentile(click, 95)), 1),
+        "click_to_next_max_ms": round(float(click.max()), 1),
+        "loads": len(load_ms),
+        "load_to_ready_p50_ms": round(float(np.percentile(load, 50)), 1),
+        "load_to_ready_max_ms": round(float(load.max()), 1),
+        "target_p50_ms": TARGET_P50_MS,
+        "meets_target": bool(np.percentile(click, 50) <= TARGET_P50_MS),
+    }
+    print(f"{'measure':<28}{'n':>5}{'p50 ms':>10}{'p95 ms':>10}{'max ms':>10}")
+    print(
+        f"{'click -> next pair visible':<28}{len(click):>5}"
+        f"{np.percentile(click, 50):>10.1f}{np.percentile(click, 95):>10.1f}{click.max():>10.1f}"
+    )
+    print(
+        f"{'page load -> ready':<28}{len(load):>5}"
+        f"{np.percentile(load, 50):>10.1f}{np.percentile(load, 95):>10.1f}{load.max():>10.1f}"
+    )
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

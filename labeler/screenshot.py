@@ -1,0 +1,75 @@
+"""Render ``docs/labeler.png``: the labeler on real TreeChop clips, with a fake training run.
+
+Usage::
+
+    python -m labeler.screenshot [docs/labeler.png]
+
+Builds a sample store (:mod:`labeler.sample_store`) and a metrics file with a few episodes,
+answers two pairs as ``alice`` in headless Chromium, and saves a screenshot of the next pair.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from playwright.sync_api import sync_playwright
+
+from labeler.sample_store import make_sample_store
+from labeler.server import LabelerServer
+
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
+
+
+def _fake_metrics(path: Path) -> None:
+    logs = [0, 1, 0, 1, 2, 1, 2, 3, 2, 4, 3, 4, 4, 3, 4]
+    lines = [{"step": 250 * (i + 1), "episode/logs": n} for i, n in enumerate(logs)]
+    lines.append({"step": 4000, "reward/acc_human": 0.83, "reward/retrained_at": time.time() - 42})
+    path.write_text("".join(json.dumps(x) + "\n" for x in lines))
+
+
+def _label_and_shoot(url: str, out: Path) -> None:
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 900})
+        page.goto(url)
+        button = page.get_by_role("button", name="Left better", exact=True)
+        button.wait_for(timeout=60_000)
+        row = page.locator(".mantine-Flex-root", has=page.locator("label", has_text="Labeler name"))
+        row.locator("input").first.fill("alice")
+        page.get_by_role("button", name="Use this name", exact=True).click()
+        page.get_by_text("Labels by alice").wait_for(timeout=10_000)
+        for name in ("Left better", "Skip", "Right better"):
+            page.get_by_role("button", name=name, exact=True).click()
+            time.sleep(0.8)
+        page.get_by_role("button", name="Show auto label", exact=True).click()
+        time.sleep(2.5)  # status refresh and a few frames of playback
+        for close in page.locator(".mantine-Notification-closeButton").all():
+            close.click()  # the "software WebGL" notice of a GPU-less browser
+        time.sleep(0.5)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(out))
+        browser.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    out = Path(args[0] if args else "docs/labeler.png")
+    with tempfile.TemporaryDirectory() as tmp:
+        store = make_sample_store(Path(tmp) / "prefs.sqlite", n_auto=4, n_query=2, seed=3)
+        metrics = Path(tmp) / "metrics.jsonl"
+        _fake_metrics(metrics)
+        server = LabelerServer(store.path, port=0, metrics_path=metrics, seed=1, poll_seconds=1)
+        try:
+            _label_and_shoot(server.start(), out)
+        finally:
+            server.stop()
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
