@@ -1,0 +1,129 @@
+"""The run configuration: one frozen pydantic model composed of each part's config.
+
+Parsed once at the CLI, saved as ``config.json`` in the run folder, read back on ``--resume`` and by
+``dip-rl eval``. Derived values are properties; nothing is written back at run time.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from dip_core.autoencoder import AEConfig
+from dip_core.env import TreeChopConfig
+from dip_core.reward_model import RewardConfig
+from dip_core.sac import SACConfig
+
+Method = Literal["dip", "sqil", "sac", "bc"]
+CONFIG_NAME = "config.json"
+CONFIG_SCHEMA_VERSION = 1
+
+
+class DipConfig(BaseModel):
+    """Settings of DIP-RL's preference loop (reward rounds and what people are shown)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    segment_length: int = Field(20, ge=2)
+    """Steps per preference segment (BASALT 2021 NotYourRL entry: 20)."""
+    reward_every: int = Field(2500, ge=100)
+    """Env steps between reward rounds (auto-label new pairs, retrain from the store)."""
+    first_round_at: int = Field(1000, ge=1)
+    """Env step of the first reward round (the reward is 0 before it)."""
+    pairs_per_round: int = Field(256, ge=1)
+    """New demo-vs-agent auto pairs (embeddings only) per round."""
+    review_pairs_per_round: int = Field(8, ge=0)
+    """Extra auto pairs per round with clips, which people can review in the labeler."""
+    queries_per_round: int = Field(4, ge=0)
+    """Agent-vs-agent pairs per round with clips, for people or the teacher only."""
+    clip_pool: int = Field(64, ge=2)
+    """Recent agent segments kept with frames (one cut from each finished episode)."""
+    human_weight: float = Field(1.0, gt=0)
+    """Weight of a human (or teacher) label in the reward loss, relative to an auto label."""
+    clip_cap_mb: float = Field(256.0, gt=0)
+    """Cap on the store's clip bytes (oldest clips not referenced by people are evicted)."""
+
+
+class TrainConfig(BaseModel):
+    """Everything a training run needs; saved as the run's ``config.json``."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    method: Method = "dip"
+    """dip: DIP-RL; sqil: demo 1 / agent 0; sac: task reward (the only one that sees it); bc."""
+    seed: int = 0
+    total_steps: int = Field(40_000, ge=1)
+    """Env steps of training (BC: gradient steps are ``bc_steps`` instead)."""
+    num_envs: int = Field(4, ge=1)
+    """Envs stepped together in this process (batched encoder and policy calls)."""
+    env: TreeChopConfig = TreeChopConfig()
+    demos: str = "datasets/treechop_demos"
+    """Demonstration dataset folder (recorded with the defaults when missing)."""
+    diverse: str = "datasets/diverse_frames"
+    """Diverse frames for the autoencoder (recorded when missing)."""
+    encoder: str = "runs/autoencoder"
+    """Pre-trained autoencoder folder (trained with ``ae`` when missing)."""
+    ae: AEConfig = AEConfig(steps=1500)
+    """Autoencoder settings used when it has to be trained."""
+    demo_fraction: float = Field(0.5, ge=0, le=1)
+    """Share of demo transitions in each SAC batch (SQIL: 0.5; the SAC baseline uses none)."""
+    learning_starts: int = Field(1000, ge=0)
+    """Env steps of uniform random play before the policy acts and updates begin."""
+    update_every: int = Field(4, ge=1)
+    """Env steps (summed over envs) per SAC update."""
+    bootstrap_terminal: bool = True
+    """Imitation methods (dip, sqil): bootstrap through the 4-log termination, so a positive
+    imitation reward does not teach the agent to avoid finishing. The SAC baseline always
+    treats termination as terminal."""
+    bc_steps: int = Field(5000, ge=1)
+    """BC: actor gradient steps on the demos."""
+    checkpoint_every: int = Field(10_000, ge=100)
+    """Env steps between checkpoints (and at the end)."""
+    eval_episodes: int = Field(20, ge=0)
+    """Episodes of each kind (sampled, greedy) in the final evaluation."""
+    threads: int = Field(1, ge=1)
+    """Torch CPU threads."""
+    sac: SACConfig = SACConfig()
+    reward: RewardConfig = RewardConfig(reward_l2=1.0, hidden=128, max_iters=400, eval_every=25)
+    """Reward model; fewer iterations than a from-scratch fit, since each round warm-starts."""
+    dip: DipConfig = DipConfig()
+
+    @property
+    def uses_demos(self) -> bool:
+        return self.method in ("dip", "sqil", "bc")
+
+    @property
+    def effective_demo_fraction(self) -> float:
+        return 0.0 if self.method == "sac" else self.demo_fraction
+
+
+def save_config(cfg: TrainConfig, run_dir: Path) -> Path:
+    path = run_dir / CONFIG_NAME
+    payload = {"schema_version": CONFIG_SCHEMA_VERSION, "config": cfg.model_dump(mode="json")}
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2))
+    tmp.replace(path)
+    return path
+
+
+def load_config(run_dir: str | Path) -> TrainConfig:
+    """Read a run's ``config.json``; errors name the file and field."""
+    path = Path(run_dir) / CONFIG_NAME
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: not a run folder (no {CONFIG_NAME})")
+    try:
+        payload = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+    if payload.get("schema_version") != CONFIG_SCHEMA_VERSION:
+        raise ValueError(
+            f"{path}: field 'schema_version' is {payload.get('schema_version')!r}, expected"
+            f" {CONFIG_SCHEMA_VERSION}"
+        )
+    try:
+        return TrainConfig.model_validate(payload["config"])
+    except (KeyError, ValidationError) as exc:
+        raise ValueError(f"{path}: invalid field in 'config': {exc}") from exc

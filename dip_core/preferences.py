@@ -1,0 +1,236 @@
+"""DIP-RL's reward rounds: infer demo ≻ agent preferences, store them, retrain the reward model.
+
+At each round the trainer calls :meth:`PreferenceRounds.run`, which
+
+1. samples demo and agent segments (embeddings and actions) and writes them to the store as
+   auto-labelled pairs, demo preferred (the paper's inferred preferences);
+2. adds a few pairs *with clips* that people can review in the labeler, and a few agent-vs-agent
+   queries that only a person (or the simulated teacher) can answer;
+3. retrains the reward model from the store's *effective* labels (newest human label, else auto),
+   so labels given in the web UI since the last round are used;
+4. sets review priorities: auto pairs the model doubts (it prefers the agent side, or the
+   ensemble disagrees) go to people first.
+
+The learner never reads the task reward here: agent clips carry ``task_return`` only as the
+store's evaluation-only column (the teacher and diagnostics read it).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import time
+
+import numpy as np
+import torch
+
+from dip_core.config import TrainConfig
+from dip_core.replay import DemoBuffer, EmbeddingReplay
+from dip_core.reward_model import RewardModel, train_reward
+from dip_core.store import PreferenceStore, SegmentIn
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentClip:
+    """An agent segment kept with its frames (for people to look at)."""
+
+    episode: str
+    start: int
+    emb: np.ndarray
+    """Embeddings (L, D) float32."""
+    act: np.ndarray
+    """Actions (L,) int64."""
+    frames: np.ndarray
+    """Frames (L, H, W, 3) uint8: the observation each action was taken in."""
+    task_return: float
+    """Logs collected in the segment (evaluation only)."""
+
+    def segment(self) -> SegmentIn:
+        return SegmentIn(
+            source="agent",
+            episode=self.episode,
+            start=self.start,
+            embeddings=self.emb,
+            actions=self.act,
+            task_return=self.task_return,
+            clip=self.frames,
+        )
+
+
+class PreferenceRounds:
+    """Owns the clip pool and runs reward rounds against one store and one reward model."""
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        store: PreferenceStore,
+        model: RewardModel,
+        demos: DemoBuffer,
+        demo_frames: list[np.ndarray],
+        rng: np.random.Generator,
+    ) -> None:
+        self.cfg = cfg
+        self.store = store
+        self.model = model
+        self.demos = demos
+        self.demo_frames = demo_frames
+        self.rng = rng
+        self.pool: collections.deque[AgentClip] = collections.deque(maxlen=cfg.dip.clip_pool)
+        self.rounds = 0
+
+    # ------------------------------------------------------------------ clip pool
+    def add_episode(
+        self,
+        episode: str,
+        emb: np.ndarray,
+        act: np.ndarray,
+        frames: np.ndarray,
+        task_reward: np.ndarray,
+    ) -> None:
+        """Cut one random window of a finished agent episode into the clip pool."""
+        length = self.cfg.dip.segment_length
+        if len(act) < length:
+            return
+        start = int(self.rng.integers(0, len(act) - length + 1))
+        window = slice(start, start + length)
+        self.pool.append(
+            AgentClip(
+                episode=episode,
+                start=start,
+                emb=np.ascontiguousarray(emb[window], np.float32),
+                act=np.ascontiguousarray(act[window], np.int64),
+                frames=np.ascontiguousarray(frames[window]),
+                task_return=float(task_reward[window].sum()),
+            )
+        )
+
+    # ------------------------------------------------------------------ segments
+    def _demo_segments(self, n: int, with_clips: bool) -> list[SegmentIn]:
+        length = self.cfg.dip.segment_length
+        emb, act, refs = self.demos.sample_segments(n, length, self.rng)
+        slots = refs % self.demos.slots_per_env
+        episodes = np.searchsorted(self.demos.episode_starts, slots, side="right") - 1
+        segs = []
+        for i in range(n):
+            ep = int(episodes[i])
+            start = int(slots[i] - self.demos.episode_starts[ep])
+            clip = self.demo_frames[ep][start : start + length] if with_clips else None
+            segs.append(
+                SegmentIn(
+                    source="demo",
+                    episode=f"demo-{ep}",
+                    start=start,
+                    embeddings=emb[i],
+                    actions=act[i],
+                    clip=None if clip is None else np.ascontiguousarray(clip),
+                )
+            )
+        return segs
+
+    def _agent_segments(self, replay: EmbeddingReplay, n: int) -> list[SegmentIn]:
+        emb, act, refs = replay.sample_segments(n, self.cfg.dip.segment_length, self.rng)
+        env, slot = np.divmod(refs, replay.slots_per_env)
+        return [
+            SegmentIn(
+                source="agent",
+                episode=f"replay-env{int(env[i])}",
+                start=int(slot[i]),
+                embeddings=emb[i],
+                actions=act[i],
+            )
+            for i in range(n)
+        ]
+
+    # ------------------------------------------------------------------ a round
+    def run(self, replay: EmbeddingReplay, step: int) -> dict[str, float]:
+        """One reward round; returns its metrics (namespaced ``reward/...``)."""
+        d = self.cfg.dip
+        t0 = time.perf_counter()
+        bulk = self.store.add_auto_pairs(
+            self._demo_segments(d.pairs_per_round, False),
+            self._agent_segments(replay, d.pairs_per_round),
+            priority=-1.0,  # no clips: never served to people before clip pairs
+        )
+        review = self._add_review_pairs()
+        self._add_queries()
+        data = self.store.preference_data(human_weight=d.human_weight)
+        report = train_reward(self.model, data, self.cfg.reward, self.rng)
+        self.rounds += 1
+        metrics = {
+            "reward/round": self.rounds,
+            "reward/pairs": len(data.target),
+            "reward/train_acc": report.train_accuracy,
+            "reward/holdout_acc": report.holdout_accuracy
+            if report.holdout_accuracy is not None
+            else float("nan"),
+            "reward/iterations": report.iterations,
+            "reward/agent_preferred": self._agent_preferred(bulk),
+            "reward/retrained_at": time.time(),
+        }
+        metrics |= self._human_accuracy(data)
+        self._set_review_priorities(review)
+        metrics["reward/seconds"] = time.perf_counter() - t0
+        return metrics
+
+    def _add_review_pairs(self) -> list[int]:
+        n = min(self.cfg.dip.review_pairs_per_round, len(self.pool))
+        if n == 0:
+            return []
+        picks = self.rng.choice(len(self.pool), size=n, replace=False)
+        agents = [self.pool[int(i)].segment() for i in picks]
+        sides = ["left" if x else "right" for x in self.rng.random(n) < 0.5]
+        return self.store.add_auto_pairs(self._demo_segments(n, True), agents, demo_side=sides)
+
+    def _add_queries(self) -> list[int]:
+        n = min(self.cfg.dip.queries_per_round, len(self.pool) // 2)
+        if n == 0:
+            return []
+        picks = self.rng.choice(len(self.pool), size=2 * n, replace=False)
+        ids = self.store.add_segments([self.pool[int(i)].segment() for i in picks])
+        return self.store.add_pairs(list(zip(ids[0::2], ids[1::2], strict=True)), "query")
+
+    def _pair_returns(self, pair_ids: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per pair: learned return of the demo side, of the agent side, ensemble disagreement."""
+        pairs = self.store.pairs(pair_ids)
+        segs = {s: self.store.segment(s) for p in pairs for s in (p.left_id, p.right_id)}
+        demo = [p.left_id if p.demo_side == "left" else p.right_id for p in pairs]
+        agent = [p.right_id if p.demo_side == "left" else p.left_id for p in pairs]
+
+        def stack(ids: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+            emb = torch.from_numpy(np.stack([segs[i].embeddings for i in ids]))
+            act = torch.from_numpy(np.stack([segs[i].actions for i in ids]))
+            return emb, act
+
+        (de, da), (ae, aa) = stack(demo), stack(agent)
+        with torch.no_grad():
+            r_demo = self.model.segment_returns(de, da).numpy()
+            r_agent = self.model.segment_returns(ae, aa).numpy()
+            spread = self.model.disagreement(ae, aa, de, da).numpy()
+        return r_demo, r_agent, spread
+
+    def _agent_preferred(self, pair_ids: list[int]) -> float:
+        sample = pair_ids[:64]
+        r_demo, r_agent, _ = self._pair_returns(sample)
+        return float(np.mean(r_agent > r_demo))
+
+    def _set_review_priorities(self, pair_ids: list[int]) -> None:
+        if not pair_ids:
+            return
+        r_demo, r_agent, spread = self._pair_returns(pair_ids)
+        doubt = 1.0 / (1.0 + np.exp(-(r_agent - r_demo))) + spread
+        self.store.set_priorities(pair_ids, doubt.tolist())
+
+    def _human_accuracy(self, data) -> dict[str, float]:
+        rows = np.flatnonzero(np.isin(data.label_source, ["human", "teacher"]))
+        rows = rows[data.target[rows] != 0.5]
+        if rows.size == 0:
+            return {}
+        with torch.no_grad():
+            left = self.model.segment_returns(
+                torch.from_numpy(data.left_emb[rows]), torch.from_numpy(data.left_act[rows])
+            ).numpy()
+            right = self.model.segment_returns(
+                torch.from_numpy(data.right_emb[rows]), torch.from_numpy(data.right_act[rows])
+            ).numpy()
+        correct = (left > right) == (data.target[rows] > 0.5)
+        return {"reward/acc_human": float(correct.mean()), "reward/human_pairs": int(rows.size)}

@@ -1,0 +1,355 @@
+"""The training harness: DIP-RL and the baselines (SQIL, SAC on the task reward, BC) in one loop.
+
+Read top to bottom: set-up (encoder, demos, agent, buffers), the env loop (act, step, encode once,
+store embeddings), SAC updates on mixed replay + demo batches relabelled by the method's reward
+function (:mod:`dip_core.mixing`), DIP-RL reward rounds (:mod:`dip_core.preferences`), checkpoints.
+
+Only the SAC baseline's reward function and the evaluation read the task reward. For ``dip`` and
+``sqil`` the task reward goes nowhere the learner reads: the replay stores zeros in its reward
+column, and the store keeps a segment's task return in an evaluation-only column.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from dip_core.autoencoder import FrozenEncoder, load_encoder
+from dip_core.config import TrainConfig, save_config
+from dip_core.demos import load_dataset
+from dip_core.env import ACTION_NAMES, TreeChopEnv
+from dip_core.evaluate import EvalResult, evaluate
+from dip_core.mixing import env_reward, learned_reward, relabel, sample_mixed, sqil_reward
+from dip_core.preferences import PreferenceRounds
+from dip_core.replay import DemoBuffer, EmbeddingReplay
+from dip_core.reward_model import RewardModel
+from dip_core.runs import MetricsLog, RunDir
+from dip_core.sac import DiscreteSAC
+from dip_core.store import PreferenceStore
+
+logger = logging.getLogger(__name__)
+
+
+def _task_reward(info: dict[str, Any]) -> float:
+    """The one place the trainer reads the task reward (SAC baseline, store's eval column)."""
+    return float(info["task_reward"])
+
+
+@dataclasses.dataclass
+class _EpisodeTrace:
+    """The current episode of one env (frames are kept only for DIP-RL's clip pool)."""
+
+    emb: list[np.ndarray] = dataclasses.field(default_factory=list)
+    act: list[int] = dataclasses.field(default_factory=list)
+    frames: list[np.ndarray] = dataclasses.field(default_factory=list)
+    task_reward: list[float] = dataclasses.field(default_factory=list)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainResult:
+    """What a finished run learned, and where its outputs are."""
+
+    run_dir: Path
+    episodes: int
+    mean_logs: float
+    """Mean logs per training episode."""
+    max_logs: int
+    """Most logs in any training episode."""
+    sampled: EvalResult | None
+    greedy: EvalResult | None
+    seconds: float
+
+    def summary(self) -> dict[str, Any]:
+        def ev(r: EvalResult | None) -> dict[str, Any] | None:
+            if r is None:
+                return None
+            return {"mean_logs": r.mean_logs, "max_logs": r.max_logs, "success": r.success_rate()}
+
+        return {
+            "run_dir": str(self.run_dir),
+            "training_episodes": self.episodes,
+            "training_mean_logs": self.mean_logs,
+            "training_max_logs": self.max_logs,
+            "eval_sampled": ev(self.sampled),
+            "eval_greedy": ev(self.greedy),
+            "seconds": round(self.seconds, 1),
+        }
+
+
+class Trainer:
+    """One run of one method. ``Trainer(cfg, run_dir).train()``; ``resume=True`` continues."""
+
+    def __init__(self, cfg: TrainConfig, run_dir: str | Path, *, progress: bool = True) -> None:
+        self.cfg = cfg
+        self.run = RunDir(run_dir)
+        self.progress = progress
+        torch.set_num_threads(cfg.threads)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.encoder: FrozenEncoder = load_encoder(cfg.encoder)
+        self.agent = DiscreteSAC(
+            self.encoder.latent_dim, len(ACTION_NAMES), cfg.sac, "cpu", seed=cfg.seed
+        )
+        self.demos, self.demo_frames = self._load_demos() if cfg.uses_demos else (None, [])
+        # Room for every step plus one tail slot per episode end: nothing is overwritten.
+        capacity = int(cfg.total_steps * 1.25) + 100 * cfg.num_envs
+        self.replay = EmbeddingReplay(capacity, self.encoder.latent_dim, cfg.num_envs)
+        self.reward_model: RewardModel | None = None
+        self.rounds: PreferenceRounds | None = None
+        self.step = 0
+        self.episode_logs: list[int] = []
+        self._update_metrics: list[dict[str, float]] = []
+
+    # ------------------------------------------------------------------ set-up
+    def _load_demos(self) -> tuple[DemoBuffer, list[np.ndarray]]:
+        ds = load_dataset(self.cfg.demos, kind="task", obs_shape=(self.cfg.env.size,) * 2 + (3,))
+        embs, acts, frames, term = [], [], [], []
+        for episode in ds:
+            embs.append(self.encoder.encode(episode.frames))
+            acts.append(episode.actions)
+            frames.append(episode.frames)
+            term.append(episode.terminated and not self.cfg.bootstrap_terminal)
+        return DemoBuffer.from_episodes(embs, acts, terminated=term), frames
+
+    def _open_store(self) -> None:
+        self.store = PreferenceStore.open(
+            self.run.store, clip_cap_bytes=int(self.cfg.dip.clip_cap_mb * 2**20)
+        )
+        self.reward_model = RewardModel(
+            self.encoder.latent_dim, len(ACTION_NAMES), self.cfg.reward, seed=self.cfg.seed
+        )
+        assert self.demos is not None
+        self.rounds = PreferenceRounds(
+            self.cfg, self.store, self.reward_model, self.demos, self.demo_frames, self.rng
+        )
+
+    def _reward_fn(self):
+        method = self.cfg.method
+        if method == "dip":
+            assert self.reward_model is not None
+            if self.rounds is not None and self.rounds.rounds == 0:
+                return lambda batch: torch.zeros_like(batch.r)  # no reward model yet
+            return learned_reward(self.reward_model)
+        return {"sqil": sqil_reward, "sac": env_reward}[method]
+
+    # ------------------------------------------------------------------ main entry
+    def train(self, *, resume: bool = False) -> TrainResult:
+        t0 = time.time()
+        self.run.root.mkdir(parents=True, exist_ok=True)
+        if not resume:
+            if self.run.metrics.exists():
+                raise FileExistsError(
+                    f"{self.run.root}: a run already exists here; pass --resume to continue it"
+                    " or choose another --run-dir"
+                )
+            save_config(self.cfg, self.run.root)
+        if self.cfg.method == "dip":
+            self._open_store()
+        if resume:
+            self._load_checkpoint()
+        self.metrics = MetricsLog(self.run.metrics)
+        try:
+            if self.cfg.method == "bc":
+                self._train_bc()
+            else:
+                self._loop()
+            self._checkpoint()
+            result = self._finish(time.time() - t0)
+        finally:
+            self.metrics.close()
+            if self.cfg.method == "dip":
+                self.store.close()
+        return result
+
+    # ------------------------------------------------------------------ the env loop
+    def _loop(self) -> None:
+        cfg = self.cfg
+        n = cfg.num_envs
+        envs = [TreeChopEnv(cfg.env) for _ in range(n)]
+        episode_base = len(self.episode_logs)
+        obs = np.stack(
+            [
+                env.reset(seed=cfg.seed * 1_000_003 + episode_base + i)[0]
+                for i, env in enumerate(envs)
+            ]
+        )
+        z = self.encoder.encode(obs)
+        traces = [_EpisodeTrace(frames=[o]) for o in obs]
+        recent: deque[int] = deque(self.episode_logs[-20:], maxlen=20)
+        bar = tqdm(
+            total=cfg.total_steps, initial=self.step, unit="step", desc=cfg.method,
+            disable=not self.progress,
+        )  # fmt: skip
+        next_round = self._next_round_step()
+        while self.step < cfg.total_steps:
+            if self.step < cfg.learning_starts:
+                actions = self.rng.integers(0, len(ACTION_NAMES), n)
+            else:
+                actions = self.agent.act(z, greedy=False, rng=self.rng)
+            results = [env.step(int(a)) for env, a in zip(envs, actions, strict=True)]
+            next_obs = np.stack([r[0] for r in results])
+            terminated = np.array([r[2] for r in results])
+            truncated = np.array([r[3] for r in results])
+            z_next = self.encoder.encode(next_obs)
+            rewards = np.array([_task_reward(r[4]) for r in results], np.float32)
+            self.replay.add(
+                z, actions, z_next, terminated, truncated,
+                env_reward=rewards if cfg.method == "sac" else None,
+            )  # fmt: skip
+            for i, r in enumerate(results):
+                tr = traces[i]
+                tr.emb.append(z[i])
+                tr.act.append(int(actions[i]))
+                tr.task_reward.append(float(rewards[i]))
+                if self.rounds is not None:
+                    tr.frames.append(next_obs[i])
+                if terminated[i] or truncated[i]:
+                    self._end_episode(tr, z_next[i], r[4], recent)
+                    o, _ = envs[i].reset(seed=cfg.seed * 1_000_003 + len(self.episode_logs) + n)
+                    next_obs[i] = o
+                    z_next[i] = self.encoder.encode(o[None])[0]
+                    traces[i] = _EpisodeTrace(frames=[o])
+            z = z_next
+            prev = self.step
+            self.step += n
+            bar.update(n)
+            self._maybe_update(prev)
+            if self.rounds is not None and self.step >= next_round:
+                self.metrics.write(self.step, self.rounds.run(self.replay, self.step))
+                next_round = self._next_round_step()
+            if self.step // cfg.checkpoint_every > prev // cfg.checkpoint_every:
+                self._checkpoint()
+            if recent:
+                bar.set_postfix(logs=f"{np.mean(recent):.2f}", eps=len(self.episode_logs))
+        bar.close()
+
+    def _next_round_step(self) -> int:
+        d = self.cfg.dip
+        done = self.rounds.rounds if self.rounds is not None else 0
+        return d.first_round_at + done * d.reward_every
+
+    def _end_episode(self, tr: _EpisodeTrace, z_last: np.ndarray, info: dict, recent) -> None:
+        logs = int(info["logs"])
+        self.episode_logs.append(logs)
+        recent.append(logs)
+        self.metrics.write(
+            self.step,
+            {
+                "episode/logs": logs,
+                "episode/length": len(tr.act),
+                "episode/index": len(self.episode_logs),
+            },
+        )
+        if self.rounds is not None:
+            self.rounds.add_episode(
+                f"agent-{len(self.episode_logs) - 1}",
+                np.stack([*tr.emb, z_last]),
+                np.asarray(tr.act, np.int64),
+                np.stack(tr.frames),
+                np.asarray(tr.task_reward, np.float32),
+            )
+
+    def _maybe_update(self, prev_step: int) -> None:
+        cfg = self.cfg
+        if self.step < cfg.learning_starts:
+            return
+        updates = (
+            self.step // cfg.update_every - max(prev_step, cfg.learning_starts) // cfg.update_every
+        )
+        reward_fn = self._reward_fn()
+        frac = cfg.effective_demo_fraction
+        for _ in range(updates):
+            mixed = sample_mixed(self.replay, self.demos, cfg.sac.batch_size, frac, self.rng)
+            batch = relabel(mixed, reward_fn)
+            if cfg.bootstrap_terminal and cfg.method in ("dip", "sqil"):
+                batch = dataclasses.replace(batch, done=torch.zeros_like(batch.done))
+            self._update_metrics.append(self.agent.update(batch))
+        if self._update_metrics and len(self._update_metrics) >= 250:
+            keys = self._update_metrics[0].keys()
+            mean = {k: float(np.mean([m[k] for m in self._update_metrics])) for k in keys}
+            self.metrics.write(self.step, mean | {"charts/updates": self.agent.updates})
+            self._update_metrics = []
+
+    # ------------------------------------------------------------------ BC
+    def _train_bc(self) -> None:
+        assert self.demos is not None
+        cfg = self.cfg
+        for it in tqdm(range(self.step, cfg.bc_steps), desc="bc", disable=not self.progress):
+            b = self.demos.sample(cfg.sac.batch_size, self.rng)
+            m = self.agent.bc_update(torch.from_numpy(b.z), torch.from_numpy(b.a))
+            if (it + 1) % 500 == 0:
+                self.metrics.write(it + 1, m)
+        self.step = cfg.bc_steps
+
+    # ------------------------------------------------------------------ checkpoints
+    def _checkpoint(self) -> None:
+        partial = self.run.new_checkpoint(self.step)
+        torch.save(self.agent.state_dict(), partial / "agent.pt")
+        if self.reward_model is not None:
+            torch.save(self.reward_model.state_dict(), partial / "reward.pt")
+        self.replay.save(partial / "replay.npz")
+        state = {
+            "step": self.step,
+            "episode_logs": self.episode_logs,
+            "rng": self.rng.bit_generator.state,
+            "rounds": self.rounds.rounds if self.rounds is not None else 0,
+        }
+        (partial / "state.json").write_text(json.dumps(state))
+        self.run.commit_checkpoint(partial, self.step)
+
+    def _load_checkpoint(self) -> None:
+        ckpt = self.run.latest_checkpoint()
+        if ckpt is None:
+            logger.info("no checkpoint in %s: starting from step 0", self.run.root)
+            MetricsLog.truncate_after(self.run.metrics, 0)
+            return
+        state = json.loads((ckpt / "state.json").read_text())
+        self.agent.load_state_dict(torch.load(ckpt / "agent.pt", weights_only=True))
+        if self.reward_model is not None:
+            self.reward_model.load_state_dict(torch.load(ckpt / "reward.pt", weights_only=True))
+        self.replay = EmbeddingReplay.load(ckpt / "replay.npz")
+        self.step = int(state["step"])
+        self.episode_logs = list(state["episode_logs"])
+        self.rng.bit_generator.state = state["rng"]
+        if self.rounds is not None:
+            self.rounds.rounds = int(state["rounds"])
+        MetricsLog.truncate_after(self.run.metrics, self.step)
+        logger.info("resumed %s at step %d", self.run.root, self.step)
+
+    # ------------------------------------------------------------------ the end
+    def _finish(self, seconds: float) -> TrainResult:
+        cfg = self.cfg
+        evals = [
+            evaluate(
+                self.agent, self.encoder, cfg.env, episodes=cfg.eval_episodes, greedy=g,
+                seed=cfg.seed + 7,
+            )
+            for g in (False, True)
+        ] if cfg.eval_episodes else [None, None]  # fmt: skip
+        logs = self.episode_logs
+        result = TrainResult(
+            run_dir=self.run.root,
+            episodes=len(logs),
+            mean_logs=float(np.mean(logs)) if logs else 0.0,
+            max_logs=max(logs) if logs else 0,
+            sampled=evals[0],
+            greedy=evals[1],
+            seconds=seconds,
+        )
+        summary = result.summary() | {"method": cfg.method, "steps": self.step}
+        self.run.write_summary(summary)
+        for name, ev in (("sampled", evals[0]), ("greedy", evals[1])):
+            if ev is not None:
+                self.metrics.write(
+                    self.step,
+                    {f"eval/{name}_mean_logs": ev.mean_logs, f"eval/{name}_max": ev.max_logs},
+                )
+        return result
