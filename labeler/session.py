@@ -412,7 +412,9 @@ class LabelSession:
                 return
             shown = self._shown
             if shown is None:
-                self.show_next()
+                query = self.ctx.store.next_query(self.labeler_id, self.ctx.lease_seconds)
+                if query is not None:  # idle tabs keep their buttons until a pair arrives
+                    self._show(query)
             elif time.time() > shown.query.lease_expires - self.ctx.lease_seconds / 2:
                 renewed = self.ctx.store.next_query(self.labeler_id, self.ctx.lease_seconds)
                 if renewed is None or renewed.pair_id != shown.query.pair_id:

@@ -258,3 +258,20 @@ def test_double_click_records_one_label(browser, mixed) -> None:
     labels = _human_labels(mixed.store_path)
     assert [row[1] for row in labels] == [pair_id]
     assert _current(page)[1] == token + 1, "the second click did not answer the new pair"
+
+
+def test_pair_added_by_trainer_reaches_an_idle_tab(browser, tmp_path) -> None:
+    path = tmp_path / "empty.sqlite"
+    PreferenceStore.open(path).close()
+    server = LabelerServer(path, port=0, poll_seconds=0.5)
+    server.start()
+    try:
+        page = _open(browser, server.url)
+        page.get_by_text("Nothing to label right now").wait_for(timeout=10_000)
+        demos, agents = record_segments(1, 1, seed=2)
+        with PreferenceStore.open(path) as trainer_store:  # the trainer's own connection
+            (pair_id,) = trainer_store.add_auto_pairs(demos, agents)
+        _button(page, "Left better").wait_for(timeout=10_000)
+        assert _current(page)[0] == pair_id
+    finally:
+        server.stop()
