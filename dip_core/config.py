@@ -66,7 +66,7 @@ class TrainConfig(BaseModel):
     """Diverse frames for the autoencoder (recorded when missing)."""
     encoder: str = "runs/autoencoder"
     """Pre-trained autoencoder folder (trained with ``ae`` when missing)."""
-    ae: AEConfig = AEConfig(steps=1500)
+    ae: AEConfig = AEConfig()
     """Autoencoder settings used when it has to be trained."""
     demo_fraction: float = Field(0.5, ge=0, le=1)
     """Share of demo transitions in each SAC batch (SQIL: 0.5; the SAC baseline uses none)."""

@@ -1,0 +1,178 @@
+"""``dip-rl train`` and ``dip-rl eval``.
+
+``dip-rl train`` with no arguments is the main job: it records the demos and diverse frames and
+pre-trains the autoencoder when they are missing (reusing them when present), then runs a fully
+automatic DIP-RL run and prints what it learned and where its outputs are.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dip_core.config import TrainConfig, load_config
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    train = subparsers.add_parser("train", help="train DIP-RL or a baseline (the main job)")
+    train.add_argument("--method", choices=("dip", "sqil", "sac", "bc"), default=None)
+    train.add_argument("--steps", type=int, default=None, help="env steps (default 40000)")
+    train.add_argument("--seed", type=int, default=None)
+    train.add_argument("--num-envs", type=int, default=None)
+    train.add_argument("--run-dir", type=Path, default=None, help="default runs/<method>-<time>")
+    train.add_argument("--resume", type=Path, default=None, metavar="RUN", help="continue a run")
+    train.add_argument(
+        "--config", type=Path, default=None, help="a TrainConfig JSON file (a run's config.json)"
+    )
+    train.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=JSON",
+        help="override a config field, e.g. --set dip.reward_every=5000 --set sac.lr=1e-4",
+    )
+    train.add_argument("--labeler", action="store_true", help="serve the labeler web UI too")
+    train.add_argument("--host", default="127.0.0.1", help="labeler host (with --labeler)")
+    train.add_argument("--port", type=int, default=8080, help="labeler port (with --labeler)")
+    train.add_argument("--quiet", action="store_true", help="no progress bars")
+    train.set_defaults(func=_train)
+
+    ev = subparsers.add_parser("eval", help="roll a trained policy out, sampled and greedy")
+    ev.add_argument("run", type=Path, help="a run folder")
+    ev.add_argument("--episodes", type=int, default=20)
+    ev.add_argument("--seed", type=int, default=12345)
+    ev.set_defaults(func=_eval)
+
+
+def _apply_overrides(data: dict, items: list[str]) -> dict:
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE, e.g. dip.reward_every=5000")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw  # a bare string
+        node = data
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return data
+
+
+def build_config(args: argparse.Namespace) -> TrainConfig:
+    """The run config from a base (file or defaults), flags and ``--set`` overrides."""
+    data = load_config_file(args.config) if args.config else {}
+    for flag, key in (("method", "method"), ("steps", "total_steps"), ("seed", "seed")):
+        if getattr(args, flag) is not None:
+            data[key] = getattr(args, flag)
+    if args.num_envs is not None:
+        data["num_envs"] = args.num_envs
+    data = _apply_overrides(data, args.set)
+    try:
+        return TrainConfig.model_validate(data)
+    except Exception as exc:  # pydantic's message names the field
+        raise ValueError(f"invalid run config: {exc}") from exc
+
+
+def load_config_file(path: Path) -> dict:
+    raw = json.loads(path.read_text())
+    return raw.get("config", raw)
+
+
+def prepare(cfg: TrainConfig) -> None:
+    """Record demos / diverse frames and pre-train the encoder where missing."""
+    from dip_core.ae_cli import ensure_encoder, ensure_frames
+
+    ensure_frames(Path(cfg.demos), Path(cfg.diverse))
+    ensure_encoder(cfg.encoder, cfg.demos, cfg.diverse, cfg.ae, cfg.seed)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from dip_core.trainer import Trainer
+
+    if args.resume is not None:
+        cfg = load_config(args.resume)
+        run_dir = args.resume
+    else:
+        cfg = build_config(args)
+        run_dir = args.run_dir or Path("runs") / f"{cfg.method}-{time.strftime('%Y%m%d-%H%M%S')}"
+    prepare(cfg)
+    trainer = Trainer(cfg, run_dir, progress=not args.quiet)
+    server = None
+    if args.labeler:
+        if cfg.method != "dip":
+            raise ValueError("--labeler needs --method dip (only DIP-RL learns from preferences)")
+        from labeler.server import LabelerServer
+
+        Path(run_dir).mkdir(parents=True, exist_ok=True)
+        server = LabelerServer(
+            Path(run_dir) / "store.sqlite", args.host, args.port, Path(run_dir) / "metrics.jsonl"
+        )
+        print(f"labeler: {server.start()}")
+    try:
+        result = trainer.train(resume=args.resume is not None)
+    finally:
+        if server is not None:
+            server.stop()
+    print(format_summary(result.summary(), cfg))
+    return 0
+
+
+def format_summary(s: dict, cfg: TrainConfig) -> str:
+    def ev(name: str) -> str:
+        e = s.get(name)
+        if not e:
+            return "-"
+        return f"mean {e['mean_logs']:.2f} logs, max {e['max_logs']}, {100 * e['success']:.0f}% reach 4"
+
+    run = Path(s["run_dir"])
+    lines = [
+        f"\n{cfg.method} run finished in {s['seconds']:.0f} s ({cfg.total_steps} env steps)",
+        f"  training episodes : {s['training_episodes']}, mean logs {s['training_mean_logs']:.2f},"
+        f" max {s['training_max_logs']}",
+        f"  eval, sampled     : {ev('eval_sampled')}  (the policy's way of acting)",
+        f"  eval, greedy      : {ev('eval_greedy')}",
+        f"  outputs           : {run}/ (config.json, metrics.jsonl, summary.json, checkpoints/"
+        + (", store.sqlite" if cfg.method == "dip" else "")
+        + ")",
+    ]
+    if cfg.method == "dip":
+        lines.append(f"  label it          : dip-rl label --store {run}/store.sqlite")
+        lines.append(f"  export prefs      : dip-rl export {run}/store.sqlite --format jsonl OUT")
+    return "\n".join(lines)
+
+
+def _eval(args: argparse.Namespace) -> int:
+    import torch
+
+    from dip_core.autoencoder import load_encoder
+    from dip_core.env import ACTION_NAMES
+    from dip_core.evaluate import evaluate
+    from dip_core.runs import RunDir
+    from dip_core.sac import DiscreteSAC
+
+    cfg = load_config(args.run)
+    ckpt = RunDir(args.run).latest_checkpoint()
+    if ckpt is None:
+        raise FileNotFoundError(f"{args.run}: no checkpoint yet (checkpoints/latest.json)")
+    encoder = load_encoder(cfg.encoder)
+    agent = DiscreteSAC(encoder.latent_dim, len(ACTION_NAMES), cfg.sac, "cpu", seed=cfg.seed)
+    agent.load_state_dict(torch.load(ckpt / "agent.pt", weights_only=True))
+    rows = []
+    for greedy in (False, True):
+        r = evaluate(agent, encoder, cfg.env, episodes=args.episodes, greedy=greedy, seed=args.seed)
+        rows.append((("greedy" if greedy else "sampled"), r))
+    print(f"{args.run} ({cfg.method}, checkpoint {ckpt.name}), {args.episodes} episodes each")
+    print(f"{'actions':<8} {'mean logs':>9} {'max':>4} {'reach 4':>8} {'mean steps':>10}")
+    for name, r in rows:
+        print(
+            f"{name:<8} {r.mean_logs:>9.2f} {r.max_logs:>4} {100 * r.success_rate():>7.0f}%"
+            f" {np.mean(r.lengths):>10.1f}"
+        )
+    return 0
