@@ -16,6 +16,7 @@ from dip_core.autoencoder import AEConfig
 from dip_core.env import TreeChopConfig
 from dip_core.reward_model import RewardConfig
 from dip_core.sac import SACConfig
+from dip_core.teacher import TeacherConfig
 
 Method = Literal["dip", "sqil", "sac", "bc"]
 CONFIG_NAME = "config.json"
@@ -90,6 +91,11 @@ class TrainConfig(BaseModel):
     reward: RewardConfig = RewardConfig(reward_l2=1.0, hidden=128, max_iters=400, eval_every=25)
     """Reward model; fewer iterations than a from-scratch fit, since each round warm-starts."""
     dip: DipConfig = DipConfig()
+    teacher: TeacherConfig | None = None
+    """A simulated teacher answering agent-vs-agent queries from the task reward (``dip`` only;
+    off by default: labels are automatic, plus whatever people give in the web UI)."""
+    teacher_every: int = Field(250, ge=1)
+    """Env steps between the teacher's turns (it answers what its rate allows so far)."""
 
     @property
     def uses_demos(self) -> bool:

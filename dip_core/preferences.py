@@ -25,9 +25,14 @@ import numpy as np
 import torch
 
 from dip_core.config import TrainConfig
+from dip_core.diagnostics import holdout_agent_segments, holdout_mask, reward_diagnostics
 from dip_core.replay import DemoBuffer, EmbeddingReplay
-from dip_core.reward_model import RewardModel, train_reward
-from dip_core.store import PreferenceStore, SegmentIn
+from dip_core.reward_model import PreferencePairs, RewardModel, train_reward
+from dip_core.store import PreferenceData, PreferenceStore, SegmentIn
+from dip_core.teacher import answerable_pairs
+
+DIAGNOSTIC_HOLDOUT = 0.1
+"""Share of pairs (a fixed hash of the pair id) never trained on: the diagnostics' held-out set."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,8 +133,11 @@ class PreferenceRounds:
         return segs
 
     def _agent_segments(self, replay: EmbeddingReplay, n: int) -> list[SegmentIn]:
-        emb, act, refs = replay.sample_segments(n, self.cfg.dip.segment_length, self.rng)
+        length = self.cfg.dip.segment_length
+        emb, act, refs = replay.sample_segments(n, length, self.rng)
         env, slot = np.divmod(refs, replay.slots_per_env)
+        window = (slot[:, None] + np.arange(length)) % replay.slots_per_env
+        task_return = replay.env_reward[env[:, None], window].sum(1)  # evaluation only
         return [
             SegmentIn(
                 source="agent",
@@ -137,6 +145,7 @@ class PreferenceRounds:
                 start=int(slot[i]),
                 embeddings=emb[i],
                 actions=act[i],
+                task_return=float(task_return[i]),
             )
             for i in range(n)
         ]
@@ -154,7 +163,8 @@ class PreferenceRounds:
         review = self._add_review_pairs()
         self._add_queries()
         data = self.store.preference_data(human_weight=d.human_weight)
-        report = train_reward(self.model, data, self.cfg.reward, self.rng)
+        held = holdout_mask(data.pair_ids, DIAGNOSTIC_HOLDOUT)
+        report = train_reward(self.model, _rows(data, ~held), self.cfg.reward, self.rng)
         self.rounds += 1
         metrics = {
             "reward/round": self.rounds,
@@ -168,7 +178,9 @@ class PreferenceRounds:
             "reward/retrained_at": time.time(),
         }
         metrics |= self._human_accuracy(data)
+        metrics |= self._diagnostics(data, held)
         self._set_review_priorities(review)
+        self._set_query_priorities()
         metrics["reward/seconds"] = time.perf_counter() - t0
         return metrics
 
@@ -234,3 +246,50 @@ class PreferenceRounds:
             ).numpy()
         correct = (left > right) == (data.target[rows] > 0.5)
         return {"reward/acc_human": float(correct.mean()), "reward/human_pairs": int(rows.size)}
+
+    def _segment_returns(self, emb: np.ndarray, act: np.ndarray) -> torch.Tensor:
+        with torch.no_grad():
+            return self.model.segment_returns(torch.from_numpy(emb), torch.from_numpy(act))
+
+    def _diagnostics(self, data: PreferenceData, held: np.ndarray) -> dict[str, float]:
+        """Held-out diagnostics (pairs never trained on; agent segments' true task return)."""
+        if not held.any():
+            return {}
+        held_ids, train_ids = data.pair_ids[held], data.pair_ids[~held]
+        segments = holdout_agent_segments(self.store, held_ids, train_ids)
+        sides = [p.demo_side for p in self.store.pairs([int(i) for i in data.pair_ids])]
+        diag = reward_diagnostics(
+            data, held, self._segment_returns, segments=segments, demo_side=sides
+        )
+        return diag.to_metrics()
+
+    def _set_query_priorities(self) -> None:
+        """Pending agent-vs-agent queries: the ones the ensemble disagrees on go first."""
+        pending = answerable_pairs(self.store, "teacher")
+        pending = [p for p in pending if p.kind == "query"]
+        if not pending:
+            return
+        left = [self.store.segment(p.left_id) for p in pending]
+        right = [self.store.segment(p.right_id) for p in pending]
+
+        def stack(segs, field):
+            return torch.from_numpy(np.stack([getattr(s, field) for s in segs]))
+
+        with torch.no_grad():
+            score = self.model.disagreement(
+                stack(left, "embeddings"), stack(left, "actions"),
+                stack(right, "embeddings"), stack(right, "actions"),
+            ).numpy()  # fmt: skip
+        self.store.set_priorities([p.id for p in pending], score.tolist())
+
+
+def _rows(data: PreferenceData, mask: np.ndarray) -> PreferencePairs:
+    """The pairs of ``data`` where ``mask`` is true, for the reward trainer."""
+    return PreferencePairs(
+        left_emb=data.left_emb[mask],
+        left_act=data.left_act[mask],
+        right_emb=data.right_emb[mask],
+        right_act=data.right_act[mask],
+        target=data.target[mask],
+        weight=data.weight[mask],
+    )

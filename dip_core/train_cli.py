@@ -35,6 +35,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="KEY=JSON",
         help="override a config field, e.g. --set dip.reward_every=5000 --set sac.lr=1e-4",
     )
+    train.add_argument(
+        "--teacher",
+        default=None,
+        metavar="PRESET",
+        help="simulated teacher answering agent-vs-agent queries (oracle, noisy, stoch, equal,"
+        " skip); tune with --set teacher.budget=200 --set teacher.selection=disagreement",
+    )
     train.add_argument("--labeler", action="store_true", help="serve the labeler web UI too")
     train.add_argument("--host", default="127.0.0.1", help="labeler host (with --labeler)")
     train.add_argument("--port", type=int, default=8080, help="labeler port (with --labeler)")
@@ -73,6 +80,10 @@ def build_config(args: argparse.Namespace) -> TrainConfig:
             data[key] = getattr(args, flag)
     if args.num_envs is not None:
         data["num_envs"] = args.num_envs
+    if args.teacher is not None:
+        from dip_core.teacher import make_teacher
+
+        data["teacher"] = make_teacher(args.teacher).model_dump()
     data = _apply_overrides(data, args.set)
     try:
         return TrainConfig.model_validate(data)
@@ -87,9 +98,11 @@ def load_config_file(path: Path) -> dict:
 
 def prepare(cfg: TrainConfig) -> None:
     """Record demos / diverse frames and pre-train the encoder where missing."""
-    from dip_core.ae_cli import ensure_encoder, ensure_frames
+    from dip_core.ae_cli import ensure_encoder
+    from dip_core.recording import record_demos
 
-    ensure_frames(Path(cfg.demos), Path(cfg.diverse))
+    if cfg.uses_demos and not (Path(cfg.demos) / "manifest.json").is_file():
+        record_demos(cfg.demos, config=cfg.env)
     ensure_encoder(cfg.encoder, cfg.demos, cfg.diverse, cfg.ae, cfg.seed)
 
 

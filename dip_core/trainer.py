@@ -4,9 +4,11 @@ Read top to bottom: set-up (encoder, demos, agent, buffers), the env loop (act, 
 store embeddings), SAC updates on mixed replay + demo batches relabelled by the method's reward
 function (:mod:`dip_core.mixing`), DIP-RL reward rounds (:mod:`dip_core.preferences`), checkpoints.
 
-Only the SAC baseline's reward function and the evaluation read the task reward. For ``dip`` and
-``sqil`` the task reward goes nowhere the learner reads: the replay stores zeros in its reward
-column, and the store keeps a segment's task return in an evaluation-only column.
+Only the SAC baseline's reward function (``mixing.env_reward``), the simulated teacher and the
+evaluation read the task reward. The replay keeps it beside each transition and the store keeps a
+segment's task return in an evaluation-only column, but for ``dip`` and ``sqil`` nothing the
+learner computes reads either: ``tests/test_trainer.py`` scrambles ``info["task_reward"]`` and
+checks that the training trajectory does not change.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from dip_core.reward_model import RewardModel
 from dip_core.runs import MetricsLog, RunDir
 from dip_core.sac import DiscreteSAC
 from dip_core.store import PreferenceStore
+from dip_core.teacher import SimulatedTeacher
 
 logger = logging.getLogger(__name__)
 
@@ -104,6 +107,7 @@ class Trainer:
         self.replay = EmbeddingReplay(capacity, self.encoder.latent_dim, cfg.num_envs)
         self.reward_model: RewardModel | None = None
         self.rounds: PreferenceRounds | None = None
+        self.teacher: SimulatedTeacher | None = None
         self.step = 0
         self.episode_logs: list[int] = []
         self._update_metrics: list[dict[str, float]] = []
@@ -130,6 +134,11 @@ class Trainer:
         self.rounds = PreferenceRounds(
             self.cfg, self.store, self.reward_model, self.demos, self.demo_frames, self.rng
         )
+        if self.cfg.teacher is not None:
+            # Its own generator: the teacher's coin flips do not shift the learner's randomness.
+            self.teacher = SimulatedTeacher(
+                self.cfg.teacher, np.random.default_rng([self.cfg.seed, 7])
+            )
 
     def _reward_fn(self):
         method = self.cfg.method
@@ -200,10 +209,7 @@ class Trainer:
             truncated = np.array([r[3] for r in results])
             z_next = self.encoder.encode(next_obs)
             rewards = np.array([_task_reward(r[4]) for r in results], np.float32)
-            self.replay.add(
-                z, actions, z_next, terminated, truncated,
-                env_reward=rewards if cfg.method == "sac" else None,
-            )  # fmt: skip
+            self.replay.add(z, actions, z_next, terminated, truncated, env_reward=rewards)
             for i, r in enumerate(results):
                 tr = traces[i]
                 tr.emb.append(z[i])
@@ -225,10 +231,18 @@ class Trainer:
             if self.rounds is not None and self.step >= next_round:
                 self.metrics.write(self.step, self.rounds.run(self.replay, self.step))
                 next_round = self._next_round_step()
+            if (
+                self.teacher is not None
+                and self.step // cfg.teacher_every > prev // cfg.teacher_every
+            ):
+                answered = self.teacher.maybe_label(self.store, self.step)
+                if answered:
+                    self.metrics.write(self.step, {"teacher/labels": len(answered)})
             if self.step // cfg.checkpoint_every > prev // cfg.checkpoint_every:
                 self._checkpoint()
             if recent:
                 bar.set_postfix(logs=f"{np.mean(recent):.2f}", eps=len(self.episode_logs))
+        self._flush_updates()
         bar.close()
 
     def _next_round_step(self) -> int:
@@ -272,11 +286,17 @@ class Trainer:
             if cfg.bootstrap_terminal and cfg.method in ("dip", "sqil"):
                 batch = dataclasses.replace(batch, done=torch.zeros_like(batch.done))
             self._update_metrics.append(self.agent.update(batch))
-        if self._update_metrics and len(self._update_metrics) >= 250:
-            keys = self._update_metrics[0].keys()
-            mean = {k: float(np.mean([m[k] for m in self._update_metrics])) for k in keys}
-            self.metrics.write(self.step, mean | {"charts/updates": self.agent.updates})
-            self._update_metrics = []
+        if len(self._update_metrics) >= 100:
+            self._flush_updates()
+
+    def _flush_updates(self) -> None:
+        """Log the mean of the update metrics gathered since the last flush."""
+        if not self._update_metrics:
+            return
+        keys = self._update_metrics[0].keys()
+        mean = {k: float(np.mean([m[k] for m in self._update_metrics])) for k in keys}
+        self.metrics.write(self.step, mean | {"charts/updates": self.agent.updates})
+        self._update_metrics = []
 
     # ------------------------------------------------------------------ BC
     def _train_bc(self) -> None:
@@ -291,6 +311,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ checkpoints
     def _checkpoint(self) -> None:
+        self._flush_updates()
         partial = self.run.new_checkpoint(self.step)
         torch.save(self.agent.state_dict(), partial / "agent.pt")
         if self.reward_model is not None:

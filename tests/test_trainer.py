@@ -1,0 +1,199 @@
+"""The training harness: task-reward isolation, resume after a kill, CLI, and BC/eval."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dip_core.autoencoder import AEConfig, Autoencoder, save_autoencoder
+from dip_core.config import DipConfig, TrainConfig, load_config
+from dip_core.env import TreeChopEnv
+from dip_core.recording import record_demos
+from dip_core.reward_model import RewardConfig
+from dip_core.runs import MetricsLog
+from dip_core.sac import SACConfig
+from dip_core.trainer import Trainer
+
+TINY_AE = AEConfig(num_filters=8, num_layers=2, latent_dim=16, steps=1)
+"""An untrained tiny encoder: random conv features are enough to test the harness."""
+
+
+@pytest.fixture(scope="module")
+def assets(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    root = tmp_path_factory.mktemp("assets")
+    record_demos(root / "demos", episodes=5, progress=False)
+    cfg = TINY_AE
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        save_autoencoder(Autoencoder(cfg), cfg, root / "encoder")
+    return {"demos": str(root / "demos"), "encoder": str(root / "encoder")}
+
+
+def small_config(assets: dict[str, str], **overrides) -> TrainConfig:
+    base = TrainConfig(
+        demos=assets["demos"],
+        encoder=assets["encoder"],
+        ae=TINY_AE,
+        total_steps=600,
+        num_envs=2,
+        learning_starts=200,
+        update_every=4,
+        eval_episodes=0,
+        checkpoint_every=10_000,
+        sac=SACConfig(batch_size=32, hidden=32),
+        reward=RewardConfig(hidden=16, max_iters=20, eval_every=10, ensemble_size=2),
+        dip=DipConfig(first_round_at=250, reward_every=200, pairs_per_round=24, clip_pool=8),
+    )
+    return base.model_copy(update=overrides)
+
+
+def _params(trainer: Trainer) -> list[torch.Tensor]:
+    out = [p.detach().clone() for p in trainer.agent.actor.parameters()]
+    out += [p.detach().clone() for p in trainer.agent.q.parameters()]
+    if trainer.reward_model is not None:
+        out += [p.detach().clone() for p in trainer.reward_model.parameters()]
+    return out
+
+
+def _losses(run_dir: Path) -> list[dict]:
+    return [
+        {k: v for k, v in row.items() if k.startswith(("losses/", "episode/", "reward/train"))}
+        for row in MetricsLog.read(run_dir / "metrics.jsonl")
+    ]
+
+
+@pytest.mark.parametrize("method", ["dip", "sqil"])
+def test_learner_cannot_read_task_reward(
+    assets, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, method: str
+) -> None:
+    cfg = small_config(assets, method=method)
+    plain = Trainer(cfg, tmp_path / "plain", progress=False)
+    plain.train()
+    original_step = TreeChopEnv.step
+    noise = np.random.default_rng(123)
+
+    def scrambled_step(self, action):
+        obs, reward, terminated, truncated, info = original_step(self, action)
+        info["task_reward"] = float(noise.normal() * 10)
+        return obs, reward, terminated, truncated, info
+
+    monkeypatch.setattr(TreeChopEnv, "step", scrambled_step)
+    scrambled = Trainer(cfg, tmp_path / "scrambled", progress=False)
+    scrambled.train()
+    assert plain.agent.updates > 50
+    a, b = _params(plain), _params(scrambled)
+    assert len(a) == len(b) and all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+    assert _losses(tmp_path / "plain") == _losses(tmp_path / "scrambled")
+    # the scrambled rewards did reach the replay (evaluation column), so the check had teeth
+    assert not np.array_equal(plain.replay.env_reward, scrambled.replay.env_reward)
+
+
+def test_sac_baseline_does_read_task_reward(
+    assets, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cfg = small_config(assets, method="sac", total_steps=400)
+    plain = Trainer(cfg, tmp_path / "plain", progress=False)
+    plain.train()
+    original_step = TreeChopEnv.step
+
+    def scrambled_step(self, action):
+        obs, reward, terminated, truncated, info = original_step(self, action)
+        info["task_reward"] = 5.0
+        return obs, reward, terminated, truncated, info
+
+    monkeypatch.setattr(TreeChopEnv, "step", scrambled_step)
+    scrambled = Trainer(cfg, tmp_path / "scrambled", progress=False)
+    scrambled.train()
+    a, b = _params(plain), _params(scrambled)
+    assert not all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def test_dip_run_writes_store_metrics_and_checkpoint(assets, tmp_path: Path) -> None:
+    from dip_core.store import PreferenceStore
+
+    cfg = small_config(assets, eval_episodes=2)
+    result = Trainer(cfg, tmp_path / "run", progress=False).train()
+    rows = MetricsLog.read(tmp_path / "run" / "metrics.jsonl")
+    rounds = [r for r in rows if "reward/round" in r]
+    assert [r["reward/round"] for r in rounds] == [1, 2]
+    assert all(0.0 <= r["reward/train_acc"] <= 1.0 for r in rounds)
+    assert any("losses/qf" in r for r in rows)
+    with PreferenceStore.open(tmp_path / "run" / "store.sqlite") as store:
+        stats = store.stats()
+    assert stats.pairs_by_kind.get("auto", 0) >= 2 * cfg.dip.pairs_per_round
+    assert load_config(tmp_path / "run") == cfg
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["steps"] == cfg.total_steps and result.sampled is not None
+    with pytest.raises(FileExistsError, match="--resume"):
+        Trainer(cfg, tmp_path / "run", progress=False).train()
+
+
+def test_bc_imitates_demo_actions(assets, tmp_path: Path) -> None:
+    cfg = small_config(assets, method="bc", bc_steps=1500, eval_episodes=0)
+    trainer = Trainer(cfg, tmp_path / "bc", progress=False)
+    trainer.train()
+    demos = trainer.demos
+    assert demos is not None
+    batch = demos.sample(256, np.random.default_rng(0))
+    pred = trainer.agent.act(batch.z, greedy=True, rng=np.random.default_rng(0))
+    majority = np.bincount(batch.a, minlength=6).max() / len(batch.a)
+    assert (pred == batch.a).mean() > majority + 0.15  # well above always-the-commonest-action
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "dip_core.cli", "train", "--quiet", *args]
+
+
+def test_resume_after_kill(assets, tmp_path: Path) -> None:
+    cfg = small_config(assets, total_steps=2400, checkpoint_every=400, eval_episodes=1)
+    (tmp_path / "cfg.json").write_text(json.dumps({"config": cfg.model_dump(mode="json")}))
+    run = tmp_path / "run"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen(
+        _cli("--config", str(tmp_path / "cfg.json"), "--run-dir", str(run)),
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    pointer = run / "checkpoints" / "latest.json"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if pointer.is_file() and json.loads(pointer.read_text())["step"] >= 800:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = json.loads(pointer.read_text())["step"]
+    assert 800 <= killed_at < cfg.total_steps
+    assert not (run / "summary.json").exists()
+    done = subprocess.run(_cli("--resume", str(run)), env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert "dip run finished" in done.stdout
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["steps"] == cfg.total_steps
+    rows = MetricsLog.read(run / "metrics.jsonl")
+    steps = [r["step"] for r in rows]
+    assert steps == sorted(steps)
+    episodes = [r["episode/index"] for r in rows if "episode/index" in r]
+    assert episodes == list(range(1, len(episodes) + 1))  # none lost, none duplicated
+    rounds = [r["reward/round"] for r in rows if "reward/round" in r]
+    assert rounds == list(range(1, len(rounds) + 1)) and len(rounds) >= 10
+
+
+def test_cli_rejects_bad_config(assets, tmp_path: Path) -> None:
+    bad = subprocess.run(
+        _cli("--set", "dip.segment_length=1", "--run-dir", str(tmp_path / "x")),
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 2 and "segment_length" in bad.stderr
