@@ -4,5 +4,4 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 . .venv/bin/activate
-dip-rl demos record
-dip-rl demos show
+dip-rl train "$@"
