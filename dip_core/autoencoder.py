@@ -1,8 +1,10 @@
 """SAC-AE-style convolutional autoencoder, trained once and frozen as the frame encoder.
 
-Encoder (Yarats et al., SAC-AE): 4 conv layers x 32 filters (3x3, first stride 2), FC -> LayerNorm
--> tanh, 50-d latent. Decoder: FC -> 3 deconvs (stride 1) -> deconv (stride 2) back to the frame.
-Regularisation as in SAC-AE: L2 on the latent and weight decay on the decoder.
+Encoder: ``num_layers`` conv layers x ``num_filters`` (3x3, the first ``downsample_layers`` with
+stride 2), FC -> LayerNorm -> tanh, 50-d latent. Decoder: FC -> deconvs mirroring the encoder.
+Regularisation as in SAC-AE: L2 on the latent and weight decay on the decoder. SAC-AE (Yarats et
+al.) uses 4 x 32 filters with one stride-2 layer; the defaults here use two stride-2 layers
+(64 -> 31 -> 15 -> 13 -> 11), ~3x cheaper per step on CPU, for the reasons measured below.
 
 DESIGN.md: with plain MSE the reconstructions blurred the trees away (small, rare objects are a
 tiny share of the pixels). The default loss therefore weights each pixel by the rarity of its
@@ -11,11 +13,27 @@ counted over the batch, and a pixel gets weight ``frequency ** -rarity_power`` (
 1 over the batch, clipped at ``max_weight``). ``"deviation"`` weights by the distance from the
 batch's per-position median frame instead (changing pixels); ``"mse"`` is the plain baseline.
 
-Measured so far (synthetic 64x64 scenes, tiny CPU runs of 150-600 steps): on a textured
-background the rarity weights give tree pixels only ~1.6x the weight of background pixels, and
-none of the three losses reconstructed 6-px blobs within those budgets (blob-pixel MSE ~0.11 for
-all). Whether the weighting keeps Crafter trees needs a full-length run and a look at
-``save_reconstructions``; it is not yet shown.
+Measured on real TreeChop frames (21 demo episodes + 36 diverse worlds for training; 4 demo
+episodes and 4 worlds held out; tree pixels found exactly from the tree texture, see
+``dip_core.ae_cli``; 1 torch thread, seed 0, 1 run each). Tree tiles are ~1.3% of the pixels of
+task frames; rarity weights (power 0.5) give them ~3.7x the mean weight of other pixels.
+
+| config (batch 32)                         | steps | task MSE | tree-px MSE | probe bal. acc |
+|-------------------------------------------|-------|----------|-------------|----------------|
+| mean training frame                       |   -   | 0.0192   | 0.0397      |  -             |
+| SAC-AE (32 f, 1 stride-2), rarity 0.5     |  700  | 0.0122   | 0.0207      | 0.82           |
+| 32 f, 2 stride-2, plain MSE               | 2200  | 0.0045   | 0.0255      | 0.84           |
+| 32 f, 2 stride-2, rarity 0.5 (default)    | 2200  | 0.0062   | 0.0162      | 0.86           |
+| 32 f, 2 stride-2, rarity 1.0              | 2200  | 0.0181   | 0.0162      | 0.68           |
+
+Step cost (1 thread, batch 32, idle machine): SAC-AE 190 ms, 2 stride-2 layers 61 ms (16 filters:
+29 ms), so the same ~2 minutes buy 700 vs 2200 steps. The probe is a class-balanced logistic
+regression on the 50-d embeddings predicting "a tree is on a tile next to the player" (9% of
+held-out frames). With the default the reconstructions show terrain, water, stone, the player and
+the inventory digits; trees appear as dark smudges on the right tiles, blurred, not as tree
+textures (looked at in ``save_reconstructions`` PNGs). Plain MSE leaves them fainter (tree-pixel
+error +57%); power 1.0 does not help the trees and wrecks the rest (and the probe). Trees are
+only partly kept at this budget: the step budget, not the loss, is the main limit.
 """
 
 from __future__ import annotations
@@ -36,7 +54,9 @@ from tqdm.auto import tqdm
 
 logger = logging.getLogger(__name__)
 ENCODER_FILE, DECODER_FILE, CONFIG_FILE = "encoder.pt", "decoder.pt", "config.json"
-AE_SCHEMA_VERSION = 1
+AE_SCHEMA_VERSION = 2
+ARCH_FIELDS = ("image_size", "num_filters", "num_layers", "downsample_layers", "latent_dim")
+"""Config fields that fix the shapes of the weights."""
 
 
 class AEConfig(pydantic.BaseModel):
@@ -49,7 +69,9 @@ class AEConfig(pydantic.BaseModel):
     num_filters: int = pydantic.Field(32, ge=1)
     """Filters of every conv layer (SAC-AE: 32)."""
     num_layers: int = pydantic.Field(4, ge=2)
-    """Conv layers of the encoder (first stride 2, the rest stride 1)."""
+    """Conv layers of the encoder (SAC-AE: 4)."""
+    downsample_layers: int = pydantic.Field(2, ge=1)
+    """Leading conv layers with stride 2; the rest have stride 1 (SAC-AE: 1; 2 is ~3x cheaper)."""
     latent_dim: int = pydantic.Field(50, ge=1)
     """Embedding size (SAC-AE: 50)."""
     lr: float = pydantic.Field(1e-3, gt=0)
@@ -58,10 +80,10 @@ class AEConfig(pydantic.BaseModel):
     """L2 penalty on the latent (SAC-AE)."""
     decoder_weight_decay: float = pydantic.Field(1e-7, ge=0)
     """Weight decay of the decoder (SAC-AE)."""
-    batch_size: int = pydantic.Field(64, ge=1)
-    """Frames per step."""
-    steps: int = pydantic.Field(20_000, ge=1)
-    """Gradient steps."""
+    batch_size: int = pydantic.Field(32, ge=1)
+    """Frames per step (SAC-AE trains on RL batches of 128; 32 fits a CPU budget)."""
+    steps: int = pydantic.Field(2_000, ge=1)
+    """Gradient steps (~2 min on one CPU thread with the default architecture)."""
     task_fraction: float = pydantic.Field(0.1, ge=0, le=1)
     """Share of each batch drawn from task frames; the rest from diverse frames (the paper)."""
     loss_weighting: Literal["rarity", "deviation", "mse"] = "rarity"
@@ -75,11 +97,33 @@ class AEConfig(pydantic.BaseModel):
     encode_batch: int = pydantic.Field(256, ge=1)
     """Frames per forward pass in ``FrozenEncoder.encode``."""
 
+    @pydantic.model_validator(mode="after")
+    def _check_layers(self) -> AEConfig:
+        if self.downsample_layers > self.num_layers:
+            raise ValueError(
+                f"downsample_layers={self.downsample_layers} exceeds num_layers={self.num_layers}"
+            )
+        if self.conv_sizes[-1] < 1:
+            raise ValueError(f"the conv stack shrinks {self.image_size}-px frames to nothing")
+        return self
+
+    @property
+    def strides(self) -> tuple[int, ...]:
+        """Stride of each encoder conv layer."""
+        return (2,) * self.downsample_layers + (1,) * (self.num_layers - self.downsample_layers)
+
+    @property
+    def conv_sizes(self) -> tuple[int, ...]:
+        """Spatial size of the input and after each conv layer (3x3 kernels, no padding)."""
+        sizes = [self.image_size]
+        for stride in self.strides:
+            sizes.append((sizes[-1] - 3) // stride + 1)
+        return tuple(sizes)
+
     @property
     def conv_out(self) -> int:
         """Spatial size after the conv stack."""
-        size = (self.image_size - 3) // 2 + 1
-        return size - 2 * (self.num_layers - 1)
+        return self.conv_sizes[-1]
 
 
 def _to_input(frames: torch.Tensor) -> torch.Tensor:
@@ -92,9 +136,8 @@ class Encoder(nn.Module):
 
     def __init__(self, cfg: AEConfig):
         super().__init__()
-        f = cfg.num_filters
-        convs = [nn.Conv2d(3, f, 3, stride=2)]
-        convs += [nn.Conv2d(f, f, 3, stride=1) for _ in range(cfg.num_layers - 1)]
+        f, ins = cfg.num_filters, [3] + [cfg.num_filters] * (cfg.num_layers - 1)
+        convs = [nn.Conv2d(c, f, 3, stride=s) for c, s in zip(ins, cfg.strides, strict=True)]
         self.convs = nn.ModuleList(convs)
         self.fc = nn.Linear(f * cfg.conv_out**2, cfg.latent_dim)
         self.ln = nn.LayerNorm(cfg.latent_dim)
@@ -113,8 +156,12 @@ class Decoder(nn.Module):
         super().__init__()
         f, self.side, self.f = cfg.num_filters, cfg.conv_out, cfg.num_filters
         self.fc = nn.Linear(cfg.latent_dim, f * cfg.conv_out**2)
-        deconvs = [nn.ConvTranspose2d(f, f, 3, stride=1) for _ in range(cfg.num_layers - 1)]
-        deconvs.append(nn.ConvTranspose2d(f, 3, 3, stride=2, output_padding=1))
+        sizes, strides = cfg.conv_sizes[::-1], cfg.strides[::-1]
+        outs = [f] * (cfg.num_layers - 1) + [3]
+        deconvs = []
+        for i, (stride, out) in enumerate(zip(strides, outs, strict=True)):
+            pad = sizes[i + 1] - ((sizes[i] - 1) * stride + 3)  # mirror the encoder's sizes
+            deconvs.append(nn.ConvTranspose2d(f, out, 3, stride=stride, output_padding=pad))
         self.deconvs = nn.ModuleList(deconvs)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
@@ -195,54 +242,70 @@ def _check_frames(frames: np.ndarray, cfg: AEConfig, name: str) -> None:
         )
 
 
+def _train_and_holdout(task_frames, diverse_frames, holdout, cfg: AEConfig, rng):
+    """(task, task_hold, div, div_hold); ``div``/``div_hold`` are empty without diverse frames."""
+    _check_frames(task_frames, cfg, "task_frames")
+    if diverse_frames is None:
+        diverse_frames = task_frames[:0]
+    _check_frames(diverse_frames, cfg, "diverse_frames")
+    if holdout is None:
+        task, task_hold = _split(task_frames, cfg.holdout_fraction, rng)
+        div, div_hold = _split(diverse_frames, cfg.holdout_fraction, rng)
+        return task, task_hold, div, div_hold
+    task_hold, div_hold = holdout[0], holdout[1] if holdout[1] is not None else task_frames[:0]
+    _check_frames(task_hold, cfg, "holdout task frames")
+    _check_frames(div_hold, cfg, "holdout diverse frames")
+    return task_frames, task_hold, diverse_frames, div_hold
+
+
+def _optimizer(model: Autoencoder, cfg: AEConfig) -> torch.optim.Optimizer:
+    groups = [
+        {"params": model.encoder.parameters()},
+        {"params": model.decoder.parameters(), "weight_decay": cfg.decoder_weight_decay},
+    ]
+    return torch.optim.Adam(groups, lr=cfg.lr)
+
+
 def train_autoencoder(
     task_frames: np.ndarray,
     diverse_frames: np.ndarray | None,
     cfg: AEConfig | None = None,
     *,
     seed: int,
+    holdout: tuple[np.ndarray, np.ndarray | None] | None = None,
     progress: bool = True,
 ) -> tuple[Autoencoder, AEReport]:
     """Train an autoencoder on batches mixing task frames (``cfg.task_fraction``) and diverse frames.
 
     Both frame sets are uint8 (N, H, W, 3). Without diverse frames every row is a task frame.
+    ``holdout`` = (task, diverse) frames the caller kept out (e.g. whole episodes) for the report;
+    without it, ``cfg.holdout_fraction`` of each set is split off at random.
     """
     cfg = cfg or AEConfig()
     rng = np.random.default_rng(seed)
-    _check_frames(task_frames, cfg, "task_frames")
-    task, task_hold = _split(task_frames, cfg.holdout_fraction, rng)
-    has_div = diverse_frames is not None and len(diverse_frames) > 0
-    if has_div:
-        _check_frames(diverse_frames, cfg, "diverse_frames")
-        div, div_hold = _split(diverse_frames, cfg.holdout_fraction, rng)
-    n_task = cfg.batch_size if not has_div else int(round(cfg.batch_size * cfg.task_fraction))
+    task, task_hold, div, div_hold = _train_and_holdout(
+        task_frames, diverse_frames, holdout, cfg, rng
+    )
+    n_task = cfg.batch_size if not len(div) else int(round(cfg.batch_size * cfg.task_fraction))
     with torch.random.fork_rng(devices=[]):  # torch's initialisers use the global generator
         torch.manual_seed(seed)
         model = Autoencoder(cfg)
-    opt = torch.optim.Adam(
-        [
-            {"params": model.encoder.parameters()},
-            {"params": model.decoder.parameters(), "weight_decay": cfg.decoder_weight_decay},
-        ],
-        lr=cfg.lr,
-    )
+    opt = _optimizer(model, cfg)
     t0, losses = time.perf_counter(), []
     model.train()
     for _ in tqdm(range(cfg.steps), desc="autoencoder", disable=not progress):
         rows = [task[rng.integers(0, len(task), n_task)]]
-        if has_div:
+        if len(div):
             rows.append(div[rng.integers(0, len(div), cfg.batch_size - n_task)])
-        frames = torch.from_numpy(np.concatenate(rows))
-        losses.append(_train_step(model, opt, frames, cfg))
+        losses.append(_train_step(model, opt, torch.from_numpy(np.concatenate(rows)), cfg))
+    seconds = time.perf_counter() - t0
     report = AEReport(
         steps=cfg.steps,
         final_loss=float(np.mean(losses[-100:])),
         holdout_mse_task=reconstruction_error(model, task_hold) if len(task_hold) else None,
-        holdout_mse_diverse=reconstruction_error(model, div_hold)
-        if has_div and len(div_hold)
-        else None,
+        holdout_mse_diverse=reconstruction_error(model, div_hold) if len(div_hold) else None,
         holdout_rare_mse_task=rare_pixel_error(model, task_hold) if len(task_hold) else None,
-        seconds=time.perf_counter() - t0,
+        seconds=seconds,
     )
     logger.info("autoencoder: %s", report)
     return model, report
@@ -306,18 +369,24 @@ def save_autoencoder(model: Autoencoder, cfg: AEConfig, directory: str | Path) -
 
 
 def load_config(directory: str | Path) -> AEConfig:
-    """Read and validate ``config.json`` of a saved autoencoder."""
+    """Read and validate ``config.json`` of a saved autoencoder (schema 1 had one stride-2 layer)."""
     path = Path(directory) / CONFIG_FILE
     if not path.is_file():
         raise FileNotFoundError(f"autoencoder config {path} not found: run save_autoencoder")
-    meta = json.loads(path.read_text())
-    if meta.get("schema_version") != AE_SCHEMA_VERSION:
-        raise ValueError(
-            f"{path}: field 'schema_version' is {meta.get('schema_version')!r}, "
-            f"expected {AE_SCHEMA_VERSION}"
-        )
     try:
-        return AEConfig.model_validate(meta.get("config", {}))
+        meta = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc}); delete the folder and retrain") from exc
+    version = meta.get("schema_version") if isinstance(meta, dict) else None
+    if version not in (1, AE_SCHEMA_VERSION):
+        raise ValueError(
+            f"{path}: field 'schema_version' is {version!r}, expected {AE_SCHEMA_VERSION}"
+        )
+    config = dict(meta.get("config", {}))
+    if version == 1:  # written before ``downsample_layers`` existed: SAC-AE's single stride 2
+        config.setdefault("downsample_layers", 1)
+    try:
+        return AEConfig.model_validate(config)
     except pydantic.ValidationError as exc:
         raise ValueError(f"{path}: invalid field in 'config': {exc}") from exc
 
@@ -354,11 +423,10 @@ def _load_state(path: Path, module: nn.Module, cfg: AEConfig) -> None:
     for key, tensor in want.items():
         if key not in state or state[key].shape != tensor.shape:
             got = tuple(state[key].shape) if key in state else "missing"
+            arch = ", ".join(f"{f}={getattr(cfg, f)}" for f in ARCH_FIELDS)
             raise ValueError(
-                f"{path}: weight '{key}' has shape {got}, but config.json (image_size="
-                f"{cfg.image_size}, num_filters={cfg.num_filters}, num_layers={cfg.num_layers}, "
-                f"latent_dim={cfg.latent_dim}) needs {tuple(tensor.shape)}: the config does not "
-                f"match the weights"
+                f"{path}: weight '{key}' has shape {got}, but config.json ({arch}) needs "
+                f"{tuple(tensor.shape)}: the config does not match the weights"
             )
     module.load_state_dict(state)
 
@@ -371,7 +439,7 @@ def load_encoder(directory: str | Path, expected: AEConfig | None = None) -> Fro
     d = Path(directory)
     cfg = load_config(d)
     if expected is not None:
-        fields = ("image_size", "num_filters", "num_layers", "latent_dim")
+        fields = ARCH_FIELDS
         diff = [f for f in fields if getattr(cfg, f) != getattr(expected, f)]
         if diff:
             detail = ", ".join(

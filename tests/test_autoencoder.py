@@ -9,8 +9,10 @@ import pytest
 import torch
 from PIL import Image
 
+from dip_core.ae_cli import tree_pixels
 from dip_core.autoencoder import (
     AEConfig,
+    Autoencoder,
     FrozenEncoder,
     load_autoencoder,
     load_encoder,
@@ -20,9 +22,13 @@ from dip_core.autoencoder import (
     save_reconstructions,
     train_autoencoder,
 )
+from dip_core.env import TreeChopEnv
+from dip_core.expert import TreeChopExpert
 
 torch.set_num_threads(1)
-TINY = AEConfig(num_filters=8, num_layers=3, batch_size=16, steps=150, task_fraction=0.5)
+TINY = AEConfig(
+    num_filters=8, num_layers=3, downsample_layers=1, batch_size=16, steps=150, task_fraction=0.5
+)
 
 
 def scenes(n: int, rng: np.random.Generator, trees: bool = True):
@@ -72,6 +78,41 @@ def test_rarity_weights_emphasise_trees(data) -> None:
     assert torch.equal(flat, torch.ones_like(flat))
 
 
+def crafter_frames(n: int) -> np.ndarray:
+    """Real TreeChop frames along a noisy expert's path (the default world shows trees)."""
+    env = TreeChopEnv(semantic_info=True)
+    expert = TreeChopExpert.for_env(env, noise=0.3, rng=np.random.default_rng(0))
+    obs, info = env.reset(seed=0)
+    frames = [obs]
+    while len(frames) < n:
+        obs, _, done, truncated, info = env.step(expert.act(info))
+        frames.append(obs)
+        if done or truncated:
+            obs, info = env.reset(seed=len(frames))
+    return np.stack(frames)
+
+
+def test_rarity_weights_favour_crafter_trees() -> None:
+    frames = crafter_frames(64)
+    trees = tree_pixels(frames)
+    assert trees.mean() > 0.005  # the frames do show trees
+    for power, factor in ((0.5, 3.0), (1.0, 6.0)):  # measured: 3.7x and ~9x
+        cfg = AEConfig(loss_weighting="rarity", rarity_power=power)
+        w = pixel_weights(torch.from_numpy(frames), cfg)[:, 0].numpy()
+        assert w[trees].mean() > factor * w[~trees].mean()
+
+
+@pytest.mark.parametrize("size", [64, 128])
+@pytest.mark.parametrize("down", [1, 2, 3])
+def test_strided_architectures_reconstruct_full_frames(size: int, down: int) -> None:
+    cfg = AEConfig(image_size=size, num_filters=4, downsample_layers=down)
+    z, rec = Autoencoder(cfg)(torch.zeros(2, size, size, 3, dtype=torch.uint8))
+    assert z.shape == (2, 50) and rec.shape == (2, 3, size, size)
+    assert cfg.conv_sizes[0] == size and len(cfg.conv_sizes) == cfg.num_layers + 1
+    with pytest.raises(ValueError, match="downsample_layers=5 exceeds num_layers=4"):
+        AEConfig(downsample_layers=5)
+
+
 def test_short_training_beats_mean_frame(data, trained, tmp_path) -> None:
     task, _, hold, _ = data
     model, report = trained
@@ -98,6 +139,10 @@ def test_save_load_round_trip(data, trained, tmp_path) -> None:
     assert np.array_equal(load_encoder(tmp_path, small_batches).encode(hold), z)
     back = load_autoencoder(tmp_path)
     assert np.array_equal(back.reconstruct(hold[:4]), model.reconstruct(hold[:4]))
+    meta = json.loads((tmp_path / "config.json").read_text())
+    del meta["config"]["downsample_layers"]  # schema 1 predates it: one stride-2 layer
+    (tmp_path / "config.json").write_text(json.dumps(meta | {"schema_version": 1}))
+    assert np.array_equal(load_encoder(tmp_path, expected=TINY).encode(hold), z)
 
 
 def test_wrong_config_errors_clearly(trained, tmp_path) -> None:
@@ -114,8 +159,25 @@ def test_wrong_config_errors_clearly(trained, tmp_path) -> None:
     (tmp_path / "config.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="config.json: invalid field"):
         load_encoder(tmp_path)
+    (tmp_path / "config.json").write_text("{truncated")
+    with pytest.raises(ValueError, match="config.json: not valid JSON"):
+        load_encoder(tmp_path)
     (tmp_path / "encoder.pt").unlink()
     with pytest.raises(FileNotFoundError, match="config.json"):
         load_encoder(tmp_path / "missing")
     with pytest.raises(ValueError, match="uint8 frames"):
         FrozenEncoder(model.encoder, TINY).encode(np.zeros((2, 32, 32, 3), np.uint8))
+
+
+def test_caller_holdout_is_reported_and_kept_out(data) -> None:
+    task, diverse, hold, _ = data
+    cfg = TINY.model_copy(update={"steps": 5})
+    model, report = train_autoencoder(
+        task, diverse, cfg, seed=0, holdout=(hold, hold[:6]), progress=False
+    )
+    assert report.holdout_mse_task == pytest.approx(reconstruction_error(model, hold))
+    assert report.holdout_mse_diverse == pytest.approx(reconstruction_error(model, hold[:6]))
+    _, no_div = train_autoencoder(task, None, cfg, seed=0, holdout=(hold, None), progress=False)
+    assert no_div.holdout_mse_diverse is None and no_div.holdout_mse_task is not None
+    with pytest.raises(ValueError, match="holdout task frames"):
+        train_autoencoder(task, None, cfg, seed=0, holdout=(hold[..., 0], None), progress=False)
