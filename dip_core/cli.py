@@ -16,6 +16,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "dip_core.demos_cli",
     "dip_core.store_cli",
     "dip_core.label_cli",
+    "dip_core.ae_cli",
     "dip_core.train_cli",
 )
 

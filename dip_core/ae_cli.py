@@ -1,0 +1,266 @@
+"""``dip-rl pretrain-ae``: pre-train the frame autoencoder on demos + diverse frames, and check it.
+
+Besides the reconstruction errors of ``train_autoencoder``, the report measures what the task
+needs: the error on tree pixels and a linear probe of "a tree is next to the player" on the
+embeddings. Trees are found exactly from the frame: Crafter draws the local view as a 9x7 grid of
+7-px tiles (64 // 9 = 7, no border at 64 px), and a tree tile equals the tree texture (daylight off).
+The player stands on tile (4, 3). Whole episodes are held out for every number in the report.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from crafter import constants, engine
+
+from dip_core.autoencoder import (
+    AEConfig,
+    Autoencoder,
+    FrozenEncoder,
+    load_encoder,
+    reconstruction_error,
+    save_autoencoder,
+    save_reconstructions,
+    train_autoencoder,
+)
+from dip_core.demos import load_dataset
+from dip_core.recording import record_demos, record_diverse
+
+logger = logging.getLogger(__name__)
+DEFAULT_DEMOS = Path("datasets/treechop_demos")
+DEFAULT_DIVERSE = Path("datasets/diverse_frames")
+DEFAULT_OUT = Path("runs/autoencoder")
+REPORT_FILE, RECONSTRUCTIONS_FILE = "report.json", "reconstructions.png"
+TILE, VIEW_TILES, PLAYER_TILE = 7, (9, 7), (4, 3)
+"""Tile size in px at 64x64, local view (columns, rows) and the player's tile (column, row)."""
+
+
+def tree_tiles(frames: np.ndarray, tolerance: float = 12.0) -> np.ndarray:
+    """Bool (N, 7, 9) [row, column]: the local-view tile shows a tree (64x64 frames only).
+
+    A tile is a tree when its mean absolute difference to the tree texture is below
+    ``tolerance`` (measured: 0 for trees, >= 38 for every other tile).
+    """
+    if frames.shape[1:] != (64, 64, 3):
+        raise ValueError(f"tree_tiles needs 64x64 RGB frames, got {frames.shape[1:]}")
+    tex = engine.Textures(constants.root / "assets").get("tree", (TILE, TILE))
+    tex = tex.transpose(1, 0, 2)[..., :3].astype(np.int16)  # Crafter stores textures as (x, y)
+    cols, rows = VIEW_TILES
+    view = frames[:, : rows * TILE, : cols * TILE].astype(np.int16)
+    tiles = view.reshape(len(frames), rows, TILE, cols, TILE, 3).transpose(0, 1, 3, 2, 4, 5)
+    return np.abs(tiles - tex).mean((3, 4, 5)) < tolerance
+
+
+def tree_pixels(frames: np.ndarray) -> np.ndarray:
+    """Bool (N, 64, 64): pixels of tree tiles."""
+    tiles = tree_tiles(frames)
+    mask = np.zeros(frames.shape[:3], bool)
+    rows, cols = tiles.shape[1] * TILE, tiles.shape[2] * TILE
+    mask[:, :rows, :cols] = tiles.repeat(TILE, 1).repeat(TILE, 2)
+    return mask
+
+
+def tree_adjacent(frames: np.ndarray) -> np.ndarray:
+    """Bool (N,): a tree is on one of the four tiles next to the player (so it can be faced)."""
+    t = tree_tiles(frames)
+    c, r = PLAYER_TILE
+    return t[:, r, c - 1] | t[:, r, c + 1] | t[:, r - 1, c] | t[:, r + 1, c]
+
+
+def linear_probe(
+    train_z: np.ndarray, train_y: np.ndarray, test_z: np.ndarray, test_y: np.ndarray
+) -> dict[str, float]:
+    """Class-balanced logistic regression (L-BFGS, small L2) on embeddings; test accuracies."""
+    x, y = torch.from_numpy(train_z).float(), torch.from_numpy(train_y).float()
+    pos = float(y.mean().clamp(1e-3, 1 - 1e-3))
+    w = torch.zeros(x.shape[1], requires_grad=True)
+    b = torch.zeros(1, requires_grad=True)
+    opt = torch.optim.LBFGS([w, b], max_iter=200)
+    pos_weight = torch.tensor((1 - pos) / pos)
+
+    def closure() -> torch.Tensor:
+        opt.zero_grad()
+        logits = x @ w + b
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(
+            logits, y, pos_weight=pos_weight
+        )
+        loss = loss + 1e-3 * w.pow(2).sum()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    with torch.no_grad():
+        pred = (torch.from_numpy(test_z).float() @ w + b > 0).numpy()
+    truth = test_y.astype(bool)
+    tpr = float(pred[truth].mean()) if truth.any() else float("nan")
+    tnr = float((~pred[~truth]).mean()) if (~truth).any() else float("nan")
+    return {
+        "accuracy": float((pred == truth).mean()),
+        "balanced_accuracy": 0.5 * (tpr + tnr),
+        "positive_rate": float(truth.mean()),
+    }
+
+
+def _episode_split(path: Path, fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """(training frames, held-out frames): the last ``fraction`` of the episodes (>= 1 if 2+)."""
+    episodes = [ep.frames for ep in load_dataset(path)]
+    if not episodes:
+        raise ValueError(f"{path}: the dataset has no episodes")
+    n_hold = max(1, round(len(episodes) * fraction)) if len(episodes) > 1 else 0
+    cut = len(episodes) - n_hold
+    hold = np.concatenate(episodes[cut:]) if n_hold else episodes[0][:0]
+    return np.concatenate(episodes[:cut]), hold
+
+
+def ensure_frames(
+    demos_dir: Path, diverse_dir: Path, *, demo_episodes: int = 25, worlds: int = 40
+) -> None:
+    """Record the demos / diverse frames (recording defaults) where a folder has no dataset."""
+    if not (demos_dir / "manifest.json").is_file():
+        logger.info("no demos at %s: recording %d", demos_dir, demo_episodes)
+        record_demos(demos_dir, episodes=demo_episodes)
+    if not (diverse_dir / "manifest.json").is_file():
+        logger.info("no diverse frames at %s: recording %d worlds", diverse_dir, worlds)
+        record_diverse(diverse_dir, worlds=worlds)
+
+
+def tree_pixel_error(model: Autoencoder, frames: np.ndarray) -> float | None:
+    """Reconstruction MSE on tree-tile pixels (None when ``frames`` show no tree)."""
+    mask = tree_pixels(frames) if len(frames) else np.zeros(frames.shape[:3], bool)
+    return reconstruction_error(model, frames, mask) if mask.any() else None
+
+
+def tree_probe(model: Autoencoder, cfg: AEConfig, train: np.ndarray, hold: np.ndarray):
+    """The tree-adjacent linear probe, fit on ``train`` frames, scored on ``hold`` (or None)."""
+    enc = FrozenEncoder(model.encoder, cfg)
+    y_train, y_hold = tree_adjacent(train), tree_adjacent(hold)
+    if not (y_train.any() and (~y_train).any() and len(hold)):
+        return None
+    return linear_probe(enc.encode(train), y_train, enc.encode(hold), y_hold)
+
+
+def pretrain(
+    out_dir: Path,
+    demos_dir: Path,
+    diverse_dir: Path,
+    cfg: AEConfig,
+    *,
+    seed: int,
+    holdout_episodes: float = 0.15,
+    progress: bool = True,
+) -> dict:
+    """Train on all but the last ``holdout_episodes`` of each dataset; write model, report, PNG."""
+    task, task_hold = _episode_split(demos_dir, holdout_episodes)
+    div, div_hold = _episode_split(diverse_dir, holdout_episodes)
+    model, rep = train_autoencoder(
+        task, div, cfg, seed=seed, holdout=(task_hold, div_hold), progress=progress
+    )
+    t0 = time.perf_counter()
+    probe_train = np.concatenate([task, div[:: max(1, len(div) // 4000)]])
+    report = {
+        "train_seconds": rep.seconds,
+        "steps": rep.steps,
+        "final_loss": rep.final_loss,
+        "holdout_mse_task": rep.holdout_mse_task,
+        "holdout_mse_diverse": rep.holdout_mse_diverse,
+        "holdout_rare_colour_mse_task": rep.holdout_rare_mse_task,
+        "holdout_tree_pixel_mse_task": tree_pixel_error(model, task_hold),
+        "holdout_tree_pixel_mse_diverse": tree_pixel_error(model, div_hold),
+        "tree_adjacent_probe": tree_probe(
+            model, cfg, probe_train, np.concatenate([task_hold, div_hold])
+        ),
+        "frames": {"task": len(task), "diverse": len(div)},
+        "holdout_frames": {"task": len(task_hold), "diverse": len(div_hold)},
+        "seed": seed,
+    }
+    report["eval_seconds"] = time.perf_counter() - t0
+    save_autoencoder(model, cfg, out_dir)
+    (out_dir / REPORT_FILE).write_text(json.dumps(report, indent=2))
+    shown = np.concatenate([task_hold[:: max(1, len(task_hold) // 8)][:8], div_hold[::97][:8]])
+    save_reconstructions(model, shown, out_dir / RECONSTRUCTIONS_FILE)
+    return report
+
+
+def ensure_encoder(
+    out_dir: str | Path, demos_dir: str | Path, diverse_dir: str | Path, cfg: AEConfig, seed: int
+) -> Path:
+    """The folder of a trained encoder for ``cfg``: ``out_dir`` as is when it holds one, else
+    train one there (recording the datasets first if they are missing).
+
+    An existing folder is reused when its ``config.json`` is valid and its encoder weights load
+    with the architecture of ``cfg`` (training settings may differ: they are logged).
+    """
+    out, demos, diverse = Path(out_dir), Path(demos_dir), Path(diverse_dir)
+    try:
+        have = load_encoder(out, expected=cfg).cfg
+    except (FileNotFoundError, ValueError) as exc:
+        logger.info("training a new encoder in %s (%s)", out, exc)
+    else:
+        diff = {k: v for k, v in have.model_dump().items() if getattr(cfg, k) != v}
+        logger.info("reusing the encoder in %s%s", out, f" (differs: {diff})" if diff else "")
+        return out
+    ensure_frames(demos, diverse)
+    pretrain(out, demos, diverse, cfg, seed=seed)
+    return out
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "pretrain-ae", help="pre-train the frame autoencoder (records missing datasets)"
+    )
+    p.add_argument("--demos", type=Path, default=DEFAULT_DEMOS, help="task demos dataset")
+    p.add_argument("--diverse", type=Path, default=DEFAULT_DIVERSE, help="diverse frames dataset")
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="model + report folder")
+    p.add_argument("--steps", type=int, default=AEConfig().steps, help="gradient steps")
+    p.add_argument(
+        "--task-fraction",
+        type=float,
+        default=AEConfig().task_fraction,
+        help="share of each batch from the task demos",
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--demo-episodes", type=int, default=25, help="demos recorded if missing")
+    p.add_argument("--diverse-worlds", type=int, default=40, help="worlds recorded if missing")
+    p.set_defaults(func=_pretrain_cmd)
+
+
+def _pretrain_cmd(args: argparse.Namespace) -> int:
+    cfg = AEConfig(steps=args.steps, task_fraction=args.task_fraction)
+    ensure_frames(
+        args.demos, args.diverse, demo_episodes=args.demo_episodes, worlds=args.diverse_worlds
+    )
+    report = pretrain(args.out, args.demos, args.diverse, cfg, seed=args.seed)
+    print(summary(report, args.out))
+    return 0
+
+
+def _fmt(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.4f}"
+
+
+def summary(report: dict, out: Path) -> str:
+    """A few lines: errors, probe, time and where the files are."""
+    probe = report["tree_adjacent_probe"]
+    probe_line = (
+        "n/a"
+        if probe is None
+        else f"acc {probe['accuracy']:.3f}, balanced {probe['balanced_accuracy']:.3f}"
+        f" (positives {probe['positive_rate']:.2f})"
+    )
+    return "\n".join(
+        [
+            f"autoencoder: {report['steps']} steps in {report['train_seconds']:.1f} s -> {out}",
+            f"held-out MSE task {_fmt(report['holdout_mse_task'])}, diverse"
+            f" {_fmt(report['holdout_mse_diverse'])}; tree pixels task"
+            f" {_fmt(report['holdout_tree_pixel_mse_task'])}, diverse"
+            f" {_fmt(report['holdout_tree_pixel_mse_diverse'])}",
+            f"tree-adjacent probe: {probe_line}",
+            f"files: {out / REPORT_FILE}, {out / RECONSTRUCTIONS_FILE}",
+        ]
+    )
