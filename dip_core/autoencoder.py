@@ -25,6 +25,7 @@ task frames; rarity weights (power 0.5) give them ~3.7x the mean weight of other
 | 32 f, 2 stride-2, plain MSE               | 2200  | 0.0045   | 0.0255      | 0.84           |
 | 32 f, 2 stride-2, rarity 0.5 (default)    | 2200  | 0.0062   | 0.0162      | 0.86           |
 | 32 f, 2 stride-2, rarity 1.0              | 2200  | 0.0181   | 0.0162      | 0.68           |
+| 32 f, 2 stride-2, deviation from median   | 2200  | 0.0086   | 0.0191      | 0.83           |
 
 Step cost (1 thread, batch 32, idle machine): SAC-AE 190 ms, 2 stride-2 layers 61 ms (16 filters:
 29 ms), so the same ~2 minutes buy 700 vs 2200 steps. The probe is a class-balanced logistic
