@@ -1,0 +1,113 @@
+"""Helpers shared by ``train_speed.py`` and ``treechop.py``: raw env speed, config overrides,
+a perf_counter phase profiler that wraps methods in place, and the last-line JSON."""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import json
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import numpy as np
+
+from dip_core.config import TrainConfig
+from dip_core.env import ACTION_NAMES, TreeChopConfig, TreeChopEnv
+
+
+def raw_env_steps_per_s(cfg: TreeChopConfig, steps: int, seed: int = 0) -> float:
+    """Env steps/s of one ``TreeChopEnv`` under uniform random actions, resets included."""
+    env = TreeChopEnv(cfg)
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    t = time.perf_counter()
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(int(rng.integers(len(ACTION_NAMES))))
+        if term or trunc:
+            env.reset()
+    return steps / (time.perf_counter() - t)
+
+
+def with_overrides(cfg: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
+    """``cfg`` with dotted-key overrides (``{"sac.hidden": 128, "num_envs": 8}``), validated."""
+    data = cfg.model_dump(mode="json")
+    for key, value in overrides.items():
+        node = data
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node[part]
+        if leaf not in node:
+            raise KeyError(f"override {key!r}: TrainConfig has no field {leaf!r} there")
+        node[leaf] = value
+    return TrainConfig.model_validate(data)
+
+
+def parse_set(items: list[str]) -> dict[str, Any]:
+    """``["sac.hidden=128", "update_every=8"]`` -> dict (values parsed as JSON, else strings)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE, e.g. update_every=8")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    return out
+
+
+class PhaseProfiler:
+    """Exclusive wall time per named phase, collected by wrapping methods in place.
+
+    Nested phases are subtracted from their parent (e.g. reward training inside a reward round),
+    so the phases add up to at most the wall time. Only time while ``active`` is counted.
+    """
+
+    def __init__(self) -> None:
+        self.active = False
+        self.seconds: dict[str, float] = {}
+        self.calls: dict[str, int] = {}
+        self._child: list[float] = []
+
+    def reset(self) -> None:
+        self.seconds = {k: 0.0 for k in self.seconds}
+        self.calls = {k: 0 for k in self.calls}
+
+    def _wrap(self, name: str, fn: Callable) -> Callable:
+        self.seconds.setdefault(name, 0.0)
+        self.calls.setdefault(name, 0)
+
+        @functools.wraps(fn)
+        def timed(*args, **kwargs):
+            self._child.append(0.0)
+            t = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                total = time.perf_counter() - t
+                children = self._child.pop()
+                if self._child:
+                    self._child[-1] += total
+                if self.active:
+                    self.seconds[name] += total - children
+                    self.calls[name] += 1
+
+        return timed
+
+    @contextlib.contextmanager
+    def patched(self, targets: list[tuple[str, Any, str]]) -> Iterator[PhaseProfiler]:
+        """Wrap ``getattr(owner, attr)`` as phase ``name`` for each ``(name, owner, attr)``."""
+        saved = [(owner, attr, owner.__dict__[attr]) for _, owner, attr in targets]
+        try:
+            for name, owner, attr in targets:
+                setattr(owner, attr, self._wrap(name, getattr(owner, attr)))
+            yield self
+        finally:
+            for owner, attr, original in reversed(saved):
+                setattr(owner, attr, original)
+
+
+def print_json_last(payload: dict[str, Any]) -> None:
+    """The benchmark's figures as one JSON object: the very last stdout line."""
+    print(json.dumps(payload, sort_keys=False), flush=True)

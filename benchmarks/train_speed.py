@@ -1,0 +1,367 @@
+"""Env steps/s of the full DIP-RL training loop next to raw TreeChop env steps/s, in one run.
+
+Runs ``Trainer`` with ``TrainConfig()`` defaults (a shorter ``total_steps``, no evaluation) and
+times only the steady state: from the first step the policy acts (after ``learning_starts`` and
+the first reward round) to the end of the env loop. With the default reward cadence (a round every
+2,500 steps) the default 6,000 steps hold two reward rounds and ~1,250 SAC updates in the window,
+the same rounds-per-step and updates-per-step as a full run. Method calls are wrapped with
+``time.perf_counter`` for a per-phase breakdown (exclusive time: reward training is not counted
+again in its round). Raw env speed (one ``TreeChopEnv``, uniform random actions, resets
+included) is measured before and after the loop; the ratio uses their mean.
+
+Target: loop >= 40% of raw env speed. Also prints replay memory per million transitions.
+The last stdout line is one JSON object with the figures.
+
+    python benchmarks/train_speed.py                        # defaults: ~2-4 minutes on 2 cores
+    python benchmarks/train_speed.py --update-every 8 --num-envs 8   # also measure a variant
+    python benchmarks/train_speed.py --set reward.max_iters=200 --set sac.hidden=128
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import tempfile
+import time
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import torch
+from _common import (
+    PhaseProfiler,
+    parse_set,
+    print_json_last,
+    raw_env_steps_per_s,
+    with_overrides,
+)
+
+import dip_core.preferences as preferences_mod
+import dip_core.trainer as trainer_mod
+from dip_core.autoencoder import FrozenEncoder, load_encoder
+from dip_core.config import TrainConfig
+from dip_core.env import ACTION_NAMES, TreeChopEnv
+from dip_core.preferences import PreferenceRounds
+from dip_core.replay import EmbeddingReplay
+from dip_core.runs import MetricsLog
+from dip_core.sac import DiscreteSAC
+from dip_core.train_cli import prepare
+
+TARGET_RATIO = 0.4
+PHASES = [
+    ("env step", TreeChopEnv, "step"),
+    ("env reset", TreeChopEnv, "reset"),
+    ("encoder", FrozenEncoder, "encode"),
+    ("policy act", DiscreteSAC, "act"),
+    ("replay add", EmbeddingReplay, "add"),
+    ("batch sample", trainer_mod, "sample_mixed"),
+    ("batch relabel", trainer_mod, "relabel"),
+    ("SAC update", DiscreteSAC, "update"),
+    ("episode -> clip pool", PreferenceRounds, "add_episode"),
+    ("reward round (pairs, store)", PreferenceRounds, "run"),
+    ("reward training", preferences_mod, "train_reward"),
+    ("metrics log", MetricsLog, "write"),
+    ("checkpoint", trainer_mod.Trainer, "_checkpoint"),
+]
+"""(name, owner, attribute) of every timed phase; the rest of the window is loop overhead."""
+
+
+class _Window:
+    """Opens at the policy's first action (steady state), closes when the env loop returns."""
+
+    def __init__(self, prof: PhaseProfiler) -> None:
+        self.prof = prof
+        self.trainer: Any = None
+        self.t0 = self.t1 = 0.0
+        self.step0 = self.step1 = 0
+        self.loop_start = 0.0
+
+    @contextlib.contextmanager
+    def hooks(self) -> Any:
+        act, loop = DiscreteSAC.act, trainer_mod.Trainer._loop
+        window = self
+
+        def first_act(agent, *args, **kwargs):
+            if not window.prof.active and window.t1 == 0.0:
+                window.prof.reset()
+                window.prof.active = True
+                window.t0, window.step0 = time.perf_counter(), window.trainer.step
+            return act(agent, *args, **kwargs)
+
+        def timed_loop(trainer):
+            window.loop_start = time.perf_counter()
+            try:
+                return loop(trainer)
+            finally:
+                window.t1, window.step1 = time.perf_counter(), trainer.step
+                window.prof.active = False
+
+        DiscreteSAC.act, trainer_mod.Trainer._loop = first_act, timed_loop
+        try:
+            yield self
+        finally:
+            DiscreteSAC.act, trainer_mod.Trainer._loop = act, loop
+
+
+def measure_loop(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
+    """Train ``cfg`` in ``run_dir`` with the phase profiler on; the steady-state figures."""
+    prof = PhaseProfiler()
+    window = _Window(prof)
+    with prof.patched(PHASES), window.hooks():
+        trainer = trainer_mod.Trainer(cfg, run_dir, progress=False)
+        window.trainer = trainer
+        trainer.train()
+    if window.t0 == 0.0:
+        raise RuntimeError("the policy never acted: total_steps must exceed learning_starts")
+    seconds = window.t1 - window.t0
+    steps = window.step1 - window.step0
+    phases = {k: v for k, v in prof.seconds.items() if prof.calls[k]}
+    phases["loop overhead (other)"] = max(seconds - sum(phases.values()), 0.0)
+    rows = MetricsLog.read(run_dir / "metrics.jsonl")
+    lengths = [r["episode/length"] for r in rows if "episode/length" in r]
+    rounds = [
+        {k: r.get(f"reward/{k}") for k in ("round", "pairs", "iterations", "seconds")}
+        | {"step": r["step"]}
+        for r in rows
+        if "reward/round" in r
+    ]
+    return {
+        "steps_per_s": steps / seconds,
+        "whole_loop_steps_per_s": window.step1 / (window.t1 - window.loop_start),
+        "window_steps": steps,
+        "window_start_step": window.step0,
+        "window_seconds": seconds,
+        "sac_updates": prof.calls.get("SAC update", 0),
+        "reward_rounds": prof.calls.get("reward round (pairs, store)", 0),
+        "phases_s": phases,
+        "phase_calls": {k: prof.calls.get(k, 0) for k in phases},
+        "mean_episode_length": float(np.mean(lengths)) if lengths else float("nan"),
+        "replay_nbytes": trainer.replay.nbytes,
+        "rounds": rounds,
+    }
+
+
+def replay_memory(latent_dim: int, num_envs: int, episode_length: float) -> dict[str, float]:
+    """Replay bytes per million transitions (slots, and with one tail slot per episode)."""
+    slots = 1_000_000
+    nbytes = EmbeddingReplay(slots, latent_dim, num_envs).nbytes
+    per_slot = nbytes / slots
+    tails = 1.0 + 1.0 / episode_length if np.isfinite(episode_length) else 1.0
+    return {
+        "bytes_per_slot": per_slot,
+        "mb_per_million_slots": nbytes / 1e6,
+        "mb_per_million_transitions": per_slot * tails,
+    }
+
+
+def _median_ms(fn, repeats: int, budget_s: float = 2.0) -> float:
+    """Median ms of ``fn()`` over ``repeats`` calls (fewer if they exceed ``budget_s``)."""
+    fn()  # warm-up
+    times: list[float] = []
+    while len(times) < repeats and sum(times) < budget_s:
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return 1e3 * float(np.median(times))
+
+
+def micro_costs(cfg: TrainConfig, repeats: int) -> dict[str, dict[str, float]]:
+    """Median ms of one SAC update (random batch) per hidden width and torch thread count, and of
+    one encoder call per batch size (frames from a random-action episode)."""
+    d, n_act, b = cfg.ae.latent_dim, len(ACTION_NAMES), cfg.sac.batch_size
+    g = torch.Generator().manual_seed(0)
+    batch = SimpleNamespace(
+        z=torch.randn(b, d, generator=g), a=torch.randint(0, n_act, (b,), generator=g),
+        r=torch.randn(b, generator=g), z_next=torch.randn(b, d, generator=g), done=torch.zeros(b),
+    )  # fmt: skip
+    sac: dict[str, float] = {}
+    threads = torch.get_num_threads()
+    for n_threads in sorted({1, max(os.cpu_count() or 1, 1)}):
+        torch.set_num_threads(n_threads)
+        for hidden in (cfg.sac.hidden, cfg.sac.hidden // 2):
+            sac_cfg = cfg.sac.model_copy(update={"hidden": hidden})
+            agent = DiscreteSAC(d, n_act, sac_cfg, "cpu", seed=0)
+            sac[f"hidden={hidden},threads={n_threads}"] = _median_ms(
+                lambda a=agent: a.update(batch), repeats
+            )
+    torch.set_num_threads(1)
+    encoder = load_encoder(cfg.encoder)
+    frames = _random_frames(cfg, 64)
+    enc = {f"batch={n}": _median_ms(lambda n=n: encoder.encode(frames[:n]), repeats) / n
+           for n in (1, cfg.num_envs, 64)}  # fmt: skip
+    torch.set_num_threads(threads)
+    return {"sac_update_ms": sac, "encoder_ms_per_frame": enc}
+
+
+def _random_frames(cfg: TrainConfig, n: int) -> np.ndarray:
+    env = TreeChopEnv(cfg.env)
+    rng = np.random.default_rng(0)
+    frames = [env.reset(seed=0)[0]]
+    while len(frames) < n:
+        frames.append(env.step(int(rng.integers(len(ACTION_NAMES))))[0])
+    return np.stack(frames)
+
+
+def print_micro(m: dict[str, dict[str, float]]) -> None:
+    print("\nisolated costs (median; the loop above runs torch with TrainConfig.threads):")
+    for key, ms in m["sac_update_ms"].items():
+        print(f"  SAC update, {key:<22} {ms:>7.2f} ms")
+    for key, ms in m["encoder_ms_per_frame"].items():
+        print(f"  encoder per frame, {key:<15} {ms:>7.3f} ms")
+
+
+def _variant_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The variant's config overrides from the flags (empty: measure the defaults only)."""
+    flags = {
+        "update_every": args.update_every,
+        "num_envs": args.num_envs,
+        "sac.hidden": args.sac_hidden,
+        "reward.max_iters": args.reward_max_iters,
+    }
+    return {k: v for k, v in flags.items() if v is not None} | parse_set(args.set)
+
+
+def _base_config(args: argparse.Namespace) -> TrainConfig:
+    """``TrainConfig()`` with the run length, seed, no evaluation, and the encoder flags."""
+    overrides: dict[str, Any] = {"total_steps": args.steps, "eval_episodes": 0, "seed": args.seed}
+    if args.encoder:
+        overrides["encoder"] = args.encoder
+    if args.ae_steps is not None:
+        overrides["ae.steps"] = args.ae_steps
+    return with_overrides(TrainConfig(), overrides)
+
+
+def print_breakdown(name: str, r: dict[str, Any], raw: float) -> None:
+    s = r["window_seconds"]
+    print(
+        f"\n[{name}] steady state: {r['window_steps']} env steps in {s:.1f} s ="
+        f" {r['steps_per_s']:.0f} steps/s = {100 * r['steps_per_s'] / raw:.0f}% of raw env"
+        f" ({r['sac_updates']} SAC updates, {r['reward_rounds']} reward rounds in the window;"
+        f" whole loop incl. world generation, random warm-up and first round"
+        f" {r['whole_loop_steps_per_s']:.0f} steps/s)"
+    )
+    print(f"  env step + reset take {100 * _env_share(r):.0f}% of the loop's time (= loop speed"
+          " / the env's own speed inside the loop)")  # fmt: skip
+    for rd in r["rounds"]:
+        where = "in the window" if rd["step"] > r["window_start_step"] else "before the window"
+        print(f"  reward round {rd['round']} at step {rd['step']} ({where}): {rd['pairs']} pairs,"
+              f" {rd['iterations']} iterations, {rd['seconds']:.1f} s")  # fmt: skip
+    print(f"  {'phase':<28} {'seconds':>8} {'share':>6} {'ms/env step':>11} {'calls':>7}")
+    for phase, sec in sorted(r["phases_s"].items(), key=lambda kv: -kv[1]):
+        calls = r["phase_calls"].get(phase, 0)
+        print(
+            f"  {phase:<28} {sec:>8.2f} {100 * sec / s:>5.1f}% {1e3 * sec / r['window_steps']:>11.3f}"
+            f" {calls if calls else '-':>7}"
+        )
+
+
+def print_summary(rows: list[tuple[str, TrainConfig, dict[str, Any]]], raw: float) -> None:
+    print(f"\n{'setting':<10} {'num_envs':>8} {'upd_every':>9} {'sac_hidden':>10}"
+          f" {'rew_iters':>9} {'steps/s':>8} {'x raw':>6} {'env share':>9} {'target':>7}")  # fmt: skip
+    for name, cfg, r in rows:
+        ratio = r["steps_per_s"] / raw
+        ok = "met" if ratio >= TARGET_RATIO else "MISSED"
+        print(
+            f"{name:<10} {cfg.num_envs:>8} {cfg.update_every:>9} {cfg.sac.hidden:>10}"
+            f" {cfg.reward.max_iters:>9} {r['steps_per_s']:>8.0f} {ratio:>6.2f}"
+            f" {_env_share(r):>9.2f} {ok:>7}"
+        )
+    print("x raw: loop / raw env steps/s (mean of before and after); env share: env step+reset"
+          " time / loop time")  # fmt: skip
+
+
+def _env_share(r: dict[str, Any]) -> float:
+    env_s = r["phases_s"].get("env step", 0.0) + r["phases_s"].get("env reset", 0.0)
+    return env_s / r["window_seconds"]
+
+
+def _parse_args() -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=int, default=6000, help="total_steps of each timed run")
+    p.add_argument("--env-steps", type=int, default=3000, help="steps of each raw env timing")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--encoder", default=None, help="encoder folder (default: TrainConfig's)")
+    p.add_argument("--ae-steps", type=int, default=None,
+                   help="AE steps if the encoder must be trained (default: AEConfig's)")  # fmt: skip
+    p.add_argument("--micro-repeats", type=int, default=30, help="0: skip the isolated costs")
+    p.add_argument("--out", type=Path, default=None, help="keep the run folders here")
+    g = p.add_argument_group("variant: measured next to the defaults when any is given")
+    g.add_argument("--update-every", type=int, default=None)
+    g.add_argument("--num-envs", type=int, default=None)
+    g.add_argument("--sac-hidden", type=int, default=None)
+    g.add_argument("--reward-max-iters", type=int, default=None)
+    g.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
+                   help="any other TrainConfig override, e.g. --set dip.reward_every=5000")  # fmt: skip
+    return p.parse_args()
+
+
+def _result_json(name: str, cfg: TrainConfig, r: dict[str, Any], raw: float) -> dict[str, Any]:
+    keep = ("steps_per_s", "whole_loop_steps_per_s", "window_steps", "window_seconds",
+            "sac_updates", "reward_rounds")  # fmt: skip
+    return {
+        "setting": name,
+        "overrides": {},
+        "ratio_to_raw": round(r["steps_per_s"] / raw, 3),
+        "meets_target": r["steps_per_s"] / raw >= TARGET_RATIO,
+        "env_share": round(_env_share(r), 3),
+        "rounds": r["rounds"],
+        **{k: round(r[k], 2) if isinstance(r[k], float) else r[k] for k in keep},
+        "phases_s": {k: round(v, 3) for k, v in r["phases_s"].items()},
+        "num_envs": cfg.num_envs,
+        "update_every": cfg.update_every,
+    }
+
+
+def main() -> None:
+    args = _parse_args()
+    base = _base_config(args)
+    variant = _variant_overrides(args)
+    configs = [("default", base)] + (
+        [("variant", with_overrides(base, variant))] if variant else []
+    )
+    prepare(base)
+    raw_before = raw_env_steps_per_s(base.env, args.env_steps, args.seed)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="train-speed-") as tmp:
+        root = args.out or Path(tmp)
+        for name, cfg in configs:
+            run_dir = root / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+            rows.append((name, cfg, measure_loop(cfg, run_dir)))
+    raw_after = raw_env_steps_per_s(base.env, args.env_steps, args.seed + 1)
+    raw = (raw_before + raw_after) / 2
+    print(f"raw TreeChopEnv, random actions: {raw_before:.0f} steps/s before, {raw_after:.0f}"
+          f" after the loop runs (mean {raw:.0f}); target loop >= {TARGET_RATIO:.0%} of it")  # fmt: skip
+    for name, _, r in rows:
+        print_breakdown(name, r, raw)
+    print_summary(rows, raw)
+    mem = replay_memory(base.ae.latent_dim, base.num_envs, rows[0][2]["mean_episode_length"])
+    print(
+        f"\nreplay memory: {mem['bytes_per_slot']:.0f} B/slot -> {mem['mb_per_million_slots']:.0f}"
+        f" MB per million slots, {mem['mb_per_million_transitions']:.0f} MB per million"
+        f" transitions with one tail slot per episode (mean episode"
+        f" {rows[0][2]['mean_episode_length']:.0f} steps)"
+    )
+    micro = micro_costs(base, args.micro_repeats) if args.micro_repeats else {}
+    if micro:
+        print_micro(micro)
+    results = [_result_json(name, cfg, r, raw) for name, cfg, r in rows]
+    if variant:
+        results[1]["overrides"] = variant
+    print_json_last(
+        {
+            "benchmark": "train_speed",
+            "raw_env_steps_per_s": round(raw, 1),
+            "raw_env_before_after": [round(raw_before, 1), round(raw_after, 1)],
+            "target_ratio": TARGET_RATIO,
+            "runs": results,
+            "replay_mb_per_million_transitions": round(mem["mb_per_million_transitions"], 1),
+            "replay_bytes_per_slot": mem["bytes_per_slot"],
+            "isolated_ms": {k: {n: round(v, 3) for n, v in d.items()} for k, d in micro.items()},
+        }
+    )
+
+
+if __name__ == "__main__":
+    main()
