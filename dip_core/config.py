@@ -60,6 +60,9 @@ class TrainConfig(BaseModel):
     """Env steps of training (BC: gradient steps are ``bc_steps`` instead)."""
     num_envs: int = Field(4, ge=1)
     """Envs stepped together in this process (batched encoder and policy calls)."""
+    vector: Literal["sync", "async"] = "async"
+    """async: envs step in worker processes while this process runs SAC updates; sync: in
+    this process (same results for the same seed)."""
     env: TreeChopConfig = TreeChopConfig()
     demos: str = "datasets/treechop_demos"
     """Demonstration dataset folder (recorded with the defaults when missing)."""

@@ -28,7 +28,7 @@ from tqdm import tqdm
 from dip_core.autoencoder import FrozenEncoder, load_encoder
 from dip_core.config import TrainConfig, save_config
 from dip_core.demos import load_dataset
-from dip_core.env import ACTION_NAMES, TreeChopEnv
+from dip_core.env import ACTION_NAMES
 from dip_core.evaluate import EvalResult, evaluate
 from dip_core.mixing import env_reward, learned_reward, relabel, sample_mixed, sqil_reward
 from dip_core.preferences import PreferenceRounds
@@ -38,13 +38,9 @@ from dip_core.runs import MetricsLog, RunDir
 from dip_core.sac import DiscreteSAC
 from dip_core.store import PreferenceStore
 from dip_core.teacher import SimulatedTeacher
+from dip_core.vector import EnvBatch
 
 logger = logging.getLogger(__name__)
-
-
-def _task_reward(info: dict[str, Any]) -> float:
-    """The one place the trainer reads the task reward (SAC baseline, store's eval column)."""
-    return float(info["task_reward"])
 
 
 @dataclasses.dataclass
@@ -182,14 +178,16 @@ class Trainer:
     def _loop(self) -> None:
         cfg = self.cfg
         n = cfg.num_envs
-        envs = [TreeChopEnv(cfg.env) for _ in range(n)]
-        episode_base = len(self.episode_logs)
-        obs = np.stack(
-            [
-                env.reset(seed=cfg.seed * 1_000_003 + episode_base + i)[0]
-                for i, env in enumerate(envs)
-            ]
-        )
+        envs = EnvBatch(cfg.env, n, cfg.vector)
+        try:
+            self._run_envs(envs)
+        finally:
+            envs.close()
+
+    def _run_envs(self, envs: EnvBatch) -> None:
+        cfg, n = self.cfg, self.cfg.num_envs
+        # A resumed run starts fresh episodes (env state is not checkpointed).
+        obs = envs.reset(seed=cfg.seed * 1_000_003 + len(self.episode_logs))
         z = self.encoder.encode(obs)
         traces = [_EpisodeTrace(frames=[o]) for o in obs]
         recent: deque[int] = deque(self.episode_logs[-20:], maxlen=20)
@@ -203,31 +201,30 @@ class Trainer:
                 actions = self.rng.integers(0, len(ACTION_NAMES), n)
             else:
                 actions = self.agent.act(z, greedy=False, rng=self.rng)
-            results = [env.step(int(a)) for env, a in zip(envs, actions, strict=True)]
-            next_obs = np.stack([r[0] for r in results])
-            terminated = np.array([r[2] for r in results])
-            truncated = np.array([r[3] for r in results])
-            z_next = self.encoder.encode(next_obs)
-            rewards = np.array([_task_reward(r[4]) for r in results], np.float32)
-            self.replay.add(z, actions, z_next, terminated, truncated, env_reward=rewards)
-            for i, r in enumerate(results):
+            envs.step_async(actions)
+            prev = self.step
+            self._maybe_update(prev, prev + n)  # async mode: runs while the workers step
+            step = envs.step_wait()
+            z_next = self.encoder.encode(step.next_obs)
+            self.replay.add(
+                z, actions, z_next, step.terminated, step.truncated, env_reward=step.task_reward
+            )
+            for i in range(n):
                 tr = traces[i]
                 tr.emb.append(z[i])
                 tr.act.append(int(actions[i]))
-                tr.task_reward.append(float(rewards[i]))
+                tr.task_reward.append(float(step.task_reward[i]))
                 if self.rounds is not None:
-                    tr.frames.append(next_obs[i])
-                if terminated[i] or truncated[i]:
-                    self._end_episode(tr, z_next[i], r[4], recent)
-                    o, _ = envs[i].reset(seed=cfg.seed * 1_000_003 + len(self.episode_logs) + n)
-                    next_obs[i] = o
-                    z_next[i] = self.encoder.encode(o[None])[0]
-                    traces[i] = _EpisodeTrace(frames=[o])
+                    tr.frames.append(step.next_obs[i])
+            if step.ended.any():
+                ended = np.flatnonzero(step.ended)
+                for i in ended:
+                    self._end_episode(traces[i], z_next[i], int(step.logs[i]), recent)
+                    traces[i] = _EpisodeTrace(frames=[step.obs[i]])
+                z_next[ended] = self.encoder.encode(step.obs[ended])
             z = z_next
-            prev = self.step
             self.step += n
             bar.update(n)
-            self._maybe_update(prev)
             if self.rounds is not None and self.step >= next_round:
                 self.metrics.write(self.step, self.rounds.run(self.replay, self.step))
                 next_round = self._next_round_step()
@@ -250,8 +247,7 @@ class Trainer:
         done = self.rounds.rounds if self.rounds is not None else 0
         return d.first_round_at + done * d.reward_every
 
-    def _end_episode(self, tr: _EpisodeTrace, z_last: np.ndarray, info: dict, recent) -> None:
-        logs = int(info["logs"])
+    def _end_episode(self, tr: _EpisodeTrace, z_last: np.ndarray, logs: int, recent) -> None:
         self.episode_logs.append(logs)
         recent.append(logs)
         self.metrics.write(
@@ -271,13 +267,13 @@ class Trainer:
                 np.asarray(tr.task_reward, np.float32),
             )
 
-    def _maybe_update(self, prev_step: int) -> None:
+    def _maybe_update(self, prev_step: int, new_step: int) -> None:
+        """The SAC updates due as the step count goes from ``prev_step`` to ``new_step``."""
         cfg = self.cfg
-        if self.step < cfg.learning_starts:
+        if new_step <= cfg.learning_starts:
             return
-        updates = (
-            self.step // cfg.update_every - max(prev_step, cfg.learning_starts) // cfg.update_every
-        )
+        start = max(prev_step, cfg.learning_starts)
+        updates = new_step // cfg.update_every - start // cfg.update_every
         reward_fn = self._reward_fn()
         frac = cfg.effective_demo_fraction
         for _ in range(updates):

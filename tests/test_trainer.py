@@ -45,6 +45,7 @@ def small_config(assets: dict[str, str], **overrides) -> TrainConfig:
         ae=TINY_AE,
         total_steps=600,
         num_envs=2,
+        vector="sync",  # in-process, so tests can patch TreeChopEnv.step
         learning_starts=200,
         update_every=4,
         eval_episodes=0,
@@ -154,7 +155,9 @@ def _cli(*args: str) -> list[str]:
 
 
 def test_resume_after_kill(assets, tmp_path: Path) -> None:
-    cfg = small_config(assets, total_steps=2400, checkpoint_every=400, eval_episodes=1)
+    cfg = small_config(
+        assets, total_steps=2400, checkpoint_every=400, eval_episodes=1, vector="async"
+    )
     (tmp_path / "cfg.json").write_text(json.dumps({"config": cfg.model_dump(mode="json")}))
     run = tmp_path / "run"
     env = dict(os.environ, OMP_NUM_THREADS="1")
