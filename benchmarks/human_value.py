@@ -1,0 +1,431 @@
+"""The value of human labels: DIP-RL with auto labels only vs. auto + simulated teacher labels.
+
+On TreeChop, each via ``Trainer`` in its own run folder under ``--out``
+(``<method>-s<seed>``; a finished run with the same config is reused, an unfinished one resumes):
+
+- ``dip-auto``: DIP-RL, automatic demo-vs-agent labels only;
+- ``dip-uniform-b<B>`` / ``dip-disagreement-b<B>``: the same run plus the ``oracle`` simulated
+  teacher answering ``B`` agent-vs-agent queries, picked at random or by reward-ensemble
+  disagreement (PEBBLE); the same budget for both selections;
+- ``sqil``: the SQIL baseline (demo 1 / agent 0), no reward model.
+
+Every DIP-RL run gets the same ``dip`` settings, so the teacher is the only difference: enough
+agent-vs-agent queries are created (``dip.queries_per_round``, ``--query-factor`` times the
+largest budget over the rounds before ``--label-by`` of the run, so ``disagreement`` has a
+choice) and the teacher's rate spends its budget by ``--label-by`` of the run.
+
+Per method: final evaluation (mean logs, sampled and greedy), mean logs per training episode,
+the last reward round's rank correlation of learned vs task return on held-out agent segments
+(``reward/spearman``) and AUC for "segment holds a log" (``reward/auc_has_log``), and the store's
+label counts by source. Then the question it answers: teacher minus auto-only, per selection and
+budget, in final sampled eval mean and mean training logs, and the smallest budget tried that
+beats auto-only. Writes ``human_value.json`` and ``human_value.png`` (logs per training episode
+and Spearman vs env step) into ``--out``; the last stdout line is one JSON object with the figures.
+
+    python benchmarks/human_value.py                                   # defaults: ~1 h on 2 cores
+    python benchmarks/human_value.py --steps 2000 --seeds 1 --eval-episodes 2 --budget 20 \\
+        --set dip.first_round_at=500 --set dip.reward_every=500 --set learning_starts=300
+    python benchmarks/human_value.py --steps 40000 --seeds 3 --budget 50,200,800
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from _common import parse_set, print_json_last, with_overrides
+from treechop import learning_curve, run_one
+
+from dip_core.autoencoder import load_encoder
+from dip_core.config import TrainConfig
+from dip_core.runs import MetricsLog
+from dip_core.store import PreferenceStore
+from dip_core.teacher import make_teacher
+from dip_core.train_cli import prepare
+
+SELECTIONS = ("uniform", "disagreement")
+TEACHER = "oracle"
+
+
+# ----------------------------------------------------------------------------- configs
+
+
+def rounds_before(cfg: TrainConfig, step: float) -> int:
+    """Reward rounds that happen before env step ``step`` (at least 1)."""
+    d = cfg.dip
+    if step <= d.first_round_at:
+        return 1
+    return max(1, math.ceil((step - d.first_round_at) / d.reward_every))
+
+
+def dip_settings(base: TrainConfig, budget: int, label_by: float, factor: float) -> dict[str, Any]:
+    """``dip`` overrides so that at least ``factor * budget`` queries exist before the teacher
+    must be done, with a clip pool big enough to draw them from."""
+    rounds = rounds_before(base, label_by * base.total_steps)
+    q = max(base.dip.queries_per_round, math.ceil(factor * budget / rounds))
+    return {"dip.queries_per_round": q, "dip.clip_pool": max(base.dip.clip_pool, 2 * q)}
+
+
+def teacher_rate(budget: int, steps: int, label_by: float) -> float:
+    """Labels per 1000 env steps that spend ``budget`` by ``label_by`` of the run."""
+    return 1000.0 * budget / max(1.0, label_by * steps)
+
+
+def method_configs(
+    base: TrainConfig, budgets: list[int], label_by: float, factor: float
+) -> dict[str, TrainConfig]:
+    dip = with_overrides(
+        base, {"method": "dip"} | dip_settings(base, max(budgets), label_by, factor)
+    )
+    configs = {"dip-auto": dip}
+    for budget in budgets:
+        for selection in SELECTIONS:
+            teacher = make_teacher(
+                TEACHER,
+                budget=budget,
+                selection=selection,
+                labels_per_1000_steps=teacher_rate(budget, base.total_steps, label_by),
+            )
+            configs[f"dip-{selection}-b{budget}"] = dip.model_copy(update={"teacher": teacher})
+    configs["sqil"] = with_overrides(base, {"method": "sqil"})
+    return configs
+
+
+# ----------------------------------------------------------------------------- per-run figures
+
+
+def _num(row: dict[str, Any], key: str) -> float | None:
+    value = row.get(key)
+    ok = isinstance(value, int | float) and not math.isnan(value)
+    return float(value) if ok else None
+
+
+def reward_figures(run_dir: Path) -> dict[str, Any]:
+    """Last ``reward/spearman`` and ``reward/auc_has_log``, and the Spearman curve."""
+    rows = MetricsLog.read(run_dir / "metrics.jsonl")
+    curve = [[int(r["step"]), v] for r in rows if (v := _num(r, "reward/spearman")) is not None]
+    auc = [v for r in rows if (v := _num(r, "reward/auc_has_log")) is not None]
+    return {
+        "spearman": curve[-1][1] if curve else None,
+        "auc_has_log": auc[-1] if auc else None,
+        "spearman_curve": curve,
+    }
+
+
+def store_figures(run_dir: Path) -> dict[str, Any]:
+    """Label counts by source and pair counts by kind of the run's store (DIP-RL only)."""
+    path = run_dir / "store.sqlite"
+    if not path.is_file():
+        return {"labels_by_source": None, "pairs_by_kind": None}
+    store = PreferenceStore.open(path)
+    try:
+        stats = store.stats()
+    finally:
+        store.close()
+    return {"labels_by_source": dict(stats.labels_by_source), "pairs_by_kind": stats.pairs_by_kind}
+
+
+def _mean(values: list[float | None]) -> float | None:
+    vals = [v for v in values if v is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def aggregate(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean over seeds of one method's figures."""
+
+    def ev(kind: str) -> float | None:
+        return _mean([(s[f"eval_{kind}"] or {}).get("mean_logs") for s in per_seed])
+
+    sources = sorted({k for s in per_seed for k in (s["labels_by_source"] or {})})
+    return {
+        "seeds": len(per_seed),
+        "training_episodes": _mean([s["training_episodes"] for s in per_seed]),
+        "mean_logs": _mean([s["training_mean_logs"] for s in per_seed]),
+        "eval_sampled_mean_logs": ev("sampled"),
+        "eval_greedy_mean_logs": ev("greedy"),
+        "spearman": _mean([s["spearman"] for s in per_seed]),
+        "auc_has_log": _mean([s["auc_has_log"] for s in per_seed]),
+        "labels_by_source": {
+            k: _mean([(s["labels_by_source"] or {}).get(k, 0) for s in per_seed]) for k in sources
+        }
+        if per_seed[0]["labels_by_source"] is not None
+        else None,
+        "queries": _mean([(s["pairs_by_kind"] or {}).get("query", 0) for s in per_seed]),
+        "seconds": _mean([s["seconds"] for s in per_seed]),
+    }
+
+
+def compare(
+    results: dict[str, dict[str, Any]], per_seed: dict[str, list[dict]], budgets: list[int]
+) -> dict[str, Any]:
+    """Teacher minus auto-only per selection and budget (mean over seeds of paired differences),
+    and the smallest budget tried whose sampled eval mean beats auto-only."""
+
+    def diff(method: str, key: str) -> float | None:
+        pairs = [
+            (t[key], a[key])
+            for t, a in zip(per_seed[method], per_seed["dip-auto"], strict=True)
+            if t[key] is not None and a[key] is not None
+        ]
+        return float(np.mean([t - a for t, a in pairs])) if pairs else None
+
+    out: dict[str, Any] = {}
+    for selection in SELECTIONS:
+        rows = []
+        for budget in budgets:
+            m = f"dip-{selection}-b{budget}"
+            d_eval, d_train = diff(m, "sampled_mean"), diff(m, "training_mean_logs")
+            rows.append({
+                "budget": budget,
+                "teacher_labels": (results[m]["labels_by_source"] or {}).get("teacher", 0),
+                "d_eval_sampled": d_eval,
+                "d_train_mean_logs": d_train,
+                "beats_auto": d_eval is not None and d_eval > 0,
+            })  # fmt: skip
+        beating = [r for r in rows if r["beats_auto"]]
+        out[selection] = {
+            "by_budget": rows,
+            "min_budget_beating_auto": beating[0]["budget"] if beating else None,
+            "margin_at_min_budget": beating[0]["d_eval_sampled"] if beating else None,
+        }
+    return out
+
+
+# ----------------------------------------------------------------------------- output
+
+
+def _f(value: float | None, fmt: str = ".2f") -> str:
+    return "-" if value is None else f"{value:{fmt}}"
+
+
+def _signed(value: float | None) -> str:
+    return "-" if value is None else f"{value:+.2f}"
+
+
+def print_table(results: dict[str, dict[str, Any]], comparison: dict[str, Any], args) -> None:
+    print(
+        f"\nTreeChop, {args.steps} env steps per run, {args.seeds} seed(s), teacher {TEACHER!r},"
+        f" eval {args.eval_episodes} episodes each (mean over seeds)"
+    )
+    head = (f"{'method':<26} {'eval sampled':>12} {'eval greedy':>11} {'logs/ep train':>13}"
+            f" {'spearman':>8} {'auc log':>7} {'queries':>7} {'time s':>6}  labels by source")  # fmt: skip
+    print(head)
+    print("-" * (len(head) + 10))
+    for method, f in results.items():
+        labels = f["labels_by_source"]
+        labels_s = "-" if labels is None else ", ".join(f"{k} {v:.0f}" for k, v in labels.items())
+        queries = "-" if labels is None else _f(f["queries"], ".0f")
+        print(
+            f"{method:<26} {_f(f['eval_sampled_mean_logs']):>12}"
+            f" {_f(f['eval_greedy_mean_logs']):>11} {_f(f['mean_logs']):>13}"
+            f" {_f(f['spearman']):>8} {_f(f['auc_has_log']):>7} {queries:>7}"
+            f" {_f(f['seconds'], '.0f'):>6}  {labels_s}"
+        )
+    print("\nteacher minus auto-only DIP-RL (eval: final sampled mean logs; train: mean logs/ep)")
+    for selection, c in comparison.items():
+        for r in c["by_budget"]:
+            verdict = "beats" if r["beats_auto"] else "does not beat"
+            print(
+                f"  {selection:<12} budget {r['budget']:>5} ({r['teacher_labels']:.0f} teacher"
+                f" labels): eval {_signed(r['d_eval_sampled'])}, train"
+                f" {_signed(r['d_train_mean_logs'])} -> {verdict} auto-only"
+            )
+        best = c["min_budget_beating_auto"]
+        if best is None:
+            print(f"  {selection}: no budget tried beats auto-only on the sampled eval")
+        else:
+            print(
+                f"  {selection}: smallest budget tried that beats auto-only: {best} labels,"
+                f" by {c['margin_at_min_budget']:+.2f} logs/episode (sampled eval)"
+            )
+    short = [m for m, f in results.items() if f["labels_by_source"] is not None
+             and "-b" in m and f["queries"] < int(m.rsplit("-b", 1)[1])]  # fmt: skip
+    if short:
+        print(
+            f"  note: {', '.join(short)} had fewer queries than their budget (a round draws at most"
+            " half the clip pool, one clip per finished episode): raise --steps or lower"
+            " dip.reward_every"
+        )
+    if args.seeds * args.eval_episodes < 20:
+        print("  (few seeds / eval episodes: differences this small are mostly noise)")
+
+
+def _nanmean(a: np.ndarray) -> np.ndarray:
+    with warnings.catch_warnings():  # all-NaN columns before the first episode / round
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(a, axis=0)
+
+
+def plot(
+    curves: dict[str, np.ndarray],
+    spearman: dict[str, list[list[list[float]]]],
+    grid: np.ndarray,
+    path: Path,
+    args,
+) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 4.8), dpi=110)
+    colors = {}
+    for method, per_seed in curves.items():
+        style = "--" if method == "sqil" else "-"
+        (line,) = ax1.plot(grid, _nanmean(per_seed), style, lw=2, label=method)
+        colors[method] = line.get_color()
+    ax1.set_xlabel("env step")
+    ax1.set_ylabel(f"logs per training episode (mean of last {args.smooth})")
+    ax1.set_xlim(0, grid[-1])
+    ax1.set_ylim(bottom=0)
+    ax1.set_title("Learning curves")
+    ax1.grid(alpha=0.3)
+    ax1.legend(loc="upper left", fontsize=8)
+    for method, runs in spearman.items():
+        steps = sorted({int(s) for run in runs for s, _ in run})
+        if not steps:
+            continue
+        table = np.full((len(runs), len(steps)), np.nan)
+        index = {s: i for i, s in enumerate(steps)}
+        for j, run in enumerate(runs):
+            for s, v in run:
+                table[j, index[int(s)]] = v
+        ax2.plot(steps, _nanmean(table), "o-", ms=3, lw=1.5, label=method, c=colors.get(method))
+    ax2.axhline(0, c="k", lw=0.8)
+    ax2.set_xlabel("env step (reward rounds)")
+    ax2.set_ylabel("Spearman: learned vs task return (held-out)")
+    ax2.set_xlim(0, grid[-1])
+    ax2.set_ylim(-1, 1)
+    ax2.set_title("Reward rank correlation")
+    ax2.grid(alpha=0.3)
+    ax2.legend(loc="lower right", fontsize=8)
+    seeds = f"{args.seeds} seed{'s' if args.seeds != 1 else ''}"
+    fig.suptitle(f"TreeChop: auto-only vs auto + {TEACHER} teacher labels ({seeds})")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def _parse_args() -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=int, default=20_000, help="env steps per run")
+    p.add_argument("--seeds", type=int, default=1)
+    p.add_argument("--budget", default="100",
+                   help="teacher label budget, or a comma list to sweep (e.g. 25,100,400)")  # fmt: skip
+    p.add_argument("--eval-episodes", type=int, default=20, help="each of sampled and greedy")
+    p.add_argument("--out", type=Path, default=Path("runs/bench-human-value"))
+    p.add_argument("--label-by", type=float, default=0.75,
+                   help="share of the run by which the teacher spends its budget")  # fmt: skip
+    p.add_argument("--query-factor", type=float, default=2.0,
+                   help="queries created per label of budget (> 1: disagreement has a choice)")  # fmt: skip
+    p.add_argument("--smooth", type=int, default=20, help="episodes in the curves' moving mean")
+    p.add_argument("--no-sqil", action="store_true", help="skip the SQIL baseline")
+    p.add_argument("--fresh", action="store_true", help="delete existing run folders first")
+    p.add_argument("--encoder", default=None, help="encoder folder (default: TrainConfig's)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
+                   help="TrainConfig override for every run, e.g. --set dip.human_weight=4")  # fmt: skip
+    args = p.parse_args()
+    try:
+        args.budgets = sorted({int(b) for b in args.budget.split(",") if b.strip()})
+    except ValueError:
+        p.error(f"--budget {args.budget!r}: expected an integer or a comma list of integers")
+    if not args.budgets or min(args.budgets) < 1:
+        p.error("--budget: at least one budget >= 1")
+    if not 0 < args.label_by <= 1:
+        p.error("--label-by: in (0, 1]")
+    if args.query_factor < 1:
+        p.error("--query-factor: >= 1")
+    return args
+
+
+def _check_encoder(cfg: TrainConfig) -> None:
+    """Refuse an encoder folder that exists but does not load: ``prepare`` would train a new
+    encoder over it (someone else's)."""
+    path = Path(cfg.encoder)
+    if not path.exists():
+        return
+    try:
+        load_encoder(path, expected=cfg.ae)
+    except (FileNotFoundError, ValueError) as exc:
+        raise SystemExit(
+            f"{path}: exists but does not load with this AEConfig ({exc}); pass --encoder with a"
+            " compatible folder, or a new one to train it there"
+        ) from exc
+
+
+def main() -> None:
+    args = _parse_args()
+    overrides: dict[str, Any] = {"total_steps": args.steps, "eval_episodes": args.eval_episodes}
+    if args.encoder:
+        overrides["encoder"] = args.encoder
+    base = with_overrides(TrainConfig(), overrides | parse_set(args.set))
+    configs = method_configs(base, args.budgets, args.label_by, args.query_factor)
+    if args.no_sqil:
+        configs.pop("sqil")
+    _check_encoder(base)
+    prepare(configs["dip-auto"])
+    args.out.mkdir(parents=True, exist_ok=True)
+    grid = np.linspace(0, args.steps, 200)
+    results: dict[str, dict[str, Any]] = {}
+    per_seed: dict[str, list[dict[str, Any]]] = {}
+    curves: dict[str, np.ndarray] = {}
+    spearman: dict[str, list] = {}
+    for method, cfg in configs.items():
+        rows = []
+        for seed in range(args.seeds):
+            run_dir = args.out / f"{method}-s{seed}"
+            summary = run_one(cfg.model_copy(update={"seed": seed}), run_dir, fresh=args.fresh)
+            rows.append(
+                summary
+                | reward_figures(run_dir)
+                | store_figures(run_dir)
+                | {"sampled_mean": (summary["eval_sampled"] or {}).get("mean_logs")}
+            )
+        per_seed[method] = rows
+        results[method] = aggregate(rows)
+        runs = [args.out / f"{method}-s{s}" for s in range(args.seeds)]
+        curves[method] = np.stack([learning_curve(r, grid, args.smooth) for r in runs])
+        if cfg.method == "dip":
+            spearman[method] = [r["spearman_curve"] for r in rows]
+    comparison = compare(results, per_seed, args.budgets)
+    print_table(results, comparison, args)
+    png = plot(curves, spearman, grid, args.out / "human_value.png", args)
+    dip = configs["dip-auto"].dip
+    payload = {
+        "benchmark": "human_value",
+        "steps": args.steps,
+        "seeds": args.seeds,
+        "budgets": args.budgets,
+        "teacher": TEACHER,
+        "eval_episodes": args.eval_episodes,
+        "queries_per_round": dip.queries_per_round,
+        "encoder": base.encoder,
+        "results": results,
+        "comparison": comparison,
+        "png": str(png),
+    }
+    full = payload | {
+        "per_seed": {
+            m: [{k: v for k, v in r.items() if k != "spearman_curve"} for r in rows]
+            for m, rows in per_seed.items()
+        },
+        "spearman_curves": spearman,
+        "configs": {m: c.model_dump(mode="json") for m, c in configs.items()},
+    }
+    out_json = args.out / "human_value.json"
+    out_json.write_text(json.dumps(full, indent=2))
+    print(f"\nwrote {png} and {out_json}")
+    print_json_last(payload)
+
+
+if __name__ == "__main__":
+    main()
