@@ -58,7 +58,7 @@ class TrainConfig(BaseModel):
     seed: int = 0
     total_steps: int = Field(40_000, ge=1)
     """Env steps of training (BC: gradient steps are ``bc_steps`` instead)."""
-    num_envs: int = Field(4, ge=1)
+    num_envs: int = Field(8, ge=1)
     """Envs stepped together in this process (batched encoder and policy calls)."""
     vector: Literal["sync", "async"] = "async"
     """async: envs step in worker processes while this process runs SAC updates; sync: in
@@ -90,8 +90,9 @@ class TrainConfig(BaseModel):
     """Episodes of each kind (sampled, greedy) in the final evaluation."""
     threads: int = Field(1, ge=1)
     """Torch CPU threads."""
-    sac: SACConfig = SACConfig()
-    reward: RewardConfig = RewardConfig(reward_l2=1.0, hidden=128, max_iters=400, eval_every=25)
+    sac: SACConfig = SACConfig(hidden=128)
+    """Discrete SAC; 128 hidden units (not 256) cost a third per update on a CPU core."""
+    reward: RewardConfig = RewardConfig(reward_l2=1.0, hidden=128, max_iters=100, eval_every=25)
     """Reward model; fewer iterations than a from-scratch fit, since each round warm-starts."""
     dip: DipConfig = DipConfig()
     teacher: TeacherConfig | None = None
