@@ -200,3 +200,31 @@ def test_cli_rejects_bad_config(assets, tmp_path: Path) -> None:
         text=True,
     )
     assert bad.returncode == 2 and "segment_length" in bad.stderr
+
+
+def test_short_run_beats_random_policy(assets, tmp_path: Path) -> None:
+    """A short SQIL run on the tiny untrained encoder already chops more than random play."""
+    from dip_core.evaluate import evaluate
+
+    cfg = small_config(
+        assets,
+        method="sqil",
+        total_steps=4000,
+        num_envs=4,
+        learning_starts=500,
+        update_every=2,
+        sac=SACConfig(batch_size=128, hidden=64),
+    )
+    trainer = Trainer(cfg, tmp_path / "sqil", progress=False)
+    trainer.train()
+
+    class Uniform:
+        def act(self, z, *, greedy, rng):
+            return rng.integers(0, 6, len(z))
+
+    episodes = 16
+    trained = evaluate(
+        trainer.agent, trainer.encoder, cfg.env, episodes=episodes, greedy=False, seed=3
+    )
+    uniform = evaluate(Uniform(), trainer.encoder, cfg.env, episodes=episodes, greedy=False, seed=3)
+    assert trained.mean_logs > uniform.mean_logs + 0.5, (trained.logs, uniform.logs)
