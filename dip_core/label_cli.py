@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.store.exists():
         raise FileNotFoundError(
             f"{args.store}: no preference store here; pass the file a training run writes "
-            "(--store runs/<run>/prefs.sqlite)"
+            "(--store runs/<run>/store.sqlite)"
         )
     if not 0 <= args.port <= 65535:
         raise ValueError(f"--port must be in 0..65535, got {args.port}")

@@ -4,14 +4,14 @@ Two ways to run it, with the same behaviour (the store file is the only channel 
 
 * its own process, against a store another process writes::
 
-      dip-rl label --store runs/exp1/prefs.sqlite [--host 127.0.0.1] [--port 8080] \
+      dip-rl label --store runs/exp1/store.sqlite [--host 127.0.0.1] [--port 8080] \
           [--metrics runs/exp1/metrics.jsonl]
 
 * inside a training process, in background threads::
 
       from labeler.server import LabelerServer
 
-      labeler = LabelerServer("runs/exp1/prefs.sqlite", metrics_path="runs/exp1/metrics.jsonl")
+      labeler = LabelerServer("runs/exp1/store.sqlite", metrics_path="runs/exp1/metrics.jsonl")
       labeler.start()          # returns at once; prints and returns the URL
       try:
           train(...)           # the trainer keeps writing pairs to the same store file
