@@ -13,6 +13,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from dip_core.autoencoder import AEConfig
+from dip_core.demos import write_atomic
 from dip_core.env import TreeChopConfig
 from dip_core.reward_model import RewardConfig
 from dip_core.sac import SACConfig
@@ -113,9 +114,7 @@ class TrainConfig(BaseModel):
 def save_config(cfg: TrainConfig, run_dir: Path) -> Path:
     path = run_dir / CONFIG_NAME
     payload = {"schema_version": CONFIG_SCHEMA_VERSION, "config": cfg.model_dump(mode="json")}
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=2))
-    tmp.replace(path)
+    write_atomic(path, json.dumps(payload, indent=2))
     return path
 
 

@@ -116,10 +116,12 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
+def write_atomic(path: Path, data: bytes | str) -> None:
+    """Write ``data`` to a temporary file, fsync it and rename it over ``path``: a crash leaves
+    either the old file or the new one, never half of one."""
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as fh:
-        fh.write(data)
+        fh.write(data.encode() if isinstance(data, str) else data)
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
@@ -211,7 +213,7 @@ class DemoWriter:
 
     def _flush_manifest(self) -> None:
         text = json.dumps(self.manifest.model_dump(mode="json"), indent=1)
-        _write_atomic(self.root / MANIFEST_NAME, text.encode())
+        write_atomic(self.root / MANIFEST_NAME, text)
 
 
 def _check_matches(path: Path, existing: DemoManifest, fresh: DemoManifest) -> None:

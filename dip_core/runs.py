@@ -16,7 +16,6 @@ so a run killed at any moment resumes from its last complete checkpoint.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import time
 from pathlib import Path
@@ -24,14 +23,7 @@ from typing import Any
 
 import numpy as np
 
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+from dip_core.demos import write_atomic
 
 
 class MetricsLog:
@@ -68,7 +60,7 @@ class MetricsLog:
     def truncate_after(path: Path, step: int) -> None:
         """Drop lines logged after ``step`` (work a resumed run will redo)."""
         rows = [r for r in MetricsLog.read(path) if r.get("step", 0) <= step]
-        _atomic_write(path, "".join(json.dumps(r) + "\n" for r in rows))
+        write_atomic(path, "".join(json.dumps(r) + "\n" for r in rows))
 
 
 class RunDir:
@@ -106,7 +98,7 @@ class RunDir:
         if final.exists():
             shutil.rmtree(final)
         partial.rename(final)
-        _atomic_write(
+        write_atomic(
             self.checkpoints / "latest.json", json.dumps({"step": step, "dir": final.name})
         )
         done = sorted(p for p in self.checkpoints.glob("step_*") if not p.name.endswith(".partial"))
@@ -127,4 +119,4 @@ class RunDir:
         return target
 
     def write_summary(self, summary: dict[str, Any]) -> None:
-        _atomic_write(self.summary, json.dumps(summary, indent=2))
+        write_atomic(self.summary, json.dumps(summary, indent=2))
