@@ -324,5 +324,5 @@ def _report(model, train: _Tensors, hold: _Tensors, it: int, stopped: bool, secs
         reward_std=std,
         seconds=secs,
     )
-    logger.info("reward model: %s", report)
+    logger.debug("reward model: %s", report)
     return report
