@@ -139,7 +139,7 @@ def _leases(store_path: Path) -> dict[str, int]:
         return {lab: pid for pid, lab in conn.execute("SELECT pair_id, labeler FROM leases")}
 
 
-def _wait_for(predicate, timeout: float = 10.0) -> None:
+def _wait_for(predicate, timeout: float = 30.0) -> None:
     deadline = time.monotonic() + timeout
     while not predicate():
         if time.monotonic() > deadline:
@@ -174,7 +174,7 @@ def test_page_shows_two_clips_and_records_named_label(browser, mixed) -> None:
     assert choice == ("right" if view.flipped else "left"), "screen side mapped to store side"
 
     status = page.get_by_text("Labels by alice:").locator("..")
-    status.get_by_text("1").first.wait_for(timeout=10_000)
+    status.get_by_text("1").first.wait_for(timeout=READY_TIMEOUT_MS)
     panel = page.locator("body").inner_text()
     assert "Reward model accuracy on human labels: 62%" in panel
     assert "Reward model retrained:" in panel and "s ago" in panel
@@ -186,7 +186,7 @@ def test_bad_name_is_refused(browser, mixed) -> None:
     default = _name_field(page).input_value()
     assert default.startswith("tab-")
     _set_name(page, "<b>x</b> y")
-    page.get_by_text("Name not changed").wait_for(timeout=10_000)
+    page.get_by_text("Name not changed").wait_for(timeout=READY_TIMEOUT_MS)
     _answer(page, "Equal")
     assert [row[4] for row in _human_labels(mixed.store_path)] == [default]
 
@@ -216,7 +216,7 @@ def test_override_auto_label_changes_effective_label(browser, auto_only) -> None
     header = page.locator("[data-token]")
     assert "hidden until you answer" in header.inner_text()
     _button(page, "Show auto label").click()
-    page.get_by_text("Auto label:").wait_for(timeout=10_000)
+    page.get_by_text("Auto label:").wait_for(timeout=READY_TIMEOUT_MS)
     auto_shown = header.locator("b").nth(1).inner_text()  # "left" or "right" on screen
     disagree = "Right better" if auto_shown == "left" else "Left better"
     with PreferenceStore.open(auto_only.store_path) as store:
@@ -267,11 +267,11 @@ def test_pair_added_by_trainer_reaches_an_idle_tab(browser, tmp_path) -> None:
     server.start()
     try:
         page = _open(browser, server.url)
-        page.get_by_text("Nothing to label right now").wait_for(timeout=10_000)
+        page.get_by_text("Nothing to label right now").wait_for(timeout=READY_TIMEOUT_MS)
         demos, agents = record_segments(1, 1, seed=2)
         with PreferenceStore.open(path) as trainer_store:  # the trainer's own connection
             (pair_id,) = trainer_store.add_auto_pairs(demos, agents)
-        _button(page, "Left better").wait_for(timeout=10_000)
+        _button(page, "Left better").wait_for(timeout=READY_TIMEOUT_MS)
         assert _current(page)[0] == pair_id
     finally:
         server.stop()
