@@ -38,6 +38,7 @@ from typing import Protocol
 
 import numpy as np
 
+from dip_core.reward_model import PreferenceDataLike as PreferencePairsLike
 from dip_core.store import PreferenceStore
 
 SegmentReturns = Callable[[np.ndarray, np.ndarray], object]
@@ -47,14 +48,10 @@ tensor, e.g. ``RewardModel.segment_returns``."""
 PERSON_SOURCES = ("human", "teacher")
 
 
-class PreferenceDataLike(Protocol):
-    """What the diagnostics read of :class:`~dip_core.store_records.PreferenceData`."""
+class PreferenceDataLike(PreferencePairsLike, Protocol):
+    """What the diagnostics read of :class:`~dip_core.store_records.PreferenceData`: the reward
+    trainer's pairs plus each pair's id and label source."""
 
-    left_emb: np.ndarray
-    left_act: np.ndarray
-    right_emb: np.ndarray
-    right_act: np.ndarray
-    target: np.ndarray
     pair_ids: np.ndarray
     label_source: np.ndarray
 
