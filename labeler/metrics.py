@@ -9,6 +9,9 @@ other keys and unparsable lines are ignored):
     Reward-model accuracy on human-labelled pairs, in [0, 1].
 ``reward/retrained_at``
     Unix seconds when the reward model last finished retraining.
+``reward/holdout_acc``, ``reward/acc_human_holdout``, ``reward/spearman``, ``reward/auc_has_log``,
+``reward/agent_preferred``
+    The reward diagnostics of the last round (:mod:`dip_core.diagnostics`, held-out data only).
 ``episode/logs``
     Logs collected in a finished training episode: a number (one episode) or a list of numbers
     (several episodes finished since the last line).
@@ -42,6 +45,16 @@ class TrainingStatus:
     """Newest ``reward/acc_human``."""
     retrained_at: float | None = None
     """Newest ``reward/retrained_at`` (unix seconds)."""
+    holdout_acc: float | None = None
+    """Newest ``reward/holdout_acc``: accuracy on the reward trainer's held-out pairs."""
+    acc_human_holdout: float | None = None
+    """Newest ``reward/acc_human_holdout``: accuracy on held-out human/teacher labels."""
+    spearman: float | None = None
+    """Newest ``reward/spearman``: learned vs true return of held-out agent segments."""
+    auc_has_log: float | None = None
+    """Newest ``reward/auc_has_log``: AUC of "the segment holds a log"."""
+    agent_preferred: float | None = None
+    """Newest ``reward/agent_preferred``: share of auto pairs where the model prefers the agent."""
     episode_logs: tuple[float, ...] = ()
     """``episode/logs`` per finished training episode, oldest first (at most MAX_EPISODES)."""
 
@@ -103,6 +116,11 @@ class MetricsTail:
         for key, field in (
             ("reward/acc_human", "acc_human"),
             ("reward/retrained_at", "retrained_at"),
+            ("reward/holdout_acc", "holdout_acc"),
+            ("reward/acc_human_holdout", "acc_human_holdout"),
+            ("reward/spearman", "spearman"),
+            ("reward/auc_has_log", "auc_has_log"),
+            ("reward/agent_preferred", "agent_preferred"),
         ):
             value = _finite(record.get(key))
             if value is not None:

@@ -93,6 +93,24 @@ def status_markdown(
         lines.append(
             f"**Reward model retrained:** {stamp} ({_ago(max(0.0, now - training.retrained_at))})"
         )
+    lines.append(_diagnostics_line(training))
     if training.step is not None:
         lines.append(f"**Training step:** {training.step}")
     return "  \n".join(lines)
+
+
+def _diagnostics_line(training: TrainingStatus) -> str:
+    """The last reward round's held-out diagnostics, "-" where the trainer logged none."""
+
+    def pct(v: float | None) -> str:
+        return "-" if v is None else f"{v:.0%}"
+
+    def num(v: float | None) -> str:
+        return "-" if v is None else f"{v:.2f}"
+
+    return (
+        f"**Reward diagnostics (held out):** accuracy {pct(training.holdout_acc)},"
+        f" on people {pct(training.acc_human_holdout)}, Spearman vs logs"
+        f" {num(training.spearman)}, AUC {num(training.auc_has_log)},"
+        f" prefers agent in {pct(training.agent_preferred)} of auto pairs"
+    )

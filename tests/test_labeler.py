@@ -127,6 +127,28 @@ def test_status_text_with_training(tmp_path) -> None:
     text = status_markdown("bob", PersonCounts(0, None), store.stats(), training, now=1030.0)
     assert "accuracy on human labels:** 80%" in text
     assert "(30 s ago)" in text and "Training step:** 500" in text
+    assert "accuracy -, on people -, Spearman vs logs -" in text
+    store.close()
+
+
+def test_status_shows_reward_diagnostics_from_metrics(tmp_path) -> None:
+    metrics = tmp_path / "metrics.jsonl"
+    row = {
+        "step": 2500,
+        "reward/holdout_acc": 0.93,
+        "reward/acc_human_holdout": 0.75,
+        "reward/spearman": 0.31,
+        "reward/auc_has_log": 0.72,
+        "reward/agent_preferred": 0.04,
+    }
+    metrics.write_text(json.dumps(row) + "\n")
+    training = MetricsTail(metrics).poll()
+    store, _ = _tiny_store(tmp_path / "s.sqlite")
+    text = status_markdown("bob", PersonCounts(0, None), store.stats(), training, now=0.0)
+    assert (
+        "accuracy 93%, on people 75%, Spearman vs logs 0.31, AUC 0.72,"
+        " prefers agent in 4% of auto pairs" in text
+    )
     store.close()
 
 
