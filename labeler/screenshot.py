@@ -2,15 +2,20 @@
 
 Usage::
 
-    python -m labeler.screenshot [docs/labeler.png]
+    python -m labeler.screenshot [docs/labeler.png] [--run runs/<run>]
 
-Builds a sample store (:mod:`labeler.sample_store`) and a metrics file with a few episodes,
-answers two pairs as ``alice`` in headless Chromium, and saves a screenshot of the next pair.
+Without ``--run`` it builds a sample store (:mod:`labeler.sample_store`) and a metrics file with a
+few episodes; with ``--run`` it uses a copy of that training run's store and its metrics (the run
+itself is not changed). It answers pairs as ``alice`` in headless Chromium and saves a
+screenshot of the next pair.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import shutil
+import sqlite3
 import sys
 import tempfile
 import time
@@ -45,7 +50,9 @@ def _label_and_shoot(url: str, out: Path) -> None:
         for name in ("Left better", "Skip", "Right better"):
             page.get_by_role("button", name=name, exact=True).click()
             time.sleep(0.8)
-        page.get_by_role("button", name="Show auto label", exact=True).click()
+        reveal = page.get_by_role("button", name="Show auto label", exact=True)
+        if reveal.count():  # auto pairs only; a real run serves its queries first
+            reveal.click()
         time.sleep(2.5)  # status refresh and a few frames of playback
         for close in page.locator(".mantine-Notification-closeButton").all():
             close.click()  # the "software WebGL" notice of a GPU-less browser
@@ -55,14 +62,34 @@ def _label_and_shoot(url: str, out: Path) -> None:
         browser.close()
 
 
+def _copy_run(run: Path, tmp: Path) -> tuple[Path, Path]:
+    """A consistent copy of a run's store (SQLite backup API) and its metrics file."""
+    src = run / "store.sqlite"
+    if not src.is_file():
+        raise FileNotFoundError(f"{src}: no preference store in this run folder")
+    store_path, metrics = tmp / "store.sqlite", tmp / "metrics.jsonl"
+    with sqlite3.connect(f"file:{src}?mode=ro", uri=True) as a, sqlite3.connect(store_path) as b:
+        a.backup(b)
+    shutil.copyfile(run / "metrics.jsonl", metrics)
+    return store_path, metrics
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else argv
-    out = Path(args[0] if args else "docs/labeler.png")
+    parser = argparse.ArgumentParser(description="Render the labeler screenshot.")
+    parser.add_argument("out", nargs="?", type=Path, default=Path("docs/labeler.png"))
+    parser.add_argument("--run", type=Path, default=None, help="a training run folder to show")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    out = args.out
     with tempfile.TemporaryDirectory() as tmp:
-        store = make_sample_store(Path(tmp) / "prefs.sqlite", n_auto=4, n_query=2, seed=3)
-        metrics = Path(tmp) / "metrics.jsonl"
-        _fake_metrics(metrics)
-        server = LabelerServer(store.path, port=0, metrics_path=metrics, seed=1, poll_seconds=1)
+        if args.run is not None:
+            store_path, metrics = _copy_run(args.run, Path(tmp))
+        else:
+            store_path = make_sample_store(
+                Path(tmp) / "prefs.sqlite", n_auto=4, n_query=2, seed=3
+            ).path
+            metrics = Path(tmp) / "metrics.jsonl"
+            _fake_metrics(metrics)
+        server = LabelerServer(store_path, port=0, metrics_path=metrics, seed=1, poll_seconds=1)
         try:
             _label_and_shoot(server.start(), out)
         finally:
