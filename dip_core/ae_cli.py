@@ -20,6 +20,8 @@ import torch
 from crafter import constants, engine
 
 from dip_core.autoencoder import (
+    CONFIG_FILE,
+    ENCODER_FILE,
     AEConfig,
     Autoencoder,
     FrozenEncoder,
@@ -194,14 +196,22 @@ def ensure_encoder(
     train one there (recording the datasets first if they are missing).
 
     An existing folder is reused when its ``config.json`` is valid and its encoder weights load
-    with the architecture of ``cfg`` (training settings may differ: they are logged).
+    with the architecture of ``cfg`` (training settings may differ: they are logged). A folder
+    holding an encoder that does not load, or has another architecture, is refused with a
+    ``ValueError``: it is never trained over.
     """
     out, demos, diverse = Path(out_dir), Path(demos_dir), Path(diverse_dir)
-    try:
-        have = load_encoder(out, expected=cfg).cfg
-    except (FileNotFoundError, ValueError) as exc:
-        logger.info("training a new encoder in %s (%s)", out, exc)
+    if not (out / CONFIG_FILE).exists() and not (out / ENCODER_FILE).exists():
+        logger.info("no encoder in %s: training one", out)
     else:
+        # Something is there: use it or refuse; never train over (and lose) a saved model.
+        try:
+            have = load_encoder(out, expected=cfg).cfg
+        except (FileNotFoundError, ValueError) as exc:
+            raise ValueError(
+                f"{out}: holds an encoder this run cannot use ({exc}); point the run at"
+                " another folder (--set encoder=DIR) or move this one away"
+            ) from exc
         diff = {k: v for k, v in have.model_dump().items() if getattr(cfg, k) != v}
         logger.info("reusing the encoder in %s%s", out, f" (differs: {diff})" if diff else "")
         return out

@@ -118,8 +118,12 @@ def test_ensure_encoder_reuses_valid_folders_only(cli_run, tmp_path) -> None:
     more_steps = TINY.model_copy(update={"steps": 4})  # training settings only: reuse
     assert ensure_encoder(out, root / "demos", root / "diverse", more_steps, seed=0) == out
     assert (out / "encoder.pt").stat().st_mtime_ns == stamp
-    (out / "config.json").write_text("{not json")
-    wider = TINY.model_copy(update={"num_filters": 4})  # invalid config: train a new one
-    ensure_encoder(out, root / "demos", root / "diverse", wider, seed=0)
-    assert load_encoder(out, expected=wider).cfg.num_filters == 4
-    assert (out / "encoder.pt").stat().st_mtime_ns != stamp
+    wider = TINY.model_copy(update={"num_filters": 4})  # another architecture: refuse, keep
+    with pytest.raises(ValueError, match="cannot use"):
+        ensure_encoder(out, root / "demos", root / "diverse", wider, seed=0)
+    (out / "config.json").write_text("{not json")  # a corrupt folder is not trained over either
+    with pytest.raises(ValueError, match="--set encoder=DIR"):
+        ensure_encoder(out, root / "demos", root / "diverse", TINY, seed=0)
+    assert (out / "encoder.pt").stat().st_mtime_ns == stamp
+    fresh = ensure_encoder(tmp_path / "enc2", root / "demos", root / "diverse", wider, seed=0)
+    assert load_encoder(fresh, expected=wider).cfg.num_filters == 4
