@@ -27,11 +27,12 @@ from tqdm import tqdm
 
 from dip_core.autoencoder import FrozenEncoder, load_encoder
 from dip_core.config import TrainConfig, save_config
-from dip_core.demos import load_dataset
+from dip_core.demos import load_dataset, load_manifest
 from dip_core.env import ACTION_NAMES
 from dip_core.evaluate import EvalResult, evaluate
 from dip_core.mixing import env_reward, learned_reward, relabel, sample_mixed, sqil_reward
 from dip_core.preferences import PreferenceRounds
+from dip_core.registration import TREECHOP_ID
 from dip_core.replay import DemoBuffer, EmbeddingReplay
 from dip_core.reward_model import RewardModel
 from dip_core.runs import MetricsLog, RunDir
@@ -110,7 +111,14 @@ class Trainer:
 
     # ------------------------------------------------------------------ set-up
     def _load_demos(self) -> tuple[DemoBuffer, list[np.ndarray]]:
-        ds = load_dataset(self.cfg.demos, kind="task", obs_shape=(self.cfg.env.size,) * 2 + (3,))
+        env = self.cfg.env
+        expect = None
+        if load_manifest(self.cfg.demos).env_id == TREECHOP_ID:
+            # Demos of TreeChop must come from the task this run trains on (same world, goal).
+            expect = {k: getattr(env, k) for k in ("world_seed", "logs_target", "peaceful")}
+        ds = load_dataset(
+            self.cfg.demos, kind="task", obs_shape=(env.size, env.size, 3), env_config=expect
+        )
         embs, acts, frames, term = [], [], [], []
         for episode in ds:
             embs.append(self.encoder.encode(episode.frames))

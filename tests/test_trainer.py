@@ -228,3 +228,12 @@ def test_short_run_beats_random_policy(assets, tmp_path: Path) -> None:
     )
     uniform = evaluate(Uniform(), trainer.encoder, cfg.env, episodes=episodes, greedy=False, seed=3)
     assert trained.mean_logs > uniform.mean_logs + 0.5, (trained.logs, uniform.logs)
+
+
+def test_demos_of_another_world_are_refused(assets, tmp_path: Path) -> None:
+    from dip_core.demos import DatasetError
+    from dip_core.env import TreeChopConfig
+
+    cfg = small_config(assets, env=TreeChopConfig(world_seed=5))
+    with pytest.raises(DatasetError, match="env_config.world_seed"):
+        Trainer(cfg, tmp_path / "run", progress=False)
