@@ -115,12 +115,12 @@ def _train(args: argparse.Namespace) -> int:
     else:
         cfg = build_config(args)
         run_dir = args.run_dir or Path("runs") / f"{cfg.method}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if args.labeler and cfg.method != "dip":
+        raise ValueError("--labeler needs --method dip (only DIP-RL learns from preferences)")
     prepare(cfg)
     trainer = Trainer(cfg, run_dir, progress=not args.quiet)
     server = None
     if args.labeler:
-        if cfg.method != "dip":
-            raise ValueError("--labeler needs --method dip (only DIP-RL learns from preferences)")
         from labeler.server import LabelerServer
 
         Path(run_dir).mkdir(parents=True, exist_ok=True)

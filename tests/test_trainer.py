@@ -237,3 +237,16 @@ def test_demos_of_another_world_are_refused(assets, tmp_path: Path) -> None:
     cfg = small_config(assets, env=TreeChopConfig(world_seed=5))
     with pytest.raises(DatasetError, match="env_config.world_seed"):
         Trainer(cfg, tmp_path / "run", progress=False)
+
+
+def test_train_serves_the_labeler_from_the_training_process(assets, tmp_path: Path) -> None:
+    cfg = small_config(assets, total_steps=500, eval_episodes=0)
+    (tmp_path / "cfg.json").write_text(json.dumps({"config": cfg.model_dump(mode="json")}))
+    run = tmp_path / "run"
+    args = ("--config", str(tmp_path / "cfg.json"), "--run-dir", str(run), "--labeler")
+    done = subprocess.run(_cli(*args, "--port", "0"), capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "labeler: http://127.0.0.1:" in done.stdout
+    assert (run / "store.sqlite").is_file() and (run / "summary.json").is_file()
+    bad = subprocess.run(_cli(*args, "--method", "sqil"), capture_output=True, text=True)
+    assert bad.returncode == 2 and "--labeler needs --method dip" in bad.stderr
