@@ -53,6 +53,8 @@ from PIL import Image
 from torch import nn
 from tqdm.auto import tqdm
 
+from dip_core.demos import write_atomic
+
 logger = logging.getLogger(__name__)
 ENCODER_FILE, DECODER_FILE, CONFIG_FILE = "encoder.pt", "decoder.pt", "config.json"
 AE_SCHEMA_VERSION = 2
@@ -365,7 +367,8 @@ def save_autoencoder(model: Autoencoder, cfg: AEConfig, directory: str | Path) -
     torch.save(model.encoder.state_dict(), d / ENCODER_FILE)
     torch.save(model.decoder.state_dict(), d / DECODER_FILE)
     meta = {"schema_version": AE_SCHEMA_VERSION, "config": cfg.model_dump()}
-    (d / CONFIG_FILE).write_text(json.dumps(meta, indent=2))
+    # Written last and atomically: a folder with a config.json holds a complete model.
+    write_atomic(d / CONFIG_FILE, json.dumps(meta, indent=2))
     return d
 
 
