@@ -64,6 +64,10 @@ class TrainConfig(BaseModel):
     vector: Literal["sync", "async"] = "async"
     """async: envs step in worker processes while this process runs SAC updates; sync: in
     this process (same results for the same seed)."""
+    env_workers: int = Field(1, ge=1)
+    """async: worker processes the envs are split over (each steps its share in turn). One keeps
+    the envs on one core and the learner on the other of a 2-core machine; raise it with the
+    number of cores."""
     env: TreeChopConfig = TreeChopConfig()
     demos: str = "datasets/treechop_demos"
     """Demonstration dataset folder (recorded with the defaults when missing)."""

@@ -186,7 +186,7 @@ class Trainer:
     def _loop(self) -> None:
         cfg = self.cfg
         n = cfg.num_envs
-        envs = EnvBatch(cfg.env, n, cfg.vector)
+        envs = EnvBatch(cfg.env, n, cfg.vector, workers=cfg.env_workers)
         try:
             self._run_envs(envs)
         finally:
@@ -230,6 +230,9 @@ class Trainer:
                     self._end_episode(traces[i], z_next[i], int(step.logs[i]), recent)
                     traces[i] = _EpisodeTrace(frames=[step.obs[i]])
                 z_next[ended] = self.encoder.encode(step.obs[ended])
+                bar.set_postfix(
+                    logs=f"{np.mean(recent):.2f}", eps=len(self.episode_logs), refresh=False
+                )
             z = z_next
             self.step += n
             bar.update(n)
@@ -245,8 +248,6 @@ class Trainer:
                     self.metrics.write(self.step, {"teacher/labels": len(answered)})
             if self.step // cfg.checkpoint_every > prev // cfg.checkpoint_every:
                 self._checkpoint()
-            if recent:
-                bar.set_postfix(logs=f"{np.mean(recent):.2f}", eps=len(self.episode_logs))
         self._flush_updates()
         bar.close()
 

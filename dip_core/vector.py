@@ -1,8 +1,15 @@
 """A batch of TreeChop envs for the trainer, stepped in this process or in worker processes.
 
-``step_async`` / ``step_wait`` let the trainer run its SAC updates while the workers step the envs
-(``mode="async"``: one process per env, Gymnasium's ``AsyncVectorEnv``). ``mode="sync"`` steps
-them in this process when ``step_wait`` is called (used by tests that patch the env).
+``step_async`` / ``step_wait`` let the trainer run its SAC updates while the envs step
+(``mode="async"``). ``mode="sync"`` steps them in this process when ``step_wait`` is called (used
+by tests that patch the env); both give the same results for the same seed.
+
+In async mode the envs are split into ``workers`` contiguous chunks, one worker process each,
+and a worker steps its chunk one env after the other. The default is one worker for all envs:
+on a 2-core machine the learner keeps one core and the envs the other, instead of one process
+per env waking up and pre-empting the learner at every step (measured in
+``benchmarks/train_speed.py``). Frames come back through shared memory, the rest through a pipe.
+
 Episodes reset in the same step they end (Gymnasium's same-step autoreset): a step result holds
 the final observation of an ended episode and the first observation of the next one.
 """
@@ -10,6 +17,10 @@ the final observation of an ended episode and the first observation of the next 
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing as mp
+import traceback
+from multiprocessing.connection import Connection
+from multiprocessing.shared_memory import SharedMemory
 from typing import Any, Literal
 
 import gymnasium as gym
@@ -40,64 +51,208 @@ class BatchStep:
         return self.terminated | self.truncated
 
 
-class _TreeChopFactory:
-    """A picklable env constructor (worker processes are spawned)."""
+class _Envs:
+    """``n`` envs in this process with same-step autoreset (what one worker runs)."""
 
-    def __init__(self, cfg: TreeChopConfig) -> None:
-        self.cfg = cfg
-
-    def __call__(self) -> TreeChopEnv:
-        return TreeChopEnv(self.cfg)
-
-
-class EnvBatch:
-    """``num_envs`` TreeChop envs with same-step autoreset."""
-
-    def __init__(self, cfg: TreeChopConfig, num_envs: int, mode: VectorMode = "async") -> None:
-        fns = [_TreeChopFactory(cfg) for _ in range(num_envs)]
-        reset = gym.vector.AutoresetMode.SAME_STEP
-        if mode == "async":
-            self._venv: gym.vector.VectorEnv = gym.vector.AsyncVectorEnv(
-                fns, context="spawn", autoreset_mode=reset
-            )
-        else:
-            self._venv = gym.vector.SyncVectorEnv(fns, autoreset_mode=reset)
-        self.num_envs = num_envs
+    def __init__(self, cfg: TreeChopConfig, n: int) -> None:
+        fns = [lambda: TreeChopEnv(cfg) for _ in range(n)]
+        self.venv = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
     def reset(self, seed: int) -> np.ndarray:
-        """Reset every env (env ``i`` with seed ``seed + i``); returns (N, H, W, 3)."""
-        obs, _ = self._venv.reset(seed=seed)
+        obs, _ = self.venv.reset(seed=seed)
         return np.asarray(obs)
 
-    def step_async(self, actions: np.ndarray) -> None:
-        self._pending = np.asarray(actions, np.int64)
-        if isinstance(self._venv, gym.vector.AsyncVectorEnv):
-            self._venv.step_async(self._pending)
-
-    def step_wait(self) -> BatchStep:
-        if isinstance(self._venv, gym.vector.AsyncVectorEnv):
-            obs, _, terminated, truncated, info = self._venv.step_wait()
-        else:
-            obs, _, terminated, truncated, info = self._venv.step(self._pending)
-        obs = np.asarray(obs)
-        next_obs = obs.copy()
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        """The next observations (reset frames where an episode ended) and the rest of the step:
+        ``terminated``, ``truncated``, ``task_reward``, ``logs`` and ``final_obs`` (frames of the
+        ended episodes, in the order of their indices)."""
+        obs, _, terminated, truncated, info = self.venv.step(actions)
         task_reward = np.asarray(info["task_reward"], np.float32).copy()
         logs = np.asarray(info["logs"], np.int64).copy()
         ended = np.flatnonzero(np.asarray(terminated) | np.asarray(truncated))
+        final_obs = []
         if ended.size:
             final: dict[str, Any] = info["final_info"]
             for i in ended:
-                next_obs[i] = info["final_obs"][i]
+                final_obs.append(np.asarray(info["final_obs"][i]))
                 task_reward[i] = final["task_reward"][i]
                 logs[i] = final["logs"][i]
+        rest = {
+            "terminated": np.asarray(terminated, bool),
+            "truncated": np.asarray(truncated, bool),
+            "task_reward": task_reward,
+            "logs": logs,
+            "final_obs": final_obs,
+        }
+        return np.asarray(obs), rest
+
+    def close(self) -> None:
+        self.venv.close()
+
+
+def _worker(conn: Connection, cfg: TreeChopConfig, n: int, shm_name: str, shape: tuple) -> None:
+    """Serve ``reset`` / ``step`` / ``close`` for a chunk of ``n`` envs; frames go to ``shm``."""
+    shm = SharedMemory(name=shm_name)
+    frames = np.ndarray(shape, np.uint8, buffer=shm.buf)
+    envs = None
+    try:
+        envs = _Envs(cfg, n)
+        conn.send(("ready", None))
+        while True:
+            cmd, arg = conn.recv()
+            if cmd == "close":
+                break
+            if cmd == "reset":
+                frames[:] = envs.reset(arg)
+                conn.send(("ok", None))
+            elif cmd == "step":
+                obs, rest = envs.step(arg)
+                frames[:] = obs
+                conn.send(("ok", rest))
+    except KeyboardInterrupt:
+        pass
+    except Exception:  # reported to the trainer, which raises it
+        conn.send(("error", traceback.format_exc()))
+    finally:
+        if envs is not None:
+            envs.close()
+        del frames
+        shm.close()
+        conn.close()
+
+
+class _WorkerPool:
+    """Worker processes, each stepping a contiguous chunk of the envs."""
+
+    def __init__(self, cfg: TreeChopConfig, num_envs: int, workers: int) -> None:
+        self.chunks = [c for c in np.array_split(np.arange(num_envs), workers) if c.size]
+        ctx = mp.get_context("spawn")  # no forked torch state in the workers
+        self.procs, self.conns, self.shms, self.frames = [], [], [], []
+        try:
+            for chunk in self.chunks:
+                shape = (chunk.size, cfg.size, cfg.size, 3)
+                shm = SharedMemory(create=True, size=int(np.prod(shape)))
+                self.shms.append(shm)
+                self.frames.append(np.ndarray(shape, np.uint8, buffer=shm.buf))
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(
+                    target=_worker, args=(child, cfg, chunk.size, shm.name, shape), daemon=True
+                )
+                proc.start()
+                child.close()
+                self.procs.append(proc)
+                self.conns.append(parent)
+            for i in range(len(self.chunks)):
+                self._receive(i)
+        except BaseException:
+            self.close()
+            raise
+
+    def _receive(self, i: int) -> Any:
+        try:
+            status, payload = self.conns[i].recv()
+        except EOFError:
+            code = self.procs[i].exitcode
+            raise RuntimeError(f"env worker {i} died (exit code {code})") from None
+        if status == "error":
+            raise RuntimeError(f"env worker {i} failed:\n{payload}")
+        return payload
+
+    def reset(self, seed: int) -> np.ndarray:
+        for conn, chunk in zip(self.conns, self.chunks, strict=True):
+            conn.send(("reset", seed + int(chunk[0])))
+        for i in range(len(self.chunks)):
+            self._receive(i)
+        return np.concatenate(self.frames)  # a copy: the workers overwrite their buffers
+
+    def step_async(self, actions: np.ndarray) -> None:
+        for conn, chunk in zip(self.conns, self.chunks, strict=True):
+            conn.send(("step", actions[chunk]))
+
+    def step_wait(self) -> tuple[np.ndarray, dict[str, Any]]:
+        parts = [self._receive(i) for i in range(len(self.chunks))]
+        rest = {
+            k: np.concatenate([p[k] for p in parts])
+            for k in ("terminated", "truncated", "task_reward", "logs")
+        }
+        rest["final_obs"] = [f for p in parts for f in p["final_obs"]]
+        return np.concatenate(self.frames), rest
+
+    def close(self) -> None:
+        for conn in self.conns:
+            try:
+                conn.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for proc in self.procs:
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join()
+        for conn in self.conns:
+            conn.close()
+        self.frames = []
+        for shm in self.shms:
+            shm.close()
+            shm.unlink()
+        self.procs, self.conns, self.shms = [], [], []
+
+
+class EnvBatch:
+    """``num_envs`` TreeChop envs with same-step autoreset (``workers`` processes in async mode)."""
+
+    def __init__(
+        self,
+        cfg: TreeChopConfig,
+        num_envs: int,
+        mode: VectorMode = "async",
+        *,
+        workers: int = 1,
+    ) -> None:
+        if num_envs < 1 or workers < 1:
+            raise ValueError(f"need num_envs >= 1 and workers >= 1, got {num_envs=}, {workers=}")
+        self.num_envs = num_envs
+        self.mode = mode
+        self._pool = _WorkerPool(cfg, num_envs, workers) if mode == "async" else None
+        self._local = _Envs(cfg, num_envs) if mode == "sync" else None
+        self._pending: np.ndarray | None = None
+
+    def reset(self, seed: int) -> np.ndarray:
+        """Reset every env (env ``i`` with seed ``seed + i``); returns (N, H, W, 3)."""
+        if self._pool is not None:
+            return self._pool.reset(seed)
+        assert self._local is not None
+        return self._local.reset(seed)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._pending = np.asarray(actions, np.int64)
+        if self._pool is not None:
+            self._pool.step_async(self._pending)
+
+    def step_wait(self) -> BatchStep:
+        if self._pending is None:
+            raise RuntimeError("step_wait called without step_async")
+        if self._pool is not None:
+            obs, rest = self._pool.step_wait()
+        else:
+            assert self._local is not None
+            obs, rest = self._local.step(self._pending)
+        self._pending = None
+        next_obs = obs.copy()
+        for i, frame in zip(np.flatnonzero(rest["terminated"] | rest["truncated"]),
+                            rest["final_obs"], strict=True):  # fmt: skip
+            next_obs[i] = frame
         return BatchStep(
             next_obs=next_obs,
             obs=obs,
-            terminated=np.asarray(terminated, bool),
-            truncated=np.asarray(truncated, bool),
-            task_reward=task_reward,
-            logs=logs,
+            terminated=rest["terminated"],
+            truncated=rest["truncated"],
+            task_reward=rest["task_reward"],
+            logs=rest["logs"],
         )
 
     def close(self) -> None:
-        self._venv.close()
+        if self._pool is not None:
+            self._pool.close()
+        if self._local is not None:
+            self._local.close()
