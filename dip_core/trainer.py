@@ -136,8 +136,9 @@ class Trainer:
         )
         assert self.demos is not None
         self.rounds = PreferenceRounds(
-            self.cfg, self.store, self.reward_model, self.demos, self.demo_frames, self.rng
-        )
+            self.cfg, self.store, self.reward_model, self.demos, self.demo_frames, self.rng,
+            background=self.cfg.dip.lag > 0,
+        )  # fmt: skip
         if self.cfg.teacher is not None:
             # Its own generator: the teacher's coin flips do not shift the learner's randomness.
             self.teacher = SimulatedTeacher(
@@ -178,6 +179,8 @@ class Trainer:
             result = self._finish(time.time() - t0)
         finally:
             self.metrics.close()
+            if self.rounds is not None:
+                self.rounds.close()
             if self.cfg.method == "dip":
                 self.store.close()
         return result
@@ -236,9 +239,16 @@ class Trainer:
             z = z_next
             self.step += n
             bar.update(n)
-            if self.rounds is not None and self.step >= next_round:
-                self.metrics.write(self.step, self.rounds.run(self.replay, self.step))
-                next_round = self._next_round_step()
+            if self.rounds is not None:
+                pending = self.rounds.pending
+                if pending is not None and self.step >= pending.step + cfg.dip.lag:
+                    self.metrics.write(self.step, self.rounds.finish())
+                if self.step >= next_round:
+                    self._finish_round()
+                    self.rounds.start(self.replay, self.step)
+                    if cfg.dip.lag == 0:
+                        self.metrics.write(self.step, self.rounds.finish())
+                    next_round = self._next_round_step()
             if (
                 self.teacher is not None
                 and self.step // cfg.teacher_every > prev // cfg.teacher_every
@@ -253,8 +263,13 @@ class Trainer:
 
     def _next_round_step(self) -> int:
         d = self.cfg.dip
-        done = self.rounds.rounds if self.rounds is not None else 0
-        return d.first_round_at + done * d.reward_every
+        started = self.rounds.started if self.rounds is not None else 0
+        return d.first_round_at + started * d.reward_every
+
+    def _finish_round(self) -> None:
+        """Swap in a pending round's reward model now (before a checkpoint or a new round)."""
+        if self.rounds is not None and self.rounds.pending is not None:
+            self.metrics.write(self.step, self.rounds.finish())
 
     def _end_episode(self, tr: _EpisodeTrace, z_last: np.ndarray, logs: int, recent) -> None:
         self.episode_logs.append(logs)
@@ -316,6 +331,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ checkpoints
     def _checkpoint(self) -> None:
+        self._finish_round()
         self._flush_updates()
         partial = self.run.new_checkpoint(self.step)
         torch.save(self.agent.state_dict(), partial / "agent.pt")
