@@ -60,6 +60,8 @@ PHASES = [
     ("replay add", EmbeddingReplay, "add"),
     ("batch sample", trainer_mod, "sample_mixed"),
     ("batch relabel", trainer_mod, "relabel"),
+    ("rewards of new steps", trainer_mod, "rewards_of"),
+    ("relabel buffers (swap)", trainer_mod, "refresh_rewards"),
     ("SAC update", DiscreteSAC, "update"),
     ("episode -> clip pool", PreferenceRounds, "add_episode"),
     ("reward round start (pairs)", PreferenceRounds, "start"),

@@ -4,7 +4,10 @@
 batch is relabelled with the current reward model, so nothing stale stays in the replay). The
 methods differ only in the reward function passed to it:
 
-- DIP-RL: ``learned_reward(model)`` (the current reward model),
+- DIP-RL: ``model_reward`` (the current reward model's reward, stored beside each transition:
+  the trainer computes it for new transitions and :func:`refresh_rewards` recomputes the whole
+  replay and demo buffer when a retrained model is swapped in, as PEBBLE relabels its buffer;
+  ``learned_reward(model)`` computes the same values per batch),
 - SQIL: ``sqil_reward`` (demo transitions 1, agent transitions 0),
 - SAC baseline: ``env_reward`` (the task reward recorded in the buffers).
 """
@@ -53,6 +56,8 @@ class TrainBatch:
     """1.0 for demo rows, float32 (B,)."""
     env_reward: torch.Tensor
     """Task reward stored with the transition, float32 (B,)."""
+    model_reward: torch.Tensor
+    """Reward model's reward stored with the transition, float32 (B,)."""
 
 
 RewardFn = Callable[[TrainBatch], torch.Tensor]
@@ -103,6 +108,7 @@ def relabel(
         done=t(b.done),
         is_demo=t(mixed.is_demo.astype(np.float32)),
         env_reward=t(b.env_reward),
+        model_reward=t(b.model_reward),
     )
     with torch.no_grad():
         r = reward_fn(unlabelled).detach().to(device=device, dtype=torch.float32).reshape(-1)
@@ -121,14 +127,44 @@ def env_reward(batch: TrainBatch) -> torch.Tensor:
     return batch.env_reward
 
 
+def model_reward(batch: TrainBatch) -> torch.Tensor:
+    """DIP-RL: the reward model's reward stored with each transition (kept current)."""
+    return batch.model_reward
+
+
 class _Rewarder(Protocol):
     def reward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor: ...
 
 
 def learned_reward(model: _Rewarder) -> RewardFn:
-    """DIP-RL: the reward model's (normalised, ensemble-mean) reward of ``(z, a)``."""
+    """The reward model's (normalised, ensemble-mean) reward of ``(z, a)``, computed per batch."""
 
     def fn(batch: TrainBatch) -> torch.Tensor:
         return model.reward(batch.z, batch.a)
 
     return fn
+
+
+def rewards_of(model: _Rewarder, z: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """``model``'s rewards, float32 (N,), of embeddings ``z`` (N, D) as the replay stores them
+    (rounded to float16, so a stored reward equals one computed from a sampled batch)."""
+    zt = torch.from_numpy(np.asarray(z, np.float16).astype(np.float32))
+    at = torch.from_numpy(np.asarray(a, np.int64))
+    with torch.no_grad():
+        return model.reward(zt, at).numpy().astype(np.float32)
+
+
+def refresh_rewards(buffer: _Buffer, model: _Rewarder, chunk: int = 16384) -> int:
+    """Recompute ``buffer.model_reward`` for every valid slot with ``model``; slots done."""
+    env, slot = np.nonzero(buffer.valid)
+    for i in range(0, env.size, chunk):
+        e, s = env[i : i + chunk], slot[i : i + chunk]
+        buffer.model_reward[e, s] = rewards_of(model, buffer.emb[e, s], buffer.act[e, s])
+    return int(env.size)
+
+
+class _Buffer(Protocol):
+    valid: np.ndarray
+    emb: np.ndarray
+    act: np.ndarray
+    model_reward: np.ndarray

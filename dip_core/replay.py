@@ -11,9 +11,11 @@ stored ``z_next`` (say, the envs were reset on resume), the previous step is mar
 a new episode starts, so a transition never points at a foreign next embedding.
 
 Per slot: ``emb`` float16 (D,), ``act`` uint8, ``valid`` / ``terminated`` / ``truncated`` bool,
-``env_reward`` float32 (the task reward; only the SAC baseline reads it). That is
-``2 * D + 8`` bytes per slot, plus one tail slot per episode: with D = 50 about **108 bytes per
-transition, ~108 MB per million** (``BYTES_PER_TRANSITION_D50``). Frames are never stored.
+``env_reward`` float32 (the task reward; only the SAC baseline reads it) and ``model_reward``
+float32 (the current reward model's reward of the transition, for DIP-RL; derived data, not
+saved: :func:`dip_core.mixing.refresh_rewards` rebuilds it). That is ``2 * D + 12`` bytes per
+slot, plus one tail slot per episode: with D = 50 about **112 bytes per transition, ~112 MB per
+million** (``BYTES_PER_TRANSITION_D50``). Frames are never stored.
 
 ``done`` in sampled batches is ``terminated`` only: the target bootstraps through truncation
 (time limits), not through termination.
@@ -29,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 REPLAY_SCHEMA_VERSION = 1
-BYTES_PER_TRANSITION_D50 = 2 * 50 + 8
+BYTES_PER_TRANSITION_D50 = 2 * 50 + 12
 _ARRAYS = ("emb", "act", "valid", "terminated", "truncated", "env_reward")
 
 
@@ -47,6 +49,8 @@ class Batch:
     """1.0 where the transition terminated the episode (no bootstrap), else 0.0; float32 (B,)."""
     env_reward: np.ndarray
     """Task reward recorded with the transition, float32 (B,). Only the SAC baseline uses it."""
+    model_reward: np.ndarray
+    """The reward model's reward stored with the transition, float32 (B,) (DIP-RL)."""
     indices: np.ndarray
     """Flat slot indices ``env * slots_per_env + slot``, int64 (B,)."""
 
@@ -76,6 +80,7 @@ class _StepRings:
         self.terminated = np.zeros(shape, dtype=bool)
         self.truncated = np.zeros(shape, dtype=bool)
         self.env_reward = np.zeros(shape, dtype=np.float32)
+        self.model_reward = np.zeros(shape, dtype=np.float32)
 
     def __len__(self) -> int:
         """Number of sampleable transitions."""
@@ -84,7 +89,7 @@ class _StepRings:
     @property
     def nbytes(self) -> int:
         """Bytes held by the storage arrays."""
-        return int(sum(getattr(self, name).nbytes for name in _ARRAYS))
+        return int(sum(getattr(self, name).nbytes for name in _ARRAYS)) + self.model_reward.nbytes
 
     def _split(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return flat // self.slots_per_env, flat % self.slots_per_env
@@ -117,6 +122,7 @@ class _StepRings:
             z_next=self.emb[env, nxt].astype(np.float32),
             done=self.terminated[env, slot].astype(np.float32),
             env_reward=self.env_reward[env, slot].copy(),
+            model_reward=self.model_reward[env, slot].copy(),
             indices=idx,
         )
 
@@ -231,6 +237,7 @@ class EmbeddingReplay(_StepRings):
         terminated: np.ndarray,
         truncated: np.ndarray,
         env_reward: np.ndarray | None = None,
+        model_reward: np.ndarray | None = None,
     ) -> None:
         """Add one step of every env: ``z``/``z_next`` (num_envs, D), the rest (num_envs,).
 
@@ -248,6 +255,7 @@ class EmbeddingReplay(_StepRings):
         self.terminated[e, h] = terminated
         self.truncated[e, h] = truncated
         self.env_reward[e, h] = 0.0 if env_reward is None else env_reward
+        self.model_reward[e, h] = 0.0 if model_reward is None else model_reward
         self.emb[e, nxt] = z_next
         self._clear(e, nxt)
         ended = np.asarray(terminated, bool) | np.asarray(truncated, bool)

@@ -30,7 +30,15 @@ from dip_core.config import TrainConfig, save_config
 from dip_core.demos import load_dataset, load_manifest
 from dip_core.env import ACTION_NAMES
 from dip_core.evaluate import EvalResult, evaluate
-from dip_core.mixing import env_reward, learned_reward, relabel, sample_mixed, sqil_reward
+from dip_core.mixing import (
+    env_reward,
+    model_reward,
+    refresh_rewards,
+    relabel,
+    rewards_of,
+    sample_mixed,
+    sqil_reward,
+)
 from dip_core.preferences import PreferenceRounds
 from dip_core.registration import TREECHOP_ID
 from dip_core.replay import DemoBuffer, EmbeddingReplay
@@ -151,7 +159,7 @@ class Trainer:
             assert self.reward_model is not None
             if self.rounds is not None and self.rounds.rounds == 0:
                 return lambda batch: torch.zeros_like(batch.r)  # no reward model yet
-            return learned_reward(self.reward_model)
+            return model_reward  # stored per transition, kept current (_swap_in_round)
         return {"sqil": sqil_reward, "sac": env_reward}[method]
 
     # ------------------------------------------------------------------ main entry
@@ -218,8 +226,9 @@ class Trainer:
             step = envs.step_wait()
             z_next = self.encoder.encode(step.next_obs)
             self.replay.add(
-                z, actions, z_next, step.terminated, step.truncated, env_reward=step.task_reward
-            )
+                z, actions, z_next, step.terminated, step.truncated,
+                env_reward=step.task_reward, model_reward=self._model_rewards(z, actions),
+            )  # fmt: skip
             for i in range(n):
                 tr = traces[i]
                 tr.emb.append(z[i])
@@ -242,12 +251,12 @@ class Trainer:
             if self.rounds is not None:
                 pending = self.rounds.pending
                 if pending is not None and self.step >= pending.step + cfg.dip.lag:
-                    self.metrics.write(self.step, self.rounds.finish())
+                    self._finish_round()
                 if self.step >= next_round:
                     self._finish_round()
                     self.rounds.start(self.replay, self.step)
                     if cfg.dip.lag == 0:
-                        self.metrics.write(self.step, self.rounds.finish())
+                        self._finish_round()
                     next_round = self._next_round_step()
             if (
                 self.teacher is not None
@@ -267,9 +276,24 @@ class Trainer:
         return d.first_round_at + started * d.reward_every
 
     def _finish_round(self) -> None:
-        """Swap in a pending round's reward model now (before a checkpoint or a new round)."""
+        """Swap in a pending round's reward model now, if there is one, and relabel every
+        stored transition with it."""
         if self.rounds is not None and self.rounds.pending is not None:
-            self.metrics.write(self.step, self.rounds.finish())
+            metrics = self.rounds.finish()
+            self._refresh_rewards()
+            self.metrics.write(self.step, metrics)
+
+    def _refresh_rewards(self) -> None:
+        assert self.reward_model is not None and self.demos is not None
+        refresh_rewards(self.replay, self.reward_model)
+        refresh_rewards(self.demos, self.reward_model)
+
+    def _model_rewards(self, z: np.ndarray, actions: np.ndarray) -> np.ndarray | None:
+        """The current reward model's rewards of new transitions (DIP-RL, once it has one)."""
+        if self.rounds is None or self.rounds.rounds == 0:
+            return None
+        assert self.reward_model is not None
+        return rewards_of(self.reward_model, z, actions)
 
     def _end_episode(self, tr: _EpisodeTrace, z_last: np.ndarray, logs: int, recent) -> None:
         self.episode_logs.append(logs)
@@ -363,6 +387,8 @@ class Trainer:
         self.rng.bit_generator.state = state["rng"]
         if self.rounds is not None:
             self.rounds.rounds = int(state["rounds"])
+            if self.rounds.rounds:
+                self._refresh_rewards()  # derived data: not in the checkpoint
         MetricsLog.truncate_after(self.run.metrics, self.step)
         logger.info("resumed %s at step %d", self.run.root, self.step)
 

@@ -127,6 +127,20 @@ def test_background_reward_fit_is_swapped_in_at_a_fixed_step(
         assert r["reward/wait_seconds"] > 0.1  # the loop waited for the slow fit
 
 
+def test_stored_rewards_are_the_current_reward_models(assets, tmp_path: Path) -> None:
+    from dip_core.mixing import learned_reward, model_reward, relabel, sample_mixed
+
+    trainer = Trainer(small_config(assets), tmp_path / "run", progress=False)
+    trainer.train()
+    assert trainer.rounds is not None and trainer.rounds.rounds == 2
+    assert trainer.reward_model is not None
+    mixed = sample_mixed(trainer.replay, trainer.demos, 512, 0.5, np.random.default_rng(0))
+    stored = relabel(mixed, model_reward)
+    live = learned_reward(trainer.reward_model)(stored)
+    assert float(stored.r.std()) > 0.1  # real rewards, not the zeros of an unset column
+    torch.testing.assert_close(stored.r, live, rtol=1e-4, atol=1e-4)
+
+
 def test_sac_baseline_does_read_task_reward(
     assets, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
