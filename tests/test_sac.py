@@ -94,3 +94,56 @@ def test_state_dict_round_trip(tmp_path) -> None:
     assert a2.alpha == a1.alpha and a2.updates == 5
     m1, m2 = a1.update(batch), a2.update(batch)
     assert m1 == m2, "resumed agent must continue identically (optimiser state included)"
+
+
+def _three_pass_update(agent: DiscreteSAC, batch) -> None:
+    """The textbook order: critic step, then actor step on the pre-step Q, then temperature."""
+    c = agent.cfg
+    opts = [torch.optim.Adam(p, lr=c.lr, eps=c.adam_eps) for p in
+            (agent.q.parameters(), agent.actor.parameters(), [agent.log_alpha])]  # fmt: skip
+    alpha = agent.log_alpha.exp().detach()
+    with torch.no_grad():
+        logp_next = torch.log_softmax(agent.actor(batch.z_next)[0], -1)
+        q_next = agent.q_target(batch.z_next).min(0).values
+        v_next = (logp_next.exp() * (q_next - alpha * logp_next)).sum(-1)
+        target = batch.r + c.gamma * (1 - batch.done) * v_next
+    q = agent.q(batch.z)
+    q_taken = q.gather(2, batch.a.view(1, -1, 1).expand(2, -1, 1)).squeeze(2)
+    opts[0].zero_grad()
+    ((q_taken - target) ** 2).sum(0).mean().backward()
+    opts[0].step()
+    logp = torch.log_softmax(agent.actor(batch.z)[0], -1)
+    actor_loss = (logp.exp() * (alpha * logp - q.detach().min(0).values)).sum(-1).mean()
+    opts[1].zero_grad()
+    actor_loss.backward()
+    opts[1].step()
+    entropy = -(logp.exp() * logp).sum(-1).detach().mean()
+    opts[2].zero_grad()
+    (agent.log_alpha * (entropy - agent.target_entropy)).backward()
+    opts[2].step()
+
+
+def test_one_backward_update_matches_three_passes() -> None:
+    from types import SimpleNamespace
+
+    g = torch.Generator().manual_seed(3)
+    b = 64
+    batch = SimpleNamespace(
+        z=torch.randn(b, 10, generator=g), a=torch.randint(0, N_ACTIONS, (b,), generator=g),
+        r=torch.randn(b, generator=g), z_next=torch.randn(b, 10, generator=g),
+        done=(torch.rand(b, generator=g) < 0.2).float(),
+    )  # fmt: skip
+    cfg = SACConfig(hidden=32, lr=1e-2)  # a large step, so a wrong gradient would show
+    fused, reference = (
+        DiscreteSAC(10, N_ACTIONS, cfg, seed=5),
+        DiscreteSAC(10, N_ACTIONS, cfg, seed=5),
+    )
+    before = [p.detach().clone() for p in fused.actor.parameters()]
+    fused.update(batch)
+    _three_pass_update(reference, batch)
+    for net in ("actor", "q"):
+        for x, y in zip(getattr(fused, net).parameters(), getattr(reference, net).parameters(),
+                        strict=True):  # fmt: skip
+            torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(fused.log_alpha, reference.log_alpha)
+    assert not all(torch.equal(x, y) for x, y in zip(before, fused.actor.parameters(), strict=True))
