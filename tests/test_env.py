@@ -162,3 +162,39 @@ def test_digest_helper_is_sensitive() -> None:
     ha = hashlib.sha256(b"".join(x.tobytes() for x in a)).hexdigest()
     hb = hashlib.sha256(b"".join(x.tobytes() for x in b)).hexdigest()
     assert ha != hb
+
+
+def test_env_batch_workers_match_in_process_stepping() -> None:
+    from dip_core.vector import EnvBatch
+
+    cfg = TreeChopConfig(max_steps=15)  # several same-step resets in 40 steps
+    actions = np.random.default_rng(0).integers(0, len(ACTION_NAMES), (40, 4))
+    runs = []
+    for mode, workers in (("sync", 1), ("async", 1), ("async", 3)):
+        envs = EnvBatch(cfg, 4, mode, workers=workers)
+        try:
+            trace = [envs.reset(seed=11)]
+            for a in actions:
+                envs.step_async(a)
+                s = envs.step_wait()
+                trace += [s.next_obs, s.obs, s.terminated, s.truncated, s.task_reward, s.logs]
+        finally:
+            envs.close()
+        runs.append(trace)
+    ended = np.stack(runs[0][4::6]) | np.stack(runs[0][3::6])
+    assert ended.sum() >= 8  # resets happened, in every env
+    for other in runs[1:]:
+        assert all(np.array_equal(x, y) for x, y in zip(runs[0], other, strict=True))
+
+
+def test_env_batch_reports_a_worker_error() -> None:
+    from dip_core.vector import EnvBatch
+
+    envs = EnvBatch(TreeChopConfig(), 2, "async", workers=2)
+    try:
+        envs.reset(seed=0)
+        envs.step_async(np.array([0, 99]))  # 99 is no action: the second worker's env raises
+        with pytest.raises(RuntimeError, match=r"env worker 1 failed:(.|\n)*not in Discrete"):
+            envs.step_wait()
+    finally:
+        envs.close()
