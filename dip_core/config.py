@@ -71,8 +71,8 @@ class TrainConfig(BaseModel):
     num_envs: int = Field(8, ge=1)
     """Envs stepped together in this process (batched encoder and policy calls)."""
     vector: Literal["sync", "async"] = "async"
-    """async: envs step in worker processes while this process runs SAC updates; sync: in
-    this process (same results for the same seed)."""
+    """async: envs step in a worker process (``env_workers`` of them) while this process runs
+    SAC updates; sync: in this process (same results for the same seed)."""
     env_workers: int = Field(1, ge=1)
     """async: worker processes the envs are split over (each steps its share in turn). One keeps
     the envs on one core and the learner on the other of a 2-core machine; raise it with the
