@@ -1,7 +1,8 @@
 """TreeChop env speed and difficulty on the default world.
 
 Prints, in one run: fresh world generation time, fast reset time (target: median <= 5 ms, first
-frame identical to a fresh generation), env steps/s in one process and with the vector env, the
+frame identical to a fresh generation), env steps/s in one process, with Gymnasium's async vector
+env (one process per env) and with the trainer's ``EnvBatch`` (all envs in one worker), the
 uniform random policy's success rate (target <= 10%) and the scripted expert's steps to 4 logs.
 The last stdout line is one JSON object with the figures.
 
@@ -20,6 +21,7 @@ import numpy as np
 from dip_core.env import TreeChopConfig, TreeChopEnv, make_vector_env
 from dip_core.expert import TreeChopExpert
 from dip_core.recording import rollout
+from dip_core.vector import EnvBatch
 
 
 def _timed(fn, repeats: int) -> np.ndarray:
@@ -55,6 +57,24 @@ def _vector_steps_per_s(cfg: TreeChopConfig, num_envs: int, steps: int) -> float
     return rate
 
 
+def _env_batch_steps_per_s(cfg: TreeChopConfig, num_envs: int, steps: int) -> float:
+    """The trainer's ``EnvBatch`` (``num_envs`` envs in one worker process), no learner."""
+    envs = EnvBatch(cfg, num_envs, "async", workers=1)
+    try:
+        envs.reset(seed=0)
+        rng = np.random.default_rng(0)
+        for _ in range(20):
+            envs.step_async(rng.integers(0, 6, num_envs))
+            envs.step_wait()
+        t = time.perf_counter()
+        for _ in range(steps):
+            envs.step_async(rng.integers(0, 6, num_envs))
+            envs.step_wait()
+        return steps * num_envs / (time.perf_counter() - t)
+    finally:
+        envs.close()
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--world-seed", type=int, default=TreeChopConfig().world_seed)
@@ -65,6 +85,8 @@ def main() -> None:
     p.add_argument("--expert-noise", type=float, default=0.1)
     p.add_argument("--steps", type=int, default=3000, help="steps for the speed figures")
     p.add_argument("--num-envs", type=int, default=2, help="vector env size")
+    p.add_argument("--batch-envs", type=int, default=8,
+                   help="envs of the trainer's EnvBatch (one worker process)")  # fmt: skip
     args = p.parse_args()
     cfg = TreeChopConfig(world_seed=args.world_seed, max_steps=args.max_steps, size=args.size)
     env = TreeChopEnv(cfg, semantic_info=True)
@@ -78,6 +100,7 @@ def main() -> None:
     plain = TreeChopEnv(cfg)
     single = _steps_per_s(plain, args.steps, rng)
     vector = _vector_steps_per_s(cfg, args.num_envs, args.steps // args.num_envs)
+    batch = _env_batch_steps_per_s(cfg, args.batch_envs, args.steps // args.batch_envs)
 
     rand = [rollout(env, None, seed=10_000 + i, rng=rng) for i in range(args.random_episodes)]
     rand_success = float(np.mean([ep.logs >= cfg.logs_target for ep in rand]))
@@ -97,6 +120,7 @@ def main() -> None:
         "fast_reset_first_frame_identical": first_equal,
         "steps_per_s_single": round(single, 1),
         f"steps_per_s_vector_{args.num_envs}": round(vector, 1),
+        f"steps_per_s_env_batch_{args.batch_envs}_one_worker": round(batch, 1),
         "random_episodes": args.random_episodes,
         "random_success_rate": round(rand_success, 4),
         "random_mean_logs": round(rand_logs, 3),
