@@ -6,7 +6,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import json
-import threading
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -62,22 +61,18 @@ class PhaseProfiler:
     """Exclusive wall time per named phase, collected by wrapping methods in place.
 
     Nested phases are subtracted from their parent (e.g. reward training inside a reward round),
-    so the phases add up to at most the wall time. Only time while ``active`` is counted. Calls
-    made in other threads (the background reward fit) are summed apart, in ``background``: they
-    overlap the loop instead of adding to it.
+    so the phases add up to at most the wall time. Only time while ``active`` is counted.
     """
 
     def __init__(self) -> None:
         self.active = False
         self.seconds: dict[str, float] = {}
         self.calls: dict[str, int] = {}
-        self.background: dict[str, float] = {}
         self._child: list[float] = []
 
     def reset(self) -> None:
         self.seconds = {k: 0.0 for k in self.seconds}
         self.calls = {k: 0 for k in self.calls}
-        self.background = {}
 
     def _wrap(self, name: str, fn: Callable) -> Callable:
         self.seconds.setdefault(name, 0.0)
@@ -85,14 +80,6 @@ class PhaseProfiler:
 
         @functools.wraps(fn)
         def timed(*args, **kwargs):
-            if threading.current_thread() is not threading.main_thread():
-                t = time.perf_counter()
-                try:
-                    return fn(*args, **kwargs)
-                finally:
-                    if self.active:
-                        took = time.perf_counter() - t
-                        self.background[name] = self.background.get(name, 0.0) + took
             self._child.append(0.0)
             t = time.perf_counter()
             try:

@@ -6,8 +6,7 @@ the first reward round) to the end of the env loop. With the default reward cade
 2,500 steps) the default 6,000 steps hold two reward rounds and ~1,250 SAC updates in the window,
 the same rounds-per-step and updates-per-step as a full run. Method calls are wrapped with
 ``time.perf_counter`` for a per-phase breakdown (exclusive time: reward training is not counted
-again in its round; when it runs in its background thread it is listed apart, since it overlaps
-the loop). Raw env speed (one ``TreeChopEnv``, uniform random actions, resets
+again in its round). Raw env speed (one ``TreeChopEnv``, uniform random actions, resets
 included) is measured before and after the loop; the ratio uses their mean.
 
 Target: loop >= 40% of raw env speed. Also prints replay memory per million transitions.
@@ -51,7 +50,7 @@ from dip_core.sac import DiscreteSAC
 from dip_core.train_cli import prepare
 
 TARGET_RATIO = 0.4
-ROUND_KEYS = ("round", "pairs", "iterations", "seconds", "fit_seconds", "wait_seconds")
+ROUND_KEYS = ("round", "pairs", "iterations", "seconds", "fit_seconds")
 PHASES = [
     ("env step", TreeChopEnv, "step"),
     ("env reset", TreeChopEnv, "reset"),
@@ -64,8 +63,7 @@ PHASES = [
     ("relabel buffers (swap)", trainer_mod, "refresh_rewards"),
     ("SAC update", DiscreteSAC, "update"),
     ("episode -> clip pool", PreferenceRounds, "add_episode"),
-    ("reward round start (pairs)", PreferenceRounds, "start"),
-    ("reward round finish (swap)", PreferenceRounds, "finish"),
+    ("reward round (pairs, store)", PreferenceRounds, "run"),
     ("reward training", preferences_mod, "train_reward"),
     ("metrics log", MetricsLog, "write"),
     ("checkpoint", trainer_mod.Trainer, "_checkpoint"),
@@ -138,9 +136,8 @@ def measure_loop(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
         "window_start_step": window.step0,
         "window_seconds": seconds,
         "sac_updates": prof.calls.get("SAC update", 0),
-        "reward_rounds": prof.calls.get("reward round start (pairs)", 0),
+        "reward_rounds": prof.calls.get("reward round (pairs, store)", 0),
         "phases_s": phases,
-        "background_s": dict(prof.background),
         "phase_calls": {k: prof.calls.get(k, 0) for k in phases},
         "mean_episode_length": float(np.mean(lengths)) if lengths else float("nan"),
         "replay_nbytes": trainer.replay.nbytes,
@@ -251,11 +248,9 @@ def print_breakdown(name: str, r: dict[str, Any], raw: float) -> None:
           " / the env's own speed inside the loop)")  # fmt: skip
     for rd in r["rounds"]:
         where = "in the window" if rd["step"] > r["window_start_step"] else "before the window"
-        print(f"  reward round {rd['round']} swapped in at step {rd['step']} ({where}):"
-              f" {rd['pairs']} pairs, {rd['iterations']} iterations, fit {rd['fit_seconds']:.1f} s,"
-              f" loop held up {rd['seconds']:.2f} s (waiting {rd['wait_seconds']:.2f} s)")  # fmt: skip
-    for phase, sec in r["background_s"].items():
-        print(f"  in a background thread, overlapping the loop: {phase} {sec:.2f} s")
+        print(f"  reward round {rd['round']} at step {rd['step']} ({where}): {rd['pairs']} pairs,"
+              f" {rd['iterations']} iterations, fit {rd['fit_seconds']:.2f} s, round"
+              f" {rd['seconds']:.2f} s")  # fmt: skip
     print(f"  {'phase':<28} {'seconds':>8} {'share':>6} {'ms/env step':>11} {'calls':>7}")
     for phase, sec in sorted(r["phases_s"].items(), key=lambda kv: -kv[1]):
         calls = r["phase_calls"].get(phase, 0)
@@ -317,7 +312,6 @@ def _result_json(name: str, cfg: TrainConfig, r: dict[str, Any], raw: float) -> 
         "rounds": r["rounds"],
         **{k: round(r[k], 2) if isinstance(r[k], float) else r[k] for k in keep},
         "phases_s": {k: round(v, 3) for k, v in r["phases_s"].items()},
-        "background_s": {k: round(v, 3) for k, v in r["background_s"].items()},
         "num_envs": cfg.num_envs,
         "update_every": cfg.update_every,
     }

@@ -34,11 +34,7 @@ class DipConfig(BaseModel):
     reward_every: int = Field(2500, ge=100)
     """Env steps between reward rounds (auto-label new pairs, retrain from the store)."""
     first_round_at: int = Field(1000, ge=1)
-    """Env step of the first reward round (the reward is 0 until its model is swapped in)."""
-    reward_lag: int = Field(1000, ge=0)
-    """Env steps from the start of a round to the swap of its retrained reward model; the
-    retraining runs in a background thread meanwhile, and the loop waits at the swap if it is
-    not done. 0: retrain in the loop. A lag above ``reward_every`` is cut to it."""
+    """Env step of the first reward round (the reward is 0 before it)."""
     pairs_per_round: int = Field(256, ge=1)
     """New demo-vs-agent auto pairs (embeddings only) per round."""
     review_pairs_per_round: int = Field(8, ge=0)
@@ -51,11 +47,8 @@ class DipConfig(BaseModel):
     """Weight of a human (or teacher) label in the reward loss, relative to an auto label."""
     clip_cap_mb: float = Field(256.0, gt=0)
     """Cap on the store's clip bytes (oldest clips not referenced by people are evicted)."""
-
-    @property
-    def lag(self) -> int:
-        """``reward_lag``, cut to ``reward_every``: a round's model is in before the next starts."""
-        return min(self.reward_lag, self.reward_every)
+    fit_threads: int = Field(2, ge=1)
+    """Torch threads of the reward fit (the envs wait meanwhile, so it may use their core)."""
 
 
 class TrainConfig(BaseModel):

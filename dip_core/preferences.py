@@ -11,12 +11,11 @@ At each round the trainer calls :meth:`PreferenceRounds.run`, which
 4. sets review priorities: auto pairs the model doubts (it prefers the agent side, or the
    ensemble disagrees) go to people first.
 
-Steps 1-2 and the read of the store run in the loop (:meth:`PreferenceRounds.start`); the
-retraining of step 3 runs on a copy of the model in a background thread while the envs and SAC
-go on with the current reward, and :meth:`PreferenceRounds.finish` (called a fixed number of env
-steps later, ``dip.reward_lag``) waits for it, swaps the new weights in and does step 4. The
-swap happens at a fixed step and the thread draws on its own generator, so a run is reproducible
-from its seed whatever the thread's timing.
+The envs wait while the model retrains, so the fit runs on ``dip.fit_threads`` torch threads
+(their core too). Retraining in a background thread while the loop went on with the previous
+model, swapped in a fixed number of steps later, was tried: no faster on 2 cores (the fit then
+competes with the learner for the cores) and it lowered DIP-RL's final evaluation over 12 seeded
+40k-step runs (README, "Training speed").
 
 The learner never reads the task reward here: agent clips carry ``task_return`` only as the
 store's evaluation-only column (the teacher and diagnostics read it).
@@ -25,10 +24,8 @@ store's evaluation-only column (the teacher and diagnostics read it).
 from __future__ import annotations
 
 import collections
-import copy
 import dataclasses
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -36,7 +33,7 @@ import torch
 from dip_core.config import TrainConfig
 from dip_core.diagnostics import holdout_agent_segments, holdout_mask, reward_diagnostics
 from dip_core.replay import DemoBuffer, EmbeddingReplay
-from dip_core.reward_model import PreferencePairs, RewardModel, RewardTrainReport, train_reward
+from dip_core.reward_model import PreferencePairs, RewardModel, train_reward
 from dip_core.store import PreferenceData, PreferenceStore, SegmentIn
 from dip_core.teacher import answerable_pairs
 
@@ -71,31 +68,8 @@ class AgentClip:
         )
 
 
-@dataclasses.dataclass(frozen=True)
-class _Pending:
-    """A round whose reward retraining is running (or done but not yet swapped in)."""
-
-    future: Future[tuple[RewardModel, RewardTrainReport]]
-    data: PreferenceData
-    held: np.ndarray
-    bulk: list[int]
-    review: list[int]
-    step: int
-    loop_seconds: float
-    """Time ``start`` held up the loop (with the retraining itself when not in the background)."""
-
-
-def _fit(model: RewardModel, rows: PreferencePairs, cfg, seed: int):
-    report = train_reward(model, rows, cfg, np.random.default_rng(seed))
-    return model, report
-
-
 class PreferenceRounds:
-    """Owns the clip pool and runs reward rounds against one store and one reward model.
-
-    ``background=True`` retrains in a worker thread between :meth:`start` and :meth:`finish`;
-    ``False`` retrains inside :meth:`start`. Both give the same numbers.
-    """
+    """Owns the clip pool and runs reward rounds against one store and one reward model."""
 
     def __init__(
         self,
@@ -105,8 +79,6 @@ class PreferenceRounds:
         demos: DemoBuffer,
         demo_frames: list[np.ndarray],
         rng: np.random.Generator,
-        *,
-        background: bool = False,
     ) -> None:
         self.cfg = cfg
         self.store = store
@@ -116,9 +88,6 @@ class PreferenceRounds:
         self.rng = rng
         self.pool: collections.deque[AgentClip] = collections.deque(maxlen=cfg.dip.clip_pool)
         self.rounds = 0
-        """Rounds finished (their reward model swapped in)."""
-        self.pending: _Pending | None = None
-        self._executor = ThreadPoolExecutor(1, "reward-fit") if background else None
 
     # ------------------------------------------------------------------ clip pool
     def add_episode(
@@ -188,20 +157,8 @@ class PreferenceRounds:
         ]
 
     # ------------------------------------------------------------------ a round
-    @property
-    def started(self) -> int:
-        """Rounds started (finished ones plus the one pending, if any)."""
-        return self.rounds + (self.pending is not None)
-
     def run(self, replay: EmbeddingReplay, step: int) -> dict[str, float]:
-        """One whole reward round; returns its metrics (namespaced ``reward/...``)."""
-        self.start(replay, step)
-        return self.finish()
-
-    def start(self, replay: EmbeddingReplay, step: int) -> None:
-        """Write this round's pairs, read the store's labels and start retraining on them."""
-        if self.pending is not None:
-            raise RuntimeError("a reward round is pending: call finish() first")
+        """One reward round; returns its metrics (namespaced ``reward/...``)."""
         d = self.cfg.dip
         t0 = time.perf_counter()
         bulk = self.store.add_auto_pairs(
@@ -213,32 +170,15 @@ class PreferenceRounds:
         self._add_queries()
         data = self.store.preference_data(human_weight=d.human_weight)
         held = holdout_mask(data.pair_ids, DIAGNOSTIC_HOLDOUT)
-        job = (copy.deepcopy(self.model), _rows(data, ~held), self.cfg.reward)
-        seed = int(self.rng.integers(2**63))
-        if self._executor is not None:
-            future = self._executor.submit(_fit, *job, seed)
-        else:
-            future = Future()
-            future.set_result(_fit(*job, seed))
-        self.pending = _Pending(future, data, held, bulk, review, step, time.perf_counter() - t0)
-
-    def finish(self) -> dict[str, float]:
-        """Wait for the pending retraining, swap its weights in; the round's metrics."""
-        p = self.pending
-        if p is None:
-            raise RuntimeError("no reward round is pending: call start() first")
-        t_wait = time.perf_counter()
+        threads = torch.get_num_threads()
+        torch.set_num_threads(max(threads, d.fit_threads))
         try:
-            model, report = p.future.result()
+            report = train_reward(self.model, _rows(data, ~held), self.cfg.reward, self.rng)
         finally:
-            self.pending = None
-        waited = time.perf_counter() - t_wait
-        self.model.load_state_dict(model.state_dict())
+            torch.set_num_threads(threads)
         self.rounds += 1
-        data = p.data
         metrics = {
             "reward/round": self.rounds,
-            "reward/started_step": p.step,
             "reward/pairs": len(data.target),
             "reward/train_acc": report.train_accuracy,
             "reward/holdout_acc": report.holdout_accuracy
@@ -246,22 +186,15 @@ class PreferenceRounds:
             else float("nan"),
             "reward/iterations": report.iterations,
             "reward/fit_seconds": report.seconds,
-            "reward/wait_seconds": waited,
-            "reward/agent_preferred": self._agent_preferred(p.bulk),
+            "reward/agent_preferred": self._agent_preferred(bulk),
             "reward/retrained_at": time.time(),
         }
         metrics |= self._human_accuracy(data)
-        metrics |= self._diagnostics(data, p.held)
-        self._set_review_priorities(p.review)
+        metrics |= self._diagnostics(data, held)
+        self._set_review_priorities(review)
         self._set_query_priorities()
-        metrics["reward/seconds"] = p.loop_seconds + time.perf_counter() - t_wait
+        metrics["reward/seconds"] = time.perf_counter() - t0
         return metrics
-
-    def close(self) -> None:
-        """Wait for a running retraining and stop the worker thread (the result is dropped)."""
-        if self._executor is not None:
-            self._executor.shutdown(wait=True)
-            self._executor = None
 
     def _add_review_pairs(self) -> list[int]:
         n = min(self.cfg.dip.review_pairs_per_round, len(self.pool))

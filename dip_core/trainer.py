@@ -144,9 +144,8 @@ class Trainer:
         )
         assert self.demos is not None
         self.rounds = PreferenceRounds(
-            self.cfg, self.store, self.reward_model, self.demos, self.demo_frames, self.rng,
-            background=self.cfg.dip.lag > 0,
-        )  # fmt: skip
+            self.cfg, self.store, self.reward_model, self.demos, self.demo_frames, self.rng
+        )
         if self.cfg.teacher is not None:
             # Its own generator: the teacher's coin flips do not shift the learner's randomness.
             self.teacher = SimulatedTeacher(
@@ -159,7 +158,7 @@ class Trainer:
             assert self.reward_model is not None
             if self.rounds is not None and self.rounds.rounds == 0:
                 return lambda batch: torch.zeros_like(batch.r)  # no reward model yet
-            return model_reward  # stored per transition, kept current (_swap_in_round)
+            return model_reward  # stored per transition, kept current (_reward_round)
         return {"sqil": sqil_reward, "sac": env_reward}[method]
 
     # ------------------------------------------------------------------ main entry
@@ -187,8 +186,6 @@ class Trainer:
             result = self._finish(time.time() - t0)
         finally:
             self.metrics.close()
-            if self.rounds is not None:
-                self.rounds.close()
             if self.cfg.method == "dip":
                 self.store.close()
         return result
@@ -248,16 +245,9 @@ class Trainer:
             z = z_next
             self.step += n
             bar.update(n)
-            if self.rounds is not None:
-                pending = self.rounds.pending
-                if pending is not None and self.step >= pending.step + cfg.dip.lag:
-                    self._finish_round()
-                if self.step >= next_round:
-                    self._finish_round()
-                    self.rounds.start(self.replay, self.step)
-                    if cfg.dip.lag == 0:
-                        self._finish_round()
-                    next_round = self._next_round_step()
+            if self.rounds is not None and self.step >= next_round:
+                self._reward_round()
+                next_round = self._next_round_step()
             if (
                 self.teacher is not None
                 and self.step // cfg.teacher_every > prev // cfg.teacher_every
@@ -272,16 +262,16 @@ class Trainer:
 
     def _next_round_step(self) -> int:
         d = self.cfg.dip
-        started = self.rounds.started if self.rounds is not None else 0
-        return d.first_round_at + started * d.reward_every
+        done = self.rounds.rounds if self.rounds is not None else 0
+        return d.first_round_at + done * d.reward_every
 
-    def _finish_round(self) -> None:
-        """Swap in a pending round's reward model now, if there is one, and relabel every
-        stored transition with it."""
-        if self.rounds is not None and self.rounds.pending is not None:
-            metrics = self.rounds.finish()
-            self._refresh_rewards()
-            self.metrics.write(self.step, metrics)
+    def _reward_round(self) -> None:
+        """Retrain the reward model (a round of preferences.py) and relabel every stored
+        transition with it."""
+        assert self.rounds is not None
+        metrics = self.rounds.run(self.replay, self.step)
+        self._refresh_rewards()
+        self.metrics.write(self.step, metrics)
 
     def _refresh_rewards(self) -> None:
         assert self.reward_model is not None and self.demos is not None
@@ -355,7 +345,6 @@ class Trainer:
 
     # ------------------------------------------------------------------ checkpoints
     def _checkpoint(self) -> None:
-        self._finish_round()
         self._flush_updates()
         partial = self.run.new_checkpoint(self.step)
         torch.save(self.agent.state_dict(), partial / "agent.pt")

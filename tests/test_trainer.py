@@ -98,35 +98,6 @@ def test_learner_cannot_read_task_reward(
     assert not np.array_equal(plain.replay.env_reward, scrambled.replay.env_reward)
 
 
-def test_background_reward_fit_is_swapped_in_at_a_fixed_step(
-    assets, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    import dip_core.preferences as preferences
-
-    cfg = small_config(assets, dip=small_config(assets).dip.model_copy(update={"reward_lag": 100}))
-    fast = Trainer(cfg, tmp_path / "fast", progress=False)
-    fast.train()
-    fit = preferences._fit
-
-    def slow_fit(*args):
-        time.sleep(0.5)  # the loop reaches the swap step long before the fit is done
-        return fit(*args)
-
-    monkeypatch.setattr(preferences, "_fit", slow_fit)
-    slow = Trainer(cfg, tmp_path / "slow", progress=False)
-    slow.train()
-    a, b = _params(fast), _params(slow)
-    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
-    assert _losses(tmp_path / "fast") == _losses(tmp_path / "slow")
-    rounds = [
-        r for r in MetricsLog.read(tmp_path / "slow" / "metrics.jsonl") if "reward/round" in r
-    ]
-    assert len(rounds) == 2
-    for r in rounds:
-        assert r["step"] - r["reward/started_step"] in range(100, 100 + cfg.num_envs)
-        assert r["reward/wait_seconds"] > 0.1  # the loop waited for the slow fit
-
-
 def test_stored_rewards_are_the_current_reward_models(assets, tmp_path: Path) -> None:
     from dip_core.mixing import learned_reward, model_reward, relabel, sample_mixed
 
