@@ -47,8 +47,10 @@ class DipConfig(BaseModel):
     """Weight of a human (or teacher) label in the reward loss, relative to an auto label."""
     clip_cap_mb: float = Field(256.0, gt=0)
     """Cap on the store's clip bytes (oldest clips not referenced by people are evicted)."""
-    fit_threads: int = Field(2, ge=1)
-    """Torch threads of the reward fit (the envs wait meanwhile, so it may use their core)."""
+    fit_threads: int = Field(1, ge=1)
+    """Torch threads of the reward fit (the envs are idle meanwhile). 2 saved 0.3 s of a 1.3 s
+    fit on an idle 2-core machine, but with another process busy the fit took 9-10 s: OpenMP
+    threads wait on each other when one is pre-empted."""
 
 
 class TrainConfig(BaseModel):

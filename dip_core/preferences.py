@@ -11,8 +11,7 @@ At each round the trainer calls :meth:`PreferenceRounds.run`, which
 4. sets review priorities: auto pairs the model doubts (it prefers the agent side, or the
    ensemble disagrees) go to people first.
 
-The envs wait while the model retrains, so the fit runs on ``dip.fit_threads`` torch threads
-(their core too). Retraining in a background thread while the loop went on with the previous
+The envs are idle while the model retrains (``dip.fit_threads`` torch threads). Retraining in a background thread while the loop went on with the previous
 model, swapped in a fixed number of steps later, was tried: no faster on 2 cores (the fit then
 competes with the learner for the cores) and it lowered DIP-RL's final evaluation over 12 seeded
 40k-step runs (README, "Training speed").

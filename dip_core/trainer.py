@@ -47,7 +47,7 @@ from dip_core.runs import MetricsLog, RunDir
 from dip_core.sac import DiscreteSAC
 from dip_core.store import PreferenceStore
 from dip_core.teacher import SimulatedTeacher
-from dip_core.vector import EnvBatch
+from dip_core.vector import BatchStep, EnvBatch
 
 logger = logging.getLogger(__name__)
 
@@ -60,6 +60,18 @@ class _EpisodeTrace:
     act: list[int] = dataclasses.field(default_factory=list)
     frames: list[np.ndarray] = dataclasses.field(default_factory=list)
     task_reward: list[float] = dataclasses.field(default_factory=list)
+
+
+@dataclasses.dataclass(frozen=True)
+class _StepDone:
+    """A vector step waiting to be stored (the loop stores it while the envs take the next)."""
+
+    z: np.ndarray
+    """Embeddings the actions were taken on (N, D)."""
+    actions: np.ndarray
+    z_final: np.ndarray
+    """Embeddings of the observations the actions led to (final ones where episodes ended)."""
+    step: BatchStep
 
 
 @dataclasses.dataclass(frozen=True)
@@ -211,54 +223,71 @@ class Trainer:
             total=cfg.total_steps, initial=self.step, unit="step", desc=cfg.method,
             disable=not self.progress,
         )  # fmt: skip
-        next_round = self._next_round_step()
+        self._next_round = self._next_round_step()
+        done: _StepDone | None = None
         while self.step < cfg.total_steps:
+            if done is not None and self.rounds is not None and self.step >= self._next_round:
+                # A reward round is due: run it while the envs are idle (its fit uses both cores).
+                self._record(done, traces, recent, bar)
+                done = None
             if self.step < cfg.learning_starts:
                 actions = self.rng.integers(0, len(ACTION_NAMES), n)
             else:
                 actions = self.agent.act(z, greedy=False, rng=self.rng)
             envs.step_async(actions)
+            # While the worker steps the envs: store the previous step, then the SAC updates.
+            if done is not None:
+                self._record(done, traces, recent, bar)
             prev = self.step
-            self._maybe_update(prev, prev + n)  # async mode: runs while the workers step
+            self._maybe_update(prev, prev + n)
             step = envs.step_wait()
-            z_next = self.encoder.encode(step.next_obs)
-            self.replay.add(
-                z, actions, z_next, step.terminated, step.truncated,
-                env_reward=step.task_reward, model_reward=self._model_rewards(z, actions),
-            )  # fmt: skip
-            for i in range(n):
-                tr = traces[i]
-                tr.emb.append(z[i])
-                tr.act.append(int(actions[i]))
-                tr.task_reward.append(float(step.task_reward[i]))
-                if self.rounds is not None:
-                    tr.frames.append(step.next_obs[i])
-            if step.ended.any():
-                ended = np.flatnonzero(step.ended)
-                for i in ended:
-                    self._end_episode(traces[i], z_next[i], int(step.logs[i]), recent)
-                    traces[i] = _EpisodeTrace(frames=[step.obs[i]])
+            z_final = self.encoder.encode(step.next_obs)
+            z_next = z_final.copy()
+            ended = np.flatnonzero(step.ended)
+            if ended.size:
                 z_next[ended] = self.encoder.encode(step.obs[ended])
-                bar.set_postfix(
-                    logs=f"{np.mean(recent):.2f}", eps=len(self.episode_logs), refresh=False
-                )
+            done = _StepDone(z, actions, z_final, step)
             z = z_next
             self.step += n
-            bar.update(n)
-            if self.rounds is not None and self.step >= next_round:
-                self._reward_round()
-                next_round = self._next_round_step()
-            if (
-                self.teacher is not None
-                and self.step // cfg.teacher_every > prev // cfg.teacher_every
-            ):
-                answered = self.teacher.maybe_label(self.store, self.step)
-                if answered:
-                    self.metrics.write(self.step, {"teacher/labels": len(answered)})
-            if self.step // cfg.checkpoint_every > prev // cfg.checkpoint_every:
-                self._checkpoint()
+        if done is not None:
+            self._record(done, traces, recent, bar)
         self._flush_updates()
         bar.close()
+
+    def _record(self, done: _StepDone, traces: list[_EpisodeTrace], recent, bar) -> None:
+        """Store a finished step (replay, episode traces) and run what falls due at its step
+        count: a reward round, the teacher, a checkpoint. ``self.step`` already counts it."""
+        cfg, step, n = self.cfg, done.step, self.cfg.num_envs
+        z, actions = done.z, done.actions
+        self.replay.add(
+            z, actions, done.z_final, step.terminated, step.truncated,
+            env_reward=step.task_reward, model_reward=self._model_rewards(z, actions),
+        )  # fmt: skip
+        for i in range(n):
+            tr = traces[i]
+            tr.emb.append(z[i])
+            tr.act.append(int(actions[i]))
+            tr.task_reward.append(float(step.task_reward[i]))
+            if self.rounds is not None:
+                tr.frames.append(step.next_obs[i])
+        if step.ended.any():
+            for i in np.flatnonzero(step.ended):
+                self._end_episode(traces[i], done.z_final[i], int(step.logs[i]), recent)
+                traces[i] = _EpisodeTrace(frames=[step.obs[i]])
+            bar.set_postfix(
+                logs=f"{np.mean(recent):.2f}", eps=len(self.episode_logs), refresh=False
+            )
+        bar.update(n)
+        prev = self.step - n
+        if self.rounds is not None and self.step >= self._next_round:
+            self._reward_round()
+            self._next_round = self._next_round_step()
+        if self.teacher is not None and self.step // cfg.teacher_every > prev // cfg.teacher_every:
+            answered = self.teacher.maybe_label(self.store, self.step)
+            if answered:
+                self.metrics.write(self.step, {"teacher/labels": len(answered)})
+        if self.step // cfg.checkpoint_every > prev // cfg.checkpoint_every:
+            self._checkpoint()
 
     def _next_round_step(self) -> int:
         d = self.cfg.dip
