@@ -145,6 +145,13 @@ def learned_reward(model: _Rewarder) -> RewardFn:
     return fn
 
 
+class _Buffer(Protocol):
+    valid: np.ndarray
+    emb: np.ndarray
+    act: np.ndarray
+    model_reward: np.ndarray
+
+
 def rewards_of(model: _Rewarder, z: np.ndarray, a: np.ndarray) -> np.ndarray:
     """``model``'s rewards, float32 (N,), of embeddings ``z`` (N, D) as the replay stores them
     (rounded to float16, so a stored reward equals one computed from a sampled batch)."""
@@ -161,10 +168,3 @@ def refresh_rewards(buffer: _Buffer, model: _Rewarder, chunk: int = 16384) -> in
         e, s = env[i : i + chunk], slot[i : i + chunk]
         buffer.model_reward[e, s] = rewards_of(model, buffer.emb[e, s], buffer.act[e, s])
     return int(env.size)
-
-
-class _Buffer(Protocol):
-    valid: np.ndarray
-    emb: np.ndarray
-    act: np.ndarray
-    model_reward: np.ndarray

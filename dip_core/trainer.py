@@ -126,6 +126,8 @@ class Trainer:
         self.rounds: PreferenceRounds | None = None
         self.teacher: SimulatedTeacher | None = None
         self.step = 0
+        self._next_round = 0
+        """Env step of the next reward round (DIP-RL)."""
         self.episode_logs: list[int] = []
         self._update_metrics: list[dict[str, float]] = []
 
@@ -167,10 +169,8 @@ class Trainer:
     def _reward_fn(self):
         method = self.cfg.method
         if method == "dip":
-            assert self.reward_model is not None
-            if self.rounds is not None and self.rounds.rounds == 0:
-                return lambda batch: torch.zeros_like(batch.r)  # no reward model yet
-            return model_reward  # stored per transition, kept current (_reward_round)
+            # Stored per transition and kept current by _reward_round; 0 before the first round.
+            return model_reward
         return {"sqil": sqil_reward, "sac": env_reward}[method]
 
     # ------------------------------------------------------------------ main entry
@@ -226,8 +226,8 @@ class Trainer:
         self._next_round = self._next_round_step()
         done: _StepDone | None = None
         while self.step < cfg.total_steps:
-            if done is not None and self.rounds is not None and self.step >= self._next_round:
-                # A reward round is due: run it while the envs are idle (its fit uses both cores).
+            if done is not None and self._round_due():
+                # Store the step (and run the round it brings) before the envs get busy again.
                 self._record(done, traces, recent, bar)
                 done = None
             if self.step < cfg.learning_starts:
@@ -279,7 +279,7 @@ class Trainer:
             )
         bar.update(n)
         prev = self.step - n
-        if self.rounds is not None and self.step >= self._next_round:
+        if self._round_due():
             self._reward_round()
             self._next_round = self._next_round_step()
         if self.teacher is not None and self.step // cfg.teacher_every > prev // cfg.teacher_every:
@@ -293,6 +293,9 @@ class Trainer:
         d = self.cfg.dip
         done = self.rounds.rounds if self.rounds is not None else 0
         return d.first_round_at + done * d.reward_every
+
+    def _round_due(self) -> bool:
+        return self.rounds is not None and self.step >= self._next_round
 
     def _reward_round(self) -> None:
         """Retrain the reward model (a round of preferences.py) and relabel every stored
