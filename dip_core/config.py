@@ -95,8 +95,11 @@ class TrainConfig(BaseModel):
     """BC: actor gradient steps on the demos."""
     checkpoint_every: int = Field(10_000, ge=100)
     """Env steps between checkpoints (and at the end)."""
-    eval_episodes: int = Field(20, ge=0)
-    """Episodes of each kind (sampled, greedy) in the final evaluation."""
+    eval_episodes: int = Field(100, ge=0)
+    """Final evaluation on held-out worlds: episodes of each kind (sampled, greedy); episode ``i``
+    plays held-out world ``i`` (100: each of the 100 held-out worlds once)."""
+    eval_train_episodes: int = Field(20, ge=0)
+    """Final evaluation on training worlds: episodes of each kind (sampled, greedy)."""
     threads: int = Field(1, ge=1)
     """Torch CPU threads."""
     sac: SACConfig = SACConfig(hidden=128)

@@ -237,6 +237,22 @@ def check_env_config(path: Path, have: Mapping[str, Any], want: Mapping[str, Any
             )
 
 
+def check_demo_worlds(ds: DemoDataset, train_seeds: range, heldout_seeds: range) -> None:
+    """Raise unless every episode was recorded in a training world (a demo in a held-out world
+    would leak the evaluation set into training)."""
+    mpath = ds.root / MANIFEST_NAME
+    for entry in ds.manifest.episodes:
+        seed = entry.world_seed
+        if seed is not None and seed in train_seeds:
+            continue
+        where = "a held-out world" if seed in heldout_seeds else "outside the training worlds"
+        span = f"{train_seeds.start}-{train_seeds.stop - 1}"
+        raise DatasetError(
+            f"{mpath}: field 'episodes[{entry.index}].world_seed' is {seed!r}, {where}; the run"
+            f" trains on worlds {span}: record demos for this run's worlds (dip-rl demos record)"
+        )
+
+
 def load_manifest(root: str | Path) -> DemoManifest:
     """Read and validate ``manifest.json`` (no episode files are opened)."""
     path = Path(root) / MANIFEST_NAME

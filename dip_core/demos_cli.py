@@ -25,6 +25,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     rec.add_argument("--out", type=Path, default=DEFAULT_DEMOS, help="dataset folder")
     rec.add_argument("--episodes", type=int, default=25, help="number of demos (paper: 25)")
     rec.add_argument("--noise", type=float, default=0.1, help="random-action rate of the expert")
+    rec.add_argument(
+        "--worlds",
+        choices=("procedural", "fixed"),
+        default="procedural",
+        help="procedural: each demo in its own training world (default); fixed: the paper's one"
+        " world (--world-seed)",
+    )
     rec.add_argument("--world-seed", type=int, default=TreeChopConfig().world_seed)
     rec.add_argument("--max-steps", type=int, default=TreeChopConfig().max_steps)
     rec.add_argument("--size", type=int, choices=(64, 128), default=64)
@@ -65,7 +72,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _record(args: argparse.Namespace) -> int:
-    cfg = TreeChopConfig(world_seed=args.world_seed, max_steps=args.max_steps, size=args.size)
+    cfg = TreeChopConfig(
+        worlds=args.worlds, world_seed=args.world_seed, max_steps=args.max_steps, size=args.size
+    )
     record_demos(
         args.out,
         episodes=args.episodes,
@@ -125,10 +134,13 @@ def summary_table(ds: DemoDataset) -> str:
     m = ds.manifest
     lines = [
         f"{ds.root}  kind={m.kind}  env={m.env_id}  frames={m.obs_shape}  episodes={len(m.episodes)}",
-        f"{'episode':>7} {'steps':>6} {'logs':>5} {'success':>8}  source",
+        f"{'episode':>7} {'world':>8} {'steps':>6} {'logs':>5} {'success':>8}  source",
     ]
     for e in m.episodes:
-        lines.append(f"{e.index:>7} {e.length:>6} {e.logs:>5} {e.success!s:>8}  {e.source}")
+        world = "-" if e.world_seed is None else str(e.world_seed)
+        lines.append(
+            f"{e.index:>7} {world:>8} {e.length:>6} {e.logs:>5} {e.success!s:>8}  {e.source}"
+        )
     if m.episodes:
         lengths = np.array([e.length for e in m.episodes])
         wins = sum(e.success for e in m.episodes)

@@ -1,32 +1,44 @@
-"""TreeChop on Crafter: collect 4 wood in a fixed world, with the task reward hidden from the learner.
+"""TreeChop on Crafter: collect 4 wood, with the task reward hidden from the learner.
 
 The learner's reward is always 0. The task reward (+1 per log) is reported only in
 ``info["task_reward"]`` (and the running count in ``info["logs"]``), for evaluation, the SAC
 baseline and the simulated teacher.
 
-The world is generated once (Crafter's generator takes ~0.8 s) and a deep copy of its state is
-restored at every reset (~1-2 ms); the first frame after a reset equals a fresh generation bit for
-bit. Crafter picks creatures to despawn from a Python ``set``, whose order depends on memory
-addresses; this env orders them by position so runs are identical across processes.
+Two settings of the worlds (``TreeChopConfig.worlds``):
+
+- ``procedural`` (default): every episode is played in a world drawn from a pool of
+  ``train_worlds`` training worlds (seeds ``train_seed_start`` on). A disjoint set of
+  ``heldout_worlds`` held-out worlds (seeds ``heldout_seed_start`` on) is for evaluation only:
+  ``split="heldout"`` draws from it, and ``reset(options={"world_seed": s})`` plays world ``s``.
+- ``fixed``: the paper's setting, one world (``world_seed``) in every episode.
+
+Worlds come from :mod:`dip_core.worlds`: generated once, cached on disk, and unpickled fresh at
+each reset (~0.3 ms); the first frame after a reset equals a fresh generation bit for bit. Crafter
+picks creatures to despawn from a Python ``set``, whose order depends on memory addresses; this env
+orders them by position so runs are identical across processes.
 
 Example:
     >>> import gymnasium as gym
     >>> import dip_core  # registers the env
-    >>> env = gym.make("dip_core/TreeChop-v0")
+    >>> env = gym.make("dip_core/TreeChop-v0", worlds="fixed")
     >>> obs, info = env.reset(seed=0)
-    >>> obs.shape, obs.dtype, env.action_space.n
-    ((64, 64, 3), dtype('uint8'), 6)
+    >>> obs.shape, obs.dtype, env.action_space.n, info["world_seed"]
+    ((64, 64, 3), dtype('uint8'), 6, 2)
 """
 
 from __future__ import annotations
 
-import copy
 from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
-from crafter import constants, engine, objects, worldgen
-from pydantic import BaseModel, ConfigDict, Field
+from crafter import constants, engine, objects
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from dip_core import worlds
+from dip_core.worlds import AREA as _AREA
+from dip_core.worlds import CHUNK as _CHUNK
+from dip_core.worlds import PeacefulPlayer as _PeacefulPlayer
 
 ACTION_NAMES: tuple[str, ...] = ("noop", "left", "right", "up", "down", "do")
 """The reduced action set, in order; index i maps to Crafter's action ``CRAFTER_ACTIONS[i]``."""
@@ -34,8 +46,6 @@ CRAFTER_ACTIONS: tuple[str, ...] = ("noop", "move_left", "move_right", "move_up"
 """Crafter's names for the six actions (Crafter's indices 0-5 are these, in this order)."""
 
 _VIEW = (9, 9)
-_AREA = (64, 64)
-_CHUNK = (12, 12)
 
 
 class TreeChopConfig(BaseModel):
@@ -43,9 +53,21 @@ class TreeChopConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    world_seed: int | None = 2
-    """Seed of the world generator. ``None`` generates a new world at every reset (slow, ~0.8 s),
-    drawn from the env's ``np_random``: used for diverse autoencoder frames."""
+    worlds: Literal["procedural", "fixed"] = "procedural"
+    """``procedural``: a world drawn from the training pool at every reset; ``fixed``: the
+    paper's setting, world ``world_seed`` in every episode."""
+    world_seed: int = 2
+    """The world of the ``fixed`` setting."""
+    train_worlds: int = Field(1000, ge=1)
+    """Size of the training pool (``procedural``): seeds ``train_seed_start`` and up."""
+    train_seed_start: int = Field(10_000, ge=0)
+    heldout_worlds: int = Field(100, ge=1)
+    """Size of the held-out evaluation set: seeds ``heldout_seed_start`` and up. Never trained on."""
+    heldout_seed_start: int = Field(1_000_000, ge=0)
+    split: Literal["train", "heldout"] = "train"
+    """Which worlds a ``procedural`` reset draws from (``heldout`` for evaluation)."""
+    world_cache: str | None = "datasets/worlds"
+    """Folder of generated worlds (shared by every run); ``None`` keeps them in memory only."""
     size: Literal[64, 128] = 64
     """Observation height and width in pixels (RGB uint8)."""
     max_steps: int = Field(250, gt=0)
@@ -57,12 +79,33 @@ class TreeChopConfig(BaseModel):
     daylight_cycle: bool = False
     """Crafter's day/night cycle (nights darken and add noise to frames). Off: always day."""
 
+    @model_validator(mode="after")
+    def _disjoint(self) -> TreeChopConfig:
+        train, held = self.train_seeds, self.heldout_seeds
+        if train.start < held.stop and held.start < train.stop:
+            raise ValueError(
+                f"training worlds {_span(train)} overlap the held-out worlds {_span(held)}: move"
+                " train_seed_start, heldout_seed_start or world_seed"
+            )
+        return self
 
-class _PeacefulPlayer(objects.Player):
-    """A player whose food, drink and energy never run down."""
+    @property
+    def train_seeds(self) -> range:
+        """World seeds of training (the pool, or the one fixed world)."""
+        if self.worlds == "fixed":
+            return range(self.world_seed, self.world_seed + 1)
+        return range(self.train_seed_start, self.train_seed_start + self.train_worlds)
 
-    def _update_life_stats(self) -> None:
-        pass
+    @property
+    def heldout_seeds(self) -> range:
+        return range(self.heldout_seed_start, self.heldout_seed_start + self.heldout_worlds)
+
+    def seeds(self, split: Literal["train", "heldout"]) -> range:
+        return self.train_seeds if split == "train" else self.heldout_seeds
+
+
+def _span(seeds: range) -> str:
+    return f"{seeds[0]}-{seeds[-1]}" if len(seeds) > 1 else str(seeds[0])
 
 
 class TreeChopEnv(gym.Env):
@@ -102,7 +145,7 @@ class TreeChopEnv(gym.Env):
         item_rows = int(np.ceil(len(constants.items) / _VIEW[0]))
         self._local_grid = [_VIEW[0], _VIEW[1] - item_rows]
         self._item_view = engine.ItemView(self._textures, [_VIEW[0], item_rows])
-        self._snapshot: tuple[engine.World, objects.Player] | None = None
+        self._bank = worlds.bank(self.config.world_cache, self.config.peaceful)
         self._player: objects.Player | None = None
         self._bind_views()
         self._step_count = 0
@@ -118,18 +161,16 @@ class TreeChopEnv(gym.Env):
         return {k: v for k, v in self._world._mat_ids.items() if k is not None}
 
     def generate_world(self, world_seed: int) -> np.ndarray:
-        """Generate a world from scratch (slow) and make it the current state; returns the frame."""
-        world = engine.World(_AREA, constants.materials, _CHUNK)
-        world.reset(seed=world_seed)
-        player_cls = _PeacefulPlayer if self.config.peaceful else objects.Player
-        player = player_cls(world, (_AREA[0] // 2, _AREA[1] // 2))
-        world.add(player)
-        worldgen.generate_world(world, player)
-        if self.config.peaceful:
-            for obj in world.objects:
-                if isinstance(obj, objects.Zombie | objects.Skeleton):
-                    world.remove(obj)
-        self._world, self._player = world, player
+        """Generate a world from scratch (slow, never cached) and play it; returns the frame."""
+        self._world, self._player = worlds.generate(world_seed, self.config.peaceful)
+        return self._enter(world_seed)
+
+    def load_world(self, world_seed: int) -> np.ndarray:
+        """Play a fresh copy of world ``world_seed`` from the cache; returns the first frame."""
+        self._world, self._player = self._bank.load(world_seed)
+        return self._enter(world_seed)
+
+    def _enter(self, world_seed: int) -> np.ndarray:
         self.current_world_seed = world_seed
         self._bind_views()
         self._begin_episode()
@@ -162,20 +203,21 @@ class TreeChopEnv(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
-        if self.config.world_seed is None:
-            self.generate_world(int(self.np_random.integers(2**31 - 1)))
-        else:
-            if self._snapshot is None:
-                self.generate_world(self.config.world_seed)
-                self._snapshot = copy.deepcopy((self._world, self._player))
-            self._world, self._player = copy.deepcopy(self._snapshot)
-            self._bind_views()
-            self._begin_episode()
+        self.load_world(self._pick_world(options))
         # Creature dynamics draw from the world's RandomState (shared by every object):
         # reseed it in place from the env's generator so ``reset(seed=s)`` fixes an episode.
         self._world.random.seed(int(self.np_random.integers(2**31 - 1)))
         self._last_obs = self._render()
         return self._last_obs, self._info(0.0)
+
+    def _pick_world(self, options: dict[str, Any] | None) -> int:
+        if options and options.get("world_seed") is not None:
+            return int(options["world_seed"])
+        cfg = self.config
+        if cfg.worlds == "fixed" and cfg.split == "train":
+            return cfg.world_seed
+        pool = cfg.seeds(cfg.split)
+        return pool[int(self.np_random.integers(len(pool)))]
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._player is None:
@@ -213,6 +255,7 @@ class TreeChopEnv(gym.Env):
             "logs": self._logs,
             "success": self._logs >= self.config.logs_target,
             "died": self._player.health <= 0,
+            "world_seed": self.current_world_seed,
         }
         if self.semantic_info:
             info["semantic"] = self._sem_view()

@@ -1,4 +1,5 @@
-"""Policy evaluation on TreeChop: logs per episode with sampled and with greedy actions.
+"""Policy evaluation on TreeChop: logs per episode with sampled and with greedy actions, on the
+held-out worlds (never trained on) or on the training worlds.
 
 The final policy acts with **sampled** actions. In this deterministic world a greedy (argmax)
 policy that meets a state where its top action changes nothing (e.g. walking into water) repeats
@@ -9,6 +10,7 @@ policies stuck at 2-3 logs while sampled ones finished, and evaluation reports b
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal
 
 import numpy as np
 
@@ -24,6 +26,9 @@ class EvalResult:
     lengths: tuple[int, ...]
     """Steps of each episode."""
     greedy: bool
+    world_seeds: tuple[int, ...] = ()
+    """World of each episode."""
+    split: Literal["train", "heldout"] = "heldout"
 
     @property
     def mean_logs(self) -> float:
@@ -37,6 +42,19 @@ class EvalResult:
         return float(np.mean([x >= target for x in self.logs])) if self.logs else 0.0
 
 
+def eval_worlds(
+    env_config: TreeChopConfig, split: Literal["train", "heldout"], episodes: int, seed: int
+) -> list[int]:
+    """The world of each evaluation episode: held-out worlds in order (episode ``i`` plays world
+    ``i mod n``, so 100 episodes cover 100 held-out worlds once); training worlds drawn from the
+    pool (the fixed setting: its one world)."""
+    pool = env_config.seeds(split)
+    if split == "heldout":
+        return [pool[i % len(pool)] for i in range(episodes)]
+    picks = np.random.default_rng([seed, 11]).integers(len(pool), size=episodes)
+    return [pool[int(j)] for j in picks]
+
+
 def evaluate(
     policy,
     encoder,
@@ -45,16 +63,23 @@ def evaluate(
     episodes: int,
     greedy: bool,
     seed: int,
+    split: Literal["train", "heldout"] = "heldout",
 ) -> EvalResult:
     """Roll out ``policy`` (``act(z, greedy=, rng=)``) on embeddings from ``encoder``.
 
     All episodes run side by side in one batch of envs (one encoder and policy call per step).
     """
     if episodes <= 0:
-        return EvalResult(logs=(), lengths=(), greedy=greedy)
+        return EvalResult(logs=(), lengths=(), greedy=greedy, split=split)
     rng = np.random.default_rng([seed, int(greedy)])
+    worlds = eval_worlds(env_config, split, episodes, seed)
     envs = [TreeChopEnv(env_config) for _ in range(episodes)]
-    obs = np.stack([env.reset(seed=seed * 100_003 + i)[0] for i, env in enumerate(envs)])
+    obs = np.stack(
+        [
+            env.reset(seed=seed * 100_003 + i, options={"world_seed": w})[0]
+            for i, (env, w) in enumerate(zip(envs, worlds, strict=True))
+        ]
+    )
     alive = np.ones(episodes, bool)
     logs = np.zeros(episodes, np.int64)
     lengths = np.zeros(episodes, np.int64)
@@ -68,4 +93,10 @@ def evaluate(
             logs[i] = info["logs"]
             if terminated or truncated:
                 alive[i] = False
-    return EvalResult(logs=tuple(logs.tolist()), lengths=tuple(lengths.tolist()), greedy=greedy)
+    return EvalResult(
+        logs=tuple(logs.tolist()),
+        lengths=tuple(lengths.tolist()),
+        greedy=greedy,
+        world_seeds=tuple(worlds),
+        split=split,
+    )

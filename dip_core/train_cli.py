@@ -50,7 +50,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     ev = subparsers.add_parser("eval", help="roll a trained policy out, sampled and greedy")
     ev.add_argument("run", type=Path, help="a run folder")
-    ev.add_argument("--episodes", type=int, default=20)
+    ev.add_argument(
+        "--episodes", type=int, default=None, help="per kind (default: 100 held-out, 20 train)"
+    )
+    ev.add_argument("--split", choices=("heldout", "train", "both"), default="both")
     ev.add_argument("--seed", type=int, default=12345)
     ev.set_defaults(func=_eval)
 
@@ -142,15 +145,22 @@ def format_summary(s: dict, cfg: TrainConfig) -> str:
         e = s.get(name)
         if not e:
             return "-"
-        return f"mean {e['mean_logs']:.2f} logs, max {e['max_logs']}, {100 * e['success']:.0f}% reach 4"
+        target = cfg.env.logs_target
+        return f"mean {e['mean_logs']:.2f} logs, {100 * e['success']:.0f}% reach {target}"
 
+    def row(split: str) -> str:
+        return f"sampled {ev(f'eval_{split}_sampled')} | greedy {ev(f'eval_{split}_greedy')}"
+
+    held = cfg.env.heldout_seeds
     run = Path(s["run_dir"])
     lines = [
         f"\n{cfg.method} run finished in {s['seconds']:.0f} s ({cfg.total_steps} env steps)",
         f"  training episodes : {s['training_episodes']}, mean logs {s['training_mean_logs']:.2f},"
         f" max {s['training_max_logs']}",
-        f"  eval, sampled     : {ev('eval_sampled')}  (the policy's way of acting)",
-        f"  eval, greedy      : {ev('eval_greedy')}",
+        f"  held-out worlds   : {row('heldout')}",
+        f"                      ({len(held)} worlds never trained on, seeds {held.start}-"
+        f"{held.stop - 1}; sampled is the policy's way of acting)",
+        f"  training worlds   : {row('train')}",
         f"  outputs           : {run}/ (config.json, metrics.jsonl, summary.json, checkpoints/"
         + (", store.sqlite" if cfg.method == "dip" else "")
         + ")",
@@ -177,15 +187,28 @@ def _eval(args: argparse.Namespace) -> int:
     encoder = load_encoder(cfg.encoder)
     agent = DiscreteSAC(encoder.latent_dim, len(ACTION_NAMES), cfg.sac, "cpu", seed=cfg.seed)
     agent.load_state_dict(torch.load(ckpt / "agent.pt", weights_only=True))
+    splits = ("heldout", "train") if args.split == "both" else (args.split,)
     rows = []
-    for greedy in (False, True):
-        r = evaluate(agent, encoder, cfg.env, episodes=args.episodes, greedy=greedy, seed=args.seed)
-        rows.append((("greedy" if greedy else "sampled"), r))
-    print(f"{args.run} ({cfg.method}, checkpoint {ckpt.name}), {args.episodes} episodes each")
-    print(f"{'actions':<8} {'mean logs':>9} {'max':>4} {'reach 4':>8} {'mean steps':>10}")
-    for name, r in rows:
+    for split in splits:
+        default = cfg.eval_episodes if split == "heldout" else cfg.eval_train_episodes
+        episodes = args.episodes or default or 20
+        for greedy in (False, True):
+            r = evaluate(
+                agent, encoder, cfg.env, episodes=episodes, greedy=greedy, seed=args.seed,
+                split=split,
+            )  # fmt: skip
+            rows.append((split, "greedy" if greedy else "sampled", r))
+    held = cfg.env.heldout_seeds
+    print(f"{args.run} ({cfg.method}, checkpoint {ckpt.name}, {cfg.env.worlds} worlds)")
+    print(f"held-out worlds: seeds {held.start}-{held.stop - 1}, never trained on")
+    target = cfg.env.logs_target
+    print(
+        f"{'worlds':<9} {'actions':<8} {'episodes':>8} {'mean logs':>9} {'max':>4}"
+        f" {f'reach {target}':>8} {'mean steps':>10}"
+    )
+    for split, name, r in rows:
         print(
-            f"{name:<8} {r.mean_logs:>9.2f} {r.max_logs:>4} {100 * r.success_rate():>7.0f}%"
-            f" {np.mean(r.lengths):>10.1f}"
+            f"{split:<9} {name:<8} {len(r.logs):>8} {r.mean_logs:>9.2f} {r.max_logs:>4}"
+            f" {100 * r.success_rate(target):>7.0f}% {np.mean(r.lengths):>10.1f}"
         )
     return 0

@@ -27,8 +27,8 @@ from tqdm import tqdm
 
 from dip_core.autoencoder import FrozenEncoder, load_encoder
 from dip_core.config import TrainConfig, save_config
-from dip_core.demos import load_dataset, load_manifest
-from dip_core.env import ACTION_NAMES
+from dip_core.demos import check_demo_worlds, load_dataset, load_manifest
+from dip_core.env import ACTION_NAMES, TreeChopConfig
 from dip_core.evaluate import EvalResult, evaluate
 from dip_core.mixing import (
     env_reward,
@@ -48,6 +48,7 @@ from dip_core.sac import DiscreteSAC
 from dip_core.store import PreferenceStore
 from dip_core.teacher import SimulatedTeacher
 from dip_core.vector import BatchStep, EnvBatch
+from dip_core.worlds import ensure_worlds
 
 logger = logging.getLogger(__name__)
 
@@ -74,6 +75,14 @@ class _StepDone:
     step: BatchStep
 
 
+EVAL_KINDS = (("heldout", False), ("heldout", True), ("train", False), ("train", True))
+"""(split, greedy) of the final evaluations; the summary key is ``eval_<split>_<sampled|greedy>``."""
+
+
+def eval_key(split: str, greedy: bool) -> str:
+    return f"eval_{split}_{'greedy' if greedy else 'sampled'}"
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainResult:
     """What a finished run learned, and where its outputs are."""
@@ -84,25 +93,43 @@ class TrainResult:
     """Mean logs per training episode."""
     max_logs: int
     """Most logs in any training episode."""
-    sampled: EvalResult | None
-    greedy: EvalResult | None
+    evals: dict[str, EvalResult]
+    """Final evaluations by ``eval_key`` (empty when ``eval_episodes`` is 0)."""
+    worlds: dict[str, Any]
+    """The worlds trained on and evaluated on (setting, seed ranges)."""
     seconds: float
 
     def summary(self) -> dict[str, Any]:
-        def ev(r: EvalResult | None) -> dict[str, Any] | None:
-            if r is None:
-                return None
-            return {"mean_logs": r.mean_logs, "max_logs": r.max_logs, "success": r.success_rate()}
-
-        return {
+        out: dict[str, Any] = {
             "run_dir": str(self.run_dir),
             "training_episodes": self.episodes,
             "training_mean_logs": self.mean_logs,
             "training_max_logs": self.max_logs,
-            "eval_sampled": ev(self.sampled),
-            "eval_greedy": ev(self.greedy),
-            "seconds": round(self.seconds, 1),
+            "worlds": self.worlds,
         }
+        target = self.worlds["logs_target"]
+        for split, greedy in EVAL_KINDS:
+            r = self.evals.get(eval_key(split, greedy))
+            out[eval_key(split, greedy)] = None if r is None else {
+                "mean_logs": r.mean_logs,
+                "max_logs": r.max_logs,
+                "success": r.success_rate(target),
+                "episodes": len(r.logs),
+                "worlds": len(set(r.world_seeds)),
+            }  # fmt: skip
+        out["seconds"] = round(self.seconds, 1)
+        return out
+
+
+def worlds_record(env: TreeChopConfig) -> dict[str, Any]:
+    """What a run's summary records of its worlds: setting, training and held-out seed ranges."""
+    train, held = env.train_seeds, env.heldout_seeds
+    return {
+        "setting": env.worlds,
+        "logs_target": env.logs_target,
+        "train_seeds": [train.start, train.stop - 1],
+        "heldout_seeds": [held.start, held.stop - 1],
+    }
 
 
 class Trainer:
@@ -114,6 +141,10 @@ class Trainer:
         self.progress = progress
         torch.set_num_threads(cfg.threads)
         self.rng = np.random.default_rng(cfg.seed)
+        env = cfg.env
+        # Every world a run may play, generated once (in parallel) and cached for every run.
+        seeds = [*env.train_seeds, *env.heldout_seeds]
+        ensure_worlds(env.world_cache, env.peaceful, seeds, progress=progress)
         self.encoder: FrozenEncoder = load_encoder(cfg.encoder)
         self.agent = DiscreteSAC(
             self.encoder.latent_dim, len(ACTION_NAMES), cfg.sac, "cpu", seed=cfg.seed
@@ -135,12 +166,17 @@ class Trainer:
     def _load_demos(self) -> tuple[DemoBuffer, list[np.ndarray]]:
         env = self.cfg.env
         expect = None
-        if load_manifest(self.cfg.demos).env_id == TREECHOP_ID:
-            # Demos of TreeChop must come from the task this run trains on (same world, goal).
-            expect = {k: getattr(env, k) for k in ("world_seed", "logs_target", "peaceful")}
+        treechop = load_manifest(self.cfg.demos).env_id == TREECHOP_ID
+        if treechop:
+            # Demos of TreeChop must come from the task this run trains on (worlds, goal).
+            keys = ("worlds", "logs_target", "peaceful")
+            keys += ("world_seed",) if env.worlds == "fixed" else ("train_seed_start",)
+            expect = {k: getattr(env, k) for k in keys}
         ds = load_dataset(
             self.cfg.demos, kind="task", obs_shape=(env.size, env.size, 3), env_config=expect
         )
+        if treechop:
+            check_demo_worlds(ds, env.train_seeds, env.heldout_seeds)
         embs, acts, frames, term = [], [], [], []
         for episode in ds:
             embs.append(self.encoder.encode(episode.frames))
@@ -416,29 +452,29 @@ class Trainer:
     # ------------------------------------------------------------------ the end
     def _finish(self, seconds: float) -> TrainResult:
         cfg = self.cfg
-        evals = [
-            evaluate(
-                self.agent, self.encoder, cfg.env, episodes=cfg.eval_episodes, greedy=g,
-                seed=cfg.seed + 7,
-            )
-            for g in (False, True)
-        ] if cfg.eval_episodes else [None, None]  # fmt: skip
+        evals: dict[str, EvalResult] = {}
+        for split, greedy in EVAL_KINDS:
+            episodes = cfg.eval_episodes if split == "heldout" else cfg.eval_train_episodes
+            if episodes:
+                evals[eval_key(split, greedy)] = evaluate(
+                    self.agent, self.encoder, cfg.env, episodes=episodes, greedy=greedy,
+                    seed=cfg.seed + 7, split=split,
+                )  # fmt: skip
         logs = self.episode_logs
         result = TrainResult(
             run_dir=self.run.root,
             episodes=len(logs),
             mean_logs=float(np.mean(logs)) if logs else 0.0,
             max_logs=max(logs) if logs else 0,
-            sampled=evals[0],
-            greedy=evals[1],
+            evals=evals,
+            worlds=worlds_record(cfg.env),
             seconds=seconds,
         )
         summary = result.summary() | {"method": cfg.method, "steps": self.step}
         self.run.write_summary(summary)
-        for name, ev in (("sampled", evals[0]), ("greedy", evals[1])):
-            if ev is not None:
-                self.metrics.write(
-                    self.step,
-                    {f"eval/{name}_mean_logs": ev.mean_logs, f"eval/{name}_max": ev.max_logs},
-                )
+        for key, ev in evals.items():
+            name = key.removeprefix("eval_")
+            self.metrics.write(
+                self.step, {f"eval/{name}_mean_logs": ev.mean_logs, f"eval/{name}_max": ev.max_logs}
+            )
         return result

@@ -131,7 +131,30 @@ def test_diverse_frames(tmp_path: Path) -> None:
     assert len({e.world_seed for e in entries}) == 2
     ds = load_dataset(tmp_path / "div", kind="diverse")
     assert ds.frames().shape == (62, 64, 64, 3)
-    assert load_manifest(tmp_path / "div").env_config["world_seed"] is None
+    cfg = TreeChopConfig()
+    assert load_manifest(tmp_path / "div").env_config["worlds"] == "procedural"
+    assert all(e.world_seed in cfg.train_seeds for e in entries)  # never a held-out world
+
+
+def test_demos_each_in_its_own_training_world(demos: Path) -> None:
+    from dip_core.demos import check_demo_worlds
+
+    ds = load_dataset(demos)
+    cfg = TreeChopConfig()
+    seeds = [e.world_seed for e in ds.manifest.episodes]
+    assert len(set(seeds)) == len(seeds) == 25
+    assert all(s in cfg.train_seeds for s in seeds)
+    check_demo_worlds(ds, cfg.train_seeds, cfg.heldout_seeds)  # accepted as they are
+    # a run whose pool leaves out some demo worlds refuses the dataset, naming the episode
+    small = TreeChopConfig(train_worlds=5)
+    with pytest.raises(DatasetError, match=r"episodes\[\d+\]\.world_seed.*outside the training"):
+        check_demo_worlds(ds, small.train_seeds, small.heldout_seeds)
+    # a demo in a held-out world would leak the evaluation set: refused
+    moved = TreeChopConfig(
+        heldout_seed_start=seeds[0], heldout_worlds=1, train_seed_start=0, train_worlds=seeds[0]
+    )
+    with pytest.raises(DatasetError, match="episodes\\[0\\].world_seed.*a held-out world"):
+        check_demo_worlds(ds, moved.train_seeds, moved.heldout_seeds)
 
 
 def test_cli_record_and_show(tmp_path: Path) -> None:

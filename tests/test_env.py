@@ -57,19 +57,70 @@ def _play(env: TreeChopEnv, seed: int, actions: np.ndarray) -> list[np.ndarray]:
 
 
 def test_reset_restores_fresh_world_and_is_deterministic() -> None:
-    env = TreeChopEnv()
+    env = TreeChopEnv(worlds="fixed")
     fresh = env.generate_world(env.config.world_seed)
-    obs, _ = env.reset(seed=3)
+    obs, info = env.reset(seed=3)
     np.testing.assert_array_equal(obs, fresh)
+    assert info["world_seed"] == env.config.world_seed
     actions = np.random.default_rng(0).integers(0, 6, 300)
     a = _play(env, 5, actions)
-    b = _play(TreeChopEnv(), 5, actions)
+    b = _play(TreeChopEnv(worlds="fixed"), 5, actions)
     assert len(a) == len(b)
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x, y)
     # the second reset of one env restores the same first frame
     obs2, _ = env.reset(seed=11)
     np.testing.assert_array_equal(obs2, fresh)
+
+
+def test_procedural_resets_draw_training_worlds_and_heldout_is_disjoint() -> None:
+    cfg = TreeChopConfig(train_worlds=6, heldout_worlds=4)
+    env = TreeChopEnv(cfg)
+    seen = [env.reset(seed=s)[1]["world_seed"] for s in range(40)]
+    assert set(seen) == set(cfg.train_seeds)  # every episode a training world; all get drawn
+    assert [env.reset(seed=s)[1]["world_seed"] for s in range(40)] == seen  # seeded draws
+    held = TreeChopEnv(cfg.model_copy(update={"split": "heldout"}))
+    drawn = {held.reset(seed=s)[1]["world_seed"] for s in range(30)}
+    assert drawn == set(cfg.heldout_seeds)
+    assert not drawn & set(cfg.train_seeds)
+    # a world from the cache is the world Crafter generates for that seed, bit for bit
+    seed = cfg.heldout_seeds[1]
+    obs, info = env.reset(seed=0, options={"world_seed": seed})
+    assert info["world_seed"] == seed
+    np.testing.assert_array_equal(obs, TreeChopEnv(cfg).generate_world(seed))
+    # different seeds are different worlds (the view at spawn can be all grass in several)
+    maps = set()
+    for s in cfg.train_seeds:
+        env.reset(options={"world_seed": s})
+        maps.add(env._world._mat_map.tobytes())
+    assert len(maps) == len(cfg.train_seeds)
+
+
+def test_overlapping_train_and_heldout_worlds_are_refused() -> None:
+    with pytest.raises(ValueError, match="overlap the held-out worlds"):
+        TreeChopConfig(train_seed_start=100, train_worlds=50, heldout_seed_start=120)
+    with pytest.raises(ValueError, match="overlap the held-out worlds"):
+        TreeChopConfig(worlds="fixed", world_seed=1_000_003)
+    TreeChopConfig(worlds="fixed", world_seed=2)  # the paper's world is not held out
+
+
+def test_world_bank_caches_on_disk_and_regenerates_a_damaged_file(tmp_path) -> None:
+    from dip_core.worlds import WorldBank
+
+    bank = WorldBank(tmp_path, peaceful=True)
+    assert bank.ensure([5, 6], workers=1, progress=False) == 2
+    assert bank.ensure([5, 6], progress=False) == 0  # already cached
+    again = WorldBank(tmp_path, peaceful=True)  # another process would see the same files
+    world, _ = again.load(5)
+    assert again.generated == 0
+    bank.path(6).write_bytes(b"not a world")
+    third = WorldBank(tmp_path, peaceful=True)
+    regenerated, _ = third.load(6)
+    assert third.generated == 1
+    fresh, _ = WorldBank(None, peaceful=True).load(6)
+    np.testing.assert_array_equal(regenerated._mat_map, fresh._mat_map)
+    assert not np.array_equal(world._mat_map, fresh._mat_map)
+    assert not list(tmp_path.rglob("*.tmp"))
 
 
 _CHILD = """
