@@ -4,7 +4,8 @@ Besides the reconstruction errors of ``train_autoencoder``, the report measures 
 needs: the error on tree pixels and a linear probe of "a tree is next to the player" on the
 embeddings. Trees are found exactly from the frame: Crafter draws the local view as a 9x7 grid of
 7-px tiles (64 // 9 = 7, no border at 64 px), and a tree tile equals the tree texture (daylight off).
-The player stands on tile (4, 3). Whole episodes are held out for every number in the report.
+The player stands on tile (4, 3). Whole episodes are held out for every number in the report, and
+the probe is also scored on frames of the held-out evaluation worlds, which no dataset records.
 """
 
 from __future__ import annotations
@@ -32,7 +33,9 @@ from dip_core.autoencoder import (
     train_autoencoder,
 )
 from dip_core.demos import load_dataset
-from dip_core.recording import record_demos, record_diverse
+from dip_core.env import TreeChopConfig, TreeChopEnv
+from dip_core.expert import TreeChopExpert
+from dip_core.recording import record_demos, record_diverse, rollout
 
 logger = logging.getLogger(__name__)
 DEFAULT_DEMOS = Path("datasets/treechop_demos")
@@ -147,6 +150,19 @@ def tree_probe(model: Autoencoder, cfg: AEConfig, train: np.ndarray, hold: np.nd
     return linear_probe(enc.encode(train), y_train, enc.encode(hold), y_hold)
 
 
+def heldout_world_frames(env_cfg: TreeChopConfig, worlds: int = 12, steps: int = 80) -> np.ndarray:
+    """Frames of the first ``worlds`` held-out worlds (a noisy expert and a random walk in each),
+    for scoring the encoder on worlds it was not trained on. Nothing is written to disk."""
+    cfg = env_cfg.model_copy(update={"max_steps": steps, "logs_target": 9})
+    env = TreeChopEnv(TreeChopConfig.model_validate(cfg.model_dump()), semantic_info=True)
+    frames = []
+    for i, world in enumerate(env.config.heldout_seeds[:worlds]):
+        rng = np.random.default_rng([i, 31])
+        for policy in (TreeChopExpert.for_env(env, noise=0.3, rng=rng), None):
+            frames.append(rollout(env, policy, seed=i, rng=rng, world_seed=world).frames)
+    return np.concatenate(frames)
+
+
 def pretrain(
     out_dir: Path,
     demos_dir: Path,
@@ -155,9 +171,13 @@ def pretrain(
     *,
     seed: int,
     holdout_episodes: float = 0.15,
+    env_cfg: TreeChopConfig | None = None,
     progress: bool = True,
 ) -> dict:
-    """Train on all but the last ``holdout_episodes`` of each dataset; write model, report, PNG."""
+    """Train on all but the last ``holdout_episodes`` of each dataset; write model, report, PNG.
+
+    The probe is scored on the held-out episodes and on frames of ``env_cfg``'s held-out worlds.
+    """
     task, task_hold = _episode_split(demos_dir, holdout_episodes)
     div, div_hold = _episode_split(diverse_dir, holdout_episodes)
     model, rep = train_autoencoder(
@@ -177,10 +197,17 @@ def pretrain(
         "tree_adjacent_probe": tree_probe(
             model, cfg, probe_train, np.concatenate([task_hold, div_hold])
         ),
+        "tree_adjacent_probe_heldout_worlds": None,
         "frames": {"task": len(task), "diverse": len(div)},
         "holdout_frames": {"task": len(task_hold), "diverse": len(div_hold)},
         "seed": seed,
     }
+    if cfg.image_size == 64:  # the tree detector reads 64-px tiles
+        world_frames = heldout_world_frames(env_cfg or TreeChopConfig(size=cfg.image_size))
+        report["tree_adjacent_probe_heldout_worlds"] = tree_probe(
+            model, cfg, probe_train, world_frames
+        )
+        report["holdout_tree_pixel_mse_heldout_worlds"] = tree_pixel_error(model, world_frames)
     report["eval_seconds"] = time.perf_counter() - t0
     save_autoencoder(model, cfg, out_dir)
     (out_dir / REPORT_FILE).write_text(json.dumps(report, indent=2))
@@ -256,13 +283,15 @@ def _fmt(value: float | None) -> str:
 
 def summary(report: dict, out: Path) -> str:
     """A few lines: errors, probe, time and where the files are."""
-    probe = report["tree_adjacent_probe"]
-    probe_line = (
-        "n/a"
-        if probe is None
-        else f"acc {probe['accuracy']:.3f}, balanced {probe['balanced_accuracy']:.3f}"
-        f" (positives {probe['positive_rate']:.2f})"
-    )
+
+    def probe_line(probe: dict | None) -> str:
+        if probe is None:
+            return "n/a"
+        return (
+            f"acc {probe['accuracy']:.3f}, balanced {probe['balanced_accuracy']:.3f}"
+            f" (positives {probe['positive_rate']:.2f})"
+        )
+
     return "\n".join(
         [
             f"autoencoder: {report['steps']} steps in {report['train_seconds']:.1f} s -> {out}",
@@ -270,7 +299,9 @@ def summary(report: dict, out: Path) -> str:
             f" {_fmt(report['holdout_mse_diverse'])}; tree pixels task"
             f" {_fmt(report['holdout_tree_pixel_mse_task'])}, diverse"
             f" {_fmt(report['holdout_tree_pixel_mse_diverse'])}",
-            f"tree-adjacent probe: {probe_line}",
+            f"tree-adjacent probe: held-out episodes {probe_line(report['tree_adjacent_probe'])};"
+            " held-out worlds"
+            f" {probe_line(report.get('tree_adjacent_probe_heldout_worlds'))}",
             f"files: {out / REPORT_FILE}, {out / RECONSTRUCTIONS_FILE}",
         ]
     )

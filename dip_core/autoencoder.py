@@ -57,8 +57,17 @@ from dip_core.demos import write_atomic
 
 logger = logging.getLogger(__name__)
 ENCODER_FILE, DECODER_FILE, CONFIG_FILE = "encoder.pt", "decoder.pt", "config.json"
-AE_SCHEMA_VERSION = 2
-ARCH_FIELDS = ("image_size", "num_filters", "num_layers", "downsample_layers", "latent_dim")
+AE_SCHEMA_VERSION = 3
+ARCH_FIELDS = (
+    "arch",
+    "image_size",
+    "num_filters",
+    "num_layers",
+    "downsample_layers",
+    "latent_dim",
+    "patch_size",
+    "patch_latent",
+)
 """Config fields that fix the shapes of the weights."""
 
 
@@ -67,8 +76,16 @@ class AEConfig(pydantic.BaseModel):
 
     model_config = pydantic.ConfigDict(frozen=True, extra="forbid")
 
+    arch: Literal["patch", "conv"] = "patch"
+    """``patch``: each non-overlapping ``patch_size`` square of the frame is encoded on its own
+    (a ViT-style patch embedding and its mirror), the embedding is every patch's code side by
+    side; ``conv``: SAC-AE's conv stack and one FC bottleneck of ``latent_dim``."""
     image_size: Literal[64, 128] = 64
     """Frame height = width in pixels (RGB uint8 input)."""
+    patch_size: int = pydantic.Field(7, ge=2)
+    """``patch``: side of a patch in px. 7 at 64 px matches Crafter's tile grid (64 // 9)."""
+    patch_latent: int = pydantic.Field(8, ge=1)
+    """``patch``: code size per patch (embedding size = patches x this)."""
     num_filters: int = pydantic.Field(32, ge=1)
     """Filters of every conv layer (SAC-AE: 32)."""
     num_layers: int = pydantic.Field(4, ge=2)
@@ -108,7 +125,21 @@ class AEConfig(pydantic.BaseModel):
             )
         if self.conv_sizes[-1] < 1:
             raise ValueError(f"the conv stack shrinks {self.image_size}-px frames to nothing")
+        if self.arch == "patch" and self.patch_size > self.image_size:
+            raise ValueError(f"patch_size={self.patch_size} exceeds image_size={self.image_size}")
         return self
+
+    @property
+    def patches(self) -> int:
+        """``patch``: patches per side (a remainder strip at the right and bottom is dropped)."""
+        return self.image_size // self.patch_size
+
+    @property
+    def embedding_dim(self) -> int:
+        """Size of an embedding: ``latent_dim`` (conv) or patches x ``patch_latent`` (patch)."""
+        if self.arch == "patch":
+            return self.patches**2 * self.patch_latent
+        return self.latent_dim
 
     @property
     def strides(self) -> tuple[int, ...]:
@@ -134,7 +165,7 @@ def _to_input(frames: torch.Tensor) -> torch.Tensor:
     return frames.permute(0, 3, 1, 2).float() / 255.0 - 0.5
 
 
-class Encoder(nn.Module):
+class ConvEncoder(nn.Module):
     """Frames (B, H, W, 3) uint8 -> embeddings (B, latent_dim) in (-1, 1)."""
 
     def __init__(self, cfg: AEConfig):
@@ -152,7 +183,7 @@ class Encoder(nn.Module):
         return torch.tanh(self.ln(self.fc(x.flatten(1))))
 
 
-class Decoder(nn.Module):
+class ConvDecoder(nn.Module):
     """Embeddings (B, latent_dim) -> reconstructions (B, 3, H, W) in input space ([-0.5, 0.5])."""
 
     def __init__(self, cfg: AEConfig):
@@ -174,12 +205,57 @@ class Decoder(nn.Module):
         return self.deconvs[-1](x)
 
 
+class PatchEncoder(nn.Module):
+    """Frames (B, H, W, 3) uint8 -> every patch's code, (B, patches**2 * patch_latent) in (-1, 1).
+
+    A patch's code depends on that patch alone: a small object (a tree tile) gets codes of its
+    own instead of competing with the whole frame for one bottleneck.
+    """
+
+    def __init__(self, cfg: AEConfig):
+        super().__init__()
+        self.crop = cfg.patches * cfg.patch_size
+        self.embed = nn.Conv2d(3, cfg.num_filters, cfg.patch_size, stride=cfg.patch_size)
+        self.code = nn.Conv2d(cfg.num_filters, cfg.patch_latent, 1)
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        x = _to_input(frames)[:, :, : self.crop, : self.crop]
+        return torch.tanh(self.code(torch.relu(self.embed(x)))).flatten(1)
+
+
+class PatchDecoder(nn.Module):
+    """Patch codes -> reconstructions (B, 3, H, W); the uncovered strip is predicted as 0."""
+
+    def __init__(self, cfg: AEConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.hidden = nn.Conv2d(cfg.patch_latent, cfg.num_filters, 1)
+        self.pixels = nn.ConvTranspose2d(cfg.num_filters, 3, cfg.patch_size, stride=cfg.patch_size)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        c = self.cfg
+        x = z.view(-1, c.patch_latent, c.patches, c.patches)
+        rec = self.pixels(torch.relu(self.hidden(x)))
+        pad = c.image_size - rec.shape[-1]
+        return nn.functional.pad(rec, (0, pad, 0, pad), value=-0.5)  # -0.5 is a black pixel
+
+
+def make_encoder(cfg: AEConfig) -> nn.Module:
+    """The encoder of ``cfg.arch``."""
+    return PatchEncoder(cfg) if cfg.arch == "patch" else ConvEncoder(cfg)
+
+
+def make_decoder(cfg: AEConfig) -> nn.Module:
+    """The decoder of ``cfg.arch``."""
+    return PatchDecoder(cfg) if cfg.arch == "patch" else ConvDecoder(cfg)
+
+
 class Autoencoder(nn.Module):
     def __init__(self, cfg: AEConfig):
         super().__init__()
         self.cfg = cfg
-        self.encoder = Encoder(cfg)
-        self.decoder = Decoder(cfg)
+        self.encoder = make_encoder(cfg)
+        self.decoder = make_decoder(cfg)
 
     def forward(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(latent (B, latent_dim), reconstruction (B, 3, H, W) in [-0.5, 0.5])."""
@@ -373,7 +449,8 @@ def save_autoencoder(model: Autoencoder, cfg: AEConfig, directory: str | Path) -
 
 
 def load_config(directory: str | Path) -> AEConfig:
-    """Read and validate ``config.json`` of a saved autoencoder (schema 1 had one stride-2 layer)."""
+    """Read and validate ``config.json`` of a saved autoencoder (schema 1 had one stride-2 layer,
+    schemas 1-2 only the conv architecture)."""
     path = Path(directory) / CONFIG_FILE
     if not path.is_file():
         raise FileNotFoundError(f"autoencoder config {path} not found: run save_autoencoder")
@@ -382,13 +459,15 @@ def load_config(directory: str | Path) -> AEConfig:
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not valid JSON ({exc}); delete the folder and retrain") from exc
     version = meta.get("schema_version") if isinstance(meta, dict) else None
-    if version not in (1, AE_SCHEMA_VERSION):
+    if version not in (1, 2, AE_SCHEMA_VERSION):
         raise ValueError(
             f"{path}: field 'schema_version' is {version!r}, expected {AE_SCHEMA_VERSION}"
         )
     config = dict(meta.get("config", {}))
     if version == 1:  # written before ``downsample_layers`` existed: SAC-AE's single stride 2
         config.setdefault("downsample_layers", 1)
+    if version in (1, 2):  # written before ``arch`` existed: the conv autoencoder
+        config.setdefault("arch", "conv")
     try:
         return AEConfig.model_validate(config)
     except pydantic.ValidationError as exc:
@@ -398,18 +477,18 @@ def load_config(directory: str | Path) -> AEConfig:
 class FrozenEncoder:
     """A trained encoder in eval mode with frozen parameters: frames -> float32 embeddings."""
 
-    def __init__(self, encoder: Encoder, cfg: AEConfig):
+    def __init__(self, encoder: nn.Module, cfg: AEConfig):
         self.cfg = cfg
         self.net = encoder.eval().requires_grad_(False)
 
     @property
     def latent_dim(self) -> int:
-        return self.cfg.latent_dim
+        return self.cfg.embedding_dim
 
     def encode(self, frames: np.ndarray) -> np.ndarray:
         """uint8 (B, H, W, 3) -> float32 (B, latent_dim), in chunks of ``cfg.encode_batch``."""
         _check_frames(frames, self.cfg, "FrozenEncoder.encode frames")
-        out = np.empty((len(frames), self.cfg.latent_dim), dtype=np.float32)
+        out = np.empty((len(frames), self.cfg.embedding_dim), dtype=np.float32)
         with torch.inference_mode():
             for i in range(0, len(frames), self.cfg.encode_batch):
                 chunk = torch.from_numpy(
@@ -450,7 +529,7 @@ def load_encoder(directory: str | Path, expected: AEConfig | None = None) -> Fro
                 f"{f}={getattr(cfg, f)} (expected {getattr(expected, f)})" for f in diff
             )
             raise ValueError(f"{d / CONFIG_FILE}: encoder config mismatch: {detail}")
-    encoder = Encoder(cfg)
+    encoder = make_encoder(cfg)
     _load_state(d / ENCODER_FILE, encoder, cfg)
     return FrozenEncoder(encoder, cfg)
 

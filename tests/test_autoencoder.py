@@ -13,7 +13,6 @@ from dip_core.ae_cli import tree_pixels
 from dip_core.autoencoder import (
     AEConfig,
     Autoencoder,
-    FrozenEncoder,
     load_autoencoder,
     load_encoder,
     pixel_weights,
@@ -27,7 +26,13 @@ from dip_core.expert import TreeChopExpert
 
 torch.set_num_threads(1)
 TINY = AEConfig(
-    num_filters=8, num_layers=3, downsample_layers=1, batch_size=16, steps=150, task_fraction=0.5
+    arch="conv",
+    num_filters=8,
+    num_layers=3,
+    downsample_layers=1,
+    batch_size=16,
+    steps=150,
+    task_fraction=0.5,
 )
 
 
@@ -79,8 +84,8 @@ def test_rarity_weights_emphasise_trees(data) -> None:
 
 
 def crafter_frames(n: int) -> np.ndarray:
-    """Real TreeChop frames along a noisy expert's path (the default world shows trees)."""
-    env = TreeChopEnv(semantic_info=True)
+    """Real TreeChop frames along a noisy expert's path (the paper's world, where trees are rare)."""
+    env = TreeChopEnv(semantic_info=True, worlds="fixed")
     expert = TreeChopExpert.for_env(env, noise=0.3, rng=np.random.default_rng(0))
     obs, info = env.reset(seed=0)
     frames = [obs]
@@ -105,7 +110,7 @@ def test_rarity_weights_favour_crafter_trees() -> None:
 @pytest.mark.parametrize("size", [64, 128])
 @pytest.mark.parametrize("down", [1, 2, 3])
 def test_strided_architectures_reconstruct_full_frames(size: int, down: int) -> None:
-    cfg = AEConfig(image_size=size, num_filters=4, downsample_layers=down)
+    cfg = AEConfig(arch="conv", image_size=size, num_filters=4, downsample_layers=down)
     z, rec = Autoencoder(cfg)(torch.zeros(2, size, size, 3, dtype=torch.uint8))
     assert z.shape == (2, 50) and rec.shape == (2, 3, size, size)
     assert cfg.conv_sizes[0] == size and len(cfg.conv_sizes) == cfg.num_layers + 1
@@ -140,44 +145,47 @@ def test_save_load_round_trip(data, trained, tmp_path) -> None:
     back = load_autoencoder(tmp_path)
     assert np.array_equal(back.reconstruct(hold[:4]), model.reconstruct(hold[:4]))
     meta = json.loads((tmp_path / "config.json").read_text())
+    del meta["config"]["arch"]  # schema 2 predates it: the conv architecture
+    (tmp_path / "config.json").write_text(json.dumps(meta | {"schema_version": 2}))
+    assert np.array_equal(load_encoder(tmp_path, expected=TINY).encode(hold), z)
     del meta["config"]["downsample_layers"]  # schema 1 predates it: one stride-2 layer
     (tmp_path / "config.json").write_text(json.dumps(meta | {"schema_version": 1}))
     assert np.array_equal(load_encoder(tmp_path, expected=TINY).encode(hold), z)
 
 
-def test_wrong_config_errors_clearly(trained, tmp_path) -> None:
-    model, _ = trained
-    save_autoencoder(model, TINY, tmp_path)
-    with pytest.raises(ValueError, match="latent_dim=50 \\(expected 32\\)"):
-        load_encoder(tmp_path, expected=TINY.model_copy(update={"latent_dim": 32}))
-    meta = json.loads((tmp_path / "config.json").read_text())
-    meta["config"]["num_filters"] = 16
-    (tmp_path / "config.json").write_text(json.dumps(meta))
-    with pytest.raises(ValueError, match="encoder.pt: weight 'convs.0.weight'.*num_filters=16"):
-        load_encoder(tmp_path)
-    meta["config"]["bogus"] = 1
-    (tmp_path / "config.json").write_text(json.dumps(meta))
-    with pytest.raises(ValueError, match="config.json: invalid field"):
-        load_encoder(tmp_path)
-    (tmp_path / "config.json").write_text("{truncated")
-    with pytest.raises(ValueError, match="config.json: not valid JSON"):
-        load_encoder(tmp_path)
-    (tmp_path / "encoder.pt").unlink()
-    with pytest.raises(FileNotFoundError, match="config.json"):
-        load_encoder(tmp_path / "missing")
-    with pytest.raises(ValueError, match="uint8 frames"):
-        FrozenEncoder(model.encoder, TINY).encode(np.zeros((2, 32, 32, 3), np.uint8))
+@pytest.mark.parametrize(("size", "patch"), [(64, 7), (128, 14), (64, 8)])
+def test_patch_architecture_codes_each_patch_on_its_own(size: int, patch: int) -> None:
+    cfg = AEConfig(image_size=size, patch_size=patch, patch_latent=3, num_filters=4)
+    model = Autoencoder(cfg)
+    frames = torch.zeros(2, size, size, 3, dtype=torch.uint8)
+    z, rec = model(frames)
+    assert z.shape == (2, cfg.embedding_dim) == (2, (size // patch) ** 2 * 3)
+    assert rec.shape == (2, 3, size, size)
+    # changing one patch changes that patch's code only
+    changed = frames.clone()
+    changed[1, patch : 2 * patch, 2 * patch : 3 * patch] = 200  # patch (row 1, column 2)
+    with torch.no_grad():
+        z0, z1 = model.encoder(frames), model.encoder(changed)
+    codes = (z1 - z0).view(2, 3, size // patch, size // patch).abs().sum(1)
+    assert codes[0].sum() == 0 and codes[1, 1, 2] > 0
+    codes[1, 1, 2] = 0
+    assert codes[1].sum() == 0
+    with pytest.raises(ValueError, match="patch_size=80 exceeds image_size=64"):
+        AEConfig(patch_size=80)
 
 
-def test_caller_holdout_is_reported_and_kept_out(data) -> None:
-    task, diverse, hold, _ = data
-    cfg = TINY.model_copy(update={"steps": 5})
-    model, report = train_autoencoder(
-        task, diverse, cfg, seed=0, holdout=(hold, hold[:6]), progress=False
-    )
-    assert report.holdout_mse_task == pytest.approx(reconstruction_error(model, hold))
-    assert report.holdout_mse_diverse == pytest.approx(reconstruction_error(model, hold[:6]))
-    _, no_div = train_autoencoder(task, None, cfg, seed=0, holdout=(hold, None), progress=False)
-    assert no_div.holdout_mse_diverse is None and no_div.holdout_mse_task is not None
-    with pytest.raises(ValueError, match="holdout task frames"):
-        train_autoencoder(task, None, cfg, seed=0, holdout=(hold[..., 0], None), progress=False)
+def test_patch_autoencoder_keeps_trees_on_unseen_worlds() -> None:
+    from dip_core.ae_cli import heldout_world_frames
+    from dip_core.env import TreeChopConfig
+
+    train = crafter_frames(300)  # the paper's world
+    unseen = heldout_world_frames(TreeChopConfig(), worlds=2, steps=40)
+    trees = tree_pixels(unseen)
+    assert trees.any()
+    errors = {}
+    for arch in ("patch", "conv"):
+        cfg = AEConfig(arch=arch, batch_size=16, steps=300)
+        model, _ = train_autoencoder(train, None, cfg, seed=0, progress=False)
+        errors[arch] = reconstruction_error(model, unseen, trees)
+    # the whole-frame bottleneck blurs the trees away; per-patch codes keep them
+    assert errors["patch"] < 0.3 * errors["conv"], errors

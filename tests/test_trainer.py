@@ -16,32 +16,41 @@ import torch
 
 from dip_core.autoencoder import AEConfig, Autoencoder, save_autoencoder
 from dip_core.config import DipConfig, TrainConfig, load_config
-from dip_core.env import TreeChopEnv
+from dip_core.env import TreeChopConfig, TreeChopEnv
 from dip_core.recording import record_demos
 from dip_core.reward_model import RewardConfig
 from dip_core.runs import MetricsLog
 from dip_core.sac import SACConfig
 from dip_core.trainer import Trainer
 
-TINY_AE = AEConfig(num_filters=8, num_layers=2, latent_dim=16, steps=1)
+TINY_AE = AEConfig(arch="conv", num_filters=8, num_layers=2, latent_dim=16, steps=1)
 """An untrained tiny encoder: random conv features are enough to test the harness."""
+TEST_ENV = TreeChopConfig(train_worlds=40, heldout_worlds=8)
+"""Procedural worlds, a small pool (every world a run may see is generated when it starts)."""
+FIXED_ENV = TreeChopConfig(worlds="fixed")
 
 
 @pytest.fixture(scope="module")
 def assets(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
     root = tmp_path_factory.mktemp("assets")
-    record_demos(root / "demos", episodes=5, progress=False)
+    record_demos(root / "demos", episodes=5, config=TEST_ENV, progress=False)
+    record_demos(root / "demos_fixed", episodes=5, config=FIXED_ENV, progress=False)
     cfg = TINY_AE
     with torch.random.fork_rng():
         torch.manual_seed(0)
         save_autoencoder(Autoencoder(cfg), cfg, root / "encoder")
-    return {"demos": str(root / "demos"), "encoder": str(root / "encoder")}
+    return {
+        "demos": str(root / "demos"),
+        "demos_fixed": str(root / "demos_fixed"),
+        "encoder": str(root / "encoder"),
+    }
 
 
 def small_config(assets: dict[str, str], **overrides) -> TrainConfig:
     base = TrainConfig(
         demos=assets["demos"],
         encoder=assets["encoder"],
+        env=TEST_ENV,
         ae=TINY_AE,
         total_steps=600,
         num_envs=2,
@@ -49,6 +58,7 @@ def small_config(assets: dict[str, str], **overrides) -> TrainConfig:
         learning_starts=200,
         update_every=4,
         eval_episodes=0,
+        eval_train_episodes=0,
         checkpoint_every=10_000,
         sac=SACConfig(batch_size=32, hidden=32),
         reward=RewardConfig(hidden=16, max_iters=20, eval_every=10, ensemble_size=2),
@@ -135,7 +145,7 @@ def test_sac_baseline_does_read_task_reward(
 def test_dip_run_writes_store_metrics_and_checkpoint(assets, tmp_path: Path) -> None:
     from dip_core.store import PreferenceStore
 
-    cfg = small_config(assets, eval_episodes=2)
+    cfg = small_config(assets, eval_episodes=3, eval_train_episodes=2)
     result = Trainer(cfg, tmp_path / "run", progress=False).train()
     rows = MetricsLog.read(tmp_path / "run" / "metrics.jsonl")
     rounds = [r for r in rows if "reward/round" in r]
@@ -147,13 +157,28 @@ def test_dip_run_writes_store_metrics_and_checkpoint(assets, tmp_path: Path) -> 
     assert stats.pairs_by_kind.get("auto", 0) >= 2 * cfg.dip.pairs_per_round
     assert load_config(tmp_path / "run") == cfg
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert summary["steps"] == cfg.total_steps and result.sampled is not None
+    assert summary["steps"] == cfg.total_steps
+    held = result.evals["eval_heldout_sampled"]
+    assert held.split == "heldout" and set(held.world_seeds) == set(TEST_ENV.heldout_seeds[:3])
+    assert summary["eval_heldout_greedy"]["episodes"] == 3
+    assert summary["eval_train_sampled"]["episodes"] == 2
+    assert all(s in TEST_ENV.train_seeds for s in result.evals["eval_train_greedy"].world_seeds)
+    assert summary["worlds"] == {
+        "setting": "procedural",
+        "logs_target": 4,
+        "train_seeds": [TEST_ENV.train_seeds[0], TEST_ENV.train_seeds[-1]],
+        "heldout_seeds": [TEST_ENV.heldout_seeds[0], TEST_ENV.heldout_seeds[-1]],
+    }
     with pytest.raises(FileExistsError, match="--resume"):
         Trainer(cfg, tmp_path / "run", progress=False).train()
 
 
 def test_bc_imitates_demo_actions(assets, tmp_path: Path) -> None:
-    cfg = small_config(assets, method="bc", bc_steps=1500, eval_episodes=0)
+    # the paper's world: there the expert's action follows from the frame (in a new world it
+    # often heads for a tree out of view)
+    cfg = small_config(
+        assets, method="bc", bc_steps=1500, env=FIXED_ENV, demos=assets["demos_fixed"]
+    )
     trainer = Trainer(cfg, tmp_path / "bc", progress=False)
     trainer.train()
     demos = trainer.demos
@@ -217,12 +242,15 @@ def test_cli_rejects_bad_config(assets, tmp_path: Path) -> None:
 
 
 def test_short_run_beats_random_policy(assets, tmp_path: Path) -> None:
-    """A short SQIL run on the tiny untrained encoder already chops more than random play."""
+    """A short SQIL run on the tiny untrained encoder already chops more than random play (on
+    the paper's fixed world: a few thousand steps do not generalise across worlds)."""
     from dip_core.evaluate import evaluate
 
     cfg = small_config(
         assets,
         method="sqil",
+        env=FIXED_ENV,
+        demos=assets["demos_fixed"],
         total_steps=4000,
         num_envs=4,
         learning_starts=500,
@@ -236,20 +264,26 @@ def test_short_run_beats_random_policy(assets, tmp_path: Path) -> None:
         def act(self, z, *, greedy, rng):
             return rng.integers(0, 6, len(z))
 
-    episodes = 16
-    trained = evaluate(
-        trainer.agent, trainer.encoder, cfg.env, episodes=episodes, greedy=False, seed=3
-    )
-    uniform = evaluate(Uniform(), trainer.encoder, cfg.env, episodes=episodes, greedy=False, seed=3)
+    kw = {"episodes": 16, "greedy": False, "seed": 3, "split": "train"}
+    trained = evaluate(trainer.agent, trainer.encoder, cfg.env, **kw)
+    uniform = evaluate(Uniform(), trainer.encoder, cfg.env, **kw)
+    assert set(trained.world_seeds) == {FIXED_ENV.world_seed}
     assert trained.mean_logs > uniform.mean_logs + 0.5, (trained.logs, uniform.logs)
 
 
-def test_demos_of_another_world_are_refused(assets, tmp_path: Path) -> None:
+def test_demos_of_other_worlds_are_refused(assets, tmp_path: Path) -> None:
     from dip_core.demos import DatasetError
-    from dip_core.env import TreeChopConfig
 
-    cfg = small_config(assets, env=TreeChopConfig(world_seed=5))
+    fixed5 = TreeChopConfig(worlds="fixed", world_seed=5)
+    cfg = small_config(assets, env=fixed5)
+    with pytest.raises(DatasetError, match="env_config.worlds"):
+        Trainer(cfg, tmp_path / "run", progress=False)
+    cfg = small_config(assets, env=fixed5, demos=assets["demos_fixed"])
     with pytest.raises(DatasetError, match="env_config.world_seed"):
+        Trainer(cfg, tmp_path / "run", progress=False)
+    # a smaller pool than the demos were recorded for: some demo worlds are not training worlds
+    cfg = small_config(assets, env=TEST_ENV.model_copy(update={"train_worlds": 1}))
+    with pytest.raises(DatasetError, match=r"world_seed.*outside the training worlds"):
         Trainer(cfg, tmp_path / "run", progress=False)
 
 
