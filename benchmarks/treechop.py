@@ -1,23 +1,25 @@
-"""TreeChop: expert demos, BC, SAC (task reward), SQIL and DIP-RL side by side, as the paper reports.
+"""TreeChop: random, expert, BC, SAC (task reward), SQIL, DIP-RL and a PPO reference side by side.
 
-Per method: the paper's two figures (the most logs in any training episode, and mean logs per
-training episode) with percentages relative to SAC, and the final evaluation (mean logs with
-sampled and with greedy actions, share of episodes reaching 4 logs). The expert row is the demo
-dataset itself (its steps and logs). BC has no training episodes (it only fits the demos): its
-evaluation is reported, as in the paper. Each method and seed trains in its own run folder under
-``--out`` (``<method>-s<seed>``); a finished run with the same config is reused, an unfinished
-one resumes from its last checkpoint. Writes ``learning_curves.png`` (logs per training episode
-vs env step, smoothed, mean over seeds) and ``results.json`` into ``--out``. The last stdout line
-is one JSON object with the figures.
+Two settings (``--worlds``): ``procedural`` (default) trains on worlds drawn from the training
+pool and evaluates on the held-out worlds, never trained on; ``fixed`` is the paper's setting (one
+world in every episode; its demos live in ``datasets/treechop_demos_fixed``).
 
-    python benchmarks/treechop.py                        # defaults: 40k steps, 1 seed, ~20-40 min
+Per method: the final evaluation on held-out worlds and on training worlds (mean logs with sampled
+and with greedy actions, share of episodes reaching 4 logs) and the mean logs per training
+episode. ``random`` is a uniform random policy; ``expert`` the scripted expert that records the
+demos (it reads the world's map: a ceiling, not a learner); BC fits the demos only; ``ppo`` is
+Stable-Baselines3's PPO (CnnPolicy on pixels) trained on the **task reward**
+(``pip install -e ".[bench]"``): what a user who has a reward gets. Each method and seed trains
+in its own run folder under ``--out`` (``<method>-s<seed>``); a finished run with the same config
+is reused, an unfinished one resumes from its last checkpoint. Writes ``learning_curves.png``
+(logs per training episode vs env step, smoothed, mean over seeds) and ``results.json`` into
+``--out``. The last stdout line is one JSON object: per method ``heldout_sampled_mean_logs``,
+``heldout_greedy_mean_logs``, ``train_sampled_mean_logs`` and their per-seed values.
 
-    python benchmarks/treechop.py --steps 3000 --seeds 1 --eval-episodes 4   # smoke run, ~2 min
-    python benchmarks/treechop.py --steps 40000 --seeds 3 --methods sac,dip
-
-Sizing (2 shared cores, measured with train_speed.py): the dip loop runs ~100-150 env steps/s,
-SAC and SQIL a little faster (no reward rounds), BC ~15 s; at 40k steps a method takes ~5-7 min
-plus evaluation, so the default fits the hour even when the machine is twice as loaded.
+    python benchmarks/treechop.py                        # defaults: 40k steps, 1 seed
+    python benchmarks/treechop.py --steps 3000 --seeds 1 --eval-episodes 10   # smoke run
+    python benchmarks/treechop.py --steps 100000 --seeds 3 --methods random,bc,sqil,dip,ppo
+    python benchmarks/treechop.py --worlds fixed --steps 40000 --seeds 3   # the paper's setting
 """
 
 from __future__ import annotations
@@ -33,29 +35,165 @@ import numpy as np
 from _common import parse_set, print_json_last, with_overrides
 
 from dip_core.config import TrainConfig, load_config
-from dip_core.demos import load_manifest
+from dip_core.env import TreeChopConfig, TreeChopEnv
+from dip_core.evaluate import EvalResult, eval_worlds, evaluate
+from dip_core.expert import TreeChopExpert
+from dip_core.recording import rollout
 from dip_core.runs import MetricsLog
 from dip_core.train_cli import prepare
-from dip_core.trainer import Trainer
+from dip_core.trainer import EVAL_KINDS, Trainer, eval_key, worlds_record
 
-METHODS = ("expert", "bc", "sac", "sqil", "dip")
-LABELS = {"expert": "expert demos", "bc": "BC", "sac": "SAC (task reward)", "sqil": "SQIL",
-          "dip": "DIP-RL"}  # fmt: skip
+METHODS = ("random", "expert", "bc", "sac", "sqil", "dip", "ppo")
+LABELS = {"random": "uniform random", "expert": "scripted expert", "bc": "BC",
+          "sac": "SAC (task reward)", "sqil": "SQIL", "dip": "DIP-RL",
+          "ppo": "PPO (task reward)"}  # fmt: skip
+NO_TRAINING = ("random", "expert", "bc")
+"""Methods without training episodes of their own."""
 
 
-def expert_figures(demos: str) -> dict[str, Any]:
-    """The demo dataset's steps and logs (from its manifest: no frames are read)."""
-    eps = load_manifest(demos).episodes
-    logs = np.array([e.logs for e in eps])
-    steps = np.array([e.length for e in eps])
+def _eval_summary(evals: dict[str, EvalResult], target: int) -> dict[str, Any]:
     return {
-        "episodes": len(eps),
-        "mean_logs": float(logs.mean()),
-        "max_logs": int(logs.max()),
-        "success": float(np.mean(logs >= 4)),
-        "mean_steps": float(steps.mean()),
-        "max_steps": int(steps.max()),
+        key: {"mean_logs": r.mean_logs, "max_logs": r.max_logs, "success": r.success_rate(target)}
+        for key, r in evals.items()
     }
+
+
+def _episodes(cfg: TrainConfig, split: str) -> int:
+    return cfg.eval_episodes if split == "heldout" else cfg.eval_train_episodes
+
+
+class _Uniform:
+    def act(self, z, *, greedy, rng):
+        return rng.integers(0, 6, len(z))
+
+
+def random_summary(cfg: TrainConfig) -> dict[str, Any]:
+    """The uniform random policy under the final evaluation of every run (no learning)."""
+    from dip_core.autoencoder import load_encoder
+
+    encoder = load_encoder(cfg.encoder)
+    evals = {
+        eval_key(split, greedy): evaluate(
+            _Uniform(), encoder, cfg.env, episodes=_episodes(cfg, split), greedy=greedy,
+            seed=cfg.seed + 7, split=split,
+        )
+        for split, greedy in EVAL_KINDS
+    }  # fmt: skip
+    return {"method": "random", "seed": cfg.seed} | _eval_summary(evals, cfg.env.logs_target)
+
+
+def expert_summary(cfg: TrainConfig, noise: float = 0.1) -> dict[str, Any]:
+    """The scripted expert (the demos' policy, noise 0.1) on the evaluation worlds; it reads the
+    world's semantic map, so it is the ceiling of the task, not a learner."""
+    env = TreeChopEnv(cfg.env, semantic_info=True)
+    rng = np.random.default_rng([cfg.seed, 5])
+    expert = TreeChopExpert.for_env(env, noise=noise, rng=rng)
+    out: dict[str, Any] = {"method": "expert", "seed": cfg.seed}
+    for split in ("heldout", "train"):
+        worlds = eval_worlds(cfg.env, split, _episodes(cfg, split), cfg.seed + 7)
+        eps = [rollout(env, expert, seed=i, rng=rng, world_seed=w) for i, w in enumerate(worlds)]
+        r = EvalResult(tuple(e.logs for e in eps), tuple(e.length for e in eps), greedy=False)
+        out |= _eval_summary({eval_key(split, False): r}, cfg.env.logs_target)
+        out[eval_key(split, False)]["mean_steps"] = float(np.mean(r.lengths))
+    return out
+
+
+def _task_reward_env(env_cfg: TreeChopConfig):
+    """TreeChop with the task reward as the reward (the PPO reference only)."""
+    import gymnasium as gym
+
+    class TaskRewardEnv(gym.Wrapper):
+        def step(self, action):
+            obs, _, terminated, truncated, info = self.env.step(action)
+            return obs, float(info["task_reward"]), terminated, truncated, info
+
+    return TaskRewardEnv(TreeChopEnv(env_cfg))
+
+
+class _Pixels:
+    """Identity "encoder": evaluate() hands the PPO policy raw frames."""
+
+    def encode(self, frames: np.ndarray) -> np.ndarray:
+        return frames
+
+
+class _PPOPolicy:
+    def __init__(self, model) -> None:
+        self.model = model
+
+    def act(self, frames, *, greedy, rng):
+        actions, _ = self.model.predict(frames, deterministic=greedy)
+        return np.asarray(actions)
+
+
+def ppo_summary(cfg: TrainConfig, run_dir: Path, *, fresh: bool) -> dict[str, Any]:
+    """Stable-Baselines3 PPO (CnnPolicy, ``num_envs`` envs) on the task reward, evaluated like
+    every run. Settings measured on this task: n_steps 128, batch 256, 4 epochs, lr 2.5e-4, clip
+    0.1, entropy 0.01. Training episodes' logs go to ``metrics.jsonl`` for the curves."""
+    import time
+
+    try:
+        import torch
+        from stable_baselines3 import PPO
+        from stable_baselines3.common.callbacks import BaseCallback
+        from stable_baselines3.common.vec_env import DummyVecEnv
+    except ImportError as exc:
+        raise SystemExit(
+            f"--methods ppo needs Stable-Baselines3 ({exc}): pip install -e '.[bench]'"
+        ) from exc
+
+    summary_path = run_dir / "summary.json"
+    if fresh and run_dir.exists():
+        shutil.rmtree(run_dir)
+    if summary_path.is_file():
+        done = json.loads(summary_path.read_text())
+        if done.get("config") == cfg.model_dump(mode="json"):
+            print(f"reusing the finished run in {run_dir}", flush=True)
+            return done
+    shutil.rmtree(run_dir, ignore_errors=True)  # PPO does not resume: start over
+    run_dir.mkdir(parents=True)
+    metrics = MetricsLog(run_dir / "metrics.jsonl")
+    logs: list[int] = []
+
+    class EpisodeLogs(BaseCallback):
+        def _on_step(self) -> bool:
+            for done, info in zip(self.locals["dones"], self.locals["infos"], strict=True):
+                if done:
+                    logs.append(int(info["logs"]))
+                    metrics.write(self.num_timesteps, {"episode/logs": int(info["logs"])})
+            return True
+
+    print(f"training ppo (seed {cfg.seed}) in {run_dir}", flush=True)
+    torch.set_num_threads(cfg.threads)
+    venv = DummyVecEnv([lambda: _task_reward_env(cfg.env)] * cfg.num_envs)
+    venv.seed(cfg.seed)
+    model = PPO(
+        "CnnPolicy", venv, n_steps=128, batch_size=256, n_epochs=4, learning_rate=2.5e-4,
+        clip_range=0.1, ent_coef=0.01, seed=cfg.seed, device="cpu", verbose=0,
+    )  # fmt: skip
+    t0 = time.time()
+    model.learn(cfg.total_steps, callback=EpisodeLogs())
+    seconds = time.time() - t0
+    metrics.close()
+    model.save(run_dir / "ppo.zip")
+    evals = {}
+    for split, greedy in EVAL_KINDS:
+        torch.manual_seed(cfg.seed + 7)
+        evals[eval_key(split, greedy)] = evaluate(
+            _PPOPolicy(model), _Pixels(), cfg.env, episodes=_episodes(cfg, split), greedy=greedy,
+            seed=cfg.seed + 7, split=split,
+        )  # fmt: skip
+    summary = {
+        "method": "ppo",
+        "seed": cfg.seed,
+        "training_episodes": len(logs),
+        "training_mean_logs": float(np.mean(logs)) if logs else 0.0,
+        "training_max_logs": max(logs) if logs else 0,
+        "worlds": worlds_record(cfg.env),
+        "seconds": round(seconds, 1),
+    } | _eval_summary(evals, cfg.env.logs_target)
+    summary_path.write_text(json.dumps(summary | {"config": cfg.model_dump(mode="json")}))
+    return summary
 
 
 def _same_config(run_dir: Path, cfg: TrainConfig) -> bool:
@@ -107,35 +245,27 @@ def _mean(values: list[float | None]) -> float | None:
 
 
 def aggregate(summaries: list[dict[str, Any]]) -> dict[str, Any]:
-    """Mean over seeds of a method's figures (training figures are None for BC)."""
-    bc = summaries[0]["method"] == "bc"
+    """Mean over seeds of a method's figures, with the per-seed values of the evaluations."""
+    trains = summaries[0]["method"] not in NO_TRAINING
 
-    def ev(kind: str, key: str) -> float | None:
-        return _mean([(s[f"eval_{kind}"] or {}).get(key) for s in summaries])
+    def per_seed(name: str, key: str = "mean_logs") -> list[float | None]:
+        return [(s.get(name) or {}).get(key) for s in summaries]
 
-    return {
+    out: dict[str, Any] = {
         "seeds": len(summaries),
-        "training_episodes": None if bc else _mean([s["training_episodes"] for s in summaries]),
-        "max_logs": None if bc else _mean([s["training_max_logs"] for s in summaries]),
-        "mean_logs": None if bc else _mean([s["training_mean_logs"] for s in summaries]),
-        "eval_sampled_mean_logs": ev("sampled", "mean_logs"),
-        "eval_sampled_success": ev("sampled", "success"),
-        "eval_greedy_mean_logs": ev("greedy", "mean_logs"),
-        "eval_greedy_success": ev("greedy", "success"),
-        "seconds": _mean([s["seconds"] for s in summaries]),
-        "per_seed": summaries,
+        "training_episodes": _mean([s["training_episodes"] for s in summaries]) if trains else None,
+        "max_logs": _mean([s["training_max_logs"] for s in summaries]) if trains else None,
+        "mean_logs": _mean([s["training_mean_logs"] for s in summaries]) if trains else None,
     }
-
-
-def add_relative_to_sac(results: dict[str, dict[str, Any]]) -> None:
-    """``<figure>_pct_sac``: 100 * value / SAC's value (None without SAC or when SAC's is 0)."""
-    sac = results.get("sac")
-    keys = ("max_logs", "mean_logs", "eval_sampled_mean_logs", "eval_greedy_mean_logs")
-    for figures in results.values():
-        for key in keys:
-            ref, value = (sac or {}).get(key), figures.get(key)
-            ok = ref not in (None, 0) and value is not None
-            figures[f"{key}_pct_sac"] = 100.0 * value / ref if ok else None
+    for split, greedy in EVAL_KINDS:
+        name = eval_key(split, greedy)
+        short = name.removeprefix("eval_")
+        out[f"{short}_mean_logs"] = _mean(per_seed(name))
+        out[f"{short}_success"] = _mean(per_seed(name, "success"))
+        out[f"{short}_mean_logs_per_seed"] = per_seed(name)
+    out["seconds"] = _mean([s.get("seconds") for s in summaries])
+    out["per_seed"] = summaries
+    return out
 
 
 def _cell(value: float | None, pct: float | None = None, fmt: str = ".2f") -> str:
@@ -144,32 +274,28 @@ def _cell(value: float | None, pct: float | None = None, fmt: str = ".2f") -> st
     return f"{value:{fmt}}" + (f" ({pct:.0f}%)" if pct is not None else "")
 
 
-def print_table(results: dict[str, dict[str, Any]], steps: int) -> None:
-    print(f"\nTreeChop, {steps} env steps per run; (%) = relative to SAC on the task reward")
-    head = (f"{'method':<18} {'seeds':>5} {'episodes':>8} {'max logs (train)':>17}"
-            f" {'mean logs/ep (train)':>21} {'eval sampled':>15} {'eval greedy':>15} {'time s':>7}")  # fmt: skip
+def _eval_cell(f: dict[str, Any], key: str) -> str:
+    v, rate = f.get(f"{key}_mean_logs"), f.get(f"{key}_success")
+    return "-" if v is None else f"{v:.2f} [{100 * (rate or 0):.0f}%]"
+
+
+def print_table(results: dict[str, dict[str, Any]], steps: int, worlds: str) -> None:
+    held = "held-out" if worlds == "procedural" else "fixed world"
+    print(f"\nTreeChop ({worlds} worlds), {steps} env steps per run; means over seeds")
+    head = (f"{'method':<18} {'seeds':>5} {held + ' sampled':>20} {'greedy':>12}"
+            f" {'train worlds':>13} {'logs/ep (train)':>16} {'time s':>7}  {held} sampled per seed")  # fmt: skip
     print(head)
     print("-" * len(head))
     for method, f in results.items():
-        if method == "expert":
-            print(f"{LABELS[method]:<18} {'-':>5} {f['episodes']:>8} {f['max_logs']:>17}"
-                  f" {f['mean_logs']:>21.2f} {'-':>15} {'-':>15} {'-':>7}"
-                  f"   ({f['mean_steps']:.1f} steps/demo, max {f['max_steps']})")  # fmt: skip
-            continue
-        sampled = (
-            _cell(f["eval_sampled_mean_logs"]) + f" [{100 * (f['eval_sampled_success'] or 0):.0f}%]"
-        )
-        greedy = (
-            _cell(f["eval_greedy_mean_logs"]) + f" [{100 * (f['eval_greedy_success'] or 0):.0f}%]"
-        )
+        seeds = ", ".join("-" if v is None else f"{v:.2f}"
+                          for v in f["heldout_sampled_mean_logs_per_seed"])  # fmt: skip
         print(
-            f"{LABELS[method]:<18} {f['seeds']:>5} {_cell(f['training_episodes'], fmt='.0f'):>8}"
-            f" {_cell(f['max_logs'], f['max_logs_pct_sac'], '.1f'):>17}"
-            f" {_cell(f['mean_logs'], f['mean_logs_pct_sac']):>21}"
-            f" {sampled:>15} {greedy:>15} {_cell(f['seconds'], fmt='.0f'):>7}"
+            f"{LABELS[method]:<18} {f['seeds']:>5} {_eval_cell(f, 'heldout_sampled'):>20}"
+            f" {_eval_cell(f, 'heldout_greedy'):>12} {_eval_cell(f, 'train_sampled'):>13}"
+            f" {_cell(f['mean_logs']):>16} {_cell(f['seconds'], fmt='.0f'):>7}  {seeds}"
         )
-    print("eval: mean logs [share of episodes reaching 4 logs]; BC trains on demos only (no"
-          " training episodes)")  # fmt: skip
+    print("mean logs [share of episodes reaching 4 logs]; train worlds: sampled actions;"
+          " random, expert and BC have no training episodes")  # fmt: skip
 
 
 def plot_curves(
@@ -194,11 +320,11 @@ def plot_curves(
         (line,) = ax.plot(grid, mean, label=LABELS[method], lw=2)
         if len(per_seed) > 1:
             ax.fill_between(grid, lo, hi, color=line.get_color(), alpha=0.15)
-    if "expert" in results:
-        ax.axhline(results["expert"]["mean_logs"], ls="--", c="k", lw=1, label="expert demos")
-    bc = (results.get("bc") or {}).get("eval_sampled_mean_logs")
-    if bc is not None:
-        ax.axhline(bc, ls=":", c="tab:gray", lw=1.5, label="BC (final eval, sampled)")
+    for method, style in (("expert", "--"), ("bc", ":"), ("random", "-.")):
+        level = (results.get(method) or {}).get("heldout_sampled_mean_logs")
+        if level is not None:
+            ax.axhline(level, ls=style, c="k" if method == "expert" else "tab:gray", lw=1.2,
+                       label=f"{LABELS[method]} (held-out eval, sampled)")  # fmt: skip
     ax.set_xlabel("env step")
     ax.set_ylabel(f"logs per training episode (mean of last {smooth} episodes)")
     ax.set_ylim(0, 4.3)
@@ -218,7 +344,10 @@ def _parse_args() -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=40_000, help="env steps per run (not BC)")
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--methods", default=",".join(METHODS), help=f"comma list of {METHODS}")
-    p.add_argument("--eval-episodes", type=int, default=20, help="each of sampled and greedy")
+    p.add_argument("--worlds", choices=("procedural", "fixed"), default="procedural")
+    p.add_argument("--eval-episodes", type=int, default=100,
+                   help="held-out episodes of each of sampled and greedy (one per world)")  # fmt: skip
+    p.add_argument("--eval-train-episodes", type=int, default=20)
     p.add_argument("--out", type=Path, default=Path("runs/bench-treechop"))
     p.add_argument("--smooth", type=int, default=20, help="episodes in the curves' moving mean")
     p.add_argument("--fresh", action="store_true", help="delete existing run folders first")
@@ -236,7 +365,15 @@ def _parse_args() -> argparse.Namespace:
 
 
 def _base_config(args: argparse.Namespace) -> TrainConfig:
-    overrides: dict[str, Any] = {"total_steps": args.steps, "eval_episodes": args.eval_episodes}
+    overrides: dict[str, Any] = {
+        "total_steps": args.steps,
+        "eval_episodes": args.eval_episodes,
+        "eval_train_episodes": args.eval_train_episodes,
+        "env.worlds": args.worlds,
+    }
+    if args.worlds == "fixed":  # the paper's world has demos and an encoder of its own
+        overrides["demos"] = "datasets/treechop_demos_fixed"
+        overrides["encoder"] = "runs/autoencoder-fixed"
     if args.encoder:
         overrides["encoder"] = args.encoder
     if args.ae_steps is not None:
@@ -253,24 +390,30 @@ def main() -> None:
     results: dict[str, dict[str, Any]] = {}
     curves: dict[str, np.ndarray] = {}
     for method in args.methods:
-        if method == "expert":
-            results[method] = expert_figures(base.demos)
-            continue
         summaries = []
         for seed in range(args.seeds):
-            cfg = with_overrides(base, {"method": method, "seed": seed})
-            summaries.append(run_one(cfg, args.out / f"{method}-s{seed}", fresh=args.fresh))
+            if method in ("random", "expert"):
+                cfg = with_overrides(base, {"seed": seed})
+                summaries.append((random_summary if method == "random" else expert_summary)(cfg))
+                continue
+            cfg = with_overrides(base, {"method": "sac" if method == "ppo" else method,
+                                        "seed": seed})  # fmt: skip
+            run_dir = args.out / f"{method}-s{seed}"
+            if method == "ppo":
+                summaries.append(ppo_summary(cfg, run_dir, fresh=args.fresh))
+            else:
+                summaries.append(run_one(cfg, run_dir, fresh=args.fresh))
         results[method] = aggregate(summaries)
-        if method != "bc":
+        if method not in NO_TRAINING:
             runs = [args.out / f"{method}-s{s}" for s in range(args.seeds)]
             curves[method] = np.stack([learning_curve(r, grid, args.smooth) for r in runs])
-    add_relative_to_sac(results)
-    print_table(results, args.steps)
+    print_table(results, args.steps, args.worlds)
     png = plot_curves(curves, grid, results, args.out / "learning_curves.png", args.smooth)
     payload = {
         "benchmark": "treechop",
         "steps": args.steps,
         "seeds": args.seeds,
+        "worlds": worlds_record(base.env),
         "eval_episodes": args.eval_episodes,
         "encoder": base.encoder,
         "results": {m: {k: v for k, v in f.items() if k != "per_seed"} for m, f in results.items()},
