@@ -485,6 +485,11 @@ class FrozenEncoder:
     def latent_dim(self) -> int:
         return self.cfg.embedding_dim
 
+    @property
+    def patch_grid(self) -> tuple[int, int] | None:
+        """(patches per side, codes per patch) of a patch encoder; None for the conv one."""
+        return (self.cfg.patches, self.cfg.patch_latent) if self.cfg.arch == "patch" else None
+
     def encode(self, frames: np.ndarray) -> np.ndarray:
         """uint8 (B, H, W, 3) -> float32 (B, latent_dim), in chunks of ``cfg.encode_batch``."""
         _check_frames(frames, self.cfg, "FrozenEncoder.encode frames")

@@ -15,11 +15,17 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from dip_core.autoencoder import AEConfig
 from dip_core.demos import write_atomic
 from dip_core.env import TreeChopConfig
-from dip_core.reward_model import RewardConfig
+from dip_core.reward_model import PatchWindow, RewardConfig
 from dip_core.sac import SACConfig
 from dip_core.teacher import TeacherConfig
 
 Method = Literal["dip", "sqil", "sac", "bc"]
+TREECHOP_REWARD_VIEW = (
+    PatchWindow(rows=(2, 5), cols=(3, 6)),
+    PatchWindow(rows=(7, 9), cols=(0, 9)),
+)
+"""The reward model's view of a TreeChop frame (9x9 patches of 7 px): the 3x3 patches around the
+player (row 3, column 4) and the two inventory rows."""
 CONFIG_NAME = "config.json"
 CONFIG_SCHEMA_VERSION = 1
 
@@ -104,8 +110,11 @@ class TrainConfig(BaseModel):
     """Torch CPU threads."""
     sac: SACConfig = SACConfig(hidden=128)
     """Discrete SAC; 128 hidden units (not 256) cost a third per update on a CPU core."""
-    reward: RewardConfig = RewardConfig(reward_l2=1.0, hidden=128, max_iters=100, eval_every=25)
-    """Reward model; fewer iterations than a from-scratch fit, since each round warm-starts."""
+    reward: RewardConfig = RewardConfig(
+        reward_l2=1.0, hidden=128, max_iters=100, eval_every=25, view=TREECHOP_REWARD_VIEW
+    )
+    """Reward model; fewer iterations than a from-scratch fit, since each round warm-starts. It
+    sees the 3x3 patches around the player and the inventory rows (``TREECHOP_REWARD_VIEW``)."""
     dip: DipConfig = DipConfig()
     teacher: TeacherConfig | None = None
     """A simulated teacher answering agent-vs-agent queries from the task reward (``dip`` only;

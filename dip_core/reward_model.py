@@ -32,6 +32,36 @@ from dip_core.nets import EnsembleMLP, seeded_generator
 logger = logging.getLogger(__name__)
 
 
+class PatchWindow(pydantic.BaseModel):
+    """A rectangle of an embedding's patches (rows and columns, half-open ranges)."""
+
+    model_config = pydantic.ConfigDict(frozen=True, extra="forbid")
+
+    rows: tuple[int, int]
+    cols: tuple[int, int]
+
+    @pydantic.model_validator(mode="after")
+    def _ordered(self) -> PatchWindow:
+        for name, (lo, hi) in (("rows", self.rows), ("cols", self.cols)):
+            if not 0 <= lo < hi:
+                raise ValueError(f"{name}={[lo, hi]}: expected 0 <= start < stop")
+        return self
+
+
+def view_index(view: tuple[PatchWindow, ...], patches: int, codes: int) -> np.ndarray:
+    """Embedding dims of the patches in ``view``, for a patch encoder's layout (codes, rows,
+    columns) with ``patches`` per side and ``codes`` values per patch."""
+    cells = sorted({(r, c) for w in view for r in range(*w.rows) for c in range(*w.cols)})
+    for r, c in cells:
+        if r >= patches or c >= patches:
+            raise ValueError(
+                f"reward view: patch (row {r}, column {c}) is outside the encoder's"
+                f" {patches}x{patches} patch grid"
+            )
+    flat = np.array([r * patches + c for r, c in cells])
+    return (np.arange(codes)[:, None] * patches * patches + flat[None, :]).reshape(-1)
+
+
 class RewardConfig(pydantic.BaseModel):
     """Reward model and reward training settings."""
 
@@ -59,6 +89,10 @@ class RewardConfig(pydantic.BaseModel):
     """Stop after this many evaluations without a held-out loss improvement; keep the best."""
     normalise: bool = True
     """Standardise ``reward`` with the mean/std of the raw reward over the training transitions."""
+    view: tuple[PatchWindow, ...] | None = None
+    """Patches of a patch encoder's embedding the model sees (``None``: the whole embedding). A
+    window around the agent keeps the reward on what the agent does: with the whole frame, a
+    demo-vs-agent model can tell demos apart by their worlds' layout alone."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,15 +164,37 @@ class RewardTrainReport:
 
 
 class RewardModel(nn.Module):
-    """Ensemble MLP ``r(z, a)`` on embeddings and one-hot actions."""
+    """Ensemble MLP ``r(z, a)`` on embeddings and one-hot actions.
 
-    def __init__(self, emb_dim: int, n_actions: int, cfg: RewardConfig | None = None, *, seed=0):
+    ``patch_grid=(patches, codes)`` describes a patch encoder's embedding; with ``cfg.view`` the
+    model reads only those patches' dims.
+    """
+
+    def __init__(
+        self,
+        emb_dim: int,
+        n_actions: int,
+        cfg: RewardConfig | None = None,
+        *,
+        seed=0,
+        patch_grid: tuple[int, int] | None = None,
+    ):
         super().__init__()
         self.cfg = cfg or RewardConfig()
         self.emb_dim, self.n_actions = emb_dim, n_actions
         c = self.cfg
+        index = None
+        if c.view is not None:
+            if patch_grid is None:
+                raise ValueError(
+                    "reward.view needs a patch encoder (ae.arch='patch'); set reward.view=null"
+                    " for this encoder"
+                )
+            index = torch.from_numpy(view_index(c.view, *patch_grid))
+        self.input_index = index
+        in_dim = emb_dim if index is None else len(index)
         g = seeded_generator(seed)
-        self.net = EnsembleMLP(c.ensemble_size, emb_dim + n_actions, c.hidden, 1, c.n_hidden, g)
+        self.net = EnsembleMLP(c.ensemble_size, in_dim + n_actions, c.hidden, 1, c.n_hidden, g)
         self.register_buffer("norm_mean", torch.zeros(()))
         self.register_buffer("norm_std", torch.ones(()))
 
@@ -150,6 +206,8 @@ class RewardModel(nn.Module):
         With ``per_member`` the inputs carry a leading member axis, (k, *batch, D) and
         (k, *batch), and member ``i`` scores its own rows.
         """
+        if self.input_index is not None:
+            z = z.index_select(-1, self.input_index)
         x = torch.cat([z, F.one_hot(a.long(), self.n_actions).to(z.dtype)], dim=-1)
         k = self.cfg.ensemble_size
         if per_member:

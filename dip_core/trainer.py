@@ -190,7 +190,11 @@ class Trainer:
             self.run.store, clip_cap_bytes=int(self.cfg.dip.clip_cap_mb * 2**20)
         )
         self.reward_model = RewardModel(
-            self.encoder.latent_dim, len(ACTION_NAMES), self.cfg.reward, seed=self.cfg.seed
+            self.encoder.latent_dim,
+            len(ACTION_NAMES),
+            self.cfg.reward,
+            seed=self.cfg.seed,
+            patch_grid=self.encoder.patch_grid,
         )
         assert self.demos is not None
         self.rounds = PreferenceRounds(

@@ -111,3 +111,36 @@ def test_soft_targets_and_relabel_hook(trained) -> None:
         assert torch.allclose(batch.r, model.reward(batch.z, batch.a))
     with pytest.raises(ValueError, match="right_act"):
         PreferencePairs(emb, act, emb, act[:2], np.ones(3, np.float32), np.ones(3, np.float32))
+
+
+def test_reward_view_reads_only_the_patches_in_its_windows() -> None:
+    from dip_core.autoencoder import AEConfig, PatchEncoder
+    from dip_core.reward_model import PatchWindow
+
+    ae = AEConfig(patch_latent=3, num_filters=4)
+    encoder = PatchEncoder(ae)
+    view = (PatchWindow(rows=(2, 5), cols=(3, 6)), PatchWindow(rows=(7, 9), cols=(0, 9)))
+    cfg = RewardConfig(hidden=8, ensemble_size=2, view=view)
+    grid = (ae.patches, ae.patch_latent)
+    model = RewardModel(ae.embedding_dim, A, cfg, seed=0, patch_grid=grid)
+    assert model.input_index.numel() == (9 + 18) * 3
+    frames = torch.zeros(1, 64, 64, 3, dtype=torch.uint8)
+    act = torch.zeros(1, dtype=torch.int64)
+
+    def reward_with(row: int, col: int) -> float:
+        changed = frames.clone()
+        changed[0, 7 * row : 7 * row + 7, 7 * col : 7 * col + 7] = 255  # one 7-px patch
+        with torch.no_grad():
+            return float(model.reward(encoder(changed), act)) - float(model.reward(z0, act))
+
+    with torch.no_grad():
+        z0 = encoder(frames)
+    assert reward_with(0, 0) == 0.0 and reward_with(3, 8) == 0.0  # outside the view
+    assert reward_with(3, 4) != 0.0 and reward_with(8, 1) != 0.0  # the player's patch, inventory
+    with pytest.raises(ValueError, match="needs a patch encoder"):
+        RewardModel(ae.embedding_dim, A, cfg, seed=0)
+    with pytest.raises(ValueError, match=r"patch \(row 9, column 0\) is outside"):
+        RewardModel(ae.embedding_dim, A, cfg.model_copy(update={"view": (
+            PatchWindow(rows=(9, 10), cols=(0, 1)),)}), seed=0, patch_grid=grid)  # fmt: skip
+    with pytest.raises(ValueError, match="0 <= start < stop"):
+        PatchWindow(rows=(3, 3), cols=(0, 1))
