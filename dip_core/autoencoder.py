@@ -1,40 +1,36 @@
-"""SAC-AE-style convolutional autoencoder, trained once and frozen as the frame encoder.
+"""The frame autoencoder, trained once and frozen as the frame encoder.
 
-Encoder: ``num_layers`` conv layers x ``num_filters`` (3x3, the first ``downsample_layers`` with
-stride 2), FC -> LayerNorm -> tanh, 50-d latent. Decoder: FC -> deconvs mirroring the encoder.
-Regularisation as in SAC-AE: L2 on the latent and weight decay on the decoder. SAC-AE (Yarats et
-al.) uses 4 x 32 filters with one stride-2 layer; the defaults here use two stride-2 layers
-(64 -> 31 -> 15 -> 13 -> 11), ~3x cheaper per step on CPU, for the reasons measured below.
+Two architectures (``AEConfig.arch``):
 
-DESIGN.md: with plain MSE the reconstructions blurred the trees away (small, rare objects are a
-tiny share of the pixels). The default loss therefore weights each pixel by the rarity of its
-colour in the batch (``loss_weighting="rarity"``): colours are quantised to 3 bits per channel,
-counted over the batch, and a pixel gets weight ``frequency ** -rarity_power`` (normalised to mean
-1 over the batch, clipped at ``max_weight``). ``"deviation"`` weights by the distance from the
-batch's per-position median frame instead (changing pixels); ``"mse"`` is the plain baseline.
+- ``patch`` (default): every non-overlapping ``patch_size`` square of the frame is encoded on its
+  own (a conv with kernel = stride = patch size, then a 1x1 conv to ``patch_latent`` codes, tanh)
+  and decoded by the mirror image; the embedding is all patch codes side by side (9 x 9 patches x
+  8 codes = 648 values at 64 px with 7-px patches, Crafter's tile size). A tree tile gets codes
+  of its own instead of competing with the whole frame for one bottleneck.
+- ``conv``: SAC-AE's encoder (Yarats et al.): ``num_layers`` conv layers x ``num_filters`` (3x3,
+  the first ``downsample_layers`` with stride 2), FC -> LayerNorm -> tanh, ``latent_dim`` values;
+  the decoder mirrors it.
 
-Measured on real TreeChop frames (21 demo episodes + 36 diverse worlds for training; 4 demo
-episodes and 4 worlds held out; tree pixels found exactly from the tree texture, see
-``dip_core.ae_cli``; 1 torch thread, seed 0, 1 run each). Tree tiles are ~1.3% of the pixels of
-task frames; rarity weights (power 0.5) give them ~3.7x the mean weight of other pixels.
+Regularisation as in SAC-AE: L2 on the latent and weight decay on the decoder. The loss weights
+each pixel by the rarity of its colour in the batch (``loss_weighting="rarity"``): colours are
+quantised to 3 bits per channel, counted over the batch, and a pixel gets weight
+``frequency ** -rarity_power`` (normalised to mean 1, clipped at ``max_weight``); ``"deviation"``
+weights by the distance from the batch's per-position median frame, ``"mse"`` is plain.
 
-| config (batch 32)                         | steps | task MSE | tree-px MSE | probe bal. acc |
-|-------------------------------------------|-------|----------|-------------|----------------|
-| mean training frame                       |   -   | 0.0192   | 0.0397      |  -             |
-| SAC-AE (32 f, 1 stride-2), rarity 0.5     |  700  | 0.0122   | 0.0207      | 0.82           |
-| 32 f, 2 stride-2, plain MSE               | 2200  | 0.0045   | 0.0255      | 0.84           |
-| 32 f, 2 stride-2, rarity 0.5 (default)    | 2200  | 0.0062   | 0.0162      | 0.86           |
-| 32 f, 2 stride-2, rarity 1.0              | 2200  | 0.0181   | 0.0162      | 0.68           |
-| 32 f, 2 stride-2, deviation from median   | 2200  | 0.0086   | 0.0191      | 0.83           |
+Measured on TreeChop frames (``dip-rl pretrain-ae``; 25 demos and 40 diverse episodes, each in
+its own training world; 15% of the episodes held out, plus frames of 12 held-out evaluation
+worlds; 2,000 steps of batch 32, 1 thread, seed 0). The probe is a class-balanced logistic
+regression on the embeddings predicting "a tree is on a tile next to the player":
 
-Step cost (1 thread, batch 32, idle machine): SAC-AE 190 ms, 2 stride-2 layers 61 ms (16 filters:
-29 ms), so the same ~2 minutes buy 700 vs 2200 steps. The probe is a class-balanced logistic
-regression on the 50-d embeddings predicting "a tree is on a tile next to the player" (9% of
-held-out frames). With the default the reconstructions show terrain, water, stone, the player and
-the inventory digits; trees appear as dark smudges on the right tiles, blurred, not as tree
-textures (looked at in ``save_reconstructions`` PNGs). Plain MSE leaves them fainter (tree-pixel
-error +57%); power 1.0 does not help the trees and wrecks the rest (and the probe). Trees are
-only partly kept at this budget: the step budget, not the loss, is the main limit.
+| architecture                          | train s | tree-pixel MSE | probe, held-out episodes | probe, held-out worlds |
+|---------------------------------------|---------|----------------|--------------------------|------------------------|
+| conv, 32 f, 2 stride-2, 50-d (before) | ~120    | 0.016          | 0.75-0.86                | -                      |
+| patch 7 px, 4 codes (324-d)           | 17.9    | 0.0003         | 0.954                    | -                      |
+| patch 7 px, 8 codes (648-d, default)  | 17.5    | 0.0000         | 0.992                    | 0.984                  |
+| patch 7 px, 16 codes (1296-d)         | 19.7    | 0.0001         | 0.995                    | -                      |
+
+With the conv bottleneck trees came out as dark smudges; the patch model's reconstructions show
+every tree texture (``reconstructions.png`` of the encoder folder).
 """
 
 from __future__ import annotations

@@ -35,8 +35,10 @@ class DipConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    segment_length: int = Field(20, ge=2)
-    """Steps per preference segment (BASALT 2021 NotYourRL entry: 20)."""
+    segment_length: int = Field(10, ge=2)
+    """Steps per preference segment. A segment lies within one episode, and on procedural
+    worlds the expert needs a median 15 steps: with 20 (BASALT 2021 NotYourRL) only 8 of 25
+    demos were long enough to give a demo segment; with 10 all are."""
     reward_every: int = Field(2500, ge=100)
     """Env steps between reward rounds (auto-label new pairs, retrain from the store)."""
     first_round_at: int = Field(1000, ge=1)
@@ -53,6 +55,13 @@ class DipConfig(BaseModel):
     """Weight of a human (or teacher) label in the reward loss, relative to an auto label."""
     clip_cap_mb: float = Field(256.0, gt=0)
     """Cap on the store's clip bytes (oldest clips not referenced by people are evicted)."""
+    auto_confidence: float = Field(1.0, gt=0.5, le=1)
+    """P(demo segment preferred) that an auto label trains on; the paper: 1. Below 1 (soft
+    labels) the model stops pushing a pair apart once it ranks it with that confidence."""
+    catch_up_ties: bool = False
+    """Train on an auto pair as a tie (0.5) while the model, before its refit, already rates
+    the agent segment at or above the demo segment: once the agent acts like the demos, the
+    model need not separate them on spurious cues. Off: the paper's rule."""
     fit_threads: int = Field(1, ge=1)
     """Torch threads of the reward fit (the envs are idle meanwhile). 2 saved 0.3 s of a 1.3 s
     fit on an idle 2-core machine, but with another process busy the fit took 9-10 s: OpenMP
@@ -111,10 +120,16 @@ class TrainConfig(BaseModel):
     sac: SACConfig = SACConfig(hidden=128)
     """Discrete SAC; 128 hidden units (not 256) cost a third per update on a CPU core."""
     reward: RewardConfig = RewardConfig(
-        reward_l2=1.0, hidden=128, max_iters=100, eval_every=25, view=TREECHOP_REWARD_VIEW
+        reward_l2=1.0,
+        hidden=128,
+        max_iters=100,
+        eval_every=25,
+        patience=2,
+        view=TREECHOP_REWARD_VIEW,
     )
-    """Reward model; fewer iterations than a from-scratch fit, since each round warm-starts. It
-    sees the 3x3 patches around the player and the inventory rows (``TREECHOP_REWARD_VIEW``)."""
+    """Reward model; fewer iterations than a from-scratch fit, since each round warm-starts
+    (patience 2 of 4 checks, so early stopping can fire). It sees the 3x3 patches around the
+    player and the inventory rows (``TREECHOP_REWARD_VIEW``)."""
     dip: DipConfig = DipConfig()
     teacher: TeacherConfig | None = None
     """A simulated teacher answering agent-vs-agent queries from the task reward (``dip`` only;

@@ -38,6 +38,9 @@ from dip_core.teacher import answerable_pairs
 
 DIAGNOSTIC_HOLDOUT = 0.1
 """Share of pairs (a fixed hash of the pair id) never trained on: the diagnostics' held-out set."""
+STOPPING_HOLDOUT = 0.1
+"""Share of the other pairs (another fixed hash) kept for the fit's early stopping: the same
+pairs every round, so a warm-started model is never scored on pairs it trained on before."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,10 +172,15 @@ class PreferenceRounds:
         self._add_queries()
         data = self.store.preference_data(human_weight=d.human_weight)
         held = holdout_mask(data.pair_ids, DIAGNOSTIC_HOLDOUT)
+        stopping = holdout_mask(data.pair_ids[~held], STOPPING_HOLDOUT, salt=1)
+        # Scored before the refit, on pairs the model has not trained on yet.
+        agent_preferred = self._agent_preferred(bulk)
         threads = torch.get_num_threads()
         torch.set_num_threads(max(threads, d.fit_threads))
+        targets, caught_up = self._auto_targets(data)
         try:
-            report = train_reward(self.model, _rows(data, ~held), self.cfg.reward, self.rng)
+            rows = _rows(data, ~held, targets)
+            report = train_reward(self.model, rows, self.cfg.reward, self.rng, holdout=stopping)
         finally:
             torch.set_num_threads(threads)
         self.rounds += 1
@@ -185,7 +193,8 @@ class PreferenceRounds:
             else float("nan"),
             "reward/iterations": report.iterations,
             "reward/fit_seconds": report.seconds,
-            "reward/agent_preferred": self._agent_preferred(bulk),
+            "reward/agent_preferred": agent_preferred,
+            "reward/auto_ties": caught_up,
             "reward/retrained_at": time.time(),
         }
         metrics |= self._human_accuracy(data)
@@ -194,6 +203,25 @@ class PreferenceRounds:
         self._set_query_priorities()
         metrics["reward/seconds"] = time.perf_counter() - t0
         return metrics
+
+    def _auto_targets(self, data: PreferenceData) -> tuple[np.ndarray, float]:
+        """Training targets: auto labels at ``dip.auto_confidence``, and (``dip.catch_up_ties``)
+        as ties where the current model, before this refit, rates the agent side at or above
+        the demo side. Returns the targets and the share of auto pairs trained as ties."""
+        d = self.cfg.dip
+        target = data.target.copy()
+        auto = data.label_source == "auto"
+        if not auto.any():
+            return target, 0.0
+        demo_left = target[auto] > 0.5
+        conf = np.where(demo_left, d.auto_confidence, 1.0 - d.auto_confidence)
+        tie = np.zeros(int(auto.sum()), bool)
+        if d.catch_up_ties and self.rounds > 0:
+            left = self._segment_returns(data.left_emb[auto], data.left_act[auto]).numpy()
+            right = self._segment_returns(data.right_emb[auto], data.right_act[auto]).numpy()
+            tie = np.where(demo_left, right >= left, left >= right)
+        target[auto] = np.where(tie, 0.5, conf).astype(np.float32)
+        return target, float(tie.mean())
 
     def _add_review_pairs(self) -> list[int]:
         n = min(self.cfg.dip.review_pairs_per_round, len(self.pool))
@@ -294,13 +322,13 @@ class PreferenceRounds:
         self.store.set_priorities([p.id for p in pending], score.tolist())
 
 
-def _rows(data: PreferenceData, mask: np.ndarray) -> PreferencePairs:
-    """The pairs of ``data`` where ``mask`` is true, for the reward trainer."""
+def _rows(data: PreferenceData, mask: np.ndarray, target: np.ndarray) -> PreferencePairs:
+    """The pairs of ``data`` where ``mask`` is true, with training ``target``s."""
     return PreferencePairs(
         left_emb=data.left_emb[mask],
         left_act=data.left_act[mask],
         right_emb=data.right_emb[mask],
         right_act=data.right_act[mask],
-        target=data.target[mask],
+        target=target[mask],
         weight=data.weight[mask],
     )

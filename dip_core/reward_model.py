@@ -320,16 +320,23 @@ def train_reward(
     rng: np.random.Generator | None = None,
     *,
     holdout_fraction: float = 0.1,
+    holdout: np.ndarray | None = None,
 ) -> RewardTrainReport:
     """Fit ``model`` to preference pairs ``data`` with Bradley-Terry, early-stopping on a holdout.
 
-    Keeps the parameters with the best held-out loss; refits the normaliser on all transitions of
-    the training pairs. ``model`` is updated in place.
+    The early-stopping holdout is ``holdout`` (a bool mask over the pairs) when given, else a
+    random ``holdout_fraction``. A model refit every round must be given the same holdout each
+    round (a fixed mask), or last round's training pairs land in it. Keeps the parameters with
+    the best held-out loss; refits the normaliser on all transitions of the training pairs.
+    ``model`` is updated in place.
     """
     cfg = cfg or model.cfg
     rng = rng if rng is not None else np.random.default_rng(0)
     t0 = time.perf_counter()
-    train_rows, hold_rows = _split(len(data.target), holdout_fraction, rng)
+    if holdout is not None:
+        train_rows, hold_rows = np.flatnonzero(~holdout), np.flatnonzero(holdout)
+    else:
+        train_rows, hold_rows = _split(len(data.target), holdout_fraction, rng)
     if train_rows.size == 0:
         raise ValueError("train_reward needs at least one training pair")
     train, hold = _Tensors.of(data, train_rows), _Tensors.of(data, hold_rows)

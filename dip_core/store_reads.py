@@ -106,9 +106,9 @@ def load_preference_data(
         right_emb=_stack([r[8] for r in rows], "<f4", emb_shape),
         right_act=_stack([r[11] for r in rows], "<i8", emb_shape[:1]),
         target=np.array([TARGET_OF_CHOICE[r[1]] for r in rows], dtype=np.float32),
-        weight=np.where(source == "human", np.float32(human_weight), np.float32(1.0)).astype(
-            np.float32
-        ),
+        weight=np.where(
+            np.isin(source, ("human", "teacher")), np.float32(human_weight), np.float32(1.0)
+        ).astype(np.float32),
         pair_ids=np.array([r[0] for r in rows], dtype=np.int64),
         label_source=source,
     )

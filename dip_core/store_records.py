@@ -261,7 +261,7 @@ class PreferenceData:
     target: np.ndarray
     """Shape (N,), float32: probability that LEFT is preferred (1.0, 0.0, or 0.5 for equal)."""
     weight: np.ndarray
-    """Shape (N,), float32: ``human_weight`` for human labels, 1.0 otherwise."""
+    """Shape (N,), float32: ``human_weight`` for human and teacher labels, 1.0 for auto ones."""
     pair_ids: np.ndarray
     """Shape (N,), int64."""
     label_source: np.ndarray

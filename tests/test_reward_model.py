@@ -144,3 +144,21 @@ def test_reward_view_reads_only_the_patches_in_its_windows() -> None:
             PatchWindow(rows=(9, 10), cols=(0, 1)),)}), seed=0, patch_grid=grid)  # fmt: skip
     with pytest.raises(ValueError, match="0 <= start < stop"):
         PatchWindow(rows=(3, 3), cols=(0, 1))
+
+
+def test_a_fixed_holdout_is_never_trained_on_and_early_stopping_fires() -> None:
+    data = demo_vs_random(200, np.random.default_rng(3))
+    hold = np.zeros(200, bool)
+    hold[:40] = True
+    # flip the held-out labels: a model that trained on them could not rank them all wrong
+    flipped = PreferencePairs(**{**data.__dict__, "target": np.where(hold, 1 - data.target,
+                                                                      data.target)})  # fmt: skip
+    no_stop = RewardConfig(hidden=32, ensemble_size=2, max_iters=400, eval_every=1000)
+    report = train_reward(RewardModel(D, A, no_stop, seed=0), flipped, no_stop,
+                          np.random.default_rng(0), holdout=hold)  # fmt: skip
+    assert report.n_holdout == 40 and report.n_train == 160
+    assert report.holdout_accuracy < 0.2  # learned the rule, not the flipped held-out pairs
+    stop = no_stop.model_copy(update={"eval_every": 25, "patience": 2})
+    report = train_reward(RewardModel(D, A, stop, seed=0), flipped, stop,
+                          np.random.default_rng(0), holdout=hold)  # fmt: skip
+    assert report.stopped_early and report.iterations < 400  # held-out loss rises: it stops

@@ -215,7 +215,7 @@ def test_preference_data_targets_weights_and_exclusions(store, rng):
     data = store.preference_data(human_weight=3.0)
     assert list(data.pair_ids) == [auto[0], auto[1], q_equal]
     np.testing.assert_array_equal(data.target, [0.0, 0.0, 0.5])
-    np.testing.assert_array_equal(data.weight, [3.0, 1.0, 1.0])
+    np.testing.assert_array_equal(data.weight, [3.0, 1.0, 3.0])  # human and teacher labels
     assert list(data.label_source) == ["human", "auto", "teacher"]
     assert data.left_emb.shape == (3, 6, 4) and data.left_emb.dtype == np.float32
     assert data.right_act.shape == (3, 6) and data.right_act.dtype == np.int64
