@@ -14,7 +14,8 @@ agent-vs-agent queries are created (``dip.queries_per_round``, ``--query-factor`
 largest budget over the rounds before ``--label-by`` of the run, so ``disagreement`` has a
 choice) and the teacher's rate spends its budget by ``--label-by`` of the run.
 
-Per method: final evaluation (mean logs, sampled and greedy), mean logs per training episode,
+Per method: final evaluation on the held-out worlds (mean logs, sampled and greedy), mean logs
+per training episode,
 the last reward round's rank correlation of learned vs task return on held-out agent segments
 (``reward/spearman``) and AUC for "segment holds a log" (``reward/auc_has_log``), and the store's
 label counts by source. Then the question it answers: teacher minus auto-only, per selection and
@@ -139,7 +140,7 @@ def aggregate(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
     """Mean over seeds of one method's figures."""
 
     def ev(kind: str) -> float | None:
-        return _mean([(s[f"eval_{kind}"] or {}).get("mean_logs") for s in per_seed])
+        return _mean([(s[f"eval_heldout_{kind}"] or {}).get("mean_logs") for s in per_seed])
 
     sources = sorted({k for s in per_seed for k in (s["labels_by_source"] or {})})
     return {
@@ -388,7 +389,7 @@ def main() -> None:
                 summary
                 | reward_figures(run_dir)
                 | store_figures(run_dir)
-                | {"sampled_mean": (summary["eval_sampled"] or {}).get("mean_logs")}
+                | {"sampled_mean": (summary["eval_heldout_sampled"] or {}).get("mean_logs")}
             )
         per_seed[method] = rows
         results[method] = aggregate(rows)
