@@ -78,6 +78,7 @@ def random_summary(cfg: TrainConfig) -> dict[str, Any]:
             seed=cfg.seed + 7, split=split,
         )
         for split, greedy in EVAL_KINDS
+        if not greedy  # a uniform policy has no greedy action
     }  # fmt: skip
     return {"method": "random", "seed": cfg.seed} | _eval_summary(evals, cfg.env.logs_target)
 
