@@ -10,7 +10,7 @@ What they show (metric keys in :meth:`RewardDiagnostics.to_metrics`):
     Spearman rank correlation between learned and true task return over held-out agent segments.
     Ranks are average ranks: on TreeChop ~90% of segments hold no log, so most true returns tie,
     and ordinal ranks would make the score depend on the order segments happen to be listed in.
-    With that many ties the correlation stays small even for a good model (DESIGN.md: 0.2-0.4),
+    With that many ties the correlation stays small even for a good model (docs/design.md: 0.2-0.4),
     so read it with ``reward/auc_has_log``.
 ``reward/auc_has_log``
     ROC AUC of the learned return for "the segment has a log" (true return > 0): the chance a

@@ -3,7 +3,7 @@ held-out worlds (never trained on) or on the training worlds.
 
 The final policy acts with **sampled** actions. In this deterministic world a greedy (argmax)
 policy that meets a state where its top action changes nothing (e.g. walking into water) repeats
-it until the time limit; sampling escapes such loops. The prototype in DESIGN.md saw greedy
+it until the time limit; sampling escapes such loops. The prototype in docs/design.md saw greedy
 policies stuck at 2-3 logs while sampled ones finished, and evaluation reports both.
 """
 

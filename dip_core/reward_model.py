@@ -3,7 +3,7 @@
 ``P(left > right) = sigmoid(R_left - R_right)`` with ``R = sum_t r(z_t, a_t)`` (Christiano et al.
 2017; PEBBLE; the paper's eq. 1). Targets are soft: 1 (left preferred), 0 (right), 0.5 (equal);
 each pair has a weight. Regularisation as in the paper: AdamW weight decay plus an L2 penalty on
-the predicted rewards, ``reward_l2 * mean over pairs of sum_t r_t^2`` (both segments). DESIGN.md:
+the predicted rewards, ``reward_l2 * mean over pairs of sum_t r_t^2`` (both segments). docs/design.md:
 a coefficient of 0.1 gave per-step rewards no bigger than the entropy bonus and collapsed; 1.0
 rose steadily, hence the default.
 

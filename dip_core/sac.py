@@ -23,7 +23,7 @@ from dip_core.nets import EnsembleMLP, seeded_generator
 
 
 class SACConfig(pydantic.BaseModel):
-    """Discrete SAC settings (defaults: CleanRL ``sac_atari.py`` and the prototype in DESIGN.md)."""
+    """Discrete SAC settings (defaults: CleanRL ``sac_atari.py`` and the prototype in docs/design.md)."""
 
     model_config = pydantic.ConfigDict(frozen=True, extra="forbid")
 
@@ -48,7 +48,7 @@ class SACConfig(pydantic.BaseModel):
     alpha: float = pydantic.Field(0.2, gt=0)
     """Initial (autotune) or fixed temperature."""
     target_entropy_ratio: float = pydantic.Field(0.5, gt=0, le=1)
-    """Target entropy = ratio * log|A|. DESIGN.md: 0.5 worked, 0.3 hurt, 0.89 is CleanRL's."""
+    """Target entropy = ratio * log|A|. docs/design.md: 0.5 worked, 0.3 hurt, 0.89 is CleanRL's."""
     max_grad_norm: float | None = pydantic.Field(None, gt=0)
     """Clip gradient norm of actor and critic (None: no clipping)."""
 

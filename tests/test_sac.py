@@ -46,7 +46,7 @@ def test_sac_solves_chain() -> None:
         a = agent.act(embed(s), greedy=False, rng=rng) if it > 100 else rng.integers(0, 4, 4)
         s2 = step(s, a)
         # reward 1 for every step at the goal; episodes end by time limit only (a terminal goal
-        # would be worth less than the entropy bonus of wandering on: see DESIGN.md)
+        # would be worth less than the entropy bonus of wandering on: see docs/design.md)
         term = np.zeros(num_envs, bool)
         t += 1
         trunc = t >= HORIZON
