@@ -375,6 +375,7 @@ def _base_config(args: argparse.Namespace) -> TrainConfig:
     if args.worlds == "fixed":  # the paper's world has demos and an encoder of its own
         overrides["demos"] = "datasets/treechop_demos_fixed"
         overrides["encoder"] = "runs/autoencoder-fixed"
+        overrides["env.max_steps"] = 250  # the time limit of the fixed-world table
     if args.encoder:
         overrides["encoder"] = args.encoder
     if args.ae_steps is not None:

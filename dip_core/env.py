@@ -70,8 +70,11 @@ class TreeChopConfig(BaseModel):
     """Folder of generated worlds (shared by every run); ``None`` keeps them in memory only."""
     size: Literal[64, 128] = 64
     """Observation height and width in pixels (RGB uint8)."""
-    max_steps: int = Field(250, gt=0)
-    """Time limit: the episode is truncated after this many steps."""
+    max_steps: int = Field(150, gt=0)
+    """Time limit: the episode is truncated after this many steps. On the 100 held-out worlds a
+    uniform random policy reaches 4 logs in 19% of episodes within 250 steps, 6% within 150 (the
+    expert needs a median 16); the paper's fixed-world table used 250 (world 2 is harder:
+    random 1% at 250)."""
     logs_target: int = Field(4, gt=0)
     """The episode terminates once this many logs are collected."""
     peaceful: bool = True
