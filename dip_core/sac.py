@@ -11,7 +11,7 @@ Q and two of the actor (one without gradient, for the next embeddings), and one 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pydantic
@@ -51,6 +51,12 @@ class SACConfig(pydantic.BaseModel):
     """Target entropy = ratio * log|A|. docs/design.md: 0.5 worked, 0.3 hurt, 0.89 is CleanRL's."""
     max_grad_norm: float | None = pydantic.Field(None, gt=0)
     """Clip gradient norm of actor and critic (None: no clipping)."""
+    entropy_rows: Literal["agent", "all"] = "agent"
+    """Which batch rows the temperature tunes the entropy of. ``agent``: replay rows only, when a
+    batch has any (the policy's own states); ``all``: every row. With half of each batch from
+    demos, ``all`` lets the policy turn near-deterministic on the memorised demo states while the
+    temperature keeps raising the entropy on the agent's states to hold the mean: over 40k steps
+    alpha rose 0.2 -> 0.67 and the agent's play decayed towards random in every run."""
 
 
 class DiscreteSAC:
@@ -119,9 +125,15 @@ class DiscreteSAC:
         probs = logp.exp()
         q_min = q.detach().min(dim=0).values
         actor_loss = (probs * (alpha * logp - q_min)).sum(-1).mean()
-        entropy = -(probs.detach() * logp.detach()).sum(-1).mean()
+        row_entropy = -(probs.detach() * logp.detach()).sum(-1)
+        entropy = row_entropy.mean()
+        tuned = entropy
+        if c.entropy_rows == "agent" and hasattr(batch, "is_demo"):
+            agent = 1.0 - batch.is_demo
+            if bool(agent.any()):
+                tuned = (row_entropy * agent).sum() / agent.sum()
         loss = qf_loss + actor_loss
-        alpha_loss = self.log_alpha * (entropy - self.target_entropy)
+        alpha_loss = self.log_alpha * (tuned - self.target_entropy)
         if c.autotune:
             loss = loss + alpha_loss
         for opt in self._opts:

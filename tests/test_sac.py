@@ -147,3 +147,28 @@ def test_one_backward_update_matches_three_passes() -> None:
             torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(fused.log_alpha, reference.log_alpha)
     assert not all(torch.equal(x, y) for x, y in zip(before, fused.actor.parameters(), strict=True))
+
+
+def test_temperature_tunes_the_entropy_of_agent_rows() -> None:
+    from types import SimpleNamespace
+
+    g = torch.Generator().manual_seed(4)
+    b = 32
+    batch = SimpleNamespace(
+        z=torch.randn(b, 10, generator=g), a=torch.randint(0, N_ACTIONS, (b,), generator=g),
+        r=torch.randn(b, generator=g), z_next=torch.randn(b, 10, generator=g),
+        done=torch.zeros(b), is_demo=(torch.arange(b) >= 20).float(),
+    )  # fmt: skip
+    batch.z[20:] *= 50.0  # demo rows far out: the policy is more decided there
+    for rows, mask in (("agent", slice(0, 20)), ("all", slice(0, b))):
+        agent = DiscreteSAC(10, N_ACTIONS, SACConfig(hidden=16, entropy_rows=rows), seed=1)
+        with torch.no_grad():
+            logp = torch.log_softmax(agent.actor(batch.z)[0], -1)
+            entropy = -(logp.exp() * logp).sum(-1)[mask].mean()
+            want = float(agent.log_alpha * (entropy - agent.target_entropy))
+        got = agent.update(batch)["losses/alpha"]
+        assert abs(got - want) < 1e-5, (rows, got, want)
+    # the two choices differ on this batch (demo rows are a third of it)
+    with torch.no_grad():
+        ent = -(logp.exp() * logp).sum(-1)
+    assert abs(float(ent[:20].mean() - ent.mean())) > 0.01
