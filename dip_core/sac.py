@@ -51,12 +51,12 @@ class SACConfig(pydantic.BaseModel):
     """Target entropy = ratio * log|A|. docs/design.md: 0.5 worked, 0.3 hurt, 0.89 is CleanRL's."""
     max_grad_norm: float | None = pydantic.Field(None, gt=0)
     """Clip gradient norm of actor and critic (None: no clipping)."""
-    entropy_rows: Literal["agent", "all"] = "agent"
-    """Which batch rows the temperature tunes the entropy of. ``agent``: replay rows only, when a
-    batch has any (the policy's own states); ``all``: every row. With half of each batch from
-    demos, ``all`` lets the policy turn near-deterministic on the memorised demo states while the
-    temperature keeps raising the entropy on the agent's states to hold the mean: over 40k steps
-    alpha rose 0.2 -> 0.67 and the agent's play decayed towards random in every run."""
+    entropy_rows: Literal["all", "agent"] = "all"
+    """Which batch rows the temperature tunes the entropy of: ``all`` (every row) or ``agent``
+    (replay rows only, when a batch has any: the policy's own states, not the demos'). Tried on
+    procedural worlds against the late decay of DIP-RL and SQIL (alpha rose 0.2 -> 0.67 over 40k
+    steps with ``all``): with ``agent`` alpha stayed at 0.13-0.26 but both still decayed after
+    15-20k steps, so the default stays ``all``."""
 
 
 class DiscreteSAC:
