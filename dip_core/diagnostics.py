@@ -21,10 +21,12 @@ What they show (metric keys in :meth:`RewardDiagnostics.to_metrics`):
     input is the round's fresh auto pairs, scored before the refit (pass them with all rows held out).
 
 Held out
-    Pass the rows the reward model never trained on. :func:`holdout_mask` gives a split by pair
-    id that stays the same across rounds (a pair held out once is held out for good); train on
-    ``store.preference_data(pair_ids=...)`` of the other pairs. ``train_reward``'s own random
-    validation split is used for early stopping, so it is not a clean test set.
+    Pass the rows the reward model never trained on. :func:`holdout_by_origin` holds out whole
+    demo episodes and whole ranges of ``REPLAY_BLOCK`` replay steps: every pair with a segment
+    from a held-out episode or range is held out, so no training pair holds a held-out demo step
+    (25 demos give only ~250 distinct 10-step windows: a split by pair id would score windows the
+    model trained on). The split stays the same across rounds. :func:`holdout_mask` is the
+    plain split by pair id (used for the fit's early stopping).
 
 Metrics that have no data this round (e.g. no human labels yet) are left out of ``to_metrics``.
 """
@@ -33,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import zlib
 from collections.abc import Callable, Sequence
 from typing import Protocol
 
@@ -169,6 +172,39 @@ def holdout_mask(pair_ids: np.ndarray, fraction: float = 0.1, *, salt: int = 0) 
         mixed *= np.uint64(0xBF58476D1CE4E5B9)
     unit = (mixed >> np.uint64(11)).astype(np.float64) / float(2**53)
     return unit < fraction
+
+
+REPLAY_BLOCK = 2000
+"""Replay steps per held-out unit of :func:`holdout_by_origin` (per env)."""
+
+
+def _group_held(group: str, fraction: float, salt: int) -> bool:
+    return zlib.crc32(f"{salt}:{group}".encode()) / 2**32 < fraction
+
+
+def origin_groups(source: str, episode: str, start: int, length: int) -> list[str]:
+    """The held-out units a segment touches: its demo episode, or the replay ranges of its steps."""
+    if source == "demo":
+        return [episode]
+    first, last = start // REPLAY_BLOCK, (start + length - 1) // REPLAY_BLOCK
+    return [f"{episode}@{b}" for b in range(first, last + 1)]
+
+
+def holdout_by_origin(
+    store: PreferenceStore, pair_ids: Sequence[int], fraction: float = 0.1, *, salt: int = 0
+) -> np.ndarray:
+    """Bool mask over ``pair_ids``: ``True`` where a segment of the pair comes from a held-out
+    demo episode or replay range (a fixed hash of its name: the same in every round)."""
+    if not 0 <= fraction <= 1:
+        raise ValueError(f"holdout_by_origin: fraction must be in [0, 1], got {fraction}")
+    pairs = store.pairs([int(i) for i in pair_ids])
+    origins = store.segment_origins([s for p in pairs for s in (p.left_id, p.right_id)])
+    held_seg = {
+        seg_id: any(_group_held(g, fraction, salt) for g in origin_groups(*origin))
+        for seg_id, origin in origins.items()
+    }
+    held_pair = {p.id: held_seg[p.left_id] or held_seg[p.right_id] for p in pairs}
+    return np.array([held_pair[int(i)] for i in pair_ids], bool)
 
 
 def holdout_agent_segments(

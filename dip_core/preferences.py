@@ -30,14 +30,20 @@ import numpy as np
 import torch
 
 from dip_core.config import TrainConfig
-from dip_core.diagnostics import holdout_agent_segments, holdout_mask, reward_diagnostics
+from dip_core.diagnostics import (
+    holdout_agent_segments,
+    holdout_by_origin,
+    holdout_mask,
+    reward_diagnostics,
+)
 from dip_core.replay import DemoBuffer, EmbeddingReplay
 from dip_core.reward_model import PreferencePairs, RewardModel, train_reward
 from dip_core.store import PreferenceData, PreferenceStore, SegmentIn
 from dip_core.teacher import answerable_pairs
 
 DIAGNOSTIC_HOLDOUT = 0.1
-"""Share of pairs (a fixed hash of the pair id) never trained on: the diagnostics' held-out set."""
+"""Share of demo episodes and replay ranges (a fixed hash of their names) never trained on: every
+pair touching one is the diagnostics' held-out set."""
 STOPPING_HOLDOUT = 0.1
 """Share of the other pairs (another fixed hash) kept for the fit's early stopping: the same
 pairs every round, so a warm-started model is never scored on pairs it trained on before."""
@@ -171,7 +177,7 @@ class PreferenceRounds:
         review = self._add_review_pairs()
         self._add_queries()
         data = self.store.preference_data(human_weight=d.human_weight)
-        held = holdout_mask(data.pair_ids, DIAGNOSTIC_HOLDOUT)
+        held = holdout_by_origin(self.store, data.pair_ids, DIAGNOSTIC_HOLDOUT)
         stopping = holdout_mask(data.pair_ids[~held], STOPPING_HOLDOUT, salt=1)
         # Scored before the refit, on pairs the model has not trained on yet.
         agent_preferred = self._agent_preferred(bulk)

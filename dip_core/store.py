@@ -336,6 +336,20 @@ class PreferenceStore(LabelQueue):
             lambda: [r[0] for r in self._conn.execute("SELECT id FROM segments ORDER BY id")]
         )
 
+    def segment_origins(self, seg_ids: Sequence[int]) -> dict[int, tuple[str, str, int, int]]:
+        """``(source, episode, start, length)`` of each segment id (no arrays are read)."""
+        ids = json.dumps(sorted({int(i) for i in seg_ids}))
+        sql = (
+            "SELECT id, source, episode, start, length FROM segments"
+            " WHERE id IN (SELECT value FROM json_each(?))"
+        )
+
+        def read() -> dict[int, tuple[str, str, int, int]]:
+            rows = self._conn.execute(sql, (ids,))
+            return {r[0]: (r[1], r[2], int(r[3]), int(r[4])) for r in rows}
+
+        return self._read(read)
+
     # ----------------------------------------------------------------- pairs
 
     def add_pairs(

@@ -231,6 +231,44 @@ def test_holdout_agent_segments_skips_demos_and_trained_segments(tmp_path: Path)
         assert holdout_agent_segments(store, [], []).task_return.size == 0
 
 
+def test_holdout_by_origin_keeps_whole_demo_episodes_and_replay_ranges_out(tmp_path: Path):
+    from dip_core.diagnostics import REPLAY_BLOCK, _group_held, holdout_by_origin, origin_groups
+
+    rng = np.random.default_rng(1)
+
+    def seg(source: str, episode: str, start: int) -> SegmentIn:
+        return SegmentIn(source, episode, start, rng.standard_normal((10, 2)), np.zeros(10, int))
+
+    with PreferenceStore.open(tmp_path / "run.db") as store:
+        demos = [seg("demo", f"demo-{i % 25}", int(rng.integers(0, 8))) for i in range(400)]
+        agents = [seg("agent", f"replay-env{i % 4}", int(rng.integers(0, 40_000)))
+                  for i in range(400)]  # fmt: skip
+        first = store.add_auto_pairs(demos[:200], agents[:200])
+        held = holdout_by_origin(store, first, 0.1)
+        assert 0.05 < held.mean() < 0.5
+        # no training pair holds a segment of a held-out demo episode or replay range
+        pairs = store.pairs(first)
+        origins = store.segment_origins([s for p in pairs for s in (p.left_id, p.right_id)])
+
+        def units(pair_list):
+            return {g for p in pair_list for s in (p.left_id, p.right_id)
+                    for g in origin_groups(*origins[s])}  # fmt: skip
+
+        train_units = units([p for p, h in zip(pairs, held, strict=True) if not h])
+        held_units = {g for g in units(pairs) if _group_held(g, 0.1, 0)}
+        assert any(g.startswith("demo-") for g in held_units)  # whole demo episodes held out
+        assert any(g.startswith("replay-") for g in held_units)  # and whole replay ranges
+        assert not held_units & train_units  # none of their steps is in a training pair
+        # stable across rounds: a pair held out once stays held out as pairs are added
+        more = store.add_auto_pairs(demos[200:], agents[200:])
+        both = holdout_by_origin(store, first + more, 0.1)
+        np.testing.assert_array_equal(both[: len(first)], held)
+        # a segment across a range boundary touches both ranges
+        assert origin_groups("agent", "replay-env0", REPLAY_BLOCK - 3, 10) == [
+            "replay-env0@0", "replay-env0@1"]  # fmt: skip
+        assert not holdout_by_origin(store, first, 0.0).any()
+
+
 def test_diagnostics_record_is_frozen():
     diag = RewardDiagnostics(*(math.nan,) * 5, 0, 0, 0)
     assert diag.to_metrics() == {
