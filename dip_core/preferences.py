@@ -35,6 +35,7 @@ from dip_core.diagnostics import (
     holdout_by_origin,
     holdout_mask,
     reward_diagnostics,
+    spearman,
 )
 from dip_core.replay import DemoBuffer, EmbeddingReplay
 from dip_core.reward_model import PreferencePairs, RewardModel, train_reward
@@ -96,6 +97,9 @@ class PreferenceRounds:
         self.rng = rng
         self.pool: collections.deque[AgentClip] = collections.deque(maxlen=cfg.dip.clip_pool)
         self.rounds = 0
+        self._probe: tuple[np.ndarray, np.ndarray] | None = None
+        """Fixed probe segments (embeddings, actions) for the reward-drift metric."""
+        self._probe_returns: np.ndarray | None = None
 
     # ------------------------------------------------------------------ clip pool
     def add_episode(
@@ -169,11 +173,15 @@ class PreferenceRounds:
         """One reward round; returns its metrics (namespaced ``reward/...``)."""
         d = self.cfg.dip
         t0 = time.perf_counter()
+        demo_segs = self._demo_segments(d.pairs_per_round, False)
+        agent_segs = self._agent_segments(replay, d.pairs_per_round)
         bulk = self.store.add_auto_pairs(
-            self._demo_segments(d.pairs_per_round, False),
-            self._agent_segments(replay, d.pairs_per_round),
-            priority=-1.0,  # no clips: never served to people before clip pairs
+            demo_segs,
+            agent_segs,
+            priority=-1.0,  # no clips: never served to people first
         )
+        # Before the refit, on segments it has not trained on (evaluation only: task returns).
+        catch_up = self._catch_up(demo_segs, agent_segs)
         review = self._add_review_pairs()
         self._add_queries()
         data = self.store.preference_data(human_weight=d.human_weight)
@@ -203,12 +211,55 @@ class PreferenceRounds:
             "reward/auto_ties": caught_up,
             "reward/retrained_at": time.time(),
         }
+        metrics |= catch_up | self._drift(demo_segs, agent_segs)
         metrics |= self._human_accuracy(data)
         metrics |= self._diagnostics(data, held)
         self._set_review_priorities(review)
         self._set_query_priorities()
         metrics["reward/seconds"] = time.perf_counter() - t0
         return metrics
+
+    def _catch_up(self, demo: list[SegmentIn], agent: list[SegmentIn]) -> dict[str, float]:
+        """``reward/logged_agent_minus_demo``: mean learned return of the round's new agent
+        segments that collected a log minus that of its new demo segments, scored before the
+        refit. Near or above 0, the agent's successes look like the demos to the model, and the
+        "demo is better" auto labels push it to separate them on other cues. EVALUATION ONLY."""
+        if self.rounds == 0:
+            return {}
+        logged = [s for s in agent if (s.task_return or 0) > 0]
+        if not logged:
+            return {"reward/logged_agent_segments": 0}
+
+        def mean_return(segs: list[SegmentIn]) -> float:
+            emb = np.stack([s.embeddings for s in segs]).astype(np.float32)
+            act = np.stack([s.actions for s in segs]).astype(np.int64)
+            return float(self._segment_returns(emb, act).mean())
+
+        return {
+            "reward/logged_agent_minus_demo": mean_return(logged) - mean_return(demo),
+            "reward/logged_agent_segments": len(logged),
+        }
+
+    def _drift(self, demo: list[SegmentIn], agent: list[SegmentIn]) -> dict[str, float]:
+        """How much the refit moved the reward on a fixed probe set (the first round's first 64
+        demo and 64 agent segments): ``reward/drift_spearman``, the rank correlation of the probe
+        returns with last round's, and ``reward/drift``, the mean absolute change over their
+        standard deviation."""
+        if self._probe is None:
+            segs = demo[:64] + agent[:64]
+            self._probe = (
+                np.stack([s.embeddings for s in segs]).astype(np.float32),
+                np.stack([s.actions for s in segs]).astype(np.int64),
+            )
+        now = self._segment_returns(*self._probe).numpy().astype(np.float64)
+        before, self._probe_returns = self._probe_returns, now
+        if before is None:
+            return {}
+        scale = max(float(before.std()), 1e-8)
+        return {
+            "reward/drift_spearman": spearman(before, now),
+            "reward/drift": float(np.abs(now - before).mean() / scale),
+        }
 
     def _auto_targets(self, data: PreferenceData) -> tuple[np.ndarray, float]:
         """Training targets: auto labels at ``dip.auto_confidence``, and (``dip.catch_up_ties``)

@@ -151,6 +151,9 @@ def test_dip_run_writes_store_metrics_and_checkpoint(assets, tmp_path: Path) -> 
     rounds = [r for r in rows if "reward/round" in r]
     assert [r["reward/round"] for r in rounds] == [1, 2]
     assert all(0.0 <= r["reward/train_acc"] <= 1.0 for r in rounds)
+    assert "reward/drift" not in rounds[0]  # no earlier round to compare with
+    assert -1.0 <= rounds[1]["reward/drift_spearman"] <= 1.0 and rounds[1]["reward/drift"] > 0
+    assert "reward/logged_agent_segments" in rounds[1]  # scored from the second round on
     assert any("losses/qf" in r for r in rows)
     with PreferenceStore.open(tmp_path / "run" / "store.sqlite") as store:
         stats = store.stats()
