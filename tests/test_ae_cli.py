@@ -52,7 +52,15 @@ def test_cli_records_trains_and_reports(cli_run) -> None:
     report = json.loads((root / "ae" / "report.json").read_text())
     assert report["steps"] == 5 and report["seed"] == 1 and report["train_seconds"] > 0
     assert report["holdout_frames"]["task"] > 0 and report["holdout_frames"]["diverse"] > 0
-    assert 0 < report["holdout_mse_task"] < 1 and 0 < report["holdout_mse_diverse"] < 1
+    # the reported errors are those of the saved model on the held-out (last) episodes
+    from dip_core.ae_cli import _episode_split
+    from dip_core.autoencoder import load_autoencoder, reconstruction_error
+
+    model = load_autoencoder(root / "ae")
+    for name, folder in (("task", "demos"), ("diverse", "diverse")):
+        _, held = _episode_split(root / folder, 0.15)
+        want = reconstruction_error(model, held)
+        assert report[f"holdout_mse_{name}"] == pytest.approx(want, rel=1e-5)
     assert "tree pixels task" in proc.stdout and "tree-adjacent probe" in proc.stdout
     enc = load_encoder(root / "ae", expected=AEConfig(steps=5))
     assert enc.cfg.steps == 5 and enc.cfg == AEConfig(steps=5)

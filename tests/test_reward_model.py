@@ -107,8 +107,11 @@ def test_soft_targets_and_relabel_hook(trained) -> None:
     batch = relabel(
         sample_mixed(None, demos, 32, 1.0, np.random.default_rng(0)), learned_reward(model)
     )
-    with torch.no_grad():
-        assert torch.allclose(batch.r, model.reward(batch.z, batch.a))
+    with torch.no_grad():  # the ensemble mean of the net on (z, one-hot a), standardised
+        x = torch.cat([batch.z, torch.nn.functional.one_hot(batch.a, A).float()], -1)
+        expect = (model.net(x).mean(0).squeeze(-1) - model.norm_mean) / model.norm_std
+    assert model.norm_std != 1.0  # the fit set a normaliser: a reward without it would differ
+    torch.testing.assert_close(batch.r, expect)
     with pytest.raises(ValueError, match="right_act"):
         PreferencePairs(emb, act, emb, act[:2], np.ones(3, np.float32), np.ones(3, np.float32))
 
