@@ -95,6 +95,7 @@ def test_learner_cannot_read_task_reward(
     def scrambled_step(self, action):
         obs, reward, terminated, truncated, info = original_step(self, action)
         info["task_reward"] = float(noise.normal() * 10)
+        info["logs"] = int(noise.integers(0, 50))  # the running count is task reward too
         return obs, reward, terminated, truncated, info
 
     monkeypatch.setattr(TreeChopEnv, "step", scrambled_step)
@@ -103,7 +104,15 @@ def test_learner_cannot_read_task_reward(
     assert plain.agent.updates > 50
     a, b = _params(plain), _params(scrambled)
     assert len(a) == len(b) and all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
-    assert _losses(tmp_path / "plain") == _losses(tmp_path / "scrambled")
+
+    def learner(run: str) -> list[dict]:  # episode/logs reports the (scrambled) count
+        return [
+            {k: v for k, v in r.items() if k != "episode/logs"} for r in _losses(tmp_path / run)
+        ]
+
+    assert learner("plain") == learner("scrambled")
+    logged = [r.get("episode/logs") for r in _losses(tmp_path / "scrambled")]
+    assert logged != [r.get("episode/logs") for r in _losses(tmp_path / "plain")]
     # the scrambled rewards did reach the replay (evaluation column), so the check had teeth
     assert not np.array_equal(plain.replay.env_reward, scrambled.replay.env_reward)
 
