@@ -41,6 +41,9 @@ class DipConfig(BaseModel):
     demos were long enough to give a demo segment; with 10 all are."""
     reward_every: int = Field(2500, ge=100)
     """Env steps between reward rounds (auto-label new pairs, retrain from the store)."""
+    reward_every_growth: float = Field(1.0, ge=1.0)
+    """Each gap between reward rounds is this many times the one before (PEBBLE-style: the
+    reward settles as training goes on). 1: every ``reward_every`` steps."""
     first_round_at: int = Field(1000, ge=1)
     """Env step of the first reward round (the reward is 0 before it)."""
     pairs_per_round: int = Field(256, ge=1)

@@ -132,6 +132,14 @@ def worlds_record(env: TreeChopConfig) -> dict[str, Any]:
     }
 
 
+def round_offset(rounds_done: int, every: int, growth: float) -> int:
+    """Env steps from the first reward round to round ``rounds_done + 1``: the gaps are
+    ``every``, ``every * growth``, ``every * growth**2``, ... (``growth`` 1: evenly spaced)."""
+    if growth == 1.0:
+        return rounds_done * every
+    return int(round(every * (growth**rounds_done - 1) / (growth - 1)))
+
+
 class Trainer:
     """One run of one method. ``Trainer(cfg, run_dir).train()``; ``resume=True`` continues."""
 
@@ -332,7 +340,7 @@ class Trainer:
     def _next_round_step(self) -> int:
         d = self.cfg.dip
         done = self.rounds.rounds if self.rounds is not None else 0
-        return d.first_round_at + done * d.reward_every
+        return d.first_round_at + round_offset(done, d.reward_every, d.reward_every_growth)
 
     def _round_due(self) -> bool:
         return self.rounds is not None and self.step >= self._next_round
