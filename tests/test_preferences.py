@@ -50,3 +50,13 @@ def test_auto_labels_are_soft_and_become_ties_once_the_agent_catches_up() -> Non
     paper, ties = paper_rule._auto_targets(data)  # the paper's rule: hard labels, no ties
     np.testing.assert_array_equal(paper, data.target)
     assert ties == 0.0
+
+
+def test_reward_round_schedule_even_or_growing() -> None:
+    from dip_core.trainer import round_offset
+
+    assert [round_offset(k, 2500, 1.0) for k in range(4)] == [0, 2500, 5000, 7500]
+    grown = [round_offset(k, 2500, 1.5) for k in range(5)]
+    assert grown == [0, 2500, 6250, 11875, 20312]
+    gaps = [b - a for a, b in zip(grown, grown[1:], strict=False)]
+    assert all(abs(g2 / g1 - 1.5) < 0.01 for g1, g2 in zip(gaps, gaps[1:], strict=False))
