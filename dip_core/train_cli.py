@@ -20,7 +20,7 @@ from dip_core.config import TrainConfig, load_config
 def register(subparsers: argparse._SubParsersAction) -> None:
     train = subparsers.add_parser("train", help="train DIP-RL or a baseline (the main job)")
     train.add_argument("--method", choices=("dip", "sqil", "sac", "bc"), default=None)
-    train.add_argument("--steps", type=int, default=None, help="env steps (default 40000)")
+    train.add_argument("--steps", type=int, default=None, help="env steps (default 20000)")
     train.add_argument("--seed", type=int, default=None)
     train.add_argument("--num-envs", type=int, default=None)
     train.add_argument("--run-dir", type=Path, default=None, help="default runs/<method>-<time>")
