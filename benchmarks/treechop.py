@@ -281,10 +281,10 @@ def _eval_cell(f: dict[str, Any], key: str) -> str:
 
 
 def print_table(results: dict[str, dict[str, Any]], steps: int, worlds: str) -> None:
-    held = "held-out" if worlds == "procedural" else "fixed world"
+    held = "held-out"  # the fixed setting is judged on the held-out worlds too
     print(f"\nTreeChop ({worlds} worlds), {steps} env steps per run; means over seeds")
     head = (f"{'method':<18} {'seeds':>5} {held + ' sampled':>20} {'greedy':>12}"
-            f" {'train worlds':>13} {'logs/ep (train)':>16} {'time s':>7}  {held} sampled per seed")  # fmt: skip
+            f" {'train world' + ('s' if worlds == 'procedural' else ''):>13} {'logs/ep (train)':>16} {'time s':>7}  {held} sampled per seed")  # fmt: skip
     print(head)
     print("-" * len(head))
     for method, f in results.items():
