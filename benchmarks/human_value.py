@@ -50,7 +50,6 @@ from dip_core.teacher import make_teacher
 from dip_core.train_cli import prepare
 
 SELECTIONS = ("uniform", "disagreement")
-TEACHER = "oracle"
 
 
 # ----------------------------------------------------------------------------- configs
@@ -78,16 +77,21 @@ def teacher_rate(budget: int, steps: int, label_by: float) -> float:
 
 
 def method_configs(
-    base: TrainConfig, budgets: list[int], label_by: float, factor: float
+    base: TrainConfig,
+    budgets: list[int],
+    label_by: float,
+    factor: float,
+    teacher_name: str = "oracle",
+    selections: tuple[str, ...] = SELECTIONS,
 ) -> dict[str, TrainConfig]:
     dip = with_overrides(
         base, {"method": "dip"} | dip_settings(base, max(budgets), label_by, factor)
     )
     configs = {"dip-auto": dip}
     for budget in budgets:
-        for selection in SELECTIONS:
+        for selection in selections:
             teacher = make_teacher(
-                TEACHER,
+                teacher_name,
                 budget=budget,
                 selection=selection,
                 labels_per_1000_steps=teacher_rate(budget, base.total_steps, label_by),
@@ -162,7 +166,10 @@ def aggregate(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def compare(
-    results: dict[str, dict[str, Any]], per_seed: dict[str, list[dict]], budgets: list[int]
+    results: dict[str, dict[str, Any]],
+    per_seed: dict[str, list[dict]],
+    budgets: list[int],
+    selections: tuple[str, ...] = SELECTIONS,
 ) -> dict[str, Any]:
     """Teacher minus auto-only per selection and budget (mean over seeds of paired differences),
     and the smallest budget tried whose sampled eval mean beats auto-only."""
@@ -176,7 +183,7 @@ def compare(
         return float(np.mean([t - a for t, a in pairs])) if pairs else None
 
     out: dict[str, Any] = {}
-    for selection in SELECTIONS:
+    for selection in selections:
         rows = []
         for budget in budgets:
             m = f"dip-{selection}-b{budget}"
@@ -210,7 +217,7 @@ def _signed(value: float | None) -> str:
 
 def print_table(results: dict[str, dict[str, Any]], comparison: dict[str, Any], args) -> None:
     print(
-        f"\nTreeChop, {args.steps} env steps per run, {args.seeds} seed(s), teacher {TEACHER!r},"
+        f"\nTreeChop, {args.steps} env steps per run, {args.seeds} seed(s), teacher {args.teacher!r},"
         f" eval {args.eval_episodes} episodes each (mean over seeds)"
     )
     head = (f"{'method':<26} {'eval sampled':>12} {'eval greedy':>11} {'logs/ep train':>13}"
@@ -306,7 +313,7 @@ def plot(
     ax2.grid(alpha=0.3)
     ax2.legend(loc="lower right", fontsize=8)
     seeds = f"{args.seeds} seed{'s' if args.seeds != 1 else ''}"
-    fig.suptitle(f"TreeChop: auto-only vs auto + {TEACHER} teacher labels ({seeds})")
+    fig.suptitle(f"TreeChop: auto-only vs auto + {args.teacher} teacher labels ({seeds})")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -320,6 +327,11 @@ def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=20_000, help="env steps per run")
     p.add_argument("--seeds", type=int, default=1)
+    p.add_argument(
+        "--teacher", default="oracle", help="simulated teacher preset (oracle, noisy, ...)"
+    )
+    p.add_argument("--selections", default=",".join(SELECTIONS),
+                   help="query selections to run, comma list of uniform, disagreement")  # fmt: skip
     p.add_argument("--budget", default="100",
                    help="teacher label budget, or a comma list to sweep (e.g. 25,100,400)")  # fmt: skip
     p.add_argument("--eval-episodes", type=int, default=20, help="each of sampled and greedy")
@@ -345,6 +357,9 @@ def _parse_args() -> argparse.Namespace:
         p.error("--label-by: in (0, 1]")
     if args.query_factor < 1:
         p.error("--query-factor: >= 1")
+    args.selections = tuple(x.strip() for x in args.selections.split(",") if x.strip())
+    if not args.selections or set(args.selections) - set(SELECTIONS):
+        p.error(f"--selections: a comma list of {SELECTIONS}")
     return args
 
 
@@ -369,7 +384,9 @@ def main() -> None:
     if args.encoder:
         overrides["encoder"] = args.encoder
     base = with_overrides(TrainConfig(), overrides | parse_set(args.set))
-    configs = method_configs(base, args.budgets, args.label_by, args.query_factor)
+    configs = method_configs(
+        base, args.budgets, args.label_by, args.query_factor, args.teacher, args.selections
+    )
     if args.no_sqil:
         configs.pop("sqil")
     _check_encoder(base)
@@ -397,7 +414,7 @@ def main() -> None:
         curves[method] = np.stack([learning_curve(r, grid, args.smooth) for r in runs])
         if cfg.method == "dip":
             spearman[method] = [r["spearman_curve"] for r in rows]
-    comparison = compare(results, per_seed, args.budgets)
+    comparison = compare(results, per_seed, args.budgets, args.selections)
     print_table(results, comparison, args)
     png = plot(curves, spearman, grid, args.out / "human_value.png", args)
     dip = configs["dip-auto"].dip
@@ -406,7 +423,7 @@ def main() -> None:
         "steps": args.steps,
         "seeds": args.seeds,
         "budgets": args.budgets,
-        "teacher": TEACHER,
+        "teacher": args.teacher,
         "eval_episodes": args.eval_episodes,
         "queries_per_round": dip.queries_per_round,
         "encoder": base.encoder,
