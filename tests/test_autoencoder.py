@@ -189,3 +189,18 @@ def test_patch_autoencoder_keeps_trees_on_unseen_worlds() -> None:
         errors[arch] = reconstruction_error(model, unseen, trees)
     # the whole-frame bottleneck blurs the trees away; per-patch codes keep them
     assert errors["patch"] < 0.3 * errors["conv"], errors
+
+
+def test_tree_probe_on_held_out_worlds() -> None:
+    """The frozen patch embedding tells "a tree is next to the player" on worlds it never saw."""
+    from dip_core.ae_cli import heldout_world_frames, tree_probe
+    from dip_core.env import TreeChopConfig
+
+    # frames of ten other worlds (seeds 20000-20009) to train the encoder and fit the probe on
+    train = heldout_world_frames(TreeChopConfig(heldout_seed_start=20_000), worlds=10, steps=40)
+    unseen = heldout_world_frames(TreeChopConfig(), worlds=6, steps=40)
+    cfg = AEConfig(batch_size=16, steps=400)
+    model, _ = train_autoencoder(train, None, cfg, seed=0, progress=False)
+    probe = tree_probe(model, cfg, train, unseen)
+    assert 0.1 < probe["positive_rate"] < 0.5  # both classes are well represented
+    assert probe["balanced_accuracy"] >= 0.9, probe  # measured 0.975 (the conv model: 0.77)
