@@ -160,8 +160,13 @@ def test_page_shows_two_clips_and_records_named_label(browser, mixed) -> None:
     assert "agent vs agent" in page.locator("[data-token]").inner_text(), "query pairs first"
     assert page.get_by_role("button", name="Show auto label").count() == 0
 
+    _, token = _current(page)
     _set_name(page, "alice")
+    # renaming re-leases the pair under the new name and redraws it with a new token: wait for
+    # that redraw on the page, or the answer below would read it as "the next pair"
+    page.locator(f'[data-token="{token + 1}"]').first.wait_for(timeout=READY_TIMEOUT_MS)
     _wait_for(lambda: _leases(mixed.store_path).get("alice") == pair_id)
+    assert _current(page)[0] == pair_id
     before = time.time()
     next_pair, _ = _answer(page, "Left better")
     labels = _human_labels(mixed.store_path)  # committed before the next pair was shown
