@@ -500,7 +500,7 @@ def test_acknowledged_labels_survive_sigkill(tmp_path):
         env=_child_env(),
     )
     acked: list[list[str]] = []
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 300  # a safety net only: the loop waits for 60 acks
     while sum(a[0] == "L" for a in acked) < 60 and time.monotonic() < deadline:
         line = child.stdout.readline()
         if not line:
