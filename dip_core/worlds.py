@@ -15,11 +15,13 @@ pickles: only point it at folders this tool wrote.
 
 from __future__ import annotations
 
+import logging
 import os
 import pickle
 import zlib
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from importlib.metadata import version
 from multiprocessing import get_context
 from pathlib import Path
@@ -27,6 +29,7 @@ from pathlib import Path
 from crafter import constants, engine, objects, worldgen
 from tqdm import tqdm
 
+logger = logging.getLogger(__name__)
 AREA = (64, 64)
 CHUNK = (12, 12)
 GENERATOR_VERSION = 1
@@ -126,12 +129,15 @@ class WorldBank:
         workers = max(1, min(workers or os.cpu_count() or 1, len(missing)))
         bar = tqdm(total=len(missing), desc="worlds", unit="world", disable=not progress)
         jobs = [(s, self.peaceful) for s in missing]
-        if workers == 1:
-            results: Iterable[tuple[int, bytes]] = map(_generate_encoded, jobs)
-            self._store_all(results, bar)
-        else:
-            with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-                self._store_all(pool.map(_generate_encoded, jobs, chunksize=8), bar)
+        if workers > 1:
+            try:
+                with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+                    self._store_all(pool.map(_generate_encoded, jobs, chunksize=8), bar)
+            except BrokenProcessPool:
+                # e.g. a __main__ read from stdin cannot be re-imported by a spawned worker
+                logger.warning("world generation workers failed; generating in this process")
+        rest = [job for job in jobs if not self.has(job[0])]
+        self._store_all(map(_generate_encoded, rest), bar)
         bar.close()
         self.generated += len(missing)
         return len(missing)
