@@ -249,3 +249,18 @@ def test_env_batch_reports_a_worker_error() -> None:
             envs.step_wait()
     finally:
         envs.close()
+
+
+def test_world_cache_fills_even_when_workers_cannot_start(tmp_path) -> None:
+    # a script read from stdin cannot be re-imported by spawned workers: the bank falls back
+    script = (
+        "from dip_core.worlds import WorldBank\n"
+        f"bank = WorldBank({str(tmp_path)!r}, peaceful=True)\n"
+        "print(bank.ensure([7, 8, 9], workers=2, progress=False))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-"], input=script, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "3"
+    assert len(list(tmp_path.rglob("world_*.pkl.z"))) == 3
