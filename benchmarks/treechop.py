@@ -58,10 +58,6 @@ def _eval_summary(evals: dict[str, EvalResult], target: int) -> dict[str, Any]:
     }
 
 
-def _episodes(cfg: TrainConfig, split: str) -> int:
-    return cfg.eval_episodes if split == "heldout" else cfg.eval_train_episodes
-
-
 class _Uniform:
     def act(self, z, *, greedy, rng):
         return rng.integers(0, 6, len(z))
@@ -74,7 +70,7 @@ def random_summary(cfg: TrainConfig) -> dict[str, Any]:
     encoder = load_encoder(cfg.encoder)
     evals = {
         eval_key(split, greedy): evaluate(
-            _Uniform(), encoder, cfg.env, episodes=_episodes(cfg, split), greedy=greedy,
+            _Uniform(), encoder, cfg.env, episodes=cfg.episodes_for(split), greedy=greedy,
             seed=cfg.seed + 7, split=split,
         )
         for split, greedy in EVAL_KINDS
@@ -91,7 +87,7 @@ def expert_summary(cfg: TrainConfig, noise: float = 0.1) -> dict[str, Any]:
     expert = TreeChopExpert.for_env(env, noise=noise, rng=rng)
     out: dict[str, Any] = {"method": "expert", "seed": cfg.seed}
     for split in ("heldout", "train"):
-        worlds = eval_worlds(cfg.env, split, _episodes(cfg, split), cfg.seed + 7)
+        worlds = eval_worlds(cfg.env, split, cfg.episodes_for(split), cfg.seed + 7)
         eps = [rollout(env, expert, seed=i, rng=rng, world_seed=w) for i, w in enumerate(worlds)]
         r = EvalResult(tuple(e.logs for e in eps), tuple(e.length for e in eps), greedy=False)
         out |= _eval_summary({eval_key(split, False): r}, cfg.env.logs_target)
@@ -181,7 +177,7 @@ def ppo_summary(cfg: TrainConfig, run_dir: Path, *, fresh: bool) -> dict[str, An
     for split, greedy in EVAL_KINDS:
         torch.manual_seed(cfg.seed + 7)
         evals[eval_key(split, greedy)] = evaluate(
-            _PPOPolicy(model), _Pixels(), cfg.env, episodes=_episodes(cfg, split), greedy=greedy,
+            _PPOPolicy(model), _Pixels(), cfg.env, episodes=cfg.episodes_for(split), greedy=greedy,
             seed=cfg.seed + 7, split=split,
         )  # fmt: skip
     summary = {

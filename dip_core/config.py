@@ -146,6 +146,10 @@ class TrainConfig(BaseModel):
     def uses_demos(self) -> bool:
         return self.method in ("dip", "sqil", "bc")
 
+    def episodes_for(self, split: Literal["train", "heldout"]) -> int:
+        """Final-evaluation episodes of each kind on ``split``'s worlds."""
+        return self.eval_episodes if split == "heldout" else self.eval_train_episodes
+
     @property
     def effective_demo_fraction(self) -> float:
         return 0.0 if self.method == "sac" else self.demo_fraction

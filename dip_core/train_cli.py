@@ -190,8 +190,7 @@ def _eval(args: argparse.Namespace) -> int:
     splits = ("heldout", "train") if args.split == "both" else (args.split,)
     rows = []
     for split in splits:
-        default = cfg.eval_episodes if split == "heldout" else cfg.eval_train_episodes
-        episodes = args.episodes or default or 20
+        episodes = args.episodes or cfg.episodes_for(split) or 20
         for greedy in (False, True):
             r = evaluate(
                 agent, encoder, cfg.env, episodes=episodes, greedy=greedy, seed=args.seed,

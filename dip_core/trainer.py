@@ -466,7 +466,7 @@ class Trainer:
         cfg = self.cfg
         evals: dict[str, EvalResult] = {}
         for split, greedy in EVAL_KINDS:
-            episodes = cfg.eval_episodes if split == "heldout" else cfg.eval_train_episodes
+            episodes = cfg.episodes_for(split)
             if episodes:
                 evals[eval_key(split, greedy)] = evaluate(
                     self.agent, self.encoder, cfg.env, episodes=episodes, greedy=greedy,

@@ -119,16 +119,23 @@ def _three_pass_update(agent: DiscreteSAC, batch) -> None:
     opts[2].step()
 
 
-def test_one_backward_update_matches_three_passes() -> None:
+def _random_batch(seed: int, b: int, **fields):
+    """A batch of random 10-d transitions (``done`` in 20% of rows); ``fields`` replace or add."""
     from types import SimpleNamespace
 
-    g = torch.Generator().manual_seed(3)
-    b = 64
+    g = torch.Generator().manual_seed(seed)
     batch = SimpleNamespace(
         z=torch.randn(b, 10, generator=g), a=torch.randint(0, N_ACTIONS, (b,), generator=g),
         r=torch.randn(b, generator=g), z_next=torch.randn(b, 10, generator=g),
         done=(torch.rand(b, generator=g) < 0.2).float(),
     )  # fmt: skip
+    for name, value in fields.items():
+        setattr(batch, name, value)
+    return batch
+
+
+def test_one_backward_update_matches_three_passes() -> None:
+    batch = _random_batch(3, 64)
     cfg = SACConfig(hidden=32, lr=1e-2)  # a large step, so a wrong gradient would show
     fused, reference = (
         DiscreteSAC(10, N_ACTIONS, cfg, seed=5),
@@ -146,15 +153,8 @@ def test_one_backward_update_matches_three_passes() -> None:
 
 
 def test_temperature_tunes_the_entropy_of_agent_rows() -> None:
-    from types import SimpleNamespace
-
-    g = torch.Generator().manual_seed(4)
     b = 32
-    batch = SimpleNamespace(
-        z=torch.randn(b, 10, generator=g), a=torch.randint(0, N_ACTIONS, (b,), generator=g),
-        r=torch.randn(b, generator=g), z_next=torch.randn(b, 10, generator=g),
-        done=torch.zeros(b), is_demo=(torch.arange(b) >= 20).float(),
-    )  # fmt: skip
+    batch = _random_batch(4, b, done=torch.zeros(b), is_demo=(torch.arange(b) >= 20).float())
     batch.z[20:] *= 50.0  # demo rows far out: the policy is more decided there
     for rows, mask in (("agent", slice(0, 20)), ("all", slice(0, b))):
         agent = DiscreteSAC(10, N_ACTIONS, SACConfig(hidden=16, entropy_rows=rows), seed=1)
