@@ -231,9 +231,7 @@ class PreferenceRounds:
             return {"reward/logged_agent_segments": 0}
 
         def mean_return(segs: list[SegmentIn]) -> float:
-            emb = np.stack([s.embeddings for s in segs]).astype(np.float32)
-            act = np.stack([s.actions for s in segs]).astype(np.int64)
-            return float(self._segment_returns(emb, act).mean())
+            return float(self._segment_returns(*_stack(segs)).mean())
 
         return {
             "reward/logged_agent_minus_demo": mean_return(logged) - mean_return(demo),
@@ -246,11 +244,7 @@ class PreferenceRounds:
         returns with last round's, and ``reward/drift``, the mean absolute change over their
         standard deviation."""
         if self._probe is None:
-            segs = demo[:64] + agent[:64]
-            self._probe = (
-                np.stack([s.embeddings for s in segs]).astype(np.float32),
-                np.stack([s.actions for s in segs]).astype(np.int64),
-            )
+            self._probe = _stack(demo[:64] + agent[:64])
         now = self._segment_returns(*self._probe).numpy().astype(np.float64)
         before, self._probe_returns = self._probe_returns, now
         if before is None:
@@ -377,6 +371,12 @@ class PreferenceRounds:
                 stack(right, "embeddings"), stack(right, "actions"),
             ).numpy()  # fmt: skip
         self.store.set_priorities([p.id for p in pending], score.tolist())
+
+
+def _stack(segs: list[SegmentIn]) -> tuple[np.ndarray, np.ndarray]:
+    """Embeddings (N, L, D) float32 and actions (N, L) int64 of same-length segments."""
+    emb = np.stack([s.embeddings for s in segs]).astype(np.float32)
+    return emb, np.stack([s.actions for s in segs]).astype(np.int64)
 
 
 def _rows(data: PreferenceData, mask: np.ndarray, target: np.ndarray) -> PreferencePairs:
