@@ -112,6 +112,18 @@ class LabelQueue:
         ).fetchone()
         return row is not None
 
+    def _answered_by_another(self, pair_id: int, labeler_id: str) -> bool:
+        """Whether a person other than ``labeler_id`` holds a live answer (not a skip) on the pair.
+
+        Such a pair is never leased to ``labeler_id``: one pair, one person's answer.
+        """
+        row = self._conn.execute(
+            "SELECT 1 FROM live_labels WHERE pair_id = ? AND labeler != ? AND choice != 'skip'"
+            " AND source IN ('human', 'teacher') LIMIT 1",
+            (pair_id, labeler_id),
+        ).fetchone()
+        return row is not None
+
     def release(self, labeler_id: str) -> None:
         """Drop the lease ``labeler_id`` holds, if any (e.g. its browser tab disconnected)."""
         _check_labeler(labeler_id)
@@ -190,7 +202,8 @@ class LabelQueue:
         """Cancel ``labeler_id``'s newest live label by appending an undo row; return its id.
 
         ``None`` if the labeler has nothing left to undo. The undone pair is leased back to the
-        labeler (unless someone else holds it), so the next :meth:`next_query` shows it again.
+        labeler, so the next :meth:`next_query` shows it again, unless someone else holds it or
+        has answered it since (e.g. after this labeler's skip).
         """
         _check_labeler(labeler_id)
         lease_seconds = _check_seconds(lease_seconds, "lease_seconds")
@@ -210,11 +223,12 @@ class LabelQueue:
                 (row[1], row[2], labeler_id, now, row[0]),
             )
             self._conn.execute("DELETE FROM leases WHERE labeler = ?", (labeler_id,))
-            self._conn.execute(
-                "INSERT OR IGNORE INTO leases (pair_id, labeler, leased_at, expires_at)"
-                " VALUES (?, ?, ?, ?)",
-                (row[1], labeler_id, now, now + lease_seconds),
-            )
+            if not self._answered_by_another(row[1], labeler_id):
+                self._conn.execute(
+                    "INSERT OR IGNORE INTO leases (pair_id, labeler, leased_at, expires_at)"
+                    " VALUES (?, ?, ?, ?)",
+                    (row[1], labeler_id, now, now + lease_seconds),
+                )
             return int(cursor.lastrowid)
 
         return self._write(txn)

@@ -308,6 +308,19 @@ def test_undo_leases_the_pair_back_for_relabelling(store, rng):
     assert effective(store, pid) == ("right", "human")
 
 
+def test_undoing_a_skip_does_not_hand_back_a_pair_another_person_answered(store, rng):
+    pid = query_pair(store, rng)
+    q = store.next_query("alice")
+    store.submit_label(q.pair_id, "skip", source="human", labeler_id="alice", shown_at=1.0)
+    assert store.next_query("bob").pair_id == pid  # alice's skip leaves the pair to others
+    store.submit_label(pid, "left", source="human", labeler_id="bob", shown_at=2.0)
+    assert store.undo_last("alice") is not None
+    assert store.next_query("alice") is None  # bob answered it: not alice's to answer again
+    with pytest.raises(StoreError, match="leased to nobody"):
+        store.submit_label(pid, "right", source="human", labeler_id="alice", shown_at=3.0)
+    assert effective(store, pid) == ("left", "human")
+
+
 def test_threads_can_share_one_store_object(store, rng):
     pids = [query_pair(store, rng) for _ in range(40)]
     answered: dict[str, list[int]] = {}
