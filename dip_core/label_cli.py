@@ -35,11 +35,6 @@ def run(args: argparse.Namespace) -> int:
     """Serve until interrupted."""
     from labeler.server import LabelerServer  # viser import is slow: only for this command
 
-    if not args.store.exists():
-        raise FileNotFoundError(
-            f"{args.store}: no preference store here; pass the file a training run writes "
-            "(--store runs/<run>/store.sqlite)"
-        )
     if not 0 <= args.port <= 65535:
         raise ValueError(f"--port must be in 0..65535, got {args.port}")
     server = LabelerServer(args.store, args.host, args.port, args.metrics, seed=args.seed)

@@ -154,17 +154,23 @@ class PreferenceStore(LabelQueue):
 
     @classmethod
     def open(
-        cls, path: str | Path, *, clip_cap_bytes: int = DEFAULT_CLIP_CAP_BYTES
+        cls,
+        path: str | Path,
+        *,
+        clip_cap_bytes: int = DEFAULT_CLIP_CAP_BYTES,
+        create: bool = True,
     ) -> PreferenceStore:
-        """Open the store at ``path``, creating it if missing and migrating an older schema.
+        """Open the store at ``path``, migrating an older schema.
 
-        Raises :class:`StoreError` (leaving the file unchanged) for a corrupt, truncated or foreign
-        file, or one written by a newer dip-rl.
+        With ``create`` (for writers that start a store: training, import) a missing file becomes
+        a new store; without it a missing file is refused. Raises :class:`StoreError` (leaving the
+        file exactly as found) for an empty, corrupt, truncated or foreign file, or one written by
+        a newer dip-rl.
         """
         if clip_cap_bytes < 0:
             raise StoreError(f"clip_cap_bytes must be >= 0, got {clip_cap_bytes}")
         path = Path(path)
-        return cls(store_schema.open_database(path), path, clip_cap_bytes)
+        return cls(store_schema.open_database(path, create=create), path, clip_cap_bytes)
 
     @property
     def path(self) -> Path:

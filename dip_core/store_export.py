@@ -128,7 +128,7 @@ def export_store(
         raise StoreError(f"{out}: export folder exists and is not empty; choose a new folder")
     if not Path(store_path).exists():
         raise StoreError(f"{store_path}: no such store file")
-    with PreferenceStore.open(store_path) as store, store.snapshot():
+    with PreferenceStore.open(store_path, create=False) as store, store.snapshot():
         pairs = store.pairs()
         histories = store.histories()
         segments = [store.segment(i, with_clip=True) for i in store.segment_ids()]
@@ -278,6 +278,8 @@ def import_export(
     src, dest = Path(export_dir), Path(new_store_path)
     if dest.exists():
         raise StoreError(f"{dest}: already exists; import only creates new stores, pick a new path")
+    if not dest.parent.is_dir():
+        raise StoreError(f"{dest}: folder {dest.parent} does not exist; create it first")
     if not (src / INFO_FILE).is_file():
         raise StoreError(f"{src / INFO_FILE}: missing; {src} is not a dip-rl export folder")
     info = _read_info(src / INFO_FILE)

@@ -13,7 +13,7 @@ from typing import Any, Literal, TypeVar
 
 import pydantic
 
-from dip_core.store_records import LABEL_PRECEDENCE, StoreError
+from dip_core.store_records import LABEL_PRECEDENCE, StoreError, demo_side_of
 
 EXPORT_FORMAT = "dip-rl-preferences"
 EXPORT_FORMAT_VERSION = 1
@@ -245,6 +245,36 @@ def check_pair_row(
             f"{where}: field 'label' is {row.label!r} (label_id {row.label_id}) but the history "
             f"gives {expected[0]!r} (label_id {expected[1]}); fix the row or export again"
         )
-    if row.label == "right":
-        return row.rejected.segment_id, row.chosen.segment_id
-    return row.chosen.segment_id, row.rejected.segment_id
+    left, right = (row.rejected, row.chosen) if row.label == "right" else (row.chosen, row.rejected)
+    _check_sides(where, row, segs[left.segment_id].source, segs[right.segment_id].source)
+    return left.segment_id, right.segment_id
+
+
+def _check_sides(where: str, row: ExportPair, left_source: str, right_source: str) -> None:
+    """The row's demo side and auto label must agree with its segments' sources."""
+    fix = "chosen/rejected may be swapped; fix the row or export again"
+    if row.chosen.segment_id == row.rejected.segment_id:
+        raise StoreError(f"{where}: fields 'chosen' and 'rejected' name the same segment; {fix}")
+    sides = demo_side_of(left_source, right_source)
+    if row.demo_side != sides:
+        raise StoreError(
+            f"{where}: field 'demo_side' is {row.demo_side!r} but the pair's left segment is "
+            f"{left_source!r} and its right {right_source!r} (demo side {sides!r}); {fix}"
+        )
+    auto = [h for h in row.history if h.source == "auto" and h.kind == "label"]
+    if row.kind == "auto":
+        if row.auto_label is None or row.auto_label != row.demo_side:
+            raise StoreError(
+                f"{where}: field 'auto_label' is {row.auto_label!r}, but an auto pair's auto label "
+                f"prefers its demo side {row.demo_side!r}; {fix}"
+            )
+        if [h.choice for h in auto] != [row.auto_label]:
+            raise StoreError(
+                f"{where}: field 'history': an auto pair needs exactly one auto label choosing "
+                f"{row.auto_label!r}, got {[h.choice for h in auto]}; fix the row or export again"
+            )
+    elif row.auto_label is not None or auto:
+        raise StoreError(
+            f"{where}: field 'auto_label': a {row.kind!r} pair has no auto label; fix the row or "
+            "export again"
+        )

@@ -229,10 +229,40 @@ def _inspect(path: Path) -> int:
     return int(version)
 
 
-def open_database(path: Path) -> sqlite3.Connection:
-    """Open (creating or migrating as needed) the store at ``path``; return a connection."""
-    if path.exists() and path.stat().st_size > 0:
-        version = _inspect(path)
+def _inspect_leaving_no_trace(path: Path) -> int:
+    """:func:`_inspect`, removing the ``-wal``/``-shm`` files SQLite made if the file is refused."""
+    sidecars = [Path(f"{path}{suffix}") for suffix in ("-wal", "-shm")]
+    existed = [p.exists() for p in sidecars]
+    try:
+        return _inspect(path)
+    except StoreError:
+        for sidecar, was_there in zip(sidecars, existed, strict=True):
+            if not was_there:
+                sidecar.unlink(missing_ok=True)
+        raise
+
+
+def open_database(path: Path, *, create: bool = True) -> sqlite3.Connection:
+    """Open (creating or migrating as needed) the store at ``path``; return a connection.
+
+    A new store is made only where no file exists and only with ``create``; an existing empty
+    (0-byte) file is refused, never taken for a new store.
+    """
+    if path.is_dir():
+        raise StoreError(f"{path}: is a folder, not a preference store file; pass the .sqlite file")
+    if path.exists():
+        if path.stat().st_size == 0:
+            raise StoreError(
+                f"{path}: the file is empty (0 bytes), not a preference store. Restore it from a "
+                "backup or an export (`dip-rl import`), or delete it to let a training run start "
+                "a new store; the file was left unchanged."
+            )
+        version = _inspect_leaving_no_trace(path)
+    elif not create:
+        raise StoreError(
+            f"{path}: no preference store here; pass the file a training run writes "
+            "(runs/<run>/store.sqlite) or one made by `dip-rl import`"
+        )
     elif not path.parent.is_dir():
         raise StoreError(f"{path}: folder {path.parent} does not exist; create it first")
     else:

@@ -128,7 +128,11 @@ def _train(args: argparse.Namespace) -> int:
 
         Path(run_dir).mkdir(parents=True, exist_ok=True)
         server = LabelerServer(
-            Path(run_dir) / "store.sqlite", args.host, args.port, Path(run_dir) / "metrics.jsonl"
+            Path(run_dir) / "store.sqlite",
+            args.host,
+            args.port,
+            Path(run_dir) / "metrics.jsonl",
+            create=True,
         )
         print(f"labeler: {server.start()}")
     try:

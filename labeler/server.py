@@ -77,8 +77,11 @@ class LabelerServer:
         lease_seconds: float = 300.0,
         poll_seconds: float = 2.0,
         seed: int | None = None,
+        create: bool = False,
     ) -> None:
         self.store_path = Path(store_path)
+        self.create = create
+        """Start a new store if none exists (a training run's own labeler); else refuse."""
         self.host = host
         self.port = int(port)
         self.metrics_path = None if metrics_path is None else Path(metrics_path)
@@ -103,7 +106,7 @@ class LabelerServer:
         """Open the store, start the web server and the player thread; return the URL."""
         if self._server is not None:
             return self.url
-        store = PreferenceStore.open(self.store_path)
+        store = PreferenceStore.open(self.store_path, create=self.create)
         self._ctx = SessionContext(
             store=store,
             counts=LabelerCounts(self.store_path),

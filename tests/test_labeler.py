@@ -183,3 +183,18 @@ def test_label_cli_refuses_missing_store(tmp_path) -> None:
     )
     assert result.returncode == 2
     assert "no preference store here" in result.stderr
+    assert not (tmp_path / "none.sqlite").exists()
+
+
+def test_label_cli_refuses_an_empty_file(tmp_path) -> None:
+    path = tmp_path / "empty.sqlite"
+    path.touch()
+    result = subprocess.run(
+        [sys.executable, "-m", "dip_core.cli", "label", "--store", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 2
+    assert "empty (0 bytes)" in result.stderr and str(path) in result.stderr
+    assert path.stat().st_size == 0

@@ -436,6 +436,27 @@ def test_open_refuses_bad_files_and_leaves_them_unchanged(tmp_path, rng, damage,
         PreferenceStore.open(path)
     assert str(path) in str(info.value)
     assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.db"]  # no -wal/-shm left behind
+
+
+@pytest.mark.parametrize("create", [True, False])
+def test_an_empty_file_is_refused_not_taken_for_a_new_store(tmp_path, create):
+    path = tmp_path / "empty.sqlite"
+    path.touch()
+    with pytest.raises(StoreError, match=r"empty \(0 bytes\), not a preference store"):
+        PreferenceStore.open(path, create=create)
+    assert path.stat().st_size == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty.sqlite"]
+
+
+def test_only_creators_may_start_a_store(tmp_path):
+    with pytest.raises(StoreError, match="no preference store here"):
+        PreferenceStore.open(tmp_path / "none.sqlite", create=False)
+    assert not any(tmp_path.iterdir())
+    with pytest.raises(StoreError, match="is a folder"):
+        PreferenceStore.open(tmp_path)
+    PreferenceStore.open(tmp_path / "new.sqlite").close()  # the default creates
+    PreferenceStore.open(tmp_path / "new.sqlite", create=False).close()
 
 
 def test_open_refuses_a_foreign_sqlite_file(tmp_path):

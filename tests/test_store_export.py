@@ -199,6 +199,15 @@ def _edit_row(out: Path, number: int, edit) -> None:
         (lambda r: r["chosen"].update(segment_id=999), r"field 'chosen': segment 999 is missing"),
         (lambda r: r["history"][1].update(supersedes=77), r"'history.supersedes' of label \d+"),
         (lambda r: r.update(pair_id=1), r"pairs.jsonl: field 'pair_id' repeats a value"),
+        (  # chosen and rejected swapped: the demo side would point at the agent segment
+            lambda r: r.update(chosen=r["rejected"], rejected=r["chosen"]),
+            r"row 2 \(pair_id 2\): field 'demo_side' is 'right' but the pair's left segment is "
+            r"'demo' .*swapped",
+        ),
+        (lambda r: r.update(demo_side=None), r"field 'demo_side' is None"),
+        (lambda r: r.update(auto_label="left"), r"field 'auto_label' is 'left', but an auto pair"),
+        (lambda r: r["history"][0].update(choice="left"), r"field 'history': an auto pair needs"),
+        (lambda r: r.update(kind="query"), r"field 'auto_label': a 'query' pair has no auto"),
     ],
 )
 def test_import_rejects_bad_rows_and_writes_nothing(store_path, tmp_path, edit, match):
