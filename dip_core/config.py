@@ -18,6 +18,7 @@ from dip_core.env import TreeChopConfig
 from dip_core.reward_model import PatchWindow, RewardConfig
 from dip_core.sac import SACConfig
 from dip_core.teacher import TeacherConfig
+from dip_core.validation import describe
 
 Method = Literal["dip", "sqil", "sac", "bc"]
 TREECHOP_REWARD_VIEW = (
@@ -176,7 +177,9 @@ def load_config(run_dir: str | Path) -> TrainConfig:
             f"{path}: field 'schema_version' is {payload.get('schema_version')!r}, expected"
             f" {CONFIG_SCHEMA_VERSION}"
         )
+    if not isinstance(payload.get("config"), dict):
+        raise ValueError(f"{path}: field 'config' is missing or not an object")
     try:
         return TrainConfig.model_validate(payload["config"])
-    except (KeyError, ValidationError) as exc:
-        raise ValueError(f"{path}: invalid field in 'config': {exc}") from exc
+    except ValidationError as exc:
+        raise ValueError(describe(exc, f"{path}: config", TrainConfig)) from exc

@@ -13,8 +13,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+from pydantic import ValidationError
 
 from dip_core.config import TrainConfig, load_config
+from dip_core.validation import describe
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -90,8 +92,8 @@ def build_config(args: argparse.Namespace) -> TrainConfig:
     data = _apply_overrides(data, args.set)
     try:
         return TrainConfig.model_validate(data)
-    except Exception as exc:  # pydantic's message names the field
-        raise ValueError(f"invalid run config: {exc}") from exc
+    except ValidationError as exc:
+        raise ValueError(describe(exc, "invalid run config", TrainConfig)) from exc
 
 
 def load_config_file(path: Path) -> dict:
