@@ -117,6 +117,11 @@ def _train(args: argparse.Namespace) -> int:
     if args.resume is not None:
         cfg = load_config(args.resume)
         run_dir = args.resume
+        summary = Path(run_dir) / "summary.json"
+        if summary.is_file():  # finished: say so and change nothing
+            print(f"{run_dir}: this run is finished; nothing to resume (figures in {summary})")
+            print(format_summary(json.loads(summary.read_text()), cfg))
+            return 0
     else:
         cfg = build_config(args)
         run_dir = args.run_dir or Path("runs") / f"{cfg.method}-{time.strftime('%Y%m%d-%H%M%S')}"

@@ -232,6 +232,11 @@ class Trainer:
                     " or choose another --run-dir"
                 )
             save_config(self.cfg, self.run.root)
+        elif self.run.summary.exists():
+            raise FileExistsError(
+                f"{self.run.root}: this run is finished (summary.json is written); nothing to "
+                "resume. Read its summary.json, or start a new run with another --run-dir"
+            )
         if self.cfg.method == "dip":
             self._open_store()
         if resume:

@@ -242,6 +242,12 @@ def test_resume_after_kill(assets, tmp_path: Path) -> None:
     assert episodes == list(range(1, len(episodes) + 1))  # none lost, none duplicated
     rounds = [r["reward/round"] for r in rows if "reward/round" in r]
     assert rounds == list(range(1, len(rounds) + 1)) and len(rounds) >= 10
+    # resuming the finished run says so and changes nothing
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    again = subprocess.run(_cli("--resume", str(run)), env=env, capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr
+    assert "this run is finished; nothing to resume" in again.stdout
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
 
 
 def test_cli_rejects_bad_config(assets, tmp_path: Path) -> None:
