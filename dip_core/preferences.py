@@ -25,6 +25,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -126,6 +127,39 @@ class PreferenceRounds:
                 task_return=float(task_reward[window].sum()),
             )
         )
+
+    def save_pool(self, path: Path) -> None:
+        """Write the clip pool (a checkpoint keeps it: a resumed run can ask people at once)."""
+        clips = list(self.pool)
+        length = self.cfg.dip.segment_length
+        frame = self.demo_frames[0].shape[1:] if self.demo_frames else (0, 0, 3)
+        np.savez_compressed(
+            path,
+            episode=np.array([c.episode for c in clips], dtype=str),
+            start=np.array([c.start for c in clips], np.int64),
+            emb=np.stack([c.emb for c in clips]) if clips else np.zeros((0, length, 0), np.float32),
+            act=np.stack([c.act for c in clips]) if clips else np.zeros((0, length), np.int64),
+            frames=np.stack([c.frames for c in clips])
+            if clips
+            else np.zeros((0, length, *frame), np.uint8),
+            task_return=np.array([c.task_return for c in clips], np.float64),
+        )
+
+    def load_pool(self, path: Path) -> None:
+        """Refill the clip pool from :meth:`save_pool`'s file."""
+        with np.load(path, allow_pickle=False) as f:
+            self.pool.clear()
+            for i in range(len(f["start"])):
+                self.pool.append(
+                    AgentClip(
+                        episode=str(f["episode"][i]),
+                        start=int(f["start"][i]),
+                        emb=f["emb"][i],
+                        act=f["act"][i],
+                        frames=f["frames"][i],
+                        task_return=float(f["task_return"][i]),
+                    )
+                )
 
     # ------------------------------------------------------------------ segments
     def _demo_segments(self, n: int, with_clips: bool) -> list[SegmentIn]:

@@ -19,7 +19,9 @@ Effective label
     skips, or undone, has no effective label and is left out of
     :meth:`PreferenceStore.preference_data`.
     Labels are never updated or deleted: an undo is a row of kind ``undo`` that names the label it
-    cancels, and ``supersedes`` records which effective label a new label replaced.
+    cancels, and ``supersedes`` records which effective label a new label replaced. The one
+    exception is :meth:`PreferenceStore.rewind` on resume, which removes pairs (with their auto
+    labels) a killed trainer made after its last checkpoint and no person touched.
 
 Queue
     :meth:`PreferenceStore.next_query` serves, for labeler X: first ``query``/``added`` pairs that
@@ -233,9 +235,91 @@ class PreferenceStore(LabelQueue):
                 self._conn.execute("COMMIT")
 
     def _next_id(self, table: str) -> int:
-        return int(
-            self._conn.execute(f"SELECT coalesce(max(id), 0) + 1 FROM {table}").fetchone()[0]
-        )
+        """One past the largest id the table has ever held: ids removed by :meth:`rewind` are
+        never handed out again."""
+        row = self._conn.execute(
+            f"SELECT max(coalesce((SELECT max(id) FROM {table}), 0),"
+            " coalesce((SELECT CAST(value AS INTEGER) FROM meta WHERE key = ?), 0)) + 1",
+            (f"high_water:{table}",),
+        ).fetchone()
+        return int(row[0])
+
+    # ----------------------------------------------------------------- resume
+
+    def marks(self) -> dict[str, int]:
+        """The largest segment, pair and label ids now in the store (a checkpoint keeps them)."""
+
+        def read() -> dict[str, int]:
+            return {
+                table: int(
+                    self._conn.execute(f"SELECT coalesce(max(id), 0) FROM {table}").fetchone()[0]
+                )
+                for table in ("segments", "pairs", "labels")
+            }
+
+        return self._read(read)
+
+    def bump_counter(self, key: str) -> int:
+        """Add one to the counter ``key`` in the store's metadata; return the new value."""
+
+        def txn() -> int:
+            row = self._conn.execute(
+                "SELECT CAST(value AS INTEGER) FROM meta WHERE key = ?", (f"counter:{key}",)
+            ).fetchone()
+            value = (0 if row is None else int(row[0])) + 1
+            self._conn.execute(
+                "INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)",
+                (f"counter:{key}", str(value)),
+            )
+            return value
+
+        return self._write(txn)
+
+    def rewind(self, marks: dict[str, int]) -> tuple[int, int]:
+        """Remove what a killed trainer wrote after ``marks`` (from :meth:`marks`) and no person
+        has touched; return (pairs removed, pairs kept).
+
+        A resumed run continues from a checkpoint and runs the rounds after it again, so the
+        killed run's later auto-labelled pairs and queries would be trained on twice. Removed:
+        pairs newer than the mark with no human or teacher label (even undone) and no lease,
+        their auto labels, and newer segments no remaining pair uses (with their clips). A pair
+        a person labelled is kept with its segments. This is the one place rows are deleted:
+        what goes is the trainer's derived data, which the resumed run writes again.
+        """
+
+        def txn() -> tuple[int, int]:
+            conn = self._conn
+            for table in ("segments", "pairs", "labels"):  # ids are never reused
+                conn.execute(
+                    "INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)",
+                    (f"high_water:{table}", str(self._next_id(table) - 1)),
+                )
+            newer = conn.execute(
+                "SELECT count(*) FROM pairs WHERE id > ?", (marks["pairs"],)
+            ).fetchone()[0]
+            conn.execute("CREATE TEMP TABLE IF NOT EXISTS rewound (id INTEGER PRIMARY KEY)")
+            conn.execute("DELETE FROM rewound")
+            conn.execute(
+                "INSERT INTO rewound SELECT p.id FROM pairs AS p WHERE p.id > ?"
+                " AND NOT EXISTS (SELECT 1 FROM labels AS l WHERE l.pair_id = p.id"
+                "                 AND l.source IN ('human', 'teacher'))"
+                " AND NOT EXISTS (SELECT 1 FROM leases AS le WHERE le.pair_id = p.id)",
+                (marks["pairs"],),
+            )
+            removed = conn.execute("SELECT count(*) FROM rewound").fetchone()[0]
+            conn.execute("DELETE FROM labels WHERE pair_id IN (SELECT id FROM rewound)")
+            conn.execute("DELETE FROM pairs WHERE id IN (SELECT id FROM rewound)")
+            orphans = (
+                "SELECT s.id FROM segments AS s WHERE s.id > ?"
+                " AND NOT EXISTS (SELECT 1 FROM pairs AS p"
+                "                 WHERE p.left_id = s.id OR p.right_id = s.id)"
+            )
+            conn.execute(f"DELETE FROM clips WHERE segment_id IN ({orphans})", (marks["segments"],))
+            conn.execute(f"DELETE FROM segments WHERE id IN ({orphans})", (marks["segments"],))
+            conn.execute("DELETE FROM rewound")
+            return int(removed), int(newer - removed)
+
+        return self._write(txn)
 
     # ----------------------------------------------------------------- segments
 

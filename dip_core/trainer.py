@@ -169,6 +169,8 @@ class Trainer:
         """Env step of the next reward round (DIP-RL)."""
         self.episode_logs: list[int] = []
         self._update_metrics: list[dict[str, float]] = []
+        self.attempt = 0
+        """How many times this run was resumed (names this attempt's episodes)."""
 
     # ------------------------------------------------------------------ set-up
     def _load_demos(self) -> tuple[DemoBuffer, list[np.ndarray]]:
@@ -383,12 +385,17 @@ class Trainer:
         )
         if self.rounds is not None:
             self.rounds.add_episode(
-                f"agent-{len(self.episode_logs) - 1}",
+                self._episode_name(len(self.episode_logs) - 1),
                 np.stack([*tr.emb, z_last]),
                 np.asarray(tr.act, np.int64),
                 np.stack(tr.frames),
                 np.asarray(tr.task_reward, np.float32),
             )
+
+    def _episode_name(self, index: int) -> str:
+        """``agent-<index>``, with ``.r<k>`` after the k-th resume: episodes a killed run played
+        past its checkpoint keep their names in the store, and a resumed run plays others."""
+        return f"agent-{index}" if self.attempt == 0 else f"agent-{index}.r{self.attempt}"
 
     def _maybe_update(self, prev_step: int, new_step: int) -> None:
         """The SAC updates due as the step count goes from ``prev_step`` to ``new_step``."""
@@ -442,16 +449,21 @@ class Trainer:
             "rng": self.rng.bit_generator.state,
             "rounds": self.rounds.rounds if self.rounds is not None else 0,
         }
+        if self.rounds is not None:
+            state["store_marks"] = self.store.marks()
+            self.rounds.save_pool(partial / "clip_pool.npz")
         (partial / "state.json").write_text(json.dumps(state))
         self.run.commit_checkpoint(partial, self.step)
 
     def _load_checkpoint(self) -> None:
         ckpt = self.run.latest_checkpoint()
+        state = None if ckpt is None else json.loads((ckpt / "state.json").read_text())
+        if self.rounds is not None:
+            self._rewind_store({} if state is None else state.get("store_marks", {}))
         if ckpt is None:
             logger.info("no checkpoint in %s: starting from step 0", self.run.root)
             MetricsLog.truncate_after(self.run.metrics, 0)
             return
-        state = json.loads((ckpt / "state.json").read_text())
         self.agent.load_state_dict(torch.load(ckpt / "agent.pt", weights_only=True))
         if self.reward_model is not None:
             self.reward_model.load_state_dict(torch.load(ckpt / "reward.pt", weights_only=True))
@@ -461,10 +473,26 @@ class Trainer:
         self.rng.bit_generator.state = state["rng"]
         if self.rounds is not None:
             self.rounds.rounds = int(state["rounds"])
+            if (ckpt / "clip_pool.npz").is_file():
+                self.rounds.load_pool(ckpt / "clip_pool.npz")
             if self.rounds.rounds:
                 self._refresh_rewards()  # derived data: not in the checkpoint
         MetricsLog.truncate_after(self.run.metrics, self.step)
         logger.info("resumed %s at step %d", self.run.root, self.step)
+
+    def _rewind_store(self, marks: dict[str, int]) -> None:
+        """Undo the killed run's store writes after the checkpoint (its rounds run again), and
+        name this attempt's episodes apart from the killed run's."""
+        marks = {table: int(marks.get(table, 0)) for table in ("segments", "pairs", "labels")}
+        removed, kept = self.store.rewind(marks)
+        self.attempt = self.store.bump_counter("trainer_resumes")
+        if removed or kept:
+            logger.info(
+                "resume: removed %d pairs the killed run made after its last checkpoint (they "
+                "are made again); kept %d that people labelled",
+                removed,
+                kept,
+            )
 
     # ------------------------------------------------------------------ the end
     def _finish(self, seconds: float) -> TrainResult:

@@ -20,7 +20,9 @@ def _value(value: Any) -> str:
     return text if len(text) <= _MAX_VALUE_CHARS else text[: _MAX_VALUE_CHARS - 3] + "..."
 
 
-def _model_at(model: type[pydantic.BaseModel] | None, loc: tuple) -> type[pydantic.BaseModel] | None:
+def _model_at(
+    model: type[pydantic.BaseModel] | None, loc: tuple
+) -> type[pydantic.BaseModel] | None:
     """The sub-model that holds the field at ``loc`` (``None`` if it cannot be told)."""
     for part in loc[:-1]:
         if model is None or not isinstance(part, str) or part not in model.model_fields:

@@ -321,6 +321,29 @@ def test_undoing_a_skip_does_not_hand_back_a_pair_another_person_answered(store,
     assert effective(store, pid) == ("left", "human")
 
 
+def test_rewind_removes_unlabelled_trainer_pairs_after_the_marks_and_never_reuses_ids(store, rng):
+    kept_before = store.add_auto_pairs([seg(rng, "demo")], [seg(rng)])
+    marks = store.marks()
+    auto = store.add_auto_pairs([seg(rng, "demo", clip=True) for _ in range(3)],
+                                [seg(rng, clip=True) for _ in range(3)])  # fmt: skip
+    leased, labelled, queried = (query_pair(store, rng) for _ in range(3))
+    label(store, labelled, "left", "alice")
+    label(store, auto[1], "skip", "bob")  # a person saw it: kept too
+    assert store.next_query("carol").pair_id == leased  # the oldest unanswered query
+    removed, kept = store.rewind(marks)
+    assert (removed, kept) == (3, 3)
+    assert {p.id for p in store.pairs()} == {*kept_before, auto[1], labelled, leased}
+    assert queried not in {p.id for p in store.pairs()}
+    used = {i for p in store.pairs() for i in (p.left_id, p.right_id)}
+    assert set(store.segment_ids()) == used  # orphaned segments (and clips) went with them
+    assert store.integrity_check() == "ok"
+    (new,) = store.add_auto_pairs([seg(rng, "demo")], [seg(rng)])
+    assert new > max(auto + [queried, labelled, leased])  # removed ids are not handed out again
+    assert min(store.segment_ids()[-2:]) > max(used)
+    assert store.rewind(store.marks()) == (0, 0)
+    assert (store.bump_counter("x"), store.bump_counter("x"), store.bump_counter("y")) == (1, 2, 1)
+
+
 def test_threads_can_share_one_store_object(store, rng):
     pids = [query_pair(store, rng) for _ in range(40)]
     answered: dict[str, list[int]] = {}

@@ -21,6 +21,7 @@ from dip_core.recording import record_demos
 from dip_core.reward_model import RewardConfig
 from dip_core.runs import MetricsLog
 from dip_core.sac import SACConfig
+from dip_core.store import PreferenceStore
 from dip_core.trainer import Trainer
 
 TINY_AE = AEConfig(arch="conv", num_filters=8, num_layers=2, latent_dim=16, steps=1)
@@ -205,6 +206,18 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "dip_core.cli", "train", "--quiet", *args]
 
 
+def _bulk_pairs(store: PreferenceStore) -> int:
+    """Auto pairs of rounds' bulk draws (agent segments from replay, no clips)."""
+    pairs = store.pairs()
+    return sum(
+        p.kind == "auto"
+        and store.segment(p.right_id if p.demo_side == "left" else p.left_id).episode.startswith(
+            "replay-"
+        )
+        for p in pairs
+    )
+
+
 def test_resume_after_kill(assets, tmp_path: Path) -> None:
     cfg = small_config(
         assets, total_steps=2400, checkpoint_every=400, eval_episodes=1, vector="async"
@@ -220,9 +233,15 @@ def test_resume_after_kill(assets, tmp_path: Path) -> None:
     )
     pointer = run / "checkpoints" / "latest.json"
     deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None:
-        if pointer.is_file() and json.loads(pointer.read_text())["step"] >= 800:
-            break
+
+    def round_after_checkpoint() -> bool:  # kill between a checkpoint and the next one
+        if not pointer.is_file() or json.loads(pointer.read_text())["step"] < 800:
+            return False
+        at = json.loads(pointer.read_text())["step"]
+        rows = MetricsLog.read(run / "metrics.jsonl")
+        return any("reward/round" in r and r["step"] > at for r in rows)
+
+    while time.time() < deadline and proc.poll() is None and not round_after_checkpoint():
         time.sleep(0.05)
     assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
     proc.send_signal(signal.SIGKILL)
@@ -230,6 +249,12 @@ def test_resume_after_kill(assets, tmp_path: Path) -> None:
     killed_at = json.loads(pointer.read_text())["step"]
     assert 800 <= killed_at < cfg.total_steps
     assert not (run / "summary.json").exists()
+    with PreferenceStore.open(run / "store.sqlite") as st:
+        made_before_kill = _bulk_pairs(st)
+    rows = MetricsLog.read(run / "metrics.jsonl")
+    rounds_at_checkpoint = sum("reward/round" in r and r["step"] <= killed_at for r in rows)
+    # the killed run wrote rounds past its checkpoint: the resumed run must not keep them twice
+    assert made_before_kill > rounds_at_checkpoint * cfg.dip.pairs_per_round
     done = subprocess.run(_cli("--resume", str(run)), env=env, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert "dip run finished" in done.stdout
@@ -242,6 +267,17 @@ def test_resume_after_kill(assets, tmp_path: Path) -> None:
     assert episodes == list(range(1, len(episodes) + 1))  # none lost, none duplicated
     rounds = [r["reward/round"] for r in rows if "reward/round" in r]
     assert rounds == list(range(1, len(rounds) + 1)) and len(rounds) >= 10
+    # the store holds what an uninterrupted run writes: each round's pairs once
+    with PreferenceStore.open(run / "store.sqlite") as st:
+        assert _bulk_pairs(st) == len(rounds) * cfg.dip.pairs_per_round
+        clips: dict[tuple[str, int], bytes] = {}
+        for seg_id in st.segment_ids():
+            seg = st.segment(seg_id)
+            if seg.source == "agent" and seg.episode.startswith("agent-"):
+                key = (seg.episode, seg.start)
+                assert clips.setdefault(key, seg.embeddings.tobytes()) == seg.embeddings.tobytes()
+        assert any(e.endswith(".r1") for e, _ in clips)  # the resumed attempt's own episodes
+        assert st.integrity_check() == "ok"
     # resuming the finished run says so and changes nothing
     before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
     again = subprocess.run(_cli("--resume", str(run)), env=env, capture_output=True, text=True)
