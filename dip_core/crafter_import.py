@@ -11,6 +11,8 @@ Episodes are cut at the step that collects the ``logs_target``-th log (the task'
 from __future__ import annotations
 
 import dataclasses
+import os
+import shutil
 import zipfile
 from pathlib import Path
 from typing import Literal
@@ -19,7 +21,15 @@ import numpy as np
 from crafter import constants
 from tqdm import tqdm
 
-from dip_core.demos import DatasetError, DemoWriter, Episode
+from dip_core.demos import (
+    MANIFEST_NAME,
+    DatasetError,
+    DemoManifest,
+    DemoWriter,
+    Episode,
+    file_sha256,
+    load_manifest,
+)
 from dip_core.env import ACTION_NAMES, CRAFTER_ACTIONS
 
 OnUnmapped = Literal["refuse", "noop", "drop-episode"]
@@ -40,6 +50,8 @@ class ImportReport:
     """Full-game action name -> number of steps that used it (across all files read)."""
     replaced_with_noop: int
     """Steps whose unmapped action was replaced by noop (``on_unmapped='noop'``)."""
+    already_imported: tuple[str, ...] = ()
+    """Files skipped because the dataset already holds them (same SHA-256)."""
 
 
 def _read_recording(path: Path) -> dict[str, np.ndarray]:
@@ -116,46 +128,82 @@ def import_crafter(
 ) -> ImportReport:
     """Convert every ``*.npz`` under ``src`` into a demo dataset at ``out``.
 
-    With ``on_unmapped='refuse'`` every file is checked before anything is written, so a refused
-    import leaves ``out`` untouched.
+    Every file is read and checked before anything is written, and the dataset is built in a
+    temporary folder that replaces ``out`` only when complete: a refused or interrupted import
+    leaves ``out`` as it was. Into an existing dataset (without ``overwrite``) only files not
+    imported before are added (recognised by their SHA-256, recorded in the manifest).
     """
-    files = sorted(Path(src).glob("*.npz"))
+    src, out = Path(src), Path(out)
+    files = sorted(src.glob("*.npz"))
     if not files:
         raise DatasetError(f"{src}: no .npz recordings found (expected crafter.Recorder output)")
-    converted = [
-        (f, *convert_recording(f, logs_target=logs_target, on_unmapped=on_unmapped))
-        for f in tqdm(files, desc="read", unit="file", disable=not progress)
-    ]
-    first = next((ep for _, ep, _ in converted if ep is not None), None)
-    if first is None:
+    existing = None if overwrite or not (out / MANIFEST_NAME).is_file() else load_manifest(out)
+    seen = {e.source_sha256 for e in existing.episodes} if existing is not None else set()
+    digests = {f: file_sha256(f) for f in files}
+    already = [f.name for f in files if digests[f] in seen]
+    files = [f for f in files if digests[f] not in seen]
+    converted = []
+    with tqdm(files, desc="read", unit="file", disable=not progress) as bar:
+        for f in bar:  # the bar ends its line before any error is printed
+            converted.append(
+                (f, *convert_recording(f, logs_target=logs_target, on_unmapped=on_unmapped))
+            )
+    kept = [(f, ep) for f, ep, _ in converted if ep is not None]
+    if not kept and not already:
         raise DatasetError(f"{src}: every recording was dropped for unmapped actions")
-    writer = DemoWriter(
-        out,
-        kind="task",
-        env_id=IMPORT_ENV_ID,
-        env_config={
-            "world_seed": None,
-            "size": int(first.frames.shape[1]),
-            "logs_target": logs_target,
-        },
-        obs_shape=tuple(first.frames.shape[1:]),
-        action_names=ACTION_NAMES,
-        overwrite=overwrite,
-    )
+    shape = tuple(existing.obs_shape) if existing is not None else None
+    for f, episode in kept:
+        shape = shape or tuple(episode.frames.shape[1:])
+        if tuple(episode.frames.shape[1:]) != shape:
+            first = "the dataset at " + str(out) if existing is not None else kept[0][0].name
+            raise DatasetError(
+                f"{f}: field 'image' has frames {tuple(episode.frames.shape[1:])}, but {first} "
+                f"has {shape}; import recordings of one size into one dataset (nothing written)"
+            )
+    if kept:
+        _write_dataset(out, existing, kept, shape, logs_target)
     unmapped: dict[str, int] = {}
-    dropped: list[str] = []
-    noop_steps = 0
-    for f, episode, counts in converted:
+    for _, _, counts in converted:
         for k, v in counts.items():
             unmapped[k] = unmapped.get(k, 0) + v
-        if episode is None:
-            dropped.append(f.name)
-            continue
-        noop_steps += sum(counts.values())
-        writer.append(episode, source="crafter-import")
     return ImportReport(
-        imported=len(converted) - len(dropped),
-        dropped=tuple(dropped),
+        imported=len(kept),
+        dropped=tuple(f.name for f, ep, _ in converted if ep is None),
         unmapped_steps=unmapped,
-        replaced_with_noop=noop_steps,
+        replaced_with_noop=sum(sum(c.values()) for _, ep, c in converted if ep is not None),
+        already_imported=tuple(already),
     )
+
+
+def _write_dataset(
+    out: Path,
+    existing: DemoManifest | None,
+    episodes: list[tuple[Path, Episode]],
+    shape: tuple[int, ...],
+    logs_target: int,
+) -> None:
+    """Build the dataset (existing episodes + new ones) in a temporary folder, then swap it in."""
+    if not out.parent.is_dir():
+        raise DatasetError(f"{out}: folder {out.parent} does not exist; create it first")
+    tmp = out.with_name(f".{out.name}.importing-{os.getpid()}")
+    old = out.with_name(f".{out.name}.replaced-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        if existing is not None:
+            shutil.copytree(out, tmp)
+        writer = DemoWriter(
+            tmp,
+            kind="task",
+            env_id=IMPORT_ENV_ID,
+            env_config={"world_seed": None, "size": int(shape[0]), "logs_target": logs_target},
+            obs_shape=shape,
+            action_names=ACTION_NAMES,
+        )
+        for f, episode in episodes:
+            writer.append(episode, source="crafter-import", source_file=f)
+        if out.exists():
+            os.replace(out, old)
+        os.replace(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(old, ignore_errors=True)

@@ -54,6 +54,10 @@ class EpisodeEntry(BaseModel):
     world_seed: int | None = None
     source: str = "expert"
     """Who acted: ``expert``, ``noisy-expert``, ``random``, ``crafter-import``, ..."""
+    source_file: str | None = None
+    """The file an imported episode came from (its name), ``None`` for recorded ones."""
+    source_sha256: str | None = None
+    """SHA-256 of that file: importing it again is recognised and skipped."""
     sha256: str
     bytes: int = Field(ge=0)
 
@@ -112,7 +116,8 @@ class Episode:
         return int(round(float(self.task_reward.sum())))
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: Path) -> str:
+    """Hex SHA-256 of a file's bytes."""
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
@@ -173,7 +178,12 @@ class DemoWriter:
         return len(self.manifest.episodes)
 
     def append(
-        self, episode: Episode, *, source: str = "expert", world_seed: int | None = None
+        self,
+        episode: Episode,
+        *,
+        source: str = "expert",
+        world_seed: int | None = None,
+        source_file: Path | None = None,
     ) -> EpisodeEntry:
         """Write one episode file, then list it in the manifest."""
         if episode.frames.shape[1:] != self.manifest.obs_shape:
@@ -202,7 +212,9 @@ class DemoWriter:
             success=bool(episode.terminated and episode.logs > 0),
             world_seed=world_seed,
             source=source,
-            sha256=_sha256(path),
+            source_file=None if source_file is None else source_file.name,
+            source_sha256=None if source_file is None else file_sha256(source_file),
+            sha256=file_sha256(path),
             bytes=path.stat().st_size,
         )
         self.manifest = self.manifest.model_copy(
@@ -347,7 +359,7 @@ def load_dataset(
 def _load_episode(path: Path, entry: EpisodeEntry, obs_shape: tuple[int, ...]) -> Episode:
     if not path.is_file():
         raise DatasetError(f"{path}: missing; restore the file or re-record the dataset")
-    if _sha256(path) != entry.sha256:
+    if file_sha256(path) != entry.sha256:
         raise DatasetError(f"{path}: field 'sha256' does not match the manifest: file is corrupt")
     try:
         with np.load(path, allow_pickle=False) as npz:

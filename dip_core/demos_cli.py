@@ -119,6 +119,11 @@ def _import(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
     )
     print(f"imported {report.imported} episodes into {args.out}")
+    if report.already_imported:
+        print(
+            f"skipped {len(report.already_imported)} files the dataset already holds: "
+            f"{list(report.already_imported)}"
+        )
     if report.dropped:
         print(f"dropped {len(report.dropped)} files with unmapped actions: {list(report.dropped)}")
     if report.unmapped_steps:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import crafter
@@ -16,10 +18,15 @@ SLEEP = crafter.constants.actions.index("sleep")
 PLACE_STONE = crafter.constants.actions.index("place_stone")
 
 
-def _record(directory: Path, seed: int, extra_actions: dict[int, int], length: int) -> None:
+def _record(
+    directory: Path, seed: int, extra_actions: dict[int, int], length: int, size: int = 64
+) -> None:
     """Play Crafter (full game) with our expert, injecting full-game actions at given steps."""
     env = crafter.Recorder(
-        crafter.Env(seed=seed, length=length), directory, save_stats=False, save_video=False
+        crafter.Env(seed=seed, length=length, size=(size, size)),
+        directory,
+        save_stats=False,
+        save_video=False,
     )
     env.reset()
     world = env._env._env._world  # Recorder -> EpisodeRecorder -> EpisodeName -> Env
@@ -96,3 +103,39 @@ def test_not_a_recording(tmp_path: Path) -> None:
     (src / "x.npz").write_bytes(b"garbage")
     with pytest.raises(DatasetError, match="not a readable Crafter recording"):
         import_crafter(src, tmp_path / "out", progress=False)
+
+
+def test_mixed_sizes_are_refused_before_anything_is_written(recordings: Path, tmp_path) -> None:
+    _record(recordings / "clean", seed=3, extra_actions={}, length=20, size=128)
+    out = tmp_path / "out"
+    with pytest.raises(DatasetError, match=r"\(128, 128, 3\), but .* has \(64, 64, 3\)"):
+        import_crafter(recordings / "clean", out, progress=False)
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["crafter"]
+
+
+def test_importing_a_folder_again_adds_only_new_files(recordings: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    import_crafter(recordings / "clean", out, progress=False)
+    manifest = (out / "manifest.json").read_bytes()
+    (name,) = [p.name for p in (recordings / "clean").glob("*.npz")]
+    assert load_dataset(out).manifest.episodes[0].source_file == name
+    again = import_crafter(recordings / "clean", out, progress=False)
+    assert (again.imported, again.already_imported) == (0, (name,))
+    assert (out / "manifest.json").read_bytes() == manifest  # unchanged, not doubled
+    _record(recordings / "clean", seed=4, extra_actions={}, length=30)
+    more = import_crafter(recordings / "clean", out, progress=False)
+    assert (more.imported, more.already_imported) == (1, (name,))
+    ds = load_dataset(out)
+    assert len(ds) == 2 and ds.manifest.episodes[0].source_file == name
+    ds.episode(1)  # checksums of the new episode hold
+
+
+def test_cli_error_starts_its_own_line_after_the_progress_bar(recordings: Path, tmp_path) -> None:
+    done = subprocess.run(  # refused while reading: unmapped actions
+        [sys.executable, "-m", "dip_core.cli", "demos", "import-crafter",
+         str(recordings / "dirty"), "--out", str(tmp_path / "out")],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 2
+    errors = [line for line in done.stderr.splitlines() if "error:" in line]
+    assert len(errors) == 1 and errors[0].startswith("error: ")
