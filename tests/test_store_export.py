@@ -236,6 +236,9 @@ def test_import_rejects_bad_arrays_and_existing_store(store_path, tmp_path):
     (out / "segments/embeddings.npy").write_bytes(b"not an array")
     with pytest.raises(StoreError, match=r"embeddings.npy: not a readable .npy"):
         import_export(out, tmp_path / "new.db")
+    with pytest.raises(StoreError, match=r"new.db: folder .*nope does not exist") as info:
+        import_export(out, tmp_path / "nope" / "new.db")
+    assert "importing" not in str(info.value)  # names the user's path, not a temporary file
     (out / "info.json").write_text('{"format": "dip-rl-preferences"}')
     with pytest.raises(StoreError, match=r"info.json: field 'format_version'"):
         import_export(out, tmp_path / "new.db")
