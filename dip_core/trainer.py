@@ -45,7 +45,7 @@ from dip_core.replay import DemoBuffer, EmbeddingReplay
 from dip_core.reward_model import RewardModel
 from dip_core.runs import MetricsLog, RunDir
 from dip_core.sac import DiscreteSAC
-from dip_core.store import PreferenceStore
+from dip_core.store import PreferenceStore, Segment
 from dip_core.teacher import SimulatedTeacher
 from dip_core.vector import BatchStep, EnvBatch
 from dip_core.worlds import ensure_worlds
@@ -157,6 +157,9 @@ class Trainer:
         self.agent = DiscreteSAC(
             self.encoder.latent_dim, len(ACTION_NAMES), cfg.sac, "cpu", seed=cfg.seed
         )
+        self._episode_rewards: dict[str, np.ndarray] = {}
+        """Per-step task rewards of demo and agent episodes by name. EVALUATION ONLY: read by
+        a myopic simulated teacher, never by the learner."""
         self.demos, self.demo_frames = self._load_demos() if cfg.uses_demos else (None, [])
         # Room for every step plus one tail slot per episode end: nothing is overwritten.
         capacity = int(cfg.total_steps * 1.25) + 100 * cfg.num_envs
@@ -193,6 +196,7 @@ class Trainer:
             acts.append(episode.actions)
             frames.append(episode.frames)
             term.append(episode.terminated and not self.cfg.bootstrap_terminal)
+            self._episode_rewards[f"demo-{len(term) - 1}"] = episode.task_reward.astype(np.float32)
         return DemoBuffer.from_episodes(embs, acts, terminated=term), frames
 
     def _open_store(self) -> None:
@@ -213,7 +217,9 @@ class Trainer:
         if self.cfg.teacher is not None:
             # Its own generator: the teacher's coin flips do not shift the learner's randomness.
             self.teacher = SimulatedTeacher(
-                self.cfg.teacher, np.random.default_rng([self.cfg.seed, 7])
+                self.cfg.teacher,
+                np.random.default_rng([self.cfg.seed, 7]),
+                step_rewards=self._step_rewards,
             )
 
     def _reward_fn(self):
@@ -384,13 +390,27 @@ class Trainer:
             },
         )
         if self.rounds is not None:
+            name = self._episode_name(len(self.episode_logs) - 1)
+            self._episode_rewards[name] = np.asarray(tr.task_reward, np.float32)
             self.rounds.add_episode(
-                self._episode_name(len(self.episode_logs) - 1),
+                name,
                 np.stack([*tr.emb, z_last]),
                 np.asarray(tr.act, np.int64),
                 np.stack(tr.frames),
                 np.asarray(tr.task_reward, np.float32),
             )
+
+    def _step_rewards(self, seg: Segment) -> np.ndarray:
+        """Per-step task rewards (L,) of a stored segment, for a myopic teacher (evaluation
+        only): demo and agent-episode segments by name, bulk replay segments from the replay."""
+        window = np.arange(seg.start, seg.start + seg.length)
+        if seg.episode.startswith("replay-env"):
+            env = int(seg.episode.removeprefix("replay-env"))
+            return self.replay.env_reward[env, window % self.replay.slots_per_env]
+        rewards = self._episode_rewards.get(seg.episode)
+        if rewards is None or window[-1] >= len(rewards):
+            raise KeyError(f"no per-step task rewards for segment {seg.id} ({seg.episode})")
+        return rewards[window]
 
     def _episode_name(self, index: int) -> str:
         """``agent-<index>``, with ``.r<k>`` after the k-th resume: episodes a killed run played
@@ -452,6 +472,8 @@ class Trainer:
         if self.rounds is not None:
             state["store_marks"] = self.store.marks()
             self.rounds.save_pool(partial / "clip_pool.npz")
+            agent = {k: v for k, v in self._episode_rewards.items() if k.startswith("agent-")}
+            np.savez_compressed(partial / "episode_rewards.npz", **agent)
         (partial / "state.json").write_text(json.dumps(state))
         self.run.commit_checkpoint(partial, self.step)
 
@@ -475,6 +497,9 @@ class Trainer:
             self.rounds.rounds = int(state["rounds"])
             if (ckpt / "clip_pool.npz").is_file():
                 self.rounds.load_pool(ckpt / "clip_pool.npz")
+            if (ckpt / "episode_rewards.npz").is_file():
+                with np.load(ckpt / "episode_rewards.npz", allow_pickle=False) as f:
+                    self._episode_rewards.update({k: f[k] for k in f.files})
             if self.rounds.rounds:
                 self._refresh_rewards()  # derived data: not in the checkpoint
         MetricsLog.truncate_after(self.run.metrics, self.step)

@@ -22,6 +22,7 @@ from dip_core.reward_model import RewardConfig
 from dip_core.runs import MetricsLog
 from dip_core.sac import SACConfig
 from dip_core.store import PreferenceStore
+from dip_core.teacher import PRESETS, make_teacher
 from dip_core.trainer import Trainer
 
 TINY_AE = AEConfig(arch="conv", num_filters=8, num_layers=2, latent_dim=16, steps=1)
@@ -204,6 +205,27 @@ def test_bc_imitates_demo_actions(assets, tmp_path: Path) -> None:
 
 def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "dip_core.cli", "train", "--quiet", *args]
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_every_teacher_preset_labels_during_a_run(assets, tmp_path: Path, preset: str) -> None:
+    """Each preset answers through the store while the run goes on (myopic needs step rewards)."""
+    cfg = small_config(
+        assets, total_steps=800, teacher=make_teacher(preset, labels_per_1000_steps=50),
+        teacher_every=100,
+    )  # fmt: skip
+    Trainer(cfg, tmp_path / preset, progress=False).train()
+    with PreferenceStore.open(tmp_path / preset / "store.sqlite", create=False) as st:
+        answers = [
+            h for hist in st.histories().values() for h in hist
+            if h.source == "teacher" and h.kind == "label"
+        ]  # fmt: skip
+    assert answers and {h.labeler for h in answers} == {f"teacher-{preset}"}
+    choices = {h.choice for h in answers}
+    if preset in ("skip", "equal"):  # most segments collect no log: exact ties get that answer
+        assert preset in choices
+    else:
+        assert choices <= {"left", "right"}
 
 
 def _bulk_pairs(store: PreferenceStore) -> int:
