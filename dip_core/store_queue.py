@@ -16,7 +16,7 @@ from dip_core.store_records import CHOICES, Query, StoreError, check_choice
 
 _NEXT_PAIR_SQL = """
 SELECT p.id FROM pairs AS p
-WHERE p.kind IN ({kinds})
+WHERE p.kind IN ({kinds}){with_clips}
   AND NOT EXISTS (SELECT 1 FROM leases AS le WHERE le.pair_id = p.id)
   AND NOT EXISTS (
       SELECT 1 FROM live_labels AS l
@@ -25,6 +25,9 @@ WHERE p.kind IN ({kinds})
 ORDER BY p.priority DESC, p.id
 LIMIT 1
 """
+_WITH_CLIPS = """
+  AND EXISTS (SELECT 1 FROM clips AS c WHERE c.segment_id = p.left_id)
+  AND EXISTS (SELECT 1 FROM clips AS c WHERE c.segment_id = p.right_id)"""
 _TIERS: tuple[tuple[Literal["pending", "review"], str], ...] = (
     ("pending", "'query', 'added'"),
     ("review", "'auto'"),
@@ -49,14 +52,18 @@ def _check_seconds(value: object, what: str) -> float:
 class LabelQueue:
     """Queue, lease and label methods of :class:`~dip_core.store.PreferenceStore`."""
 
-    def next_query(self, labeler_id: str, lease_seconds: float = 120.0) -> Query | None:
+    def next_query(
+        self, labeler_id: str, lease_seconds: float = 120.0, *, with_clips: bool = False
+    ) -> Query | None:
         """Lease the next pair to show ``labeler_id``; ``None`` when nothing is left for them.
 
         A labeler holds one lease at a time: while it holds one, this renews and returns that pair.
+        ``with_clips`` (a person looking at a screen) serves only pairs whose two segments both
+        have clips; a simulated teacher needs none.
         """
         _check_labeler(labeler_id)
         lease_seconds = _check_seconds(lease_seconds, "lease_seconds")
-        leased = self._write(lambda: self._acquire(labeler_id, lease_seconds))
+        leased = self._write(lambda: self._acquire(labeler_id, lease_seconds, with_clips))
         if leased is None:
             return None
         pair_id, tier, now = leased
@@ -78,7 +85,9 @@ class LabelQueue:
             lease_expires=now + lease_seconds,
         )
 
-    def _acquire(self, labeler_id: str, lease_seconds: float) -> tuple[int, str, float] | None:
+    def _acquire(
+        self, labeler_id: str, lease_seconds: float, with_clips: bool = False
+    ) -> tuple[int, str, float] | None:
         now = time.time()  # taken inside the write lock: later than any earlier commit
         conn = self._conn
         conn.execute("DELETE FROM leases WHERE expires_at <= ? AND labeler != ?", (now, labeler_id))
@@ -95,7 +104,8 @@ class LabelQueue:
             return held[0], "review" if held[1] == "auto" else "pending", now
         conn.execute("DELETE FROM leases WHERE labeler = ?", (labeler_id,))
         for tier, kinds in _TIERS:
-            row = conn.execute(_NEXT_PAIR_SQL.format(kinds=kinds), {"me": labeler_id}).fetchone()
+            sql = _NEXT_PAIR_SQL.format(kinds=kinds, with_clips=_WITH_CLIPS if with_clips else "")
+            row = conn.execute(sql, {"me": labeler_id}).fetchone()
             if row is not None:
                 conn.execute(
                     "INSERT INTO leases (pair_id, labeler, leased_at, expires_at)"

@@ -158,7 +158,9 @@ class LabelSession:
             if self._closed:
                 return
             try:
-                query = self.ctx.store.next_query(self.labeler_id, self.ctx.lease_seconds)
+                query = self.ctx.store.next_query(
+                    self.labeler_id, self.ctx.lease_seconds, with_clips=True
+                )
             except StoreError as exc:
                 logger.warning("next_query for %s failed: %s", self.labeler_id, exc)
                 query = None
@@ -412,11 +414,15 @@ class LabelSession:
                 return
             shown = self._shown
             if shown is None:
-                query = self.ctx.store.next_query(self.labeler_id, self.ctx.lease_seconds)
+                query = self.ctx.store.next_query(
+                    self.labeler_id, self.ctx.lease_seconds, with_clips=True
+                )
                 if query is not None:  # idle tabs keep their buttons until a pair arrives
                     self._show(query)
             elif time.time() > shown.query.lease_expires - self.ctx.lease_seconds / 2:
-                renewed = self.ctx.store.next_query(self.labeler_id, self.ctx.lease_seconds)
+                renewed = self.ctx.store.next_query(
+                    self.labeler_id, self.ctx.lease_seconds, with_clips=True
+                )
                 if renewed is None or renewed.pair_id != shown.query.pair_id:
                     self._show(renewed)
                 else:

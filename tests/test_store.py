@@ -344,6 +344,18 @@ def test_rewind_removes_unlabelled_trainer_pairs_after_the_marks_and_never_reuse
     assert (store.bump_counter("x"), store.bump_counter("x"), store.bump_counter("y")) == (1, 2, 1)
 
 
+def test_people_are_served_only_pairs_with_both_clips(store, rng):
+    (no_clips,) = store.add_auto_pairs([seg(rng, "demo")], [seg(rng)], priority=5.0)
+    (one_clip,) = store.add_auto_pairs([seg(rng, "demo", clip=True)], [seg(rng)], priority=4.0)
+    (both,) = store.add_auto_pairs([seg(rng, "demo", clip=True)], [seg(rng, clip=True)])
+    q = store.next_query("alice", with_clips=True)
+    assert q.pair_id == both and q.left.clip is not None and q.right.clip is not None
+    store.submit_label(both, "left", source="human", labeler_id="alice", shown_at=1.0)
+    assert store.next_query("alice", with_clips=True) is None  # never a pair it cannot show
+    assert store.next_query("oracle").pair_id == no_clips  # a teacher needs no clips
+    assert one_clip in {p.id for p in store.pairs()}
+
+
 def test_threads_can_share_one_store_object(store, rng):
     pids = [query_pair(store, rng) for _ in range(40)]
     answered: dict[str, list[int]] = {}
