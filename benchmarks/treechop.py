@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 from _common import parse_set, print_json_last, with_overrides
 
-from dip_core.config import TrainConfig, load_config
+from dip_core.config import INVENTORY_REWARD_VIEW, TrainConfig, load_config
 from dip_core.env import TreeChopConfig, TreeChopEnv
 from dip_core.evaluate import EvalResult, eval_worlds, evaluate
 from dip_core.expert import TreeChopExpert
@@ -372,6 +372,8 @@ def _base_config(args: argparse.Namespace) -> TrainConfig:
         overrides["demos"] = "datasets/treechop_demos_fixed"
         overrides["encoder"] = "runs/autoencoder-fixed"
         overrides["env.max_steps"] = 250  # the time limit of the fixed-world table
+        overrides["sac.gamma"] = 0.99  # and its discount and reward view
+        overrides["reward.view"] = [w.model_dump() for w in INVENTORY_REWARD_VIEW]
     if args.encoder:
         overrides["encoder"] = args.encoder
     if args.ae_steps is not None:

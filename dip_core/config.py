@@ -23,10 +23,17 @@ from dip_core.validation import describe
 Method = Literal["dip", "sqil", "sac", "bc"]
 TREECHOP_REWARD_VIEW = (
     PatchWindow(rows=(2, 5), cols=(3, 6)),
-    PatchWindow(rows=(7, 9), cols=(0, 9)),
+    PatchWindow(rows=(7, 8), cols=(5, 6)),
 )
 """The reward model's view of a TreeChop frame (9x9 patches of 7 px): the 3x3 patches around the
-player (row 3, column 4) and the two inventory rows."""
+player (row 3, column 4) and the inventory's wood patch (row 7, column 5). Not the rest of the
+inventory rows: health, food, drink and energy fall with time, so they tell a 15-step demo from
+a late agent step without saying anything about chopping trees."""
+INVENTORY_REWARD_VIEW = (
+    PatchWindow(rows=(2, 5), cols=(3, 6)),
+    PatchWindow(rows=(7, 9), cols=(0, 9)),
+)
+"""The earlier view (both inventory rows, vitals included): the fixed-world table's setting."""
 CONFIG_NAME = "config.json"
 CONFIG_SCHEMA_VERSION = 1
 
@@ -123,8 +130,11 @@ class TrainConfig(BaseModel):
     """Final evaluation on training worlds: episodes of each kind (sampled, greedy)."""
     threads: int = Field(1, ge=1)
     """Torch CPU threads."""
-    sac: SACConfig = SACConfig(hidden=128)
-    """Discrete SAC; 128 hidden units (not 256) cost a third per update on a CPU core."""
+    sac: SACConfig = SACConfig(hidden=128, gamma=0.95)
+    """Discrete SAC; 128 hidden units (not 256) cost a third per update on a CPU core (256 gave
+    the same 2.74 held-out logs). Discount 0.95, not 0.99: on procedural worlds SAC with the task
+    reward declined after 16k steps at 0.99 (held-out 2.74 at 40k) and kept improving at 0.95
+    (3.69), one seed each; the fixed-world table keeps 0.99."""
     reward: RewardConfig = RewardConfig(
         reward_l2=1.0,
         hidden=128,
@@ -135,7 +145,7 @@ class TrainConfig(BaseModel):
     )
     """Reward model; fewer iterations than a from-scratch fit, since each round warm-starts
     (patience 2 of 4 checks, so early stopping can fire). It sees the 3x3 patches around the
-    player and the inventory rows (``TREECHOP_REWARD_VIEW``)."""
+    player and the wood count (``TREECHOP_REWARD_VIEW``)."""
     dip: DipConfig = DipConfig()
     teacher: TeacherConfig | None = None
     """A simulated teacher answering agent-vs-agent queries from the task reward (``dip`` only;

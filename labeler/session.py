@@ -74,11 +74,17 @@ class SessionContext:
     rng: np.random.Generator
     rng_lock: threading.Lock
     lease_seconds: float = 300.0
+    sides: dict[tuple[str, int], bool] = dataclasses.field(default_factory=dict)
+    """(labeler, pair) -> whether the pair was shown mirrored to that person."""
 
-    def coin(self) -> bool:
-        """A fair coin from the server's generator (thread-safe)."""
+    def flipped(self, labeler_id: str, pair_id: int) -> bool:
+        """Whether to mirror the pair for this person: a fair coin the first time, the same
+        answer after (an undone pair comes back with the clips where they were)."""
         with self.rng_lock:
-            return bool(self.rng.random() < 0.5)
+            key = (labeler_id, pair_id)
+            if key not in self.sides:
+                self.sides[key] = bool(self.rng.random() < 0.5)
+            return self.sides[key]
 
 
 @dataclasses.dataclass
@@ -169,7 +175,7 @@ class LabelSession:
     def _show(self, query: Query | None) -> None:
         self._token += 1
         token = self._token
-        flipped = self.ctx.coin() if query is not None else False
+        flipped = False if query is None else self.ctx.flipped(self.labeler_id, query.pair_id)
         if query is None:
             self._shown = None
         else:
