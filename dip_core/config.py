@@ -123,6 +123,10 @@ class TrainConfig(BaseModel):
     """BC: actor gradient steps on the demos."""
     checkpoint_every: int = Field(10_000, ge=100)
     """Env steps between checkpoints (and at the end)."""
+    checkpoint_seconds: float = Field(120.0, gt=0)
+    """Also checkpoint when this many seconds passed since the last one, so a killed run loses
+    at most about this much work whatever its step count (a checkpoint of a 20k-step run is
+    ~40 MB and takes well under a second)."""
     eval_episodes: int = Field(100, ge=0)
     """Final evaluation on held-out worlds: episodes of each kind (sampled, greedy); episode ``i``
     plays held-out world ``i`` (100: each of the 100 held-out worlds once)."""

@@ -174,6 +174,7 @@ class Trainer:
         self._update_metrics: list[dict[str, float]] = []
         self.attempt = 0
         """How many times this run was resumed (names this attempt's episodes)."""
+        self._last_checkpoint = time.monotonic()
 
     # ------------------------------------------------------------------ set-up
     def _load_demos(self) -> tuple[DemoBuffer, list[np.ndarray]]:
@@ -343,11 +344,14 @@ class Trainer:
         if self._round_due():
             self._reward_round()
             self._next_round = self._next_round_step()
+            if self._next_round >= cfg.total_steps:  # people: later answers wait for a next run
+                self.metrics.write(self.step, {"run/phase": "last_round_done"})
         if self.teacher is not None and self.step // cfg.teacher_every > prev // cfg.teacher_every:
             answered = self.teacher.maybe_label(self.store, self.step)
             if answered:
                 self.metrics.write(self.step, {"teacher/labels": len(answered)})
-        if self.step // cfg.checkpoint_every > prev // cfg.checkpoint_every:
+        due_by_time = time.monotonic() - self._last_checkpoint >= cfg.checkpoint_seconds
+        if self.step // cfg.checkpoint_every > prev // cfg.checkpoint_every or due_by_time:
             self._checkpoint()
 
     def _next_round_step(self) -> int:
@@ -457,6 +461,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ checkpoints
     def _checkpoint(self) -> None:
+        self._last_checkpoint = time.monotonic()
         self._flush_updates()
         partial = self.run.new_checkpoint(self.step)
         torch.save(self.agent.state_dict(), partial / "agent.pt")
@@ -482,8 +487,16 @@ class Trainer:
         state = None if ckpt is None else json.loads((ckpt / "state.json").read_text())
         if self.rounds is not None:
             self._rewind_store({} if state is None else state.get("store_marks", {}))
+        logged = max((r.get("step", 0) for r in MetricsLog.read(self.run.metrics)), default=0)
+        at = 0 if state is None else int(state["step"])
+        logger.info(
+            "resume %s: continuing from %s; the %d env steps the killed run took after it are "
+            "run again",
+            self.run.root,
+            f"the checkpoint at step {at}" if state is not None else "step 0 (no checkpoint)",
+            max(0, logged - at),
+        )
         if ckpt is None:
-            logger.info("no checkpoint in %s: starting from step 0", self.run.root)
             MetricsLog.truncate_after(self.run.metrics, 0)
             return
         self.agent.load_state_dict(torch.load(ckpt / "agent.pt", weights_only=True))
@@ -503,7 +516,6 @@ class Trainer:
             if self.rounds.rounds:
                 self._refresh_rewards()  # derived data: not in the checkpoint
         MetricsLog.truncate_after(self.run.metrics, self.step)
-        logger.info("resumed %s at step %d", self.run.root, self.step)
 
     def _rewind_store(self, marks: dict[str, int]) -> None:
         """Undo the killed run's store writes after the checkpoint (its rounds run again), and
@@ -522,6 +534,7 @@ class Trainer:
     # ------------------------------------------------------------------ the end
     def _finish(self, seconds: float) -> TrainResult:
         cfg = self.cfg
+        self.metrics.write(self.step, {"run/phase": "evaluating"})
         evals: dict[str, EvalResult] = {}
         for split, greedy in EVAL_KINDS:
             episodes = cfg.episodes_for(split)
@@ -547,4 +560,5 @@ class Trainer:
             self.metrics.write(
                 self.step, {f"eval/{name}_mean_logs": ev.mean_logs, f"eval/{name}_max": ev.max_logs}
             )
+        self.metrics.write(self.step, {"run/phase": "finished"})
         return result

@@ -12,6 +12,12 @@ other keys and unparsable lines are ignored):
 ``reward/holdout_acc``, ``reward/acc_human_holdout``, ``reward/spearman``, ``reward/auc_has_log``,
 ``reward/agent_preferred``
     The reward diagnostics of the last round (:mod:`dip_core.diagnostics`, held-out data only).
+``reward/human_pairs``, ``reward/n_auto_holdout``, ``reward/n_human_holdout``,
+``reward/n_segments``, ``reward/acc_auto_holdout``
+    How many pairs or segments each rate rests on (shown beside it), and the auto-label accuracy.
+``run/phase``
+    ``last_round_done`` (no further reward round will use new answers), ``evaluating`` (the final
+    evaluation), ``finished``.
 ``episode/logs``
     Logs collected in a finished training episode: a number (one episode) or a list of numbers
     (several episodes finished since the last line).
@@ -55,6 +61,18 @@ class TrainingStatus:
     """Newest ``reward/auc_has_log``: AUC of "the segment holds a log"."""
     agent_preferred: float | None = None
     """Newest ``reward/agent_preferred``: share of auto pairs where the model prefers the agent."""
+    acc_auto_holdout: float | None = None
+    """Newest ``reward/acc_auto_holdout``: accuracy on held-out auto-labelled pairs."""
+    human_pairs: int | None = None
+    """Person-labelled pairs behind ``acc_human``."""
+    n_auto_holdout: int | None = None
+    """Held-out auto pairs behind ``acc_auto_holdout``."""
+    n_human_holdout: int | None = None
+    """Held-out person pairs behind ``acc_human_holdout``."""
+    n_segments: int | None = None
+    """Held-out agent segments behind ``spearman`` and ``auc_has_log``."""
+    phase: str = "training"
+    """``training``, ``last_round_done``, ``evaluating`` or ``finished`` (``run/phase``)."""
     episode_logs: tuple[float, ...] = ()
     """``episode/logs`` per finished training episode, oldest first (at most MAX_EPISODES)."""
 
@@ -121,10 +139,23 @@ class MetricsTail:
             ("reward/spearman", "spearman"),
             ("reward/auc_has_log", "auc_has_log"),
             ("reward/agent_preferred", "agent_preferred"),
+            ("reward/acc_auto_holdout", "acc_auto_holdout"),
         ):
             value = _finite(record.get(key))
             if value is not None:
                 status[field] = value
+        for key, field in (
+            ("reward/human_pairs", "human_pairs"),
+            ("reward/n_auto_holdout", "n_auto_holdout"),
+            ("reward/n_human_holdout", "n_human_holdout"),
+            ("reward/n_segments", "n_segments"),
+        ):
+            value = _finite(record.get(key))
+            if value is not None:
+                status[field] = int(value)
+        phase = record.get("run/phase")
+        if phase in ("last_round_done", "evaluating", "finished"):
+            status["phase"] = phase
         logs = record.get("episode/logs")
         values = logs if isinstance(logs, list) else [logs]
         self._logs.extend(v for v in map(_finite, values) if v is not None)

@@ -139,6 +139,10 @@ class LabelerServer:
             sessions = list(self._sessions.values())
             self._sessions.clear()
         for session in sessions:
+            try:  # a last status (e.g. "the run has finished") before the page loses the server
+                session.refresh_status()
+            except Exception:
+                logger.exception("labeler: final status of %s failed", session.labeler_id)
             session.close()
         self._server.stop()
         self._server = None

@@ -45,6 +45,13 @@ MAIN_WIDTH_PX = 600
 """Width of the left panel (clips and answers); the clips scale with it."""
 STATUS_WIDTH_PX = 420
 """Width of the status panel docked on the right."""
+PHASE_HEADLINES = {
+    "last_round_done": "This run has had its last reward round: your answers are stored for the "
+    "next run or an export, but this run will not train on them.",
+    "evaluating": "This run is in its final evaluation: your answers are stored for the next run "
+    "or an export, but this run will not train on them.",
+    "finished": "This run has finished: your answers are stored for the next run or an export.",
+}
 _MIRROR = {"left": "right", "right": "left", "equal": "equal", "skip": "skip"}
 _KIND_TEXT = {
     "query": "agent vs agent: only a person can answer",
@@ -115,6 +122,8 @@ class LabelSession:
         self._last_tick = time.monotonic()
         self._closed = False
         self._last_feedback = ""
+        self._phase_note = ""
+        """Where the run stands, when no further reward round will use new answers."""
         self._build()
 
     # ------------------------------------------------------------------ layout
@@ -306,6 +315,11 @@ class LabelSession:
 
     def _render_header(self) -> None:
         note = f'<div style="color:#555;font-size:0.85em">{html.escape(self._last_feedback)}</div>'
+        if self._phase_note:
+            note = (
+                '<div class="dip-phase" style="background:#fff3bf;padding:4px 6px;'
+                f'border-radius:4px;margin-bottom:4px">{html.escape(self._phase_note)}</div>' + note
+            )
         shown = self._shown
         if shown is None:
             self.gui_header.content = (
@@ -403,10 +417,14 @@ class LabelSession:
         training = self.ctx.metrics.poll() if self.ctx.metrics is not None else None
         person = self.ctx.counts.person(self.labeler_id)
         text = status_markdown(self.labeler_id, person, self.ctx.store.stats(), training)
+        phase_note = "" if training is None else PHASE_HEADLINES.get(training.phase, "")
         with self._lock:
             if self._closed:
                 return
             self.gui_status.content = text
+            if phase_note != self._phase_note:
+                self._phase_note = phase_note
+                self._render_header()
             logs = training.episode_logs if training is not None else ()
             if len(logs) >= 2:
                 x = np.arange(1, len(logs) + 1, dtype=np.float64)

@@ -18,9 +18,12 @@ from dip_core.store import StoreStats
 from labeler.metrics import TrainingStatus
 
 _PER_LABELER_SQL = """
-SELECT count(*), avg(answered_at - shown_at)
+SELECT count(*), sum(choice = 'skip'), avg(answered_at - shown_at)
 FROM live_labels
 WHERE labeler = ? AND source = 'human' AND shown_at IS NOT NULL
+"""
+_TEAM_SQL = """
+SELECT count(*), count(DISTINCT labeler) FROM live_labels WHERE source = 'human'
 """
 
 
@@ -29,9 +32,15 @@ class PersonCounts:
     """One labeler's live (not undone) human labels."""
 
     labels: int
-    """Live human labels by this labeler (skips included)."""
+    """Live human labels by this labeler (skips included; undone ones not)."""
     seconds_per_label: float | None
     """Mean of ``answered_at - shown_at`` over them."""
+    skips: int = 0
+    """How many of ``labels`` are skips."""
+    team_labels: int = 0
+    """Live human labels by everyone (undone ones not counted)."""
+    people: int = 0
+    """Labelers with at least one live label."""
 
 
 class LabelerCounts:
@@ -45,8 +54,15 @@ class LabelerCounts:
     def person(self, labeler_id: str) -> PersonCounts:
         """Counts for ``labeler_id``."""
         with self._lock:
-            n, mean = self._conn.execute(_PER_LABELER_SQL, (labeler_id,)).fetchone()
-        return PersonCounts(labels=int(n), seconds_per_label=None if mean is None else float(mean))
+            n, skips, mean = self._conn.execute(_PER_LABELER_SQL, (labeler_id,)).fetchone()
+            team, people = self._conn.execute(_TEAM_SQL).fetchone()
+        return PersonCounts(
+            labels=int(n),
+            seconds_per_label=None if mean is None else float(mean),
+            skips=int(skips or 0),
+            team_labels=int(team),
+            people=int(people),
+        )
 
     def close(self) -> None:
         """Close the connection."""
@@ -62,6 +78,23 @@ def _ago(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h ago"
 
 
+_PHASE_NOTES = {
+    "last_round_done": "**The run has had its last reward round.** Answers are still stored "
+    "(for the next run or an export), but this run will not train on them.",
+    "evaluating": "**The run is in its final evaluation.** Answers are still stored (for the "
+    "next run or an export), but this run will not train on them.",
+    "finished": "**The run has finished.** Answers are still stored for the next run or an "
+    "export (`dip-rl export`).",
+}
+
+
+def _rate(value: float | None, n: int | None, what: str) -> str:
+    """``78% of 18 pairs``; ``no pairs yet`` where there is nothing to rate."""
+    if value is None or not n:
+        return f"no {what} yet"
+    return f"{value:.0%} of {n} {what}"
+
+
 def status_markdown(
     labeler_id: str,
     person: PersonCounts,
@@ -69,23 +102,29 @@ def status_markdown(
     training: TrainingStatus | None,
     now: float | None = None,
 ) -> str:
-    """The status panel's text (markdown)."""
+    """The status panel's text (markdown): every rate with the count it rests on."""
     now = time.time() if now is None else now
-    pace = "-" if person.seconds_per_label is None else f"{person.seconds_per_label:.1f} s"
-    agreement = (
-        "-" if stats.agreement is None else f"{stats.agreement:.0%} of {stats.agreement_pairs}"
-    )
-    lines = [
-        f"**Labels by {labeler_id}:** {person.labels} &nbsp; ({pace} per label)",
-        f"**Human labels in total:** {stats.labels_by_source.get('human', 0)}"
-        f" &nbsp; **unlabelled pairs:** {stats.unlabelled_pairs}",
-        f"**People agree with auto labels:** {agreement}",
+    pace = "" if person.seconds_per_label is None else f", {person.seconds_per_label:.1f} s each"
+    skips = f" ({person.skips} skipped)" if person.skips else ""
+    lines = []
+    if training is not None and training.phase in _PHASE_NOTES:
+        lines.append(_PHASE_NOTES[training.phase])
+    lines += [
+        f"**Your answers ({labeler_id}):** {person.labels}{skips}{pace}",
+        f"**All people's answers:** {person.team_labels} by {person.people} "
+        f"{'person' if person.people == 1 else 'people'} &nbsp; **pairs without a label:** "
+        f"{stats.unlabelled_pairs}",
+        f"**People agree with the auto label:** "
+        f"{_rate(stats.agreement, stats.agreement_pairs, 'reviewed demo-vs-agent pairs')}",
     ]
     if training is None:
         lines.append("*No training run attached (no metrics file).*")
         return "  \n".join(lines)
-    acc = "-" if training.acc_human is None else f"{training.acc_human:.0%}"
-    lines.append(f"**Reward model accuracy on human labels:** {acc}")
+    lines.append(
+        "**The reward model agrees with people:** "
+        f"{_rate(training.acc_human, training.human_pairs, 'answered pairs it trained on')}; "
+        f"{_rate(training.acc_human_holdout, training.n_human_holdout, 'held-out answers')}"
+    )
     if training.retrained_at is None:
         lines.append("**Reward model retrained:** not yet")
     else:
@@ -100,17 +139,16 @@ def status_markdown(
 
 
 def _diagnostics_line(training: TrainingStatus) -> str:
-    """The last reward round's held-out diagnostics, "-" where the trainer logged none."""
-
-    def pct(v: float | None) -> str:
-        return "-" if v is None else f"{v:.0%}"
-
-    def num(v: float | None) -> str:
-        return "-" if v is None else f"{v:.2f}"
-
+    """The last reward round's held-out checks, each with its count."""
+    segments = training.n_segments
+    if training.spearman is None or not segments:
+        ranking = "no held-out agent segments yet"
+    else:
+        ranking = (
+            f"rank agreement with logs collected {training.spearman:.2f} over {segments} "
+            "held-out agent segments"
+        )
     return (
-        f"**Reward diagnostics (held out):** accuracy {pct(training.holdout_acc)},"
-        f" on people {pct(training.acc_human_holdout)}, Spearman vs logs"
-        f" {num(training.spearman)}, AUC {num(training.auc_has_log)},"
-        f" prefers agent in {pct(training.agent_preferred)} of auto pairs"
+        "**Reward checks on held-out data:** agrees with the auto label on "
+        f"{_rate(training.acc_auto_holdout, training.n_auto_holdout, 'pairs')}; {ranking}"
     )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -107,14 +108,16 @@ def test_labeler_counts_and_status_text(tmp_path) -> None:
         pair_id, "right", source="human", labeler_id="alice", shown_at=100.0, answered_at=103.0
     )
     counts = LabelerCounts(store.path)
-    assert counts.person("alice") == PersonCounts(labels=1, seconds_per_label=3.0)
-    assert counts.person("bob") == PersonCounts(labels=0, seconds_per_label=None)
+    assert counts.person("alice") == PersonCounts(1, 3.0, skips=0, team_labels=1, people=1)
+    assert counts.person("bob") == PersonCounts(0, None, skips=0, team_labels=1, people=1)
     text = status_markdown("alice", counts.person("alice"), store.stats(), None)
-    assert "Labels by alice:** 1" in text and "3.0 s per label" in text
-    assert "0% of 1" in text, "alice disagreed with the auto label"
+    assert "Your answers (alice):** 1, 3.0 s each" in text
+    assert "All people's answers:** 1 by 1 person" in text
+    assert "0% of 1 reviewed demo-vs-agent pairs" in text, "alice disagreed with the auto label"
     assert "No training run attached" in text
     store.undo_last("alice")
     assert counts.person("alice").labels == 0, "undone labels do not count"
+    assert counts.person("alice").team_labels == 0, "nor in the total"
     counts.close()
     store.close()
 
@@ -123,11 +126,22 @@ def test_status_text_with_training(tmp_path) -> None:
     from labeler.metrics import TrainingStatus
 
     store, _ = _tiny_store(tmp_path / "s.sqlite")
-    training = TrainingStatus(step=500, acc_human=0.8, retrained_at=1000.0, episode_logs=(1.0,))
+    training = TrainingStatus(
+        step=500, acc_human=0.8, human_pairs=15, retrained_at=1000.0, episode_logs=(1.0,)
+    )
     text = status_markdown("bob", PersonCounts(0, None), store.stats(), training, now=1030.0)
-    assert "accuracy on human labels:** 80%" in text
+    assert "agrees with people:** 80% of 15 answered pairs it trained on; no held-out" in text
     assert "(30 s ago)" in text and "Training step:** 500" in text
-    assert "accuracy -, on people -, Spearman vs logs -" in text
+    assert "auto label on no pairs yet; no held-out agent segments yet" in text
+    assert "last reward round" not in text
+    for phase, note in (
+        ("last_round_done", "has had its last reward round"),
+        ("evaluating", "in its final evaluation"),
+        ("finished", "The run has finished"),
+    ):
+        done = dataclasses.replace(training, phase=phase)
+        shown = status_markdown("bob", PersonCounts(0, None), store.stats(), done, now=1030.0)
+        assert note in shown.splitlines()[0] and "still stored" in shown
     store.close()
 
 
@@ -135,19 +149,23 @@ def test_status_shows_reward_diagnostics_from_metrics(tmp_path) -> None:
     metrics = tmp_path / "metrics.jsonl"
     row = {
         "step": 2500,
-        "reward/holdout_acc": 0.93,
+        "reward/acc_auto_holdout": 0.93,
+        "reward/n_auto_holdout": 120,
         "reward/acc_human_holdout": 0.75,
+        "reward/n_human_holdout": 4,
+        "reward/acc_human": 0.78,
+        "reward/human_pairs": 18,
         "reward/spearman": 0.31,
-        "reward/auc_has_log": 0.72,
-        "reward/agent_preferred": 0.04,
+        "reward/n_segments": 300,
     }
-    metrics.write_text(json.dumps(row) + "\n")
+    metrics.write_text(json.dumps(row) + "\n" + json.dumps({"step": 2600, "run/phase": "x"}) + "\n")
     training = MetricsTail(metrics).poll()
+    assert training.phase == "training" and training.step == 2600  # an unknown phase is ignored
     store, _ = _tiny_store(tmp_path / "s.sqlite")
     text = status_markdown("bob", PersonCounts(0, None), store.stats(), training, now=0.0)
+    assert "78% of 18 answered pairs it trained on; 75% of 4 held-out answers" in text
     assert (
-        "accuracy 93%, on people 75%, Spearman vs logs 0.31, AUC 0.72,"
-        " prefers agent in 4% of auto pairs" in text
+        "auto label on 93% of 120 pairs; rank agreement with logs collected 0.31 over 300" in text
     )
     store.close()
 

@@ -228,6 +228,37 @@ def test_every_teacher_preset_labels_during_a_run(assets, tmp_path: Path, preset
         assert choices <= {"left", "right"}
 
 
+def test_resume_before_the_first_step_checkpoint_continues_from_a_timed_one(
+    assets, tmp_path: Path
+) -> None:
+    """Step-based checkpoints come every 10,000 steps; a kill at step ~1,000 still loses little."""
+    cfg = small_config(assets, total_steps=2400, checkpoint_seconds=0.5, vector="async")
+    assert cfg.checkpoint_every > cfg.total_steps
+    (tmp_path / "cfg.json").write_text(json.dumps({"config": cfg.model_dump(mode="json")}))
+    run = tmp_path / "run"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen(
+        _cli("--config", str(tmp_path / "cfg.json"), "--run-dir", str(run)),
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    pointer = run / "checkpoints" / "latest.json"
+    while proc.poll() is None and not (
+        pointer.is_file() and json.loads(pointer.read_text())["step"] > 0
+    ):
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before its first timed checkpoint"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    at = json.loads(pointer.read_text())["step"]
+    assert 0 < at < cfg.total_steps
+    done = subprocess.run(
+        _cli("--resume", str(run)), env=env, capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr
+    assert f"continuing from the checkpoint at step {at}; the " in done.stderr
+    assert json.loads((run / "summary.json").read_text())["steps"] == cfg.total_steps
+
+
 def _bulk_pairs(store: PreferenceStore) -> int:
     """Auto pairs of rounds' bulk draws (agent segments from replay, no clips)."""
     pairs = store.pairs()
