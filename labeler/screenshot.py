@@ -46,7 +46,7 @@ def _label_and_shoot(url: str, out: Path) -> None:
         row = page.locator(".mantine-Flex-root", has=page.locator("label", has_text="Labeler name"))
         row.locator("input").first.fill("alice")
         page.get_by_role("button", name="Use this name", exact=True).click()
-        page.get_by_text("Labels by alice").wait_for(timeout=10_000)
+        page.get_by_text("Your answers (alice)").wait_for(timeout=10_000)
         for name in ("Left better", "Skip", "Right better"):
             page.get_by_role("button", name=name, exact=True).click()
             time.sleep(0.8)

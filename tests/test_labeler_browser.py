@@ -6,6 +6,7 @@ Each test gets a fresh copy of a small store with real TreeChop clips and its ow
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import sqlite3
@@ -68,7 +69,10 @@ def mixed(template, tmp_path) -> Iterator[LabelerServer]:
     metrics = tmp_path / "metrics.jsonl"
     now = time.time()
     lines = [{"step": 100 * i, "episode/logs": i % 4} for i in range(1, 8)]
-    lines.append({"step": 900, "reward/acc_human": 0.625, "reward/retrained_at": now - 5})
+    lines.append(
+        {"step": 900, "reward/acc_human": 0.625, "reward/human_pairs": 8,
+         "reward/retrained_at": now - 5}
+    )  # fmt: skip
     metrics.write_text("".join(json.dumps(x) + "\n" for x in lines))
     server = _serve(template["mixed"], tmp_path, metrics)
     yield server
@@ -118,12 +122,18 @@ def _current(page) -> tuple[int, int]:
     return int(head.get_attribute("data-pair-id")), int(head.get_attribute("data-token"))
 
 
-def _answer(page, name: str) -> tuple[int, int]:
-    """Click an answer button and wait for the next query; return the new (pair id, token)."""
+def _answer(page, name: str) -> tuple[int, int] | None:
+    """Click an answer button and wait for the next query; return the new (pair id, token), or
+    ``None`` when the page says nothing is left to label."""
+    empty = page.get_by_text("Nothing to label right now")
+    if empty.count():  # e.g. an undo from the empty state: wait for the pair to come back
+        _button(page, name).click()
+        page.locator("[data-token]").first.wait_for(timeout=READY_TIMEOUT_MS)
+        return _current(page)
     _, token = _current(page)
     _button(page, name).click()
-    page.locator(f'[data-token="{token + 1}"]').first.wait_for(timeout=READY_TIMEOUT_MS)
-    return _current(page)
+    page.locator(f'[data-token="{token + 1}"]').or_(empty).first.wait_for(timeout=READY_TIMEOUT_MS)
+    return None if empty.count() else _current(page)
 
 
 def _human_labels(store_path: Path) -> list[tuple]:
@@ -178,10 +188,9 @@ def test_page_shows_two_clips_and_records_named_label(browser, mixed) -> None:
     assert view.choice_shown == "left"
     assert choice == ("right" if view.flipped else "left"), "screen side mapped to store side"
 
-    status = page.get_by_text("Labels by alice:").locator("..")
-    status.get_by_text("1").first.wait_for(timeout=READY_TIMEOUT_MS)
+    page.get_by_text("Your answers (alice): 1").wait_for(timeout=READY_TIMEOUT_MS)
     panel = page.locator("body").inner_text()
-    assert "Reward model accuracy on human labels: 62%" in panel
+    assert "The reward model agrees with people: 62% of 8 answered pairs" in panel
     assert "Reward model retrained:" in panel and "s ago" in panel
     assert page.get_by_text("Logs per training episode").count() == 1
 
@@ -221,7 +230,7 @@ def test_override_auto_label_changes_effective_label(browser, auto_only) -> None
     header = page.locator("[data-token]")
     assert "hidden until you answer" in header.inner_text()
     _button(page, "Show auto label").click()
-    page.get_by_text("Auto label:").wait_for(timeout=READY_TIMEOUT_MS)
+    header.get_by_text("Auto label:").wait_for(timeout=READY_TIMEOUT_MS)
     auto_shown = header.locator("b").nth(1).inner_text()  # "left" or "right" on screen
     disagree = "Right better" if auto_shown == "left" else "Left better"
     with PreferenceStore.open(auto_only.store_path) as store:
@@ -280,3 +289,93 @@ def test_pair_added_by_trainer_reaches_an_idle_tab(browser, tmp_path) -> None:
         assert _current(page)[0] == pair_id
     finally:
         server.stop()
+
+
+@pytest.fixture
+def clipless(template, tmp_path) -> Iterator[LabelerServer]:
+    """The 'auto' store plus two auto pairs without clips, ahead of the others in the queue."""
+    path = tmp_path / "prefs.sqlite"
+    shutil.copy(template["auto"], path)
+    demos, agents = record_segments(2, 2, seed=3)
+    bare = [dataclasses.replace(s, clip=None) for s in demos + agents]
+    with PreferenceStore.open(path) as store:
+        store.add_auto_pairs(bare[:2], bare[2:], priority=10.0)
+    metrics = tmp_path / "metrics.jsonl"
+    metrics.write_text(json.dumps({"step": 100, "episode/logs": 1}) + "\n")
+    server = LabelerServer(path, port=0, metrics_path=metrics, seed=0, poll_seconds=0.5)
+    server.start()
+    yield server
+    server.stop()
+
+
+def test_a_person_never_gets_a_pair_without_clips(browser, clipless) -> None:
+    page = _open(browser, clipless.url)
+    with PreferenceStore.open(clipless.store_path) as store:
+        with_clips = {
+            p.id for p in store.pairs()
+            if store.segment(p.left_id, with_clip=True).clip is not None
+        }  # fmt: skip
+    seen, shown = [], _current(page)
+    while shown is not None:
+        seen.append(shown[0])
+        page.locator(".dip-pair img").first.wait_for(timeout=READY_TIMEOUT_MS)
+        shown = _answer(page, "Equal")
+    assert sorted(seen) == sorted(with_clips) and len(with_clips) == 3
+
+
+@pytest.mark.parametrize("side_seed", [1, 2])
+def test_undo_brings_a_pair_back_with_the_same_sides(browser, template, tmp_path, side_seed):
+    path = tmp_path / "prefs.sqlite"
+    shutil.copy(template["mixed"], path)
+    mixed = LabelerServer(path, port=0, seed=side_seed, poll_seconds=0.5)
+    mixed.start()
+    try:
+        _undo_keeps_sides(browser, mixed)
+    finally:
+        mixed.stop()
+
+
+def _undo_keeps_sides(browser, mixed: LabelerServer) -> None:
+    page = _open(browser, mixed.url)
+    _set_name(page, "dana")
+    _wait_for(lambda: "dana" in _leases(mixed.store_path))
+    for _ in range(6):  # with fresh coins, six pairs keeping their sides has chance 1/64
+        pair_id, _ = _current(page)
+        _answer(page, "Left better")
+        assert _answer(page, "Undo last answer")[0] == pair_id
+        _answer(page, "Left better")
+    views = ViewLog(views_path(mixed.store_path)).read()
+    by_pair: dict[int, list] = {}
+    for view in views:
+        by_pair.setdefault(view.pair_id, []).append(view)
+    assert len(by_pair) == 6 and all(len(v) == 2 for v in by_pair.values())
+    for first, second in by_pair.values():
+        assert first.flipped == second.flipped, "the clips stayed where they were"
+        assert first.choice == second.choice, "the same button gives the same answer"
+
+
+def test_counts_leave_out_undone_answers_and_rates_show_counts(browser, mixed) -> None:
+    page = _open(browser, mixed.url)
+    _set_name(page, "erin")
+    _wait_for(lambda: "erin" in _leases(mixed.store_path))
+    _answer(page, "Left better")
+    _answer(page, "Right better")
+    _answer(page, "Undo last answer")
+    page.get_by_text("Your answers (erin): 1").wait_for(timeout=READY_TIMEOUT_MS)
+    panel = page.locator("body").inner_text()
+    assert "All people's answers: 1 by 1 person" in panel
+    assert "of 8 answered pairs it trained on" in panel
+
+
+def test_the_page_says_when_the_run_will_not_use_answers(browser, clipless) -> None:
+    page = _open(browser, clipless.url)
+    assert page.locator(".dip-phase").count() == 0
+    metrics = clipless.metrics_path
+    with metrics.open("a") as f:
+        f.write(json.dumps({"step": 200, "run/phase": "last_round_done"}) + "\n")
+    page.get_by_text("This run has had its last reward round").wait_for(timeout=READY_TIMEOUT_MS)
+    assert "will not train on them" in page.locator(".dip-phase").inner_text()
+    with metrics.open("a") as f:
+        f.write(json.dumps({"step": 200, "run/phase": "finished"}) + "\n")
+    page.get_by_text("This run has finished").first.wait_for(timeout=READY_TIMEOUT_MS)
+    assert "stored for the next run or an export" in page.locator("body").inner_text()
