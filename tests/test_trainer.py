@@ -259,6 +259,26 @@ def test_resume_before_the_first_step_checkpoint_continues_from_a_timed_one(
     assert json.loads((run / "summary.json").read_text())["steps"] == cfg.total_steps
 
 
+def test_a_whole_run_is_reproducible_across_processes_and_vector_modes(assets, tmp_path) -> None:
+    """Same config and seed: the same losses, episodes and reward fits, whether the envs step in
+    this process (sync) or in a worker process (async, the default), and in a fresh process."""
+    cfg = small_config(assets, total_steps=800, vector="async")
+    (tmp_path / "cfg.json").write_text(json.dumps({"config": cfg.model_dump(mode="json")}))
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    for name in ("a", "b"):
+        done = subprocess.run(
+            _cli("--config", str(tmp_path / "cfg.json"), "--run-dir", str(tmp_path / name)),
+            env=env, capture_output=True, text=True, timeout=600,
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr
+    Trainer(cfg.model_copy(update={"vector": "sync"}), tmp_path / "sync", progress=False).train()
+    runs = [_losses(tmp_path / name) for name in ("a", "b", "sync")]
+    assert len(runs[0]) >= 10 and any("reward/train_acc" in r for r in runs[0])
+    assert any("losses/qf" in r for r in runs[0])
+    assert runs[0] == runs[1], "two processes, same seed"
+    assert runs[0] == runs[2], "worker-process envs and in-process envs"
+
+
 def _bulk_pairs(store: PreferenceStore) -> int:
     """Auto pairs of rounds' bulk draws (agent segments from replay, no clips)."""
     pairs = store.pairs()
