@@ -10,19 +10,26 @@ again in its round). Raw env speed (one ``TreeChopEnv``, uniform random actions,
 included) is measured before and after the loop; the ratio uses their mean.
 
 Target: loop >= 40% of raw env speed. Also prints replay memory per million transitions.
-The last stdout line is one JSON object with the figures.
+With ``--labeler`` the defaults run once more with the labeler served from the trainer's process
+(as ``dip-rl train --labeler`` does) and one headless Chromium tab open on it: JSON key
+``labeler_slowdown`` is 1 - (steps/s with the tab) / (steps/s without), target <= 0.05, and
+``labeler_seconds`` says where the labeler's time went (playback ticks, PNG frames, status
+refreshes, queue polls). The last stdout line is one JSON object with the figures.
 
     python benchmarks/train_speed.py                        # defaults: ~2-4 minutes on 2 cores
     python benchmarks/train_speed.py --update-every 8 --num-envs 8   # also measure a variant
     python benchmarks/train_speed.py --set reward.max_iters=200 --set sac.hidden=128
+    python benchmarks/train_speed.py --labeler --micro-repeats 0     # the cost of an open tab
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import os
 import tempfile
+import threading
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -108,11 +115,98 @@ class _Window:
             DiscreteSAC.act, trainer_mod.Trainer._loop = act, loop
 
 
-def measure_loop(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
-    """Train ``cfg`` in ``run_dir`` with the phase profiler on; the steady-state figures."""
+LABELER_PARTS = [
+    ("playback ticks", "labeler.session", "LabelSession", "tick"),
+    ("PNG frames", "labeler.clips", "PairFrames", "png_uri"),
+    ("status refresh", "labeler.session", "LabelSession", "refresh_status"),
+    ("queue poll", "labeler.session", "LabelSession", "poll"),
+]
+"""(name, module, class, method) of the labeler's periodic work, timed in its own threads."""
+
+
+class _LabelerTab:
+    """The labeler served in this process on the run's store, with one headless tab open."""
+
+    def __init__(self, run_dir: Path) -> None:
+        self.run_dir = run_dir
+        self.seconds: dict[str, float] = {name: 0.0 for name, *_ in LABELER_PARTS}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+
+    def _timed(self, name: str, fn):
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            t = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                with self._lock:
+                    self.seconds[name] += time.perf_counter() - t
+
+        return wrapper
+
+    def _browse(self, url: str) -> None:
+        try:
+            from playwright.sync_api import sync_playwright
+
+            with sync_playwright() as p:
+                browser = p.chromium.launch(
+                    executable_path="/usr/bin/chromium",
+                    args=["--headless", "--no-sandbox", "--disable-gpu",
+                          "--disable-background-networking"],
+                )  # fmt: skip
+                page = browser.new_page(viewport={"width": 1280, "height": 900})
+                page.goto(url)
+                page.get_by_role("button", name="Undo last answer").wait_for(timeout=60_000)
+                self._ready.set()
+                self._stop.wait()
+                browser.close()
+        except BaseException as exc:  # reported by __exit__
+            self._error = exc
+            self._ready.set()
+
+    def __enter__(self) -> _LabelerTab:
+        import importlib
+
+        from labeler.server import LabelerServer
+
+        self._patched = []
+        for name, module, cls, attr in LABELER_PARTS:
+            owner = getattr(importlib.import_module(module), cls)
+            original = getattr(owner, attr)
+            self._patched.append((owner, attr, original))
+            setattr(owner, attr, self._timed(name, original))
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.server = LabelerServer(
+            self.run_dir / "store.sqlite", port=0, metrics_path=self.run_dir / "metrics.jsonl",
+            create=True,
+        )  # fmt: skip
+        url = self.server.start()
+        self._thread = threading.Thread(target=self._browse, args=(url,), daemon=True)
+        self._thread.start()
+        self._ready.wait(timeout=120)
+        if self._error is not None:
+            raise RuntimeError(f"headless tab failed: {self._error}") from self._error
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=30)
+        self.server.stop()
+        for owner, attr, original in self._patched:
+            setattr(owner, attr, original)
+
+
+def measure_loop(cfg: TrainConfig, run_dir: Path, *, labeler: bool = False) -> dict[str, Any]:
+    """Train ``cfg`` in ``run_dir`` with the phase profiler on; the steady-state figures.
+
+    ``labeler``: with the labeler served on the run's store and a headless tab open on it."""
     prof = PhaseProfiler()
     window = _Window(prof)
-    with prof.patched(PHASES), window.hooks():
+    tab = _LabelerTab(run_dir) if labeler else contextlib.nullcontext()
+    with prof.patched(PHASES), window.hooks(), tab:
         trainer = trainer_mod.Trainer(cfg, run_dir, progress=False)
         window.trainer = trainer
         trainer.train()
@@ -142,6 +236,7 @@ def measure_loop(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
         "mean_episode_length": float(np.mean(lengths)) if lengths else float("nan"),
         "replay_nbytes": trainer.replay.nbytes,
         "rounds": rounds,
+        "labeler_seconds": dict(tab.seconds) if labeler else None,
     }
 
 
@@ -275,6 +370,26 @@ def print_summary(rows: list[tuple[str, TrainConfig, dict[str, Any]]], raw: floa
           " time / loop time")  # fmt: skip
 
 
+def _labeler_figures(rows: list[tuple[str, TrainConfig, dict[str, Any]]]) -> dict[str, Any]:
+    """``labeler_slowdown`` and ``labeler_seconds`` (printed too); empty without ``--labeler``."""
+    by_name = {name: r for name, _, r in rows}
+    if "labeler" not in by_name:
+        return {}
+    plain, tab = by_name["default"], by_name["labeler"]
+    slowdown = 1.0 - tab["steps_per_s"] / plain["steps_per_s"]
+    whole = 1.0 - tab["whole_loop_steps_per_s"] / plain["whole_loop_steps_per_s"]
+    print(f"\nlabeler with one open tab: {plain['steps_per_s']:.0f} -> {tab['steps_per_s']:.0f}"
+          f" steps/s in the steady state (slowdown {slowdown:.1%}, target <= 5%); whole loop"
+          f" {whole:.1%}")  # fmt: skip
+    for name, sec in tab["labeler_seconds"].items():
+        print(f"  {name:<16} {sec:6.2f} s in the labeler's threads over the whole run")
+    return {
+        "labeler_slowdown": round(slowdown, 4),
+        "labeler_whole_loop_slowdown": round(whole, 4),
+        "labeler_seconds": {k: round(v, 3) for k, v in tab["labeler_seconds"].items()},
+    }
+
+
 def _env_share(r: dict[str, Any]) -> float:
     env_s = r["phases_s"].get("env step", 0.0) + r["phases_s"].get("env reset", 0.0)
     return env_s / r["window_seconds"]
@@ -290,6 +405,8 @@ def _parse_args() -> argparse.Namespace:
                    help="AE steps if the encoder must be trained (default: AEConfig's)")  # fmt: skip
     p.add_argument("--micro-repeats", type=int, default=30, help="0: skip the isolated costs")
     p.add_argument("--out", type=Path, default=None, help="keep the run folders here")
+    p.add_argument("--labeler", action="store_true",
+                   help="also run the defaults with the labeler and one headless tab open")  # fmt: skip
     g = p.add_argument_group("variant: measured next to the defaults when any is given")
     g.add_argument("--update-every", type=int, default=None)
     g.add_argument("--num-envs", type=int, default=None)
@@ -324,6 +441,8 @@ def main() -> None:
     configs = [("default", base)] + (
         [("variant", with_overrides(base, variant))] if variant else []
     )
+    if args.labeler:
+        configs.append(("labeler", base))
     prepare(base)
     raw_before = raw_env_steps_per_s(base.env, args.env_steps, args.seed)
     rows = []
@@ -331,7 +450,7 @@ def main() -> None:
         root = args.out or Path(tmp)
         for name, cfg in configs:
             run_dir = root / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
-            rows.append((name, cfg, measure_loop(cfg, run_dir)))
+            rows.append((name, cfg, measure_loop(cfg, run_dir, labeler=name == "labeler")))
     raw_after = raw_env_steps_per_s(base.env, args.env_steps, args.seed + 1)
     raw = (raw_before + raw_after) / 2
     print(f"raw TreeChopEnv, random actions: {raw_before:.0f} steps/s before, {raw_after:.0f}"
@@ -352,8 +471,10 @@ def main() -> None:
     results = [_result_json(name, cfg, r, raw) for name, cfg, r in rows]
     if variant:
         results[1]["overrides"] = variant
+    labeler = _labeler_figures(rows)
     print_json_last(
-        {
+        labeler
+        | {
             "benchmark": "train_speed",
             "raw_env_steps_per_s": round(raw, 1),
             "raw_env_before_after": [round(raw_before, 1), round(raw_after, 1)],

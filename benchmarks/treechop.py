@@ -221,9 +221,10 @@ def run_one(cfg: TrainConfig, run_dir: Path, *, fresh: bool) -> dict[str, Any]:
 
 def learning_curve(run_dir: Path, grid: np.ndarray, smooth: int) -> np.ndarray:
     """Logs per training episode, trailing mean over ``smooth`` episodes, on ``grid`` env steps
-    (NaN before the first episode ends)."""
+    (NaN until ``smooth`` episodes ended: the first episodes to end are the early successes, so a
+    mean over fewer is biased upwards)."""
     rows = [r for r in MetricsLog.read(run_dir / "metrics.jsonl") if "episode/logs" in r]
-    if not rows:
+    if len(rows) < smooth:
         return np.full(len(grid), np.nan)
     step = np.array([r["step"] for r in rows], float)
     logs = np.array([r["episode/logs"] for r in rows], float)
@@ -231,8 +232,8 @@ def learning_curve(run_dir: Path, grid: np.ndarray, smooth: int) -> np.ndarray:
     idx = np.arange(1, len(logs) + 1)
     lo = np.maximum(idx - smooth, 0)
     smoothed = (cs[idx] - cs[lo]) / (idx - lo)
-    out = np.interp(grid, step, smoothed)
-    out[grid < step[0]] = np.nan
+    out = np.interp(grid, step[smooth - 1 :], smoothed[smooth - 1 :])
+    out[grid < step[smooth - 1]] = np.nan
     return out
 
 
