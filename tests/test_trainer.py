@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -415,13 +416,27 @@ def test_demos_of_other_worlds_are_refused(assets, tmp_path: Path) -> None:
 
 
 def test_train_serves_the_labeler_from_the_training_process(assets, tmp_path: Path) -> None:
-    cfg = small_config(assets, total_steps=500, eval_episodes=0)
+    cfg = small_config(assets, total_steps=3000, eval_episodes=0)
     (tmp_path / "cfg.json").write_text(json.dumps({"config": cfg.model_dump(mode="json")}))
     run = tmp_path / "run"
     args = ("--config", str(tmp_path / "cfg.json"), "--run-dir", str(run), "--labeler")
-    done = subprocess.run(_cli(*args, "--port", "0"), capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr[-2000:]
-    assert "labeler: http://127.0.0.1:" in done.stdout
+    proc = subprocess.Popen(
+        _cli(*args, "--port", "0"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    url = None
+    for line in proc.stdout:  # the server is up before training starts
+        if line.startswith("labeler: http://127.0.0.1:"):
+            url = line.split()[-1]
+            break
+    assert url is not None, proc.stderr.read()[-2000:]
+    with urllib.request.urlopen(url, timeout=30) as page:  # served while the run trains
+        assert page.status == 200 and b"<html" in page.read().lower()
+    assert proc.poll() is None, "the request was answered by the training process"
+    out, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err[-2000:]
+    assert "dip run finished" in out
     assert (run / "store.sqlite").is_file() and (run / "summary.json").is_file()
+    with pytest.raises(OSError):  # the run's labeler ends with the run
+        urllib.request.urlopen(url, timeout=5)
     bad = subprocess.run(_cli(*args, "--method", "sqil"), capture_output=True, text=True)
     assert bad.returncode == 2 and "--labeler needs --method dip" in bad.stderr
