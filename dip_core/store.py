@@ -71,6 +71,7 @@ from dip_core.store_queue import LabelQueue
 from dip_core.store_reads import (
     LABEL_COLUMNS,
     effective_labels_sql,
+    load_person_counts,
     load_preference_data,
     load_stats,
 )
@@ -79,6 +80,7 @@ from dip_core.store_records import (
     SIDES,
     LabelRecord,
     PairRecord,
+    PersonCounts,
     PreferenceData,
     Query,
     Segment,
@@ -94,6 +96,7 @@ from dip_core.store_records import (
 __all__ = [
     "LabelRecord",
     "PairRecord",
+    "PersonCounts",
     "PreferenceData",
     "PreferenceStore",
     "Query",
@@ -648,6 +651,10 @@ class PreferenceStore(LabelQueue):
     def stats(self) -> StoreStats:
         """Counts, labels by source, human-vs-auto agreement and the last update time."""
         return self._read(lambda: load_stats(self._conn))
+
+    def person_counts(self, labeler_id: str) -> PersonCounts:
+        """``labeler_id``'s live answers (and everyone's), for a labeller's status panel."""
+        return self._read(lambda: load_person_counts(self._conn, labeler_id))
 
     def integrity_check(self) -> str:
         """``"ok"``, or the problems reported by sqlite's integrity and foreign-key checks."""

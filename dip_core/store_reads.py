@@ -12,6 +12,7 @@ import numpy as np
 from dip_core.store_records import (
     LABEL_PRECEDENCE,
     TARGET_OF_CHOICE,
+    PersonCounts,
     PreferenceData,
     StoreError,
     StoreStats,
@@ -161,4 +162,25 @@ def load_stats(conn: sqlite3.Connection) -> StoreStats:
         clips=int(one("SELECT count(*) FROM clips")),
         clip_bytes=int(one("SELECT coalesce(sum(nbytes), 0) FROM clips")),
         last_update=float(last) if last is not None else None,
+    )
+
+
+_PERSON_SQL = """
+SELECT count(*), sum(choice = 'skip'), avg(answered_at - shown_at)
+FROM live_labels
+WHERE labeler = ? AND source = 'human' AND shown_at IS NOT NULL
+"""
+_TEAM_SQL = "SELECT count(*), count(DISTINCT labeler) FROM live_labels WHERE source = 'human'"
+
+
+def load_person_counts(conn: sqlite3.Connection, labeler_id: str) -> PersonCounts:
+    """One labeler's live human labels and everyone's (call inside a read transaction)."""
+    n, skips, mean = conn.execute(_PERSON_SQL, (labeler_id,)).fetchone()
+    team, people = conn.execute(_TEAM_SQL).fetchone()
+    return PersonCounts(
+        labels=int(n),
+        seconds_per_label=None if mean is None else float(mean),
+        skips=int(skips or 0),
+        team_labels=int(team),
+        people=int(people),
     )

@@ -299,3 +299,19 @@ class StoreStats:
     """Compressed bytes in the clip store."""
     last_update: float | None
     """Unix seconds of the last write."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PersonCounts:
+    """One person's live (not undone) answers, and everyone's, for a labeller's status panel."""
+
+    labels: int
+    """Live human labels by this labeler (skips included; undone ones not)."""
+    seconds_per_label: float | None
+    """Mean of ``answered_at - shown_at`` over them."""
+    skips: int = 0
+    """How many of ``labels`` are skips."""
+    team_labels: int = 0
+    """Live human labels by everyone (undone ones not counted)."""
+    people: int = 0
+    """Labelers with at least one live label."""

@@ -44,7 +44,6 @@ import viser
 from dip_core.store import PreferenceStore
 from labeler.metrics import MetricsTail
 from labeler.session import LabelSession, SessionContext
-from labeler.status import LabelerCounts
 from labeler.viewlog import ViewLog, views_path
 
 logger = logging.getLogger(__name__)
@@ -109,7 +108,6 @@ class LabelerServer:
         store = PreferenceStore.open(self.store_path, create=self.create)
         self._ctx = SessionContext(
             store=store,
-            counts=LabelerCounts(self.store_path),
             views=ViewLog(views_path(self.store_path)),
             metrics=None if self.metrics_path is None else MetricsTail(self.metrics_path),
             rng=np.random.default_rng(self.seed),
@@ -147,7 +145,6 @@ class LabelerServer:
         self._server.stop()
         self._server = None
         assert self._ctx is not None
-        self._ctx.counts.close()
         self._ctx.store.close()
         self._ctx = None
 

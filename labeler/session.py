@@ -25,7 +25,7 @@ import viser
 from dip_core.store import PreferenceStore, Query, StoreError
 from labeler.clips import PairFrames
 from labeler.metrics import MetricsTail
-from labeler.status import LabelerCounts, status_markdown
+from labeler.status import status_markdown
 from labeler.viewlog import ViewLog, ViewRecord
 
 logger = logging.getLogger(__name__)
@@ -75,7 +75,6 @@ class SessionContext:
     """What every session of one labeler server shares."""
 
     store: PreferenceStore
-    counts: LabelerCounts
     views: ViewLog
     metrics: MetricsTail | None
     rng: np.random.Generator
@@ -415,7 +414,7 @@ class LabelSession:
     def refresh_status(self) -> None:
         """Redraw the status panel from the store and the metrics file."""
         training = self.ctx.metrics.poll() if self.ctx.metrics is not None else None
-        person = self.ctx.counts.person(self.labeler_id)
+        person = self.ctx.store.person_counts(self.labeler_id)
         text = status_markdown(self.labeler_id, person, self.ctx.store.stats(), training)
         phase_note = "" if training is None else PHASE_HEADLINES.get(training.phase, "")
         with self._lock:

@@ -1,73 +1,12 @@
-"""Numbers for the labeler's status panel, and a small read-only adapter to the store file.
-
-:class:`LabelerCounts` reads per-labeler counts straight from the store's SQLite file, through its
-own read-only connection, because :class:`dip_core.store.PreferenceStore` offers totals
-(``stats()``) but no per-labeler figures. It reads only the ``labels`` table and the
-``live_labels`` view of schema version 1 (see :mod:`dip_core.store_schema`).
-"""
+"""The labeler's status panel text, from the store's figures (``PreferenceStore.stats`` and
+``person_counts``) and the training run's metrics; every rate is shown with its count."""
 
 from __future__ import annotations
 
-import dataclasses
-import sqlite3
-import threading
 import time
-from pathlib import Path
 
-from dip_core.store import StoreStats
+from dip_core.store import PersonCounts, StoreStats
 from labeler.metrics import TrainingStatus
-
-_PER_LABELER_SQL = """
-SELECT count(*), sum(choice = 'skip'), avg(answered_at - shown_at)
-FROM live_labels
-WHERE labeler = ? AND source = 'human' AND shown_at IS NOT NULL
-"""
-_TEAM_SQL = """
-SELECT count(*), count(DISTINCT labeler) FROM live_labels WHERE source = 'human'
-"""
-
-
-@dataclasses.dataclass(frozen=True)
-class PersonCounts:
-    """One labeler's live (not undone) human labels."""
-
-    labels: int
-    """Live human labels by this labeler (skips included; undone ones not)."""
-    seconds_per_label: float | None
-    """Mean of ``answered_at - shown_at`` over them."""
-    skips: int = 0
-    """How many of ``labels`` are skips."""
-    team_labels: int = 0
-    """Live human labels by everyone (undone ones not counted)."""
-    people: int = 0
-    """Labelers with at least one live label."""
-
-
-class LabelerCounts:
-    """Per-labeler counts from the store file (a read-only connection of its own)."""
-
-    def __init__(self, store_path: str | Path) -> None:
-        uri = f"file:{Path(store_path).resolve()}?mode=ro"
-        self._conn = sqlite3.connect(uri, uri=True, check_same_thread=False, timeout=2.0)
-        self._lock = threading.Lock()
-
-    def person(self, labeler_id: str) -> PersonCounts:
-        """Counts for ``labeler_id``."""
-        with self._lock:
-            n, skips, mean = self._conn.execute(_PER_LABELER_SQL, (labeler_id,)).fetchone()
-            team, people = self._conn.execute(_TEAM_SQL).fetchone()
-        return PersonCounts(
-            labels=int(n),
-            seconds_per_label=None if mean is None else float(mean),
-            skips=int(skips or 0),
-            team_labels=int(team),
-            people=int(people),
-        )
-
-    def close(self) -> None:
-        """Close the connection."""
-        with self._lock:
-            self._conn.close()
 
 
 def _ago(seconds: float) -> str:

@@ -10,11 +10,11 @@ import sys
 import numpy as np
 import pytest
 
-from dip_core.store import PreferenceStore, SegmentIn
+from dip_core.store import PersonCounts, PreferenceStore, SegmentIn
 from labeler.clips import GAP_PX, PLACEHOLDER, PairFrames, action_name
 from labeler.metrics import MetricsTail
 from labeler.session import check_name
-from labeler.status import LabelerCounts, PersonCounts, status_markdown
+from labeler.status import status_markdown
 from labeler.viewlog import ViewLog, ViewRecord, views_path
 
 
@@ -107,18 +107,16 @@ def test_labeler_counts_and_status_text(tmp_path) -> None:
     store.submit_label(
         pair_id, "right", source="human", labeler_id="alice", shown_at=100.0, answered_at=103.0
     )
-    counts = LabelerCounts(store.path)
-    assert counts.person("alice") == PersonCounts(1, 3.0, skips=0, team_labels=1, people=1)
-    assert counts.person("bob") == PersonCounts(0, None, skips=0, team_labels=1, people=1)
-    text = status_markdown("alice", counts.person("alice"), store.stats(), None)
+    assert store.person_counts("alice") == PersonCounts(1, 3.0, skips=0, team_labels=1, people=1)
+    assert store.person_counts("bob") == PersonCounts(0, None, skips=0, team_labels=1, people=1)
+    text = status_markdown("alice", store.person_counts("alice"), store.stats(), None)
     assert "Your answers (alice):** 1, 3.0 s each" in text
     assert "All people's answers:** 1 by 1 person" in text
     assert "0% of 1 reviewed demo-vs-agent pairs" in text, "alice disagreed with the auto label"
     assert "No training run attached" in text
     store.undo_last("alice")
-    assert counts.person("alice").labels == 0, "undone labels do not count"
-    assert counts.person("alice").team_labels == 0, "nor in the total"
-    counts.close()
+    assert store.person_counts("alice").labels == 0, "undone labels do not count"
+    assert store.person_counts("alice").team_labels == 0, "nor in the total"
     store.close()
 
 
