@@ -14,7 +14,7 @@ With ``--labeler`` the defaults run once more with the labeler served from the t
 (as ``dip-rl train --labeler`` does) and one headless Chromium tab open on it: JSON key
 ``labeler_slowdown`` is 1 - (steps/s with the tab) / (steps/s without), target <= 0.05, and
 ``labeler_seconds`` says where the labeler's time went (playback ticks, PNG frames, status
-refreshes, queue polls). The last stdout line is one JSON object with the figures.
+refreshes, queue polls); the tab answers the pair on screen every 4 s, as a person would. The last stdout line is one JSON object with the figures.
 
     python benchmarks/train_speed.py                        # defaults: ~2-4 minutes on 2 cores
     python benchmarks/train_speed.py --update-every 8 --num-envs 8   # also measure a variant
@@ -124,6 +124,10 @@ LABELER_PARTS = [
 """(name, module, class, method) of the labeler's periodic work, timed in its own threads."""
 
 
+ANSWER_EVERY_S = 4.0
+"""The headless tab answers the pair on screen this often (a person labelling)."""
+
+
 class _LabelerTab:
     """The labeler served in this process on the run's store, with one headless tab open."""
 
@@ -134,6 +138,7 @@ class _LabelerTab:
         self._stop = threading.Event()
         self._ready = threading.Event()
         self._error: BaseException | None = None
+        self.answers = 0
 
     def _timed(self, name: str, fn):
         @functools.wraps(fn)
@@ -161,7 +166,11 @@ class _LabelerTab:
                 page.goto(url)
                 page.get_by_role("button", name="Undo last answer").wait_for(timeout=60_000)
                 self._ready.set()
-                self._stop.wait()
+                answer = page.get_by_role("button", name="Left better", exact=True)
+                while not self._stop.wait(ANSWER_EVERY_S):  # a person answering now and then
+                    if answer.count():
+                        answer.click(timeout=5_000)
+                        self.answers += 1
                 browser.close()
         except BaseException as exc:  # reported by __exit__
             self._error = exc
@@ -237,6 +246,7 @@ def measure_loop(cfg: TrainConfig, run_dir: Path, *, labeler: bool = False) -> d
         "replay_nbytes": trainer.replay.nbytes,
         "rounds": rounds,
         "labeler_seconds": dict(tab.seconds) if labeler else None,
+        "labeler_answers": tab.answers if labeler else None,
     }
 
 
@@ -381,12 +391,15 @@ def _labeler_figures(rows: list[tuple[str, TrainConfig, dict[str, Any]]]) -> dic
     print(f"\nlabeler with one open tab: {plain['steps_per_s']:.0f} -> {tab['steps_per_s']:.0f}"
           f" steps/s in the steady state (slowdown {slowdown:.1%}, target <= 5%); whole loop"
           f" {whole:.1%}")  # fmt: skip
+    print(f"  the tab answered {tab['labeler_answers']} pairs (one every {ANSWER_EVERY_S:.0f} s"
+          " when one was shown)")  # fmt: skip
     for name, sec in tab["labeler_seconds"].items():
         print(f"  {name:<16} {sec:6.2f} s in the labeler's threads over the whole run")
     return {
         "labeler_slowdown": round(slowdown, 4),
         "labeler_whole_loop_slowdown": round(whole, 4),
         "labeler_seconds": {k: round(v, 3) for k, v in tab["labeler_seconds"].items()},
+        "labeler_answers": tab["labeler_answers"],
     }
 
 
