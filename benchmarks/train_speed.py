@@ -128,6 +128,22 @@ ANSWER_EVERY_S = 4.0
 """The headless tab answers the pair on screen this often (a person labelling)."""
 
 
+def _browser_cpu_seconds() -> float:
+    """CPU seconds (user + system) used so far by every Chromium process on this machine."""
+    total, tick = 0.0, os.sysconf("SC_CLK_TCK")
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            if b"chrom" not in (proc / "cmdline").read_bytes()[:200]:
+                continue
+            fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+    return total
+
+
 class _LabelerTab:
     """The labeler served in this process on the run's store, with one headless tab open."""
 
@@ -198,9 +214,11 @@ class _LabelerTab:
         self._ready.wait(timeout=120)
         if self._error is not None:
             raise RuntimeError(f"headless tab failed: {self._error}") from self._error
+        self.browser_cpu = -_browser_cpu_seconds()
         return self
 
     def __exit__(self, *exc_info: object) -> None:
+        self.browser_cpu += _browser_cpu_seconds()
         self._stop.set()
         self._thread.join(timeout=30)
         self.server.stop()
@@ -215,10 +233,12 @@ def measure_loop(cfg: TrainConfig, run_dir: Path, *, labeler: bool = False) -> d
     prof = PhaseProfiler()
     window = _Window(prof)
     tab = _LabelerTab(run_dir) if labeler else contextlib.nullcontext()
+    cpu0 = os.times()
     with prof.patched(PHASES), window.hooks(), tab:
         trainer = trainer_mod.Trainer(cfg, run_dir, progress=False)
         window.trainer = trainer
         trainer.train()
+    cpu1 = os.times()
     if window.t0 == 0.0:
         raise RuntimeError("the policy never acted: total_steps must exceed learning_starts")
     seconds = window.t1 - window.t0
@@ -247,6 +267,9 @@ def measure_loop(cfg: TrainConfig, run_dir: Path, *, labeler: bool = False) -> d
         "rounds": rounds,
         "labeler_seconds": dict(tab.seconds) if labeler else None,
         "labeler_answers": tab.answers if labeler else None,
+        "browser_cpu_s": tab.browser_cpu if labeler else None,
+        "process_cpu_s": (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system),
+        "run_seconds": cpu1.elapsed - cpu0.elapsed,
     }
 
 
@@ -393,6 +416,11 @@ def _labeler_figures(rows: list[tuple[str, TrainConfig, dict[str, Any]]]) -> dic
           f" {whole:.1%}")  # fmt: skip
     print(f"  the tab answered {tab['labeler_answers']} pairs (one every {ANSWER_EVERY_S:.0f} s"
           " when one was shown)")  # fmt: skip
+    extra_cpu = tab["process_cpu_s"] - plain["process_cpu_s"]
+    print(f"  CPU over the run: Chromium {tab['browser_cpu_s']:.1f} s; the trainer's process"
+          f" {tab['process_cpu_s']:.1f} s vs {plain['process_cpu_s']:.1f} s without the tab"
+          f" ({extra_cpu:+.1f} s); runs of {tab['run_seconds']:.0f} s and"
+          f" {plain['run_seconds']:.0f} s on {os.cpu_count()} cores")  # fmt: skip
     for name, sec in tab["labeler_seconds"].items():
         print(f"  {name:<16} {sec:6.2f} s in the labeler's threads over the whole run")
     return {
@@ -400,6 +428,8 @@ def _labeler_figures(rows: list[tuple[str, TrainConfig, dict[str, Any]]]) -> dic
         "labeler_whole_loop_slowdown": round(whole, 4),
         "labeler_seconds": {k: round(v, 3) for k, v in tab["labeler_seconds"].items()},
         "labeler_answers": tab["labeler_answers"],
+        "labeler_browser_cpu_s": round(tab["browser_cpu_s"], 2),
+        "labeler_process_extra_cpu_s": round(tab["process_cpu_s"] - plain["process_cpu_s"], 2),
     }
 
 
