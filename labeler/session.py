@@ -41,6 +41,9 @@ CHOICE_BUTTONS: tuple[tuple[str, str], ...] = (
     ("Equal", "equal"),
     ("Skip", "skip"),
 )
+ANSWER_GUARD_S = 0.3
+"""A new pair takes no answer in its first 0.3 s: the second click of a double click (~100-200 ms
+apart at human speed) must not answer a pair the person has not seen."""
 MAIN_WIDTH_PX = 600
 """Width of the left panel (clips and answers); the clips scale with it."""
 STATUS_WIDTH_PX = 420
@@ -103,6 +106,8 @@ class Shown:
     frames: PairFrames
     shown_at: float
     auto_revealed: bool = False
+    shown_monotonic: float = dataclasses.field(default_factory=time.monotonic)
+    """When the pair appeared (monotonic clock), for the answer guard."""
 
 
 class LabelSession:
@@ -121,6 +126,8 @@ class LabelSession:
         self._last_tick = time.monotonic()
         self._closed = False
         self._last_feedback = ""
+        self.dropped_clicks = 0
+        """Clicks that answered nothing: meant for a pair no longer shown, or too soon."""
         self._phase_note = ""
         """Where the run stands, when no further reward round will use new answers."""
         self._build()
@@ -227,6 +234,8 @@ class LabelSession:
             with self._lock:
                 if token == self._token and not self._closed:
                     action()
+                else:
+                    self.dropped_clicks += 1
 
         return handler
 
@@ -238,6 +247,9 @@ class LabelSession:
     def _answer(self, choice_shown: str) -> None:
         shown = self._shown
         if shown is None or choice_shown not in _MIRROR:
+            return
+        if time.monotonic() - shown.shown_monotonic < ANSWER_GUARD_S:
+            self.dropped_clicks += 1  # e.g. the second click of a double click
             return
         choice = _MIRROR[choice_shown] if shown.flipped else choice_shown
         answered_at = time.time()

@@ -19,6 +19,7 @@ import pytest
 from dip_core.store import PreferenceStore
 from labeler.sample_store import record_segments
 from labeler.server import LabelerServer
+from labeler.session import ANSWER_GUARD_S
 from labeler.viewlog import ViewLog, views_path
 
 pytestmark = pytest.mark.browser
@@ -131,6 +132,7 @@ def _answer(page, name: str) -> tuple[int, int] | None:
         page.locator("[data-token]").first.wait_for(timeout=READY_TIMEOUT_MS)
         return _current(page)
     _, token = _current(page)
+    page.wait_for_timeout(1000 * ANSWER_GUARD_S + 50)  # a new pair takes no answer before this
     _button(page, name).click()
     page.locator(f'[data-token="{token + 1}"]').or_(empty).first.wait_for(timeout=READY_TIMEOUT_MS)
     return None if empty.count() else _current(page)
@@ -263,12 +265,23 @@ def test_undo_shows_the_pair_again_and_restores_auto_label(browser, auto_only) -
     assert "Undone" in page.locator("body").inner_text()
 
 
-def test_double_click_records_one_label(browser, mixed) -> None:
+def _session(server: LabelerServer):
+    _wait_for(lambda: len(server._sessions) == 1)
+    return next(iter(server._sessions.values()))
+
+
+@pytest.mark.parametrize("gap_ms", [60, 140])  # double clicks at human speed
+def test_double_click_records_one_label(browser, mixed, gap_ms) -> None:
     page = _open(browser, mixed.url)
+    session = _session(mixed)
     pair_id, token = _current(page)
-    _button(page, "Left better").dblclick()
-    page.locator(f'[data-token="{token + 1}"]').first.wait_for(timeout=READY_TIMEOUT_MS)
-    time.sleep(1.0)  # let a stray second click reach the server
+    page.wait_for_timeout(1000 * ANSWER_GUARD_S + 50)
+    _button(page, "Left better").click()
+    page.wait_for_timeout(gap_ms)  # the next pair may be on screen by now
+    _button(page, "Left better").click()
+    _wait_for(  # the second click reached the server: dropped, or (wrongly) an answer
+        lambda: session.dropped_clicks >= 1 or len(_human_labels(mixed.store_path)) >= 2
+    )
     labels = _human_labels(mixed.store_path)
     assert [row[1] for row in labels] == [pair_id]
     assert _current(page)[1] == token + 1, "the second click did not answer the new pair"
