@@ -373,7 +373,8 @@ def _base_config(args: argparse.Namespace) -> TrainConfig:
         overrides["demos"] = "datasets/treechop_demos_fixed"
         overrides["encoder"] = "runs/autoencoder-fixed"
         overrides["env.max_steps"] = 250  # the time limit of the fixed-world table
-        overrides["sac.gamma"] = 0.99  # and its discount and reward view
+        overrides["sac.gamma"] = 0.99  # and its discount, demo share and reward view
+        overrides["demo_fraction"] = 0.5
         overrides["reward.view"] = [w.model_dump() for w in INVENTORY_REWARD_VIEW]
     if args.encoder:
         overrides["encoder"] = args.encoder

@@ -109,8 +109,10 @@ class TrainConfig(BaseModel):
     """Pre-trained autoencoder folder (trained with ``ae`` when missing)."""
     ae: AEConfig = AEConfig()
     """Autoencoder settings used when it has to be trained."""
-    demo_fraction: float = Field(0.5, ge=0, le=1)
-    """Share of demo transitions in each SAC batch (SQIL: 0.5; the SAC baseline uses none)."""
+    demo_fraction: float = Field(0.25, ge=0, le=1)
+    """Share of demo transitions in each SAC batch (the SAC baseline uses none). 0.25, not 0.5:
+    on procedural worlds (20k steps, 3 seeds) DIP-RL's held-out logs went 3.34 -> 3.50 and its
+    greedy policy's 2.50 -> 2.89; the fixed-world table keeps 0.5."""
     learning_starts: int = Field(1000, ge=0)
     """Env steps of uniform random play before the policy acts and updates begin."""
     update_every: int = Field(4, ge=1)
