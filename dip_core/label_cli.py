@@ -1,4 +1,4 @@
-"""``dip-rl label``: the labeler web UI on a preference store that another process may write."""
+"""``dip-rl label`` (the labeler web UI on a store another process may write) and ``dip-rl report``."""
 
 from __future__ import annotations
 
@@ -29,6 +29,29 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--seed", type=int, default=None, help="seed of the side randomisation")
     parser.set_defaults(func=run)
+
+    report = subparsers.add_parser(
+        "report",
+        help="what people did with a store: answers, pace, agreement, position bias",
+        description=(
+            "Per person: answers, skips, undos, seconds per answer, agreement with the auto "
+            "label, and position bias from the view log beside the store; agreement between "
+            "people; with --metrics the reward model's accuracy on people per round."
+        ),
+    )
+    report.add_argument("store", type=Path, help="preference store file")
+    report.add_argument("--metrics", type=Path, default=None, help="the run's metrics.jsonl")
+    report.add_argument("--png", type=Path, default=None, help="also write a plot (matplotlib)")
+    report.set_defaults(func=_report)
+
+
+def _report(args: argparse.Namespace) -> int:
+    from labeler.report import run_report
+
+    print(run_report(args.store, args.metrics, args.png))
+    if args.png is not None:
+        print(f"plot: {args.png}")
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
