@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import html
+import json
 import logging
 import re
 import threading
@@ -55,6 +56,42 @@ PHASE_HEADLINES = {
     "or an export, but this run will not train on them.",
     "finished": "This run has finished: your answers are stored for the next run or an export.",
 }
+SHORTCUTS: tuple[tuple[tuple[str, ...], str], ...] = (
+    (("ArrowLeft", "1", "l"), "Left better"),
+    (("ArrowRight", "2", "r"), "Right better"),
+    (("3", "e"), "Equal"),
+    (("4", "s"), "Skip"),
+    (("u", "Backspace"), "Undo last answer"),
+    ((" ",), "PLAY_PAUSE"),
+)
+"""Keys -> the button they press (``PLAY_PAUSE``: the Pause/Play button)."""
+SHORTCUT_HELP = (
+    "Keys: ← or 1 left, → or 2 right, 3 or e equal, 4 or s skip, u undo, space pause/play"
+)
+
+
+def _shortcut_html() -> str:
+    """A hidden image whose load-error handler installs one keydown listener per page.
+
+    Viser renders HTML without running ``<script>``; an inline handler is how a page-level
+    listener gets in. The handler presses the labelled button, so every rule of a click (the
+    query token, the answer guard) applies to keys too. Keys typed into a text field are left
+    alone. Only constant text goes in here: nothing a user typed."""
+    keys = {key: label for keys, label in SHORTCUTS for key in keys}
+    js = (
+        "if(!window.__dipKeys){window.__dipKeys=1;"
+        f"var m={json.dumps(keys)};"
+        "document.addEventListener('keydown',function(e){"
+        "var t=e.target&&e.target.tagName;if(t==='INPUT'||t==='TEXTAREA'||e.ctrlKey||e.metaKey"
+        "||e.altKey)return;var want=m[e.key];if(!want)return;"
+        "var bs=[].slice.call(document.querySelectorAll('button'));"
+        "var b=bs.find(function(x){var s=x.textContent.trim();"
+        "return want==='PLAY_PAUSE'?(s==='Pause'||s==='Play'):s===want;});"
+        "if(b){e.preventDefault();b.click();}});}"
+    )
+    return f'<img src="data:," alt="" style="display:none" onerror="{html.escape(js)}">'
+
+
 _MIRROR = {"left": "right", "right": "left", "equal": "equal", "skip": "skip"}
 _KIND_TEXT = {
     "query": "agent vs agent: only a person can answer",
@@ -140,6 +177,10 @@ class LabelSession:
         gui.main_panel.dock_left()
         gui.main_panel.set_width(MAIN_WIDTH_PX)
         gui.add_markdown("**DIP-RL labeler**: which clip is closer to chopping trees well?")
+        gui.add_html(
+            f'<div class="dip-keys" style="font-size:0.85em;color:#555">{SHORTCUT_HELP}</div>'
+            + _shortcut_html()
+        )
         self.gui_name = gui.add_text("Labeler name", initial_value=self.labeler_id)
         self.gui_set_name = gui.add_button("Use this name", color="gray")
         self.gui_set_name.on_click(self._on_rename)

@@ -392,3 +392,34 @@ def test_the_page_says_when_the_run_will_not_use_answers(browser, clipless) -> N
         f.write(json.dumps({"step": 200, "run/phase": "finished"}) + "\n")
     page.get_by_text("This run has finished").first.wait_for(timeout=READY_TIMEOUT_MS)
     assert "stored for the next run or an export" in page.locator("body").inner_text()
+
+
+def test_keyboard_shortcuts_answer_undo_and_pause(browser, mixed) -> None:
+    page = _open(browser, mixed.url)
+    assert "Keys: ← or 1 left" in page.locator(".dip-keys").inner_text()
+    pair_id, token = _current(page)
+    page.wait_for_timeout(1000 * ANSWER_GUARD_S + 50)
+    page.keyboard.press("ArrowLeft")
+    page.locator(f'[data-token="{token + 1}"]').first.wait_for(timeout=READY_TIMEOUT_MS)
+    (view,) = ViewLog(views_path(mixed.store_path)).read()
+    assert (view.pair_id, view.choice_shown) == (pair_id, "left")
+    _, token = _current(page)
+    page.keyboard.press("u")  # undo: the pair comes back
+    page.locator(f'[data-token="{token + 1}"]').first.wait_for(timeout=READY_TIMEOUT_MS)
+    assert _current(page)[0] == pair_id
+    _, token = _current(page)
+    page.wait_for_timeout(1000 * ANSWER_GUARD_S + 50)
+    page.keyboard.press("e")
+    page.locator(f'[data-token="{token + 1}"]').first.wait_for(timeout=READY_TIMEOUT_MS)
+    assert [v.choice_shown for v in ViewLog(views_path(mixed.store_path)).read()] == [
+        "left",
+        "equal",
+    ]
+    page.keyboard.press(" ")
+    _button(page, "Play").wait_for(timeout=READY_TIMEOUT_MS)  # paused
+    page.wait_for_timeout(1000 * ANSWER_GUARD_S + 50)
+    _name_field(page).press("r")  # typing into the name field answers nothing
+    page.evaluate("document.activeElement.blur()")
+    page.keyboard.press(" ")
+    _button(page, "Pause").wait_for(timeout=READY_TIMEOUT_MS)
+    assert len(_human_labels(mixed.store_path)) == 3  # left, its undo... and equal
