@@ -47,6 +47,7 @@ def _label_and_shoot(url: str, out: Path) -> None:
         row.locator("input").first.fill("alice")
         page.get_by_role("button", name="Use this name", exact=True).click()
         page.get_by_text("Your answers (alice)").wait_for(timeout=10_000)
+        time.sleep(0.5)  # the renamed pair takes no answer in its first 0.3 s
         for name in ("Left better", "Skip", "Right better"):
             page.get_by_role("button", name=name, exact=True).click()
             time.sleep(0.8)
