@@ -366,7 +366,16 @@ class LabelSession:
     # ------------------------------------------------------------------ rendering
 
     def _render_header(self) -> None:
-        note = f'<div style="color:#555;font-size:0.85em">{html.escape(self._last_feedback)}</div>'
+        saved = self._last_feedback.startswith("Recorded")
+        style = (
+            "background:#d3f9d8;color:#2b8a3e;padding:3px 6px;border-radius:4px"
+            if saved
+            else "color:#555"
+        )
+        note = (
+            f'<div class="dip-feedback" style="{style};font-size:0.9em">'
+            f"{'&#10003; ' if saved else ''}{html.escape(self._last_feedback)}</div>"
+        )
         if self._phase_note:
             note = (
                 '<div class="dip-phase" style="background:#fff3bf;padding:4px 6px;'

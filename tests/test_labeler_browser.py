@@ -188,6 +188,8 @@ def test_page_shows_two_clips_and_records_named_label(browser, mixed) -> None:
     assert shown_at < answered_at and before - 1 <= answered_at <= time.time()
     (view,) = ViewLog(views_path(mixed.store_path)).read()
     assert view.choice_shown == "left"
+    saved = page.locator(".dip-feedback").inner_text()
+    assert saved == f"✓ Recorded for pair {pair_id}: left", "a clear confirmation of the answer"
     assert choice == ("right" if view.flipped else "left"), "screen side mapped to store side"
 
     page.get_by_text("Your answers (alice): 1").wait_for(timeout=READY_TIMEOUT_MS)
