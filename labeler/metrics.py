@@ -77,6 +77,23 @@ class TrainingStatus:
     """``episode/logs`` per finished training episode, oldest first (at most MAX_EPISODES)."""
 
 
+_KEYS: dict[str, tuple[str, type]] = {
+    "reward/acc_human": ("acc_human", float),
+    "reward/retrained_at": ("retrained_at", float),
+    "reward/holdout_acc": ("holdout_acc", float),
+    "reward/acc_human_holdout": ("acc_human_holdout", float),
+    "reward/spearman": ("spearman", float),
+    "reward/auc_has_log": ("auc_has_log", float),
+    "reward/agent_preferred": ("agent_preferred", float),
+    "reward/acc_auto_holdout": ("acc_auto_holdout", float),
+    "reward/human_pairs": ("human_pairs", int),
+    "reward/n_auto_holdout": ("n_auto_holdout", int),
+    "reward/n_human_holdout": ("n_human_holdout", int),
+    "reward/n_segments": ("n_segments", int),
+}
+"""Metrics key -> (TrainingStatus field, type); the newest finite value wins."""
+
+
 def _finite(value: object) -> float | None:
     if isinstance(value, bool) or not isinstance(value, int | float):
         return None
@@ -131,28 +148,10 @@ class MetricsTail:
         step = record.get("step")
         if isinstance(step, int) and not isinstance(step, bool):
             status["step"] = step
-        for key, field in (
-            ("reward/acc_human", "acc_human"),
-            ("reward/retrained_at", "retrained_at"),
-            ("reward/holdout_acc", "holdout_acc"),
-            ("reward/acc_human_holdout", "acc_human_holdout"),
-            ("reward/spearman", "spearman"),
-            ("reward/auc_has_log", "auc_has_log"),
-            ("reward/agent_preferred", "agent_preferred"),
-            ("reward/acc_auto_holdout", "acc_auto_holdout"),
-        ):
+        for key, (field, cast) in _KEYS.items():
             value = _finite(record.get(key))
             if value is not None:
-                status[field] = value
-        for key, field in (
-            ("reward/human_pairs", "human_pairs"),
-            ("reward/n_auto_holdout", "n_auto_holdout"),
-            ("reward/n_human_holdout", "n_human_holdout"),
-            ("reward/n_segments", "n_segments"),
-        ):
-            value = _finite(record.get(key))
-            if value is not None:
-                status[field] = int(value)
+                status[field] = cast(value)
         phase = record.get("run/phase")
         if phase in ("last_round_done", "evaluating", "finished"):
             status["phase"] = phase
