@@ -188,8 +188,7 @@ class PreferenceRounds:
         length = self.cfg.dip.segment_length
         emb, act, refs = replay.sample_segments(n, length, self.rng)
         env, slot = np.divmod(refs, replay.slots_per_env)
-        window = (slot[:, None] + np.arange(length)) % replay.slots_per_env
-        task_return = replay.env_reward[env[:, None], window].sum(1)  # evaluation only
+        task_return = replay.env_rewards(refs, length).sum(1)  # evaluation only
         return [
             SegmentIn(
                 source="agent",

@@ -160,11 +160,20 @@ class _StepRings:
                 f"({len(self)} transitions): collect longer episodes or shorten the segments"
             )
         refs = rng.choice(starts, size=n)
-        env, slot = self._split(refs)
-        slots = (slot[:, None] + np.arange(length)[None, :]) % self.slots_per_env
-        emb = self.emb[env[:, None], slots].astype(np.float32)
-        act = self.act[env[:, None], slots].astype(np.int64)
+        rows, slots = self._windows(refs, length)
+        emb = self.emb[rows, slots].astype(np.float32)
+        act = self.act[rows, slots].astype(np.int64)
         return emb, act, refs
+
+    def _windows(self, refs: np.ndarray, length: int) -> tuple[np.ndarray, np.ndarray]:
+        """Index arrays (env (n, 1), slot (n, L)) of the segments starting at flat ``refs``."""
+        env, slot = self._split(np.asarray(refs, np.int64))
+        return env[:, None], (slot[:, None] + np.arange(length)[None, :]) % self.slots_per_env
+
+    def env_rewards(self, refs: np.ndarray, length: int) -> np.ndarray:
+        """Task rewards (n, L) of the segments starting at flat indices ``refs`` (as returned by
+        :meth:`sample_segments`). EVALUATION ONLY: never part of a learner's batch."""
+        return self.env_reward[self._windows(refs, length)]
 
     def _meta(self) -> dict:
         return {

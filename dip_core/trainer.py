@@ -407,10 +407,11 @@ class Trainer:
     def _step_rewards(self, seg: Segment) -> np.ndarray:
         """Per-step task rewards (L,) of a stored segment, for a myopic teacher (evaluation
         only): demo and agent-episode segments by name, bulk replay segments from the replay."""
-        window = np.arange(seg.start, seg.start + seg.length)
         if seg.episode.startswith("replay-env"):
             env = int(seg.episode.removeprefix("replay-env"))
-            return self.replay.env_reward[env, window % self.replay.slots_per_env]
+            ref = env * self.replay.slots_per_env + seg.start
+            return self.replay.env_rewards(np.array([ref]), seg.length)[0]
+        window = np.arange(seg.start, seg.start + seg.length)
         rewards = self._episode_rewards.get(seg.episode)
         if rewards is None or window[-1] >= len(rewards):
             raise KeyError(f"no per-step task rewards for segment {seg.id} ({seg.episode})")
