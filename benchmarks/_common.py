@@ -15,6 +15,10 @@ import numpy as np
 from dip_core.config import TrainConfig
 from dip_core.env import ACTION_NAMES, TreeChopConfig, TreeChopEnv
 
+CHROMIUM = "/usr/bin/chromium"
+"""Debian's Chromium: the benchmarks that drive the labeler never download a browser."""
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
+
 
 def raw_env_steps_per_s(cfg: TreeChopConfig, steps: int, seed: int = 0) -> float:
     """Env steps/s of one ``TreeChopEnv`` under uniform random actions, resets included."""

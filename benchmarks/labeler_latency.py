@@ -25,14 +25,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _common import CHROMIUM, CHROMIUM_ARGS
 from playwright.sync_api import sync_playwright
 
 from dip_core.store import PreferenceStore
 from labeler.sample_store import record_segments
 from labeler.server import LabelerServer
+from labeler.session import ANSWER_GUARD_S
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
 TARGET_P50_MS = 150.0
 
 _CLICK_JS = """async ([name, timeoutMs]) => {
@@ -82,6 +82,7 @@ def measure(url: str, clicks: int, loads: int) -> tuple[list[float], list[float]
                 page.close()
         for i in range(clicks):
             name = ("Left better", "Right better", "Equal")[i % 3]
+            page.wait_for_timeout(1000 * ANSWER_GUARD_S + 50)  # a new pair takes no answer sooner
             click_ms.append(float(page.evaluate(_CLICK_JS, [name, 10_000])))
         browser.close()
     return load_ms, click_ms

@@ -38,6 +38,8 @@ from typing import Any
 import numpy as np
 import torch
 from _common import (
+    CHROMIUM,
+    CHROMIUM_ARGS,
     PhaseProfiler,
     parse_set,
     print_json_last,
@@ -173,11 +175,7 @@ class _LabelerTab:
             from playwright.sync_api import sync_playwright
 
             with sync_playwright() as p:
-                browser = p.chromium.launch(
-                    executable_path="/usr/bin/chromium",
-                    args=["--headless", "--no-sandbox", "--disable-gpu",
-                          "--disable-background-networking"],
-                )  # fmt: skip
+                browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
                 page = browser.new_page(viewport={"width": 1280, "height": 900})
                 page.goto(url)
                 page.get_by_role("button", name="Undo last answer").wait_for(timeout=60_000)
