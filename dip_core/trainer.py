@@ -395,14 +395,13 @@ class Trainer:
         )
         if self.rounds is not None:
             name = self._episode_name(len(self.episode_logs) - 1)
-            self._episode_rewards[name] = np.asarray(tr.task_reward, np.float32)
+            task_reward = np.asarray(tr.task_reward, np.float32)
+            if self.teacher is not None:  # only a simulated teacher reads them
+                self._episode_rewards[name] = task_reward
             self.rounds.add_episode(
-                name,
-                np.stack([*tr.emb, z_last]),
-                np.asarray(tr.act, np.int64),
-                np.stack(tr.frames),
-                np.asarray(tr.task_reward, np.float32),
-            )
+                name, np.stack([*tr.emb, z_last]), np.asarray(tr.act, np.int64),
+                np.stack(tr.frames), task_reward,
+            )  # fmt: skip
 
     def _step_rewards(self, seg: Segment) -> np.ndarray:
         """Per-step task rewards (L,) of a stored segment, for a myopic teacher (evaluation
@@ -478,6 +477,7 @@ class Trainer:
         if self.rounds is not None:
             state["store_marks"] = self.store.marks()
             self.rounds.save_pool(partial / "clip_pool.npz")
+        if self.teacher is not None:
             agent = {k: v for k, v in self._episode_rewards.items() if k.startswith("agent-")}
             np.savez_compressed(partial / "episode_rewards.npz", **agent)
         (partial / "state.json").write_text(json.dumps(state))
