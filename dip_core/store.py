@@ -252,15 +252,9 @@ class PreferenceStore(LabelQueue):
     def marks(self) -> dict[str, int]:
         """The largest segment, pair and label ids now in the store (a checkpoint keeps them)."""
 
-        def read() -> dict[str, int]:
-            return {
-                table: int(
-                    self._conn.execute(f"SELECT coalesce(max(id), 0) FROM {table}").fetchone()[0]
-                )
-                for table in ("segments", "pairs", "labels")
-            }
-
-        return self._read(read)
+        return self._read(
+            lambda: {t: self._next_id(t) - 1 for t in ("segments", "pairs", "labels")}
+        )
 
     def bump_counter(self, key: str) -> int:
         """Add one to the counter ``key`` in the store's metadata; return the new value."""
@@ -300,18 +294,18 @@ class PreferenceStore(LabelQueue):
             newer = conn.execute(
                 "SELECT count(*) FROM pairs WHERE id > ?", (marks["pairs"],)
             ).fetchone()[0]
-            conn.execute("CREATE TEMP TABLE IF NOT EXISTS rewound (id INTEGER PRIMARY KEY)")
-            conn.execute("DELETE FROM rewound")
-            conn.execute(
-                "INSERT INTO rewound SELECT p.id FROM pairs AS p WHERE p.id > ?"
+            # Untouched by people: no human or teacher label and no lease (neither is deleted
+            # below, so the same query names the same pairs before and after the labels go).
+            untouched = (
+                "SELECT p.id FROM pairs AS p WHERE p.id > ?"
                 " AND NOT EXISTS (SELECT 1 FROM labels AS l WHERE l.pair_id = p.id"
                 "                 AND l.source IN ('human', 'teacher'))"
-                " AND NOT EXISTS (SELECT 1 FROM leases AS le WHERE le.pair_id = p.id)",
-                (marks["pairs"],),
+                " AND NOT EXISTS (SELECT 1 FROM leases AS le WHERE le.pair_id = p.id)"
             )
-            removed = conn.execute("SELECT count(*) FROM rewound").fetchone()[0]
-            conn.execute("DELETE FROM labels WHERE pair_id IN (SELECT id FROM rewound)")
-            conn.execute("DELETE FROM pairs WHERE id IN (SELECT id FROM rewound)")
+            at = (marks["pairs"],)
+            removed = conn.execute(f"SELECT count(*) FROM ({untouched})", at).fetchone()[0]
+            conn.execute(f"DELETE FROM labels WHERE pair_id IN ({untouched})", at)
+            conn.execute(f"DELETE FROM pairs WHERE id IN ({untouched})", at)
             orphans = (
                 "SELECT s.id FROM segments AS s WHERE s.id > ?"
                 " AND NOT EXISTS (SELECT 1 FROM pairs AS p"
@@ -319,7 +313,6 @@ class PreferenceStore(LabelQueue):
             )
             conn.execute(f"DELETE FROM clips WHERE segment_id IN ({orphans})", (marks["segments"],))
             conn.execute(f"DELETE FROM segments WHERE id IN ({orphans})", (marks["segments"],))
-            conn.execute("DELETE FROM rewound")
             return int(removed), int(newer - removed)
 
         return self._write(txn)
