@@ -161,7 +161,7 @@ def import_crafter(
                 f"has {shape}; import recordings of one size into one dataset (nothing written)"
             )
     if kept:
-        _write_dataset(out, existing, kept, shape, logs_target)
+        _write_dataset(out, existing, kept, shape, logs_target, digests)
     unmapped: dict[str, int] = {}
     for _, _, counts in converted:
         for k, v in counts.items():
@@ -181,8 +181,11 @@ def _write_dataset(
     episodes: list[tuple[Path, Episode]],
     shape: tuple[int, ...],
     logs_target: int,
+    digests: dict[Path, str],
 ) -> None:
-    """Build the dataset (existing episodes + new ones) in a temporary folder, then swap it in."""
+    """Build the dataset (existing episodes + new ones) in a temporary folder, then swap it in.
+
+    ``digests``: each source file's SHA-256, recorded in the manifest."""
     if not out.parent.is_dir():
         raise DatasetError(f"{out}: folder {out.parent} does not exist; create it first")
     tmp = out.with_name(f".{out.name}.importing-{os.getpid()}")
@@ -200,7 +203,9 @@ def _write_dataset(
             action_names=ACTION_NAMES,
         )
         for f, episode in episodes:
-            writer.append(episode, source="crafter-import", source_file=f)
+            writer.append(
+                episode, source="crafter-import", source_file=f.name, source_sha256=digests[f]
+            )
         if out.exists():
             os.replace(out, old)
         os.replace(tmp, out)

@@ -183,7 +183,8 @@ class DemoWriter:
         *,
         source: str = "expert",
         world_seed: int | None = None,
-        source_file: Path | None = None,
+        source_file: str | None = None,
+        source_sha256: str | None = None,
     ) -> EpisodeEntry:
         """Write one episode file, then list it in the manifest."""
         if episode.frames.shape[1:] != self.manifest.obs_shape:
@@ -212,8 +213,8 @@ class DemoWriter:
             success=bool(episode.terminated and episode.logs > 0),
             world_seed=world_seed,
             source=source,
-            source_file=None if source_file is None else source_file.name,
-            source_sha256=None if source_file is None else file_sha256(source_file),
+            source_file=source_file,
+            source_sha256=source_sha256,
             sha256=file_sha256(path),
             bytes=path.stat().st_size,
         )
