@@ -33,8 +33,8 @@ from dip_core.autoencoder import (
     train_autoencoder,
 )
 from dip_core.demos import load_dataset
-from dip_core.env import TreeChopConfig, TreeChopEnv
-from dip_core.expert import TreeChopExpert
+from dip_core.env import TreeChopConfig
+from dip_core.envs import EnvConfig, add_env_arguments, env_config, parse_env_kwargs
 from dip_core.recording import record_demos, record_diverse, rollout
 
 logger = logging.getLogger(__name__)
@@ -124,15 +124,20 @@ def _episode_split(path: Path, fraction: float) -> tuple[np.ndarray, np.ndarray]
 
 
 def ensure_frames(
-    demos_dir: Path, diverse_dir: Path, *, demo_episodes: int = 25, worlds: int = 40
+    demos_dir: Path,
+    diverse_dir: Path,
+    *,
+    env_cfg: EnvConfig | None = None,
+    demo_episodes: int = 25,
+    worlds: int = 40,
 ) -> None:
     """Record the demos / diverse frames (recording defaults) where a folder has no dataset."""
     if not (demos_dir / "manifest.json").is_file():
         logger.info("no demos at %s: recording %d", demos_dir, demo_episodes)
-        record_demos(demos_dir, episodes=demo_episodes)
+        record_demos(demos_dir, episodes=demo_episodes, config=env_cfg)
     if not (diverse_dir / "manifest.json").is_file():
         logger.info("no diverse frames at %s: recording %d worlds", diverse_dir, worlds)
-        record_diverse(diverse_dir, worlds=worlds)
+        record_diverse(diverse_dir, worlds=worlds, config=env_cfg)
 
 
 def tree_pixel_error(model: Autoencoder, frames: np.ndarray) -> float | None:
@@ -150,16 +155,20 @@ def tree_probe(model: Autoencoder, cfg: AEConfig, train: np.ndarray, hold: np.nd
     return linear_probe(enc.encode(train), y_train, enc.encode(hold), y_hold)
 
 
-def heldout_world_frames(env_cfg: TreeChopConfig, worlds: int = 12, steps: int = 80) -> np.ndarray:
-    """Frames of the first ``worlds`` held-out worlds (a noisy expert and a random walk in each),
-    for scoring the encoder on worlds it was not trained on. Nothing is written to disk."""
-    cfg = env_cfg.model_copy(update={"max_steps": steps, "logs_target": 9})
-    env = TreeChopEnv(TreeChopConfig.model_validate(cfg.model_dump()), semantic_info=True)
+def heldout_world_frames(env_cfg: EnvConfig, worlds: int = 12, steps: int = 80) -> np.ndarray:
+    """Frames of the first ``worlds`` held-out worlds (a noisy expert, where the task has one,
+    and a random walk in each; at most ``steps`` frames of each), for scoring the encoder on
+    worlds it was not trained on. Nothing is written to disk."""
+    cfg = env_cfg.diverse()
+    env = cfg.make(split="heldout", expert=True)
+    has_expert = cfg.task().expert is not None
     frames = []
-    for i, world in enumerate(env.config.heldout_seeds[:worlds]):
+    for i, world in enumerate(cfg.heldout_seeds[:worlds]):
         rng = np.random.default_rng([i, 31])
-        for policy in (TreeChopExpert.for_env(env, noise=0.3, rng=rng), None):
-            frames.append(rollout(env, policy, seed=i, rng=rng, world_seed=world).frames)
+        experts = [cfg.make_expert(env, noise=0.3, rng=rng)] if has_expert else []
+        for policy in (*experts, None):
+            frames.append(rollout(env, policy, seed=i, rng=rng, world_seed=world).frames[:steps])
+    env.close()
     return np.concatenate(frames)
 
 
@@ -171,13 +180,16 @@ def pretrain(
     *,
     seed: int,
     holdout_episodes: float = 0.15,
-    env_cfg: TreeChopConfig | None = None,
+    env_cfg: EnvConfig | None = None,
     progress: bool = True,
 ) -> dict:
     """Train on all but the last ``holdout_episodes`` of each dataset; write model, report, PNG.
 
-    The probe is scored on the held-out episodes and on frames of ``env_cfg``'s held-out worlds.
+    The reconstruction error is also scored on frames of ``env_cfg``'s held-out worlds; on
+    TreeChop the tree probe is scored on the held-out episodes and on those frames too.
     """
+    env_cfg = env_cfg or TreeChopConfig(size=cfg.image_size)
+    treechop = isinstance(env_cfg, TreeChopConfig) and cfg.image_size == 64
     task, task_hold = _episode_split(demos_dir, holdout_episodes)
     div, div_hold = _episode_split(diverse_dir, holdout_episodes)
     model, rep = train_autoencoder(
@@ -185,6 +197,7 @@ def pretrain(
     )
     t0 = time.perf_counter()
     probe_train = np.concatenate([task, div[:: max(1, len(div) // 4000)]])
+    world_frames = heldout_world_frames(env_cfg)
     report = {
         "train_seconds": rep.seconds,
         "steps": rep.steps,
@@ -192,18 +205,20 @@ def pretrain(
         "holdout_mse_task": rep.holdout_mse_task,
         "holdout_mse_diverse": rep.holdout_mse_diverse,
         "holdout_rare_colour_mse_task": rep.holdout_rare_mse_task,
-        "holdout_tree_pixel_mse_task": tree_pixel_error(model, task_hold),
-        "holdout_tree_pixel_mse_diverse": tree_pixel_error(model, div_hold),
+        "holdout_mse_heldout_worlds": reconstruction_error(model, world_frames),
+        "holdout_tree_pixel_mse_task": tree_pixel_error(model, task_hold) if treechop else None,
+        "holdout_tree_pixel_mse_diverse": tree_pixel_error(model, div_hold) if treechop else None,
         "tree_adjacent_probe": tree_probe(
             model, cfg, probe_train, np.concatenate([task_hold, div_hold])
-        ),
+        )
+        if treechop
+        else None,
         "tree_adjacent_probe_heldout_worlds": None,
         "frames": {"task": len(task), "diverse": len(div)},
         "holdout_frames": {"task": len(task_hold), "diverse": len(div_hold)},
         "seed": seed,
     }
-    if cfg.image_size == 64:  # the tree detector reads 64-px tiles
-        world_frames = heldout_world_frames(env_cfg or TreeChopConfig(size=cfg.image_size))
+    if treechop:  # the tree detector reads Crafter's 64-px tiles
         report["tree_adjacent_probe_heldout_worlds"] = tree_probe(
             model, cfg, probe_train, world_frames
         )
@@ -217,7 +232,12 @@ def pretrain(
 
 
 def ensure_encoder(
-    out_dir: str | Path, demos_dir: str | Path, diverse_dir: str | Path, cfg: AEConfig, seed: int
+    out_dir: str | Path,
+    demos_dir: str | Path,
+    diverse_dir: str | Path,
+    cfg: AEConfig,
+    seed: int,
+    env_cfg: EnvConfig | None = None,
 ) -> Path:
     """The folder of a trained encoder for ``cfg``: ``out_dir`` as is when it holds one, else
     train one there (recording the datasets first if they are missing).
@@ -242,8 +262,8 @@ def ensure_encoder(
         diff = {k: v for k, v in have.model_dump().items() if getattr(cfg, k) != v}
         logger.info("reusing the encoder in %s%s", out, f" (differs: {diff})" if diff else "")
         return out
-    ensure_frames(demos, diverse)
-    pretrain(out, demos, diverse, cfg, seed=seed)
+    ensure_frames(demos, diverse, env_cfg=env_cfg)
+    pretrain(out, demos, diverse, cfg, seed=seed, env_cfg=env_cfg)
     return out
 
 
@@ -251,9 +271,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "pretrain-ae", help="pre-train the frame autoencoder (records missing datasets)"
     )
-    p.add_argument("--demos", type=Path, default=DEFAULT_DEMOS, help="task demos dataset")
-    p.add_argument("--diverse", type=Path, default=DEFAULT_DIVERSE, help="diverse frames dataset")
-    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="model + report folder")
+    add_env_arguments(p)
+    p.add_argument("--demos", type=Path, default=None, help=f"task demos (default {DEFAULT_DEMOS})")
+    p.add_argument(
+        "--diverse", type=Path, default=None, help=f"diverse frames (default {DEFAULT_DIVERSE})"
+    )
+    p.add_argument("--out", type=Path, default=None, help=f"model + report (default {DEFAULT_OUT})")
     p.add_argument("--steps", type=int, default=AEConfig().steps, help="gradient steps")
     p.add_argument(
         "--task-fraction",
@@ -268,12 +291,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _pretrain_cmd(args: argparse.Namespace) -> int:
-    cfg = AEConfig(steps=args.steps, task_fraction=args.task_fraction)
+    from dip_core.config import TrainConfig
+
+    env = env_config(args.env, parse_env_kwargs(args.env_kwargs)) if args.env else None
+    # The env's defaults (folders, patch size) come from the run config it would train with.
+    run = TrainConfig.model_validate({"env": env.model_dump()} if env else {})
+    cfg = run.ae.model_copy(update={"steps": args.steps, "task_fraction": args.task_fraction})
+    demos, diverse = Path(args.demos or run.demos), Path(args.diverse or run.diverse)
+    out = Path(args.out or run.encoder)
     ensure_frames(
-        args.demos, args.diverse, demo_episodes=args.demo_episodes, worlds=args.diverse_worlds
-    )
-    report = pretrain(args.out, args.demos, args.diverse, cfg, seed=args.seed)
-    print(summary(report, args.out))
+        demos, diverse, env_cfg=run.env, demo_episodes=args.demo_episodes,
+        worlds=args.diverse_worlds,
+    )  # fmt: skip
+    report = pretrain(out, demos, diverse, cfg, seed=args.seed, env_cfg=run.env)
+    print(summary(report, out))
     return 0
 
 

@@ -8,13 +8,16 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from dip_core.autoencoder import AEConfig
 from dip_core.demos import write_atomic
 from dip_core.env import TreeChopConfig
+from dip_core.envs import EnvConfig
+from dip_core.envs.families import slug
+from dip_core.registration import TREECHOP_ID
 from dip_core.reward_model import PatchWindow, RewardConfig
 from dip_core.sac import SACConfig
 from dip_core.teacher import TeacherConfig
@@ -100,13 +103,18 @@ class TrainConfig(BaseModel):
     """async: worker processes the envs are split over (each steps its share in turn). One keeps
     the envs on one core and the learner on the other of a 2-core machine; raise it with the
     number of cores."""
-    env: TreeChopConfig = TreeChopConfig()
+    env: EnvConfig = TreeChopConfig()
+    """The task's env: TreeChop's settings, or ``{"id": ..., "kwargs": ...}`` for any
+    Gymnasium env (``dip_core.envs``)."""
     demos: str = "datasets/treechop_demos"
-    """Demonstration dataset folder (recorded with the defaults when missing)."""
+    """Demonstration dataset folder (recorded with the defaults when missing). Other envs:
+    ``datasets/<env>/demos`` unless set."""
     diverse: str = "datasets/diverse_frames"
-    """Diverse frames for the autoencoder (recorded when missing)."""
+    """Diverse frames for the autoencoder (recorded when missing). Other envs:
+    ``datasets/<env>/diverse`` unless set."""
     encoder: str = "runs/autoencoder"
-    """Pre-trained autoencoder folder (trained with ``ae`` when missing)."""
+    """Pre-trained autoencoder folder (trained with ``ae`` when missing). Other envs:
+    ``runs/autoencoder-<env>`` unless set."""
     ae: AEConfig = AEConfig()
     """Autoencoder settings used when it has to be trained."""
     demo_fraction: float = Field(0.25, ge=0, le=1)
@@ -159,6 +167,35 @@ class TrainConfig(BaseModel):
     teacher_every: int = Field(250, ge=1)
     """Env steps between the teacher's turns (it answers what its rate allows so far)."""
 
+    @model_validator(mode="before")
+    @classmethod
+    def _defaults(cls, data: Any) -> Any:
+        """Fill what a partial config leaves out: a group given in part (``--set sac.lr=...``)
+        keeps this config's defaults for its other fields, and an env other than TreeChop gets
+        its own dataset folders, the whole frame as the reward model's view and its family's
+        autoencoder patch size (unless set)."""
+        if not isinstance(data, dict):
+            return data
+        data = dict(data)
+        env = data.get("env")
+        env_id = env.get("id", TREECHOP_ID) if isinstance(env, dict) else getattr(env, "id", None)
+        if env_id is not None and env_id != TREECHOP_ID:
+            name = slug(env_id)
+            data.setdefault("demos", f"datasets/{name}/demos")
+            data.setdefault("diverse", f"datasets/{name}/diverse")
+            data.setdefault("encoder", f"runs/autoencoder-{name}")
+            if isinstance(data.get("reward", {}), dict):
+                data["reward"] = {"view": None, **data.get("reward", {})}
+            if isinstance(data.get("ae", {}), dict) and isinstance(env, dict):
+                data["ae"] = {"patch_size": _patch_size(env), **data.get("ae", {})}
+        for name, field in cls.model_fields.items():
+            default, given = field.default, data.get(name)
+            if isinstance(default, BaseModel) and isinstance(given, dict):
+                if name == "env" and env_id != getattr(default, "id", None):
+                    continue
+                data[name] = {**default.model_dump(), **given}
+        return data
+
     @property
     def uses_demos(self) -> bool:
         return self.method in ("dip", "sqil", "bc")
@@ -170,6 +207,14 @@ class TrainConfig(BaseModel):
     @property
     def effective_demo_fraction(self) -> float:
         return 0.0 if self.method == "sac" else self.demo_fraction
+
+
+def _patch_size(env: dict[str, Any]) -> int:
+    """The autoencoder patch side that suits ``env``'s frames (its family's choice)."""
+    from dip_core.envs.gym_env import GymEnvConfig
+
+    cfg = GymEnvConfig.model_validate(env)
+    return cfg.family.patch_size(cfg._probe(), cfg.size)
 
 
 def save_config(cfg: TrainConfig, run_dir: Path) -> Path:

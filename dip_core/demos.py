@@ -49,7 +49,9 @@ class EpisodeEntry(BaseModel):
     length: int = Field(ge=1)
     """Number of steps T (actions); the file holds T+1 frames."""
     logs: int = Field(ge=0)
-    """Task reward summed over the episode (logs collected)."""
+    """Task reward summed over the episode, rounded (logs collected on TreeChop)."""
+    task_return: float | None = None
+    """Task reward summed over the episode (datasets written before this field: see ``logs``)."""
     success: bool
     world_seed: int | None = None
     source: str = "expert"
@@ -80,6 +82,10 @@ class DemoManifest(BaseModel):
     @property
     def total_steps(self) -> int:
         return sum(e.length for e in self.episodes)
+
+    def source_kinds(self) -> set[str]:
+        """Who acted in the episodes (``expert``, ``minari-import``, ...)."""
+        return {e.source for e in self.episodes}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,6 +120,11 @@ class Episode:
     @property
     def logs(self) -> int:
         return int(round(float(self.task_reward.sum())))
+
+    @property
+    def ret(self) -> float:
+        """The task metric: summed task reward (logs on TreeChop)."""
+        return float(self.task_reward.sum())
 
 
 def file_sha256(path: Path) -> str:
@@ -209,8 +220,9 @@ class DemoWriter:
             index=index,
             file=rel,
             length=episode.length,
-            logs=episode.logs,
-            success=bool(episode.terminated and episode.logs > 0),
+            logs=max(0, episode.logs),
+            task_return=episode.ret,
+            success=bool(episode.terminated and episode.ret > 0),
             world_seed=world_seed,
             source=source,
             source_file=source_file,

@@ -8,10 +8,13 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from dip_core import minari_cli
 from dip_core.crafter_import import import_crafter
 from dip_core.demos import DemoDataset, load_dataset
 from dip_core.env import TreeChopConfig
+from dip_core.envs import add_env_arguments, env_config, parse_env_kwargs
 from dip_core.recording import record_demos, record_diverse
+from dip_core.registration import TREECHOP_ID
 
 DEFAULT_DEMOS = Path("datasets/treechop_demos")
 DEFAULT_DIVERSE = Path("datasets/diverse_frames")
@@ -21,20 +24,24 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     demos = subparsers.add_parser("demos", help="record, import and show demonstrations")
     sub = demos.add_subparsers(dest="demos_command", required=True, metavar="ACTION")
 
-    rec = sub.add_parser("record", help="record scripted-expert demos of TreeChop")
-    rec.add_argument("--out", type=Path, default=DEFAULT_DEMOS, help="dataset folder")
+    rec = sub.add_parser("record", help="record scripted-expert demos (TreeChop or --env ID)")
+    add_env_arguments(rec)
+    rec.add_argument(
+        "--out", type=Path, default=None,
+        help=f"dataset folder (default {DEFAULT_DEMOS}; other envs: datasets/<env>/demos)",
+    )  # fmt: skip
     rec.add_argument("--episodes", type=int, default=25, help="number of demos (paper: 25)")
     rec.add_argument("--noise", type=float, default=0.1, help="random-action rate of the expert")
     rec.add_argument(
         "--worlds",
         choices=("procedural", "fixed"),
         default="procedural",
-        help="procedural: each demo in its own training world (default); fixed: the paper's one"
-        " world (--world-seed)",
+        help="TreeChop: procedural: each demo in its own training world (default); fixed: the"
+        " paper's one world (--world-seed)",
     )
     rec.add_argument("--world-seed", type=int, default=TreeChopConfig().world_seed)
-    rec.add_argument("--max-steps", type=int, default=TreeChopConfig().max_steps)
-    rec.add_argument("--size", type=int, choices=(64, 128), default=64)
+    rec.add_argument("--max-steps", type=int, default=TreeChopConfig().max_steps, help="TreeChop")
+    rec.add_argument("--size", type=int, choices=(64, 128), default=64, help="TreeChop")
     rec.add_argument("--seed", type=int, default=0)
     rec.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     rec.set_defaults(func=_record)
@@ -42,7 +49,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     div = sub.add_parser(
         "record-diverse", help="record non-task frames on many worlds (for the AE)"
     )
-    div.add_argument("--out", type=Path, default=DEFAULT_DIVERSE)
+    add_env_arguments(div)
+    div.add_argument(
+        "--out", type=Path, default=None,
+        help=f"dataset folder (default {DEFAULT_DIVERSE}; other envs: datasets/<env>/diverse)",
+    )  # fmt: skip
     div.add_argument("--worlds", type=int, default=40, help="episodes, each on a new world")
     div.add_argument("--max-steps", type=int, default=200)
     div.add_argument("--size", type=int, choices=(64, 128), default=64)
@@ -70,11 +81,31 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     imp.add_argument("--overwrite", action="store_true")
     imp.set_defaults(func=_import)
 
+    minari_cli.register(sub)
+
+
+def _env(args: argparse.Namespace, treechop: dict):
+    """The env config of ``--env`` / ``--env-kwargs`` (TreeChop: its flags, then the kwargs)."""
+    kwargs = parse_env_kwargs(args.env_kwargs)
+    if args.env in (None, TREECHOP_ID):
+        return env_config(TREECHOP_ID, {**treechop, **kwargs})
+    return env_config(args.env, kwargs)
+
+
+def _folder(given: Path | None, env, key: str) -> Path:
+    """``given``, else the folder a run of ``env`` reads (``demos`` or ``diverse``)."""
+    from dip_core.config import TrainConfig
+
+    return given or Path(getattr(TrainConfig.model_validate({"env": env.model_dump()}), key))
+
 
 def _record(args: argparse.Namespace) -> int:
-    cfg = TreeChopConfig(
-        worlds=args.worlds, world_seed=args.world_seed, max_steps=args.max_steps, size=args.size
-    )
+    cfg = _env(
+        args,
+        {"worlds": args.worlds, "world_seed": args.world_seed, "max_steps": args.max_steps,
+         "size": args.size},
+    )  # fmt: skip
+    args.out = _folder(args.out, cfg, "demos")
     record_demos(
         args.out,
         episodes=args.episodes,
@@ -88,11 +119,13 @@ def _record(args: argparse.Namespace) -> int:
 
 
 def _record_diverse(args: argparse.Namespace) -> int:
+    cfg = _env(args, {"size": args.size})
+    args.out = _folder(args.out, cfg, "diverse")
     record_diverse(
         args.out,
         worlds=args.worlds,
+        config=cfg,
         max_steps=args.max_steps,
-        size=args.size,
         seed=args.seed,
         overwrite=args.overwrite,
     )

@@ -36,6 +36,8 @@ from crafter import constants, engine, objects
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from dip_core import worlds
+from dip_core.registration import TREECHOP_ID
+from dip_core.task import TaskSpec
 from dip_core.worlds import AREA as _AREA
 from dip_core.worlds import CHUNK as _CHUNK
 from dip_core.worlds import PeacefulPlayer as _PeacefulPlayer
@@ -53,6 +55,8 @@ class TreeChopConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
+    id: Literal["dip_core/TreeChop-v0"] = TREECHOP_ID
+    """The Gymnasium id (this config's kind: other envs use ``GymEnvConfig``)."""
     worlds: Literal["procedural", "fixed"] = "procedural"
     """``procedural``: a world drawn from the training pool at every reset; ``fixed``: the
     paper's setting, world ``world_seed`` in every episode."""
@@ -105,6 +109,71 @@ class TreeChopConfig(BaseModel):
 
     def seeds(self, split: Literal["train", "heldout"]) -> range:
         return self.train_seeds if split == "train" else self.heldout_seeds
+
+    # ------------------------------------------------------------------ the task protocol
+    # The same methods as ``dip_core.envs.gym_env.GymEnvConfig``: the trainer, evaluation and
+    # recording see any env through them.
+    @property
+    def procedural(self) -> bool:
+        return self.worlds == "procedural"
+
+    @property
+    def obs_shape(self) -> tuple[int, int, int]:
+        return (self.size, self.size, 3)
+
+    def task(self) -> TaskSpec:
+        return TaskSpec(
+            env_id=self.id,
+            env_kwargs=self.model_dump(mode="json", exclude={"id"}),
+            action_names=ACTION_NAMES,
+            metric="logs",
+            success_threshold=float(self.logs_target),
+            question="Which clip is closer to chopping trees well?",
+            expert="dip_core.expert:TreeChopExpert",
+        )
+
+    def make(
+        self, *, split: Literal["train", "heldout"] | None = None, expert: bool = False
+    ) -> TreeChopEnv:
+        """The env (``expert``: with the semantic info the scripted expert plans on)."""
+        cfg = self if split is None else self.model_copy(update={"split": split})
+        return TreeChopEnv(cfg, semantic_info=expert)
+
+    def make_expert(self, env: TreeChopEnv, *, noise: float, rng: np.random.Generator):
+        from dip_core.expert import TreeChopExpert  # the expert imports this module
+
+        return TreeChopExpert.for_env(env, noise=noise, rng=rng)
+
+    def prepare(self, *, progress: bool = True) -> None:
+        """Generate (once, in parallel, cached on disk) every world a run may play."""
+        seeds = [*self.train_seeds, *self.heldout_seeds]
+        worlds.ensure_worlds(self.world_cache, self.peaceful, seeds, progress=progress)
+
+    def demo_identity(self) -> dict[str, Any]:
+        """Settings demos must have been recorded with (worlds and goal) to train this task."""
+        keys = ("worlds", "logs_target", "peaceful")
+        keys += ("world_seed",) if self.worlds == "fixed" else ("train_seed_start",)
+        return {k: getattr(self, k) for k in keys}
+
+    def diverse(self) -> TreeChopConfig:
+        """Non-task play for the autoencoder: longer episodes that go on to 9 logs, so frames
+        show chopped trees and wood in the inventory."""
+        return self.model_copy(update={"max_steps": 200, "logs_target": 9})
+
+    def worlds_record(self) -> dict[str, Any]:
+        """What the summary records about the worlds."""
+        held = self.heldout_seeds
+        return {
+            "setting": self.worlds,
+            "env_id": self.id,
+            "world_seed": self.world_seed if self.worlds == "fixed" else None,
+            "train_worlds": len(self.train_seeds),
+            "train_seed_start": self.train_seeds.start,
+            "heldout_seed_start": held.start,
+            "heldout_seed_stop": held.stop,
+            "logs_target": self.logs_target,
+            "max_steps": self.max_steps,
+        }
 
 
 def _span(seeds: range) -> str:

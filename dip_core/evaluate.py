@@ -1,5 +1,6 @@
-"""Policy evaluation on TreeChop: logs per episode with sampled and with greedy actions, on the
-held-out worlds (never trained on) or on the training worlds.
+"""Policy evaluation: the task metric (summed task reward: logs on TreeChop) per episode with
+sampled and with greedy actions, on the held-out worlds or layouts (never trained on) or on the
+training ones.
 
 The final policy acts with **sampled** actions. In this deterministic world a greedy (argmax)
 policy that meets a state where its top action changes nothing (e.g. walking into water) repeats
@@ -14,15 +15,15 @@ from typing import Literal
 
 import numpy as np
 
-from dip_core.env import TreeChopConfig, TreeChopEnv
+from dip_core.envs import EnvConfig
 
 
 @dataclasses.dataclass(frozen=True)
 class EvalResult:
     """Outcome of ``evaluate``."""
 
-    logs: tuple[int, ...]
-    """Logs collected in each episode."""
+    returns: tuple[float, ...]
+    """Task metric of each episode (its summed task reward)."""
     lengths: tuple[int, ...]
     """Steps of each episode."""
     greedy: bool
@@ -31,19 +32,20 @@ class EvalResult:
     split: Literal["train", "heldout"] = "heldout"
 
     @property
-    def mean_logs(self) -> float:
-        return float(np.mean(self.logs)) if self.logs else 0.0
+    def mean_return(self) -> float:
+        return float(np.mean(self.returns)) if self.returns else 0.0
 
     @property
-    def max_logs(self) -> int:
-        return max(self.logs) if self.logs else 0
+    def max_return(self) -> float:
+        return max(self.returns) if self.returns else 0.0
 
-    def success_rate(self, target: int = 4) -> float:
-        return float(np.mean([x >= target for x in self.logs])) if self.logs else 0.0
+    def success_rate(self, threshold: float) -> float:
+        """Share of episodes whose metric reached ``threshold``."""
+        return float(np.mean([x >= threshold for x in self.returns])) if self.returns else 0.0
 
 
 def eval_worlds(
-    env_config: TreeChopConfig, split: Literal["train", "heldout"], episodes: int, seed: int
+    env_config: EnvConfig, split: Literal["train", "heldout"], episodes: int, seed: int
 ) -> list[int]:
     """The world of each evaluation episode: held-out worlds in order (episode ``i`` plays world
     ``i mod n``, so 100 episodes cover 100 held-out worlds once); training worlds drawn from the
@@ -58,7 +60,7 @@ def eval_worlds(
 def evaluate(
     policy,
     encoder,
-    env_config: TreeChopConfig,
+    env_config: EnvConfig,
     *,
     episodes: int,
     greedy: bool,
@@ -70,10 +72,10 @@ def evaluate(
     All episodes run side by side in one batch of envs (one encoder and policy call per step).
     """
     if episodes <= 0:
-        return EvalResult(logs=(), lengths=(), greedy=greedy, split=split)
+        return EvalResult(returns=(), lengths=(), greedy=greedy, split=split)
     rng = np.random.default_rng([seed, int(greedy)])
     worlds = eval_worlds(env_config, split, episodes, seed)
-    envs = [TreeChopEnv(env_config) for _ in range(episodes)]
+    envs = [env_config.make(split=split) for _ in range(episodes)]
     obs = np.stack(
         [
             env.reset(seed=seed * 100_003 + i, options={"world_seed": w})[0]
@@ -81,7 +83,7 @@ def evaluate(
         ]
     )
     alive = np.ones(episodes, bool)
-    logs = np.zeros(episodes, np.int64)
+    returns = np.zeros(episodes, np.float64)
     lengths = np.zeros(episodes, np.int64)
     while alive.any():
         idx = np.flatnonzero(alive)
@@ -90,11 +92,13 @@ def evaluate(
             o, _, terminated, truncated, info = envs[i].step(int(actions[j]))
             obs[i] = o
             lengths[i] += 1
-            logs[i] = info["logs"]
+            returns[i] += info["task_reward"]
             if terminated or truncated:
                 alive[i] = False
+    for env in envs:
+        env.close()
     return EvalResult(
-        logs=tuple(logs.tolist()),
+        returns=tuple(returns.tolist()),
         lengths=tuple(lengths.tolist()),
         greedy=greedy,
         world_seeds=tuple(worlds),

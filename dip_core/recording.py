@@ -1,35 +1,37 @@
-"""Recording demonstrations (scripted expert) and diverse non-task frames for the autoencoder."""
+"""Recording demonstrations (the task's scripted expert) and diverse non-task frames for the
+autoencoder, for any env config (``dip_core.envs``)."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
+import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
 from dip_core.demos import DemoWriter, Episode, EpisodeEntry
-from dip_core.env import ACTION_NAMES, TreeChopConfig, TreeChopEnv
-from dip_core.expert import TreeChopExpert
-from dip_core.registration import TREECHOP_ID
+from dip_core.env import TreeChopConfig
+from dip_core.envs import EnvConfig
 
 DiversePolicy = Literal["random", "noisy-expert"]
 
 
 def rollout(
-    env: TreeChopEnv,
-    policy: TreeChopExpert | None,
+    env: gym.Env,
+    policy: Any | None,
     *,
     seed: int,
     rng: np.random.Generator,
     world_seed: int | None = None,
 ) -> Episode:
-    """Play one episode (in world ``world_seed``, else the env's draw); ``policy=None`` acts
-    uniformly at random."""
+    """Play one episode (in world ``world_seed``, else the env's draw); ``policy`` is an expert
+    (``act(info) -> int``), ``None`` acts uniformly at random."""
     obs, info = env.reset(seed=seed, options={"world_seed": world_seed})
     frames, actions, rewards = [obs], [], []
+    n_actions = int(env.action_space.n)
     while True:
-        action = int(rng.integers(len(ACTION_NAMES))) if policy is None else policy.act(info)
+        action = int(rng.integers(n_actions)) if policy is None else int(policy.act(info))
         obs, _, terminated, truncated, info = env.step(action)
         frames.append(obs)
         actions.append(action)
@@ -45,21 +47,21 @@ def rollout(
     )
 
 
-def distinct_worlds(cfg: TreeChopConfig, count: int, seed: int) -> list[int]:
+def distinct_worlds(cfg: EnvConfig, count: int, seed: int) -> list[int]:
     """``count`` training worlds, all different while the pool lasts (a seeded permutation)."""
     pool = cfg.train_seeds
     order = np.random.default_rng([seed, 23]).permutation(len(pool))
     return [pool[int(order[i % len(pool)])] for i in range(count)]
 
 
-def _writer(out: Path, kind: Literal["task", "diverse"], cfg: TreeChopConfig, overwrite: bool):
+def _writer(out: Path, kind: Literal["task", "diverse"], cfg: EnvConfig, overwrite: bool):
     return DemoWriter(
         out,
         kind=kind,
-        env_id=TREECHOP_ID,
-        env_config=cfg.model_dump(),
-        obs_shape=(cfg.size, cfg.size, 3),
-        action_names=ACTION_NAMES,
+        env_id=cfg.id,
+        env_config=cfg.model_dump(mode="json"),
+        obs_shape=cfg.obs_shape,
+        action_names=cfg.task().action_names,
         overwrite=overwrite,
     )
 
@@ -68,7 +70,7 @@ def record_demos(
     out: str | Path,
     *,
     episodes: int = 25,
-    config: TreeChopConfig | None = None,
+    config: EnvConfig | None = None,
     noise: float = 0.1,
     seed: int = 0,
     overwrite: bool = False,
@@ -82,20 +84,21 @@ def record_demos(
     """
     cfg = config or TreeChopConfig()
     writer = _writer(Path(out), "task", cfg, overwrite)
-    env = TreeChopEnv(cfg, semantic_info=True)
+    env = cfg.make(expert=True)
     worlds = distinct_worlds(cfg, episodes, seed)
     entries: list[EpisodeEntry] = []
     bar = tqdm(total=episodes, initial=len(writer), desc="demos", unit="ep", disable=not progress)
     while len(writer) < episodes:
         i = len(writer)
         rng = np.random.default_rng([seed, i])
-        expert = TreeChopExpert.for_env(env, noise=noise, rng=rng)
+        expert = cfg.make_expert(env, noise=noise, rng=rng)
         episode = rollout(env, expert, seed=seed + i, rng=rng, world_seed=worlds[i])
         source = "noisy-expert" if noise > 0 else "expert"
-        entries.append(writer.append(episode, source=source, world_seed=env.current_world_seed))
+        entries.append(writer.append(episode, source=source, world_seed=worlds[i]))
         bar.update(1)
-        bar.set_postfix(steps=episode.length, logs=episode.logs)
+        bar.set_postfix({"steps": episode.length, cfg.task().metric: f"{episode.ret:.2f}"})
     bar.close()
+    env.close()
     return entries
 
 
@@ -103,21 +106,25 @@ def record_diverse(
     out: str | Path,
     *,
     worlds: int = 40,
-    max_steps: int = 200,
-    size: Literal[64, 128] = 64,
+    config: EnvConfig | None = None,
+    max_steps: int | None = None,
     seed: int = 1000,
     overwrite: bool = False,
     progress: bool = True,
 ) -> list[EpisodeEntry]:
     """Record non-task play on many training worlds (one each), for autoencoder pre-training.
 
-    Even episodes act uniformly at random; odd ones follow a very noisy expert (noise 0.5) that
-    chops up to 9 logs, so frames show trees, chopped trees and wood in the inventory. Held-out
-    worlds are never recorded: the encoder is judged on frames of worlds it has not seen.
+    Even episodes act uniformly at random; odd ones follow a very noisy expert (noise 0.5), so
+    frames show the task's objects in many states (TreeChop: longer episodes that go on to 9
+    logs, ``config.diverse()``; ``max_steps`` replaces its time limit). Held-out worlds are never
+    recorded: the encoder is judged on frames of worlds it has not seen.
     """
-    cfg = TreeChopConfig(size=size, max_steps=max_steps, logs_target=9)
+    cfg = (config or TreeChopConfig()).diverse()
+    if max_steps is not None and isinstance(cfg, TreeChopConfig):
+        cfg = cfg.model_copy(update={"max_steps": max_steps})
     writer = _writer(Path(out), "diverse", cfg, overwrite)
-    env = TreeChopEnv(cfg, semantic_info=True)
+    env = cfg.make(expert=True)
+    has_expert = cfg.task().expert is not None
     world_seeds = distinct_worlds(cfg, worlds, seed)
     entries: list[EpisodeEntry] = []
     bar = tqdm(
@@ -126,10 +133,12 @@ def record_diverse(
     while len(writer) < worlds:
         i = len(writer)
         rng = np.random.default_rng([seed, i])
-        policy = None if i % 2 == 0 else TreeChopExpert.for_env(env, noise=0.5, rng=rng)
+        noisy = has_expert and i % 2 == 1
+        policy = cfg.make_expert(env, noise=0.5, rng=rng) if noisy else None
         episode = rollout(env, policy, seed=seed + i, rng=rng, world_seed=world_seeds[i])
         source = "random" if policy is None else "noisy-expert"
-        entries.append(writer.append(episode, source=source, world_seed=env.current_world_seed))
+        entries.append(writer.append(episode, source=source, world_seed=world_seeds[i]))
         bar.update(1)
     bar.close()
+    env.close()
     return entries

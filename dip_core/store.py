@@ -92,6 +92,7 @@ from dip_core.store_records import (
     check_segments,
     demo_side_of,
 )
+from dip_core.task import TASK_META_KEY, TaskSpec
 
 __all__ = [
     "LabelRecord",
@@ -255,6 +256,44 @@ class PreferenceStore(LabelQueue):
         return self._read(
             lambda: {t: self._next_id(t) - 1 for t in ("segments", "pairs", "labels")}
         )
+
+    def set_task(self, task: TaskSpec) -> None:
+        """Record the task the store's pairs come from; the labeler reads its action names and
+        question from here, so it needs no env code. A store keeps one task: a different one is
+        refused (labels about one task say nothing about another)."""
+        have = self.task()
+        if have == task:
+            return
+        if have is not None:
+            raise StoreError(
+                f"{self.path}: field 'meta.task' is for env {have.env_id!r}"
+                f" ({have.env_kwargs}), this run's task is {task.env_id!r} ({task.env_kwargs});"
+                " use another store (--run-dir) for another task"
+            )
+        self._write(
+            lambda: self._conn.execute(
+                "INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)",
+                (TASK_META_KEY, task.to_json()),
+            )
+        )
+
+    def task(self) -> TaskSpec | None:
+        """The task recorded by ``set_task`` (``None`` for a store no run has written to)."""
+        row = self._read(
+            lambda: (
+                self._db()
+                .execute("SELECT value FROM meta WHERE key = ?", (TASK_META_KEY,))
+                .fetchone()
+            )
+        )
+        if row is None:
+            return None
+        try:
+            return TaskSpec.from_json(row[0])
+        except ValueError as exc:
+            raise StoreError(
+                f"{self.path}: field 'meta.task' is not a valid task record ({exc})"
+            ) from exc
 
     def bump_counter(self, key: str) -> int:
         """Add one to the counter ``key`` in the store's metadata; return the new value."""

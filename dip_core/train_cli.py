@@ -16,12 +16,15 @@ import numpy as np
 from pydantic import ValidationError
 
 from dip_core.config import TrainConfig, load_config
+from dip_core.envs import add_env_arguments, env_data, parse_env_kwargs
+from dip_core.registration import TREECHOP_ID
 from dip_core.validation import describe
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     train = subparsers.add_parser("train", help="train DIP-RL or a baseline (the main job)")
     train.add_argument("--method", choices=("dip", "sqil", "sac", "bc"), default=None)
+    add_env_arguments(train)
     train.add_argument("--steps", type=int, default=None, help="env steps (default 20000)")
     train.add_argument("--seed", type=int, default=None)
     train.add_argument("--num-envs", type=int, default=None)
@@ -85,6 +88,9 @@ def build_config(args: argparse.Namespace) -> TrainConfig:
             data[key] = getattr(args, flag)
     if args.num_envs is not None:
         data["num_envs"] = args.num_envs
+    if args.env is not None or args.env_kwargs is not None:
+        env_id = args.env or data.get("env", {}).get("id", TREECHOP_ID)
+        data["env"] = env_data(env_id, parse_env_kwargs(args.env_kwargs))
     if args.teacher is not None:
         from dip_core.teacher import make_teacher
 
@@ -108,7 +114,7 @@ def prepare(cfg: TrainConfig) -> None:
 
     if cfg.uses_demos and not (Path(cfg.demos) / "manifest.json").is_file():
         record_demos(cfg.demos, config=cfg.env)
-    ensure_encoder(cfg.encoder, cfg.demos, cfg.diverse, cfg.ae, cfg.seed)
+    ensure_encoder(cfg.encoder, cfg.demos, cfg.diverse, cfg.ae, cfg.seed, env_cfg=cfg.env)
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -140,6 +146,7 @@ def _train(args: argparse.Namespace) -> int:
             args.port,
             Path(run_dir) / "metrics.jsonl",
             create=True,
+            task=trainer.task,
         )
         print(f"labeler: {server.start()}")
     try:
@@ -151,13 +158,21 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _threshold(task) -> str:
+    t = task.success_threshold
+    return f"{t:g}" if t != int(t) else str(int(t))
+
+
 def format_summary(s: dict, cfg: TrainConfig) -> str:
+    task = cfg.env.task()
+    m = task.metric
+
     def ev(name: str) -> str:
         e = s.get(name)
         if not e:
             return "-"
-        target = cfg.env.logs_target
-        return f"mean {e['mean_logs']:.2f} logs, {100 * e['success']:.0f}% reach {target}"
+        value = e.get(f"mean_{m}")
+        return f"mean {value:.2f} {m}, {100 * e['success']:.0f}% reach {_threshold(task)}"
 
     def row(split: str) -> str:
         return f"sampled {ev(f'eval_{split}_sampled')} | greedy {ev(f'eval_{split}_greedy')}"
@@ -165,9 +180,10 @@ def format_summary(s: dict, cfg: TrainConfig) -> str:
     held = cfg.env.heldout_seeds
     run = Path(s["run_dir"])
     lines = [
-        f"\n{cfg.method} run finished in {s['seconds']:.0f} s ({cfg.total_steps} env steps)",
-        f"  training episodes : {s['training_episodes']}, mean logs {s['training_mean_logs']:.2f},"
-        f" max {s['training_max_logs']}",
+        f"\n{cfg.method} run finished in {s['seconds']:.0f} s ({cfg.total_steps} env steps"
+        f" of {task.env_id})",
+        f"  training episodes : {s['training_episodes']}, mean {m}"
+        f" {s[f'training_mean_{m}']:.2f}, max {s[f'training_max_{m}']:g}",
         f"  held-out worlds   : {row('heldout')}",
         f"                      ({len(held)} worlds never trained on, seeds {held.start}-"
         f"{held.stop - 1}; sampled is the policy's way of acting)",
@@ -186,17 +202,18 @@ def _eval(args: argparse.Namespace) -> int:
     import torch
 
     from dip_core.autoencoder import load_encoder
-    from dip_core.env import ACTION_NAMES
     from dip_core.evaluate import evaluate
     from dip_core.runs import RunDir
     from dip_core.sac import DiscreteSAC
 
     cfg = load_config(args.run)
+    task = cfg.env.task()
     ckpt = RunDir(args.run).latest_checkpoint()
     if ckpt is None:
         raise FileNotFoundError(f"{args.run}: no checkpoint yet (checkpoints/latest.json)")
     encoder = load_encoder(cfg.encoder)
-    agent = DiscreteSAC(encoder.latent_dim, len(ACTION_NAMES), cfg.sac, "cpu", seed=cfg.seed)
+    n_actions = len(task.action_names)
+    agent = DiscreteSAC(encoder.latent_dim, n_actions, cfg.sac, "cpu", seed=cfg.seed)
     agent.load_state_dict(torch.load(ckpt / "agent.pt", weights_only=True))
     splits = ("heldout", "train") if args.split == "both" else (args.split,)
     rows = []
@@ -209,16 +226,17 @@ def _eval(args: argparse.Namespace) -> int:
             )  # fmt: skip
             rows.append((split, "greedy" if greedy else "sampled", r))
     held = cfg.env.heldout_seeds
-    print(f"{args.run} ({cfg.method}, checkpoint {ckpt.name}, {cfg.env.worlds} worlds)")
+    setting = "procedural" if cfg.env.procedural else "fixed"
+    print(f"{args.run} ({cfg.method} on {task.env_id}, checkpoint {ckpt.name}, {setting} worlds)")
     print(f"held-out worlds: seeds {held.start}-{held.stop - 1}, never trained on")
-    target = cfg.env.logs_target
+    m, reach = task.metric, f"reach {_threshold(task)}"
     print(
-        f"{'worlds':<9} {'actions':<8} {'episodes':>8} {'mean logs':>9} {'max':>4}"
-        f" {f'reach {target}':>8} {'mean steps':>10}"
+        f"{'worlds':<9} {'actions':<8} {'episodes':>8} {f'mean {m}':>11} {'max':>5}"
+        f" {reach:>9} {'mean steps':>10}"
     )
     for split, name, r in rows:
         print(
-            f"{split:<9} {name:<8} {len(r.logs):>8} {r.mean_logs:>9.2f} {r.max_logs:>4}"
-            f" {100 * r.success_rate(target):>7.0f}% {np.mean(r.lengths):>10.1f}"
+            f"{split:<9} {name:<8} {len(r.returns):>8} {r.mean_return:>11.2f} {r.max_return:>5g}"
+            f" {100 * r.success_rate(task.success_threshold):>8.0f}% {np.mean(r.lengths):>10.1f}"
         )
     return 0

@@ -27,8 +27,8 @@ from tqdm import tqdm
 
 from dip_core.autoencoder import FrozenEncoder, load_encoder
 from dip_core.config import TrainConfig, save_config
-from dip_core.demos import check_demo_worlds, load_dataset, load_manifest
-from dip_core.env import ACTION_NAMES, TreeChopConfig
+from dip_core.demos import DatasetError, check_demo_worlds, load_dataset, load_manifest
+from dip_core.envs import EnvConfig
 from dip_core.evaluate import EvalResult, evaluate
 from dip_core.mixing import (
     env_reward,
@@ -40,15 +40,14 @@ from dip_core.mixing import (
     sqil_reward,
 )
 from dip_core.preferences import PreferenceRounds
-from dip_core.registration import TREECHOP_ID
 from dip_core.replay import DemoBuffer, EmbeddingReplay
 from dip_core.reward_model import RewardModel
 from dip_core.runs import MetricsLog, RunDir
 from dip_core.sac import DiscreteSAC
 from dip_core.store import PreferenceStore, Segment
+from dip_core.task import TaskSpec
 from dip_core.teacher import SimulatedTeacher
 from dip_core.vector import BatchStep, EnvBatch
-from dip_core.worlds import ensure_worlds
 
 logger = logging.getLogger(__name__)
 
@@ -88,11 +87,12 @@ class TrainResult:
     """What a finished run learned, and where its outputs are."""
 
     run_dir: Path
+    task: TaskSpec
     episodes: int
-    mean_logs: float
-    """Mean logs per training episode."""
-    max_logs: int
-    """Most logs in any training episode."""
+    mean_return: float
+    """Mean task metric per training episode."""
+    max_return: float
+    """Highest task metric of any training episode."""
     evals: dict[str, EvalResult]
     """Final evaluations by ``eval_key`` (empty when ``eval_episodes`` is 0)."""
     worlds: dict[str, Any]
@@ -100,33 +100,38 @@ class TrainResult:
     seconds: float
 
     def summary(self) -> dict[str, Any]:
+        """The run's ``summary.json``; figures are named after the task's metric
+        (``mean_logs`` on TreeChop, ``mean_return`` where the metric is the env's return)."""
+        m = self.task.metric
         out: dict[str, Any] = {
             "run_dir": str(self.run_dir),
+            "task": self.task.model_dump(mode="json"),
             "training_episodes": self.episodes,
-            "training_mean_logs": self.mean_logs,
-            "training_max_logs": self.max_logs,
+            f"training_mean_{m}": self.mean_return,
+            f"training_max_{m}": self.max_return,
             "worlds": self.worlds,
         }
-        target = self.worlds["logs_target"]
         for split, greedy in EVAL_KINDS:
             r = self.evals.get(eval_key(split, greedy))
             out[eval_key(split, greedy)] = None if r is None else {
-                "mean_logs": r.mean_logs,
-                "max_logs": r.max_logs,
-                "success": r.success_rate(target),
-                "episodes": len(r.logs),
+                f"mean_{m}": r.mean_return,
+                f"max_{m}": r.max_return,
+                "success": r.success_rate(self.task.success_threshold),
+                "episodes": len(r.returns),
                 "worlds": len(set(r.world_seeds)),
             }  # fmt: skip
         out["seconds"] = round(self.seconds, 1)
         return out
 
 
-def worlds_record(env: TreeChopConfig) -> dict[str, Any]:
+def worlds_record(env: EnvConfig) -> dict[str, Any]:
     """What a run's summary records of its worlds: setting, training and held-out seed ranges."""
     train, held = env.train_seeds, env.heldout_seeds
+    task = env.task()
     return {
-        "setting": env.worlds,
-        "logs_target": env.logs_target,
+        "env_id": task.env_id,
+        "setting": "procedural" if env.procedural else "fixed",
+        "logs_target" if task.metric == "logs" else "success_threshold": task.success_threshold,
         "train_seeds": [train.start, train.stop - 1],
         "heldout_seeds": [held.start, held.stop - 1],
     }
@@ -149,13 +154,12 @@ class Trainer:
         self.progress = progress
         torch.set_num_threads(cfg.threads)
         self.rng = np.random.default_rng(cfg.seed)
-        env = cfg.env
-        # Every world a run may play, generated once (in parallel) and cached for every run.
-        seeds = [*env.train_seeds, *env.heldout_seeds]
-        ensure_worlds(env.world_cache, env.peaceful, seeds, progress=progress)
+        # E.g. TreeChop: every world a run may play, generated once and cached for every run.
+        cfg.env.prepare(progress=progress)
+        self.task = cfg.env.task()
         self.encoder: FrozenEncoder = load_encoder(cfg.encoder)
         self.agent = DiscreteSAC(
-            self.encoder.latent_dim, len(ACTION_NAMES), cfg.sac, "cpu", seed=cfg.seed
+            self.encoder.latent_dim, len(self.task.action_names), cfg.sac, "cpu", seed=cfg.seed
         )
         self._episode_rewards: dict[str, np.ndarray] = {}
         """Per-step task rewards of demo and agent episodes by name. EVALUATION ONLY: read by
@@ -170,7 +174,8 @@ class Trainer:
         self.step = 0
         self._next_round = 0
         """Env step of the next reward round (DIP-RL)."""
-        self.episode_logs: list[int] = []
+        self.episode_returns: list[float] = []
+        """Task metric of each finished training episode (evaluation only)."""
         self._update_metrics: list[dict[str, float]] = []
         self.attempt = 0
         """How many times this run was resumed (names this attempt's episodes)."""
@@ -179,17 +184,21 @@ class Trainer:
     # ------------------------------------------------------------------ set-up
     def _load_demos(self) -> tuple[DemoBuffer, list[np.ndarray]]:
         env = self.cfg.env
-        expect = None
-        treechop = load_manifest(self.cfg.demos).env_id == TREECHOP_ID
-        if treechop:
-            # Demos of TreeChop must come from the task this run trains on (worlds, goal).
-            keys = ("worlds", "logs_target", "peaceful")
-            keys += ("world_seed",) if env.worlds == "fixed" else ("train_seed_start",)
-            expect = {k: getattr(env, k) for k in keys}
+        manifest = load_manifest(self.cfg.demos)
+        # Demos recorded here must come from the task this run trains on (env, worlds, goal);
+        # demos from elsewhere (e.g. a Minari import) must at least name the same env.
+        recorded = manifest.source_kinds() <= {"expert", "noisy-expert", "random"}
+        if manifest.env_id != self.task.env_id:
+            raise DatasetError(
+                f"{Path(self.cfg.demos) / 'manifest.json'}: field 'env_id' is"
+                f" {manifest.env_id!r}, this run trains on {self.task.env_id!r}; record demos"
+                " of this env (dip-rl demos record --env ...) or set field 'demos'"
+            )
         ds = load_dataset(
-            self.cfg.demos, kind="task", obs_shape=(env.size, env.size, 3), env_config=expect
-        )
-        if treechop:
+            self.cfg.demos, kind="task", obs_shape=env.obs_shape,
+            env_config=env.demo_identity() if recorded else None,
+        )  # fmt: skip
+        if recorded:
             check_demo_worlds(ds, env.train_seeds, env.heldout_seeds)
         embs, acts, frames, term = [], [], [], []
         for episode in ds:
@@ -204,9 +213,10 @@ class Trainer:
         self.store = PreferenceStore.open(
             self.run.store, clip_cap_bytes=int(self.cfg.dip.clip_cap_mb * 2**20)
         )
+        self.store.set_task(self.task)  # what the labeler shows: action names, the question
         self.reward_model = RewardModel(
             self.encoder.latent_dim,
-            len(ACTION_NAMES),
+            len(self.task.action_names),
             self.cfg.reward,
             seed=self.cfg.seed,
             patch_grid=self.encoder.patch_grid,
@@ -277,10 +287,11 @@ class Trainer:
     def _run_envs(self, envs: EnvBatch) -> None:
         cfg, n = self.cfg, self.cfg.num_envs
         # A resumed run starts fresh episodes (env state is not checkpointed).
-        obs = envs.reset(seed=cfg.seed * 1_000_003 + len(self.episode_logs))
+        obs = envs.reset(seed=cfg.seed * 1_000_003 + len(self.episode_returns))
         z = self.encoder.encode(obs)
         traces = [_EpisodeTrace(frames=[o]) for o in obs]
-        recent: deque[int] = deque(self.episode_logs[-20:], maxlen=20)
+        recent: deque[float] = deque(self.episode_returns[-20:], maxlen=20)
+        ep_return = np.zeros(n)
         bar = tqdm(
             total=cfg.total_steps, initial=self.step, unit="step", desc=cfg.method,
             disable=not self.progress,
@@ -290,16 +301,16 @@ class Trainer:
         while self.step < cfg.total_steps:
             if done is not None and self._round_due():
                 # Store the step (and run the round it brings) before the envs get busy again.
-                self._record(done, traces, recent, bar)
+                self._record(done, traces, recent, ep_return, bar)
                 done = None
             if self.step < cfg.learning_starts:
-                actions = self.rng.integers(0, len(ACTION_NAMES), n)
+                actions = self.rng.integers(0, len(self.task.action_names), n)
             else:
                 actions = self.agent.act(z, greedy=False, rng=self.rng)
             envs.step_async(actions)
             # While the worker steps the envs: store the previous step, then the SAC updates.
             if done is not None:
-                self._record(done, traces, recent, bar)
+                self._record(done, traces, recent, ep_return, bar)
             prev = self.step
             self._maybe_update(prev, prev + n)
             step = envs.step_wait()
@@ -312,11 +323,13 @@ class Trainer:
             z = z_next
             self.step += n
         if done is not None:
-            self._record(done, traces, recent, bar)
+            self._record(done, traces, recent, ep_return, bar)
         self._flush_updates()
         bar.close()
 
-    def _record(self, done: _StepDone, traces: list[_EpisodeTrace], recent, bar) -> None:
+    def _record(
+        self, done: _StepDone, traces: list[_EpisodeTrace], recent, ep_return: np.ndarray, bar
+    ) -> None:
         """Store a finished step (replay, episode traces) and run what falls due at its step
         count: a reward round, the teacher, a checkpoint. ``self.step`` already counts it."""
         cfg, step, n = self.cfg, done.step, self.cfg.num_envs
@@ -325,6 +338,7 @@ class Trainer:
             z, actions, done.z_final, step.terminated, step.truncated,
             env_reward=step.task_reward, model_reward=self._model_rewards(z, actions),
         )  # fmt: skip
+        ep_return += step.task_reward
         for i in range(n):
             tr = traces[i]
             tr.emb.append(z[i])
@@ -334,10 +348,12 @@ class Trainer:
                 tr.frames.append(step.next_obs[i])
         if step.ended.any():
             for i in np.flatnonzero(step.ended):
-                self._end_episode(traces[i], done.z_final[i], int(step.logs[i]), recent)
+                self._end_episode(traces[i], done.z_final[i], float(ep_return[i]), recent)
                 traces[i] = _EpisodeTrace(frames=[step.obs[i]])
+                ep_return[i] = 0.0
             bar.set_postfix(
-                logs=f"{np.mean(recent):.2f}", eps=len(self.episode_logs), refresh=False
+                {self.task.metric: f"{np.mean(recent):.2f}", "eps": len(self.episode_returns)},
+                refresh=False,
             )
         bar.update(n)
         prev = self.step - n
@@ -382,19 +398,19 @@ class Trainer:
         assert self.reward_model is not None
         return rewards_of(self.reward_model, z, actions)
 
-    def _end_episode(self, tr: _EpisodeTrace, z_last: np.ndarray, logs: int, recent) -> None:
-        self.episode_logs.append(logs)
-        recent.append(logs)
+    def _end_episode(self, tr: _EpisodeTrace, z_last: np.ndarray, ret: float, recent) -> None:
+        self.episode_returns.append(ret)
+        recent.append(ret)
         self.metrics.write(
             self.step,
             {
-                "episode/logs": logs,
+                f"episode/{self.task.metric}": ret,
                 "episode/length": len(tr.act),
-                "episode/index": len(self.episode_logs),
+                "episode/index": len(self.episode_returns),
             },
         )
         if self.rounds is not None:
-            name = self._episode_name(len(self.episode_logs) - 1)
+            name = self._episode_name(len(self.episode_returns) - 1)
             task_reward = np.asarray(tr.task_reward, np.float32)
             if self.teacher is not None:  # only a simulated teacher reads them
                 self._episode_rewards[name] = task_reward
@@ -470,7 +486,7 @@ class Trainer:
         self.replay.save(partial / "replay.npz")
         state = {
             "step": self.step,
-            "episode_logs": self.episode_logs,
+            "episode_returns": self.episode_returns,
             "rng": self.rng.bit_generator.state,
             "rounds": self.rounds.rounds if self.rounds is not None else 0,
         }
@@ -505,7 +521,9 @@ class Trainer:
             self.reward_model.load_state_dict(torch.load(ckpt / "reward.pt", weights_only=True))
         self.replay = EmbeddingReplay.load(ckpt / "replay.npz")
         self.step = int(state["step"])
-        self.episode_logs = list(state["episode_logs"])
+        # Checkpoints written before other envs existed call them episode_logs.
+        saved = state.get("episode_returns", state.get("episode_logs", []))
+        self.episode_returns = [float(x) for x in saved]
         self.rng.bit_generator.state = state["rng"]
         if self.rounds is not None:
             self.rounds.rounds = int(state["rounds"])
@@ -544,22 +562,25 @@ class Trainer:
                     self.agent, self.encoder, cfg.env, episodes=episodes, greedy=greedy,
                     seed=cfg.seed + 7, split=split,
                 )  # fmt: skip
-        logs = self.episode_logs
+        returns = self.episode_returns
         result = TrainResult(
             run_dir=self.run.root,
-            episodes=len(logs),
-            mean_logs=float(np.mean(logs)) if logs else 0.0,
-            max_logs=max(logs) if logs else 0,
+            task=self.task,
+            episodes=len(returns),
+            mean_return=float(np.mean(returns)) if returns else 0.0,
+            max_return=max(returns) if returns else 0.0,
             evals=evals,
             worlds=worlds_record(cfg.env),
             seconds=seconds,
         )
         summary = result.summary() | {"method": cfg.method, "steps": self.step}
         self.run.write_summary(summary)
+        m = self.task.metric
         for key, ev in evals.items():
             name = key.removeprefix("eval_")
             self.metrics.write(
-                self.step, {f"eval/{name}_mean_logs": ev.mean_logs, f"eval/{name}_max": ev.max_logs}
+                self.step,
+                {f"eval/{name}_mean_{m}": ev.mean_return, f"eval/{name}_max": ev.max_return},
             )
         self.metrics.write(self.step, {"run/phase": "finished"})
         return result

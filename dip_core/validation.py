@@ -45,7 +45,8 @@ def field_errors(
     """
     lines = []
     for err in exc.errors(include_url=False):
-        loc = tuple(err["loc"])
+        # A tagged union's tag (``kind=...``, e.g. which env config) is not a field the user set.
+        loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p.startswith("kind=")))
         field = ".".join(str(p) for p in loc) or "(whole input)"
         if err["type"] == "extra_forbidden":
             owner = _model_at(model, loc)

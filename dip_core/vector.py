@@ -1,4 +1,4 @@
-"""A batch of TreeChop envs for the trainer, stepped in this process or in worker processes.
+"""A batch of envs (any task's env config) for the trainer, stepped in this process or in worker processes.
 
 ``step_async`` / ``step_wait`` let the trainer run its SAC updates while the envs step
 (``mode="async"``). ``mode="sync"`` steps them in this process when ``step_wait`` is called (used
@@ -26,7 +26,7 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
-from dip_core.env import TreeChopConfig, TreeChopEnv
+from dip_core.envs import EnvConfig
 
 VectorMode = Literal["sync", "async"]
 
@@ -43,8 +43,6 @@ class BatchStep:
     truncated: np.ndarray
     task_reward: np.ndarray
     """Task reward of the step, float32 (evaluation, the SAC baseline and the teacher only)."""
-    logs: np.ndarray
-    """Logs collected so far in the episode the step belongs to, int64."""
 
     @property
     def ended(self) -> np.ndarray:
@@ -54,8 +52,8 @@ class BatchStep:
 class _Envs:
     """``n`` envs in this process with same-step autoreset (what one worker runs)."""
 
-    def __init__(self, cfg: TreeChopConfig, n: int) -> None:
-        fns = [lambda: TreeChopEnv(cfg) for _ in range(n)]
+    def __init__(self, cfg: EnvConfig, n: int) -> None:
+        fns = [cfg.make for _ in range(n)]
         self.venv = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
     def reset(self, seed: int) -> np.ndarray:
@@ -64,11 +62,10 @@ class _Envs:
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
         """The next observations (reset frames where an episode ended) and the rest of the step:
-        ``terminated``, ``truncated``, ``task_reward``, ``logs`` and ``final_obs`` (frames of the
-        ended episodes, in the order of their indices)."""
+        ``terminated``, ``truncated``, ``task_reward`` and ``final_obs`` (frames of the ended
+        episodes, in the order of their indices)."""
         obs, _, terminated, truncated, info = self.venv.step(actions)
         task_reward = np.asarray(info["task_reward"], np.float32).copy()
-        logs = np.asarray(info["logs"], np.int64).copy()
         ended = np.flatnonzero(np.asarray(terminated) | np.asarray(truncated))
         final_obs = []
         if ended.size:
@@ -76,12 +73,10 @@ class _Envs:
             for i in ended:
                 final_obs.append(np.asarray(info["final_obs"][i]))
                 task_reward[i] = final["task_reward"][i]
-                logs[i] = final["logs"][i]
         rest = {
             "terminated": np.asarray(terminated, bool),
             "truncated": np.asarray(truncated, bool),
             "task_reward": task_reward,
-            "logs": logs,
             "final_obs": final_obs,
         }
         return np.asarray(obs), rest
@@ -90,7 +85,7 @@ class _Envs:
         self.venv.close()
 
 
-def _worker(conn: Connection, cfg: TreeChopConfig, n: int, shm_name: str, shape: tuple) -> None:
+def _worker(conn: Connection, cfg: EnvConfig, n: int, shm_name: str, shape: tuple) -> None:
     """Serve ``reset`` / ``step`` / ``close`` for a chunk of ``n`` envs; frames go to ``shm``."""
     shm = SharedMemory(name=shm_name)
     frames = np.ndarray(shape, np.uint8, buffer=shm.buf)
@@ -124,13 +119,13 @@ def _worker(conn: Connection, cfg: TreeChopConfig, n: int, shm_name: str, shape:
 class _WorkerPool:
     """Worker processes, each stepping a contiguous chunk of the envs."""
 
-    def __init__(self, cfg: TreeChopConfig, num_envs: int, workers: int) -> None:
+    def __init__(self, cfg: EnvConfig, num_envs: int, workers: int) -> None:
         self.chunks = [c for c in np.array_split(np.arange(num_envs), workers) if c.size]
         ctx = mp.get_context("spawn")  # no forked torch state in the workers
         self.procs, self.conns, self.shms, self.frames = [], [], [], []
         try:
             for chunk in self.chunks:
-                shape = (chunk.size, cfg.size, cfg.size, 3)
+                shape = (chunk.size, *cfg.obs_shape)
                 shm = SharedMemory(create=True, size=int(np.prod(shape)))
                 self.shms.append(shm)
                 self.frames.append(np.ndarray(shape, np.uint8, buffer=shm.buf))
@@ -173,7 +168,7 @@ class _WorkerPool:
         parts = [self._receive(i) for i in range(len(self.chunks))]
         rest = {
             k: np.concatenate([p[k] for p in parts])
-            for k in ("terminated", "truncated", "task_reward", "logs")
+            for k in ("terminated", "truncated", "task_reward")
         }
         rest["final_obs"] = [f for p in parts for f in p["final_obs"]]
         return np.concatenate(self.frames), rest
@@ -199,11 +194,11 @@ class _WorkerPool:
 
 
 class EnvBatch:
-    """``num_envs`` TreeChop envs with same-step autoreset (``workers`` processes in async mode)."""
+    """``num_envs`` envs with same-step autoreset (``workers`` processes in async mode)."""
 
     def __init__(
         self,
-        cfg: TreeChopConfig,
+        cfg: EnvConfig,
         num_envs: int,
         mode: VectorMode = "async",
         *,
@@ -248,7 +243,6 @@ class EnvBatch:
             terminated=rest["terminated"],
             truncated=rest["truncated"],
             task_reward=rest["task_reward"],
-            logs=rest["logs"],
         )
 
     def close(self) -> None:

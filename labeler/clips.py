@@ -10,9 +10,9 @@ holding their last frame (no action is shown past a segment's end).
 Example:
     >>> import numpy as np
     >>> clip = np.zeros((4, 64, 64, 3), np.uint8)
-    >>> pair = PairFrames.build(clip, clip, [0, 1, 2, 5], [5, 5, 5, 5])
+    >>> pair = PairFrames.build(clip, clip, [0, 1, 2, 1], [1, 1, 1, 9], ("stay", "go", "jump"))
     >>> pair.composed(0).shape, len(pair), pair.actions(3)
-    ((64, 132, 3), 4, ('do', 'do'))
+    ((64, 132, 3), 4, ('go', 'a9'))
 """
 
 from __future__ import annotations
@@ -26,8 +26,6 @@ from collections.abc import Sequence
 import numpy as np
 from PIL import Image
 
-from dip_core.env import ACTION_NAMES
-
 GAP_PX = 4
 """Blank columns between the two clips (at native resolution)."""
 BACKGROUND = 255
@@ -35,9 +33,9 @@ PLACEHOLDER = 160
 """Grey level standing in for a clip that was never stored or was evicted."""
 
 
-def action_name(action: int) -> str:
-    """Name of an action id, or ``a<id>`` for an id outside ``ACTION_NAMES``."""
-    return ACTION_NAMES[action] if 0 <= action < len(ACTION_NAMES) else f"a{action}"
+def action_name(action: int, names: Sequence[str] = ()) -> str:
+    """Name of an action id (the task's ``names``), or ``a<id>`` for an id outside them."""
+    return names[action] if 0 <= action < len(names) else f"a{action}"
 
 
 def _fit(frames: np.ndarray | None, length: int, size: int) -> np.ndarray:
@@ -76,13 +74,15 @@ class PairFrames:
         right: np.ndarray | None,
         left_actions: Sequence[int],
         right_actions: Sequence[int],
+        action_names: Sequence[str] = (),
     ) -> PairFrames:
-        """Pair two clips of shape (L, h, w, 3) uint8; ``None`` shows a grey placeholder."""
+        """Pair two clips of shape (L, h, w, 3) uint8; ``None`` shows a grey placeholder.
+        ``action_names`` are the task's (from the store's task record)."""
         length = max(len(left_actions), len(right_actions), 1)
         sizes = [c.shape[1] for c in (left, right) if c is not None and c.ndim == 4]
         size = max(sizes, default=64)
-        names_l = tuple(action_name(int(a)) for a in left_actions)
-        names_r = tuple(action_name(int(a)) for a in right_actions)
+        names_l = tuple(action_name(int(a), action_names) for a in left_actions)
+        names_r = tuple(action_name(int(a), action_names) for a in right_actions)
         return cls(
             left=_fit(left, length, size),
             right=_fit(right, length, size),

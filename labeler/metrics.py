@@ -18,9 +18,10 @@ other keys and unparsable lines are ignored):
 ``run/phase``
     ``last_round_done`` (no further reward round will use new answers), ``evaluating`` (the final
     evaluation), ``finished``.
-``episode/logs``
-    Logs collected in a finished training episode: a number (one episode) or a list of numbers
-    (several episodes finished since the last line).
+``episode/<metric>``
+    The task metric of a finished training episode (``episode/logs`` on TreeChop; the metric is
+    named by the store's task record): a number (one episode) or a list of numbers (several
+    episodes finished since the last line).
 
 The file is read incrementally (only new complete lines), and read again from the start if it
 was truncated or replaced.
@@ -73,8 +74,9 @@ class TrainingStatus:
     """Held-out agent segments behind ``spearman`` and ``auc_has_log``."""
     phase: str = "training"
     """``training``, ``last_round_done``, ``evaluating`` or ``finished`` (``run/phase``)."""
-    episode_logs: tuple[float, ...] = ()
-    """``episode/logs`` per finished training episode, oldest first (at most MAX_EPISODES)."""
+    episode_returns: tuple[float, ...] = ()
+    """The task metric (``episode/<metric>``, e.g. ``episode/logs``) per finished training
+    episode, oldest first (at most MAX_EPISODES)."""
 
 
 _KEYS: dict[str, tuple[str, type]] = {
@@ -103,8 +105,9 @@ def _finite(value: object) -> float | None:
 class MetricsTail:
     """Follows a metrics JSONL file; :meth:`poll` returns the status so far."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, metric: str = "logs") -> None:
         self.path = Path(path)
+        self.metric_key = f"episode/{metric}"
         self._lock = threading.Lock()
         self._offset = 0
         self._inode: int | None = None
@@ -141,7 +144,7 @@ class MetricsTail:
             if isinstance(record, dict):
                 self._apply(record, status)
         del self._logs[:-MAX_EPISODES]
-        status["episode_logs"] = tuple(self._logs)
+        status["episode_returns"] = tuple(self._logs)
         self._status = TrainingStatus(**status)
 
     def _apply(self, record: dict, status: dict) -> None:
@@ -155,6 +158,6 @@ class MetricsTail:
         phase = record.get("run/phase")
         if phase in ("last_round_done", "evaluating", "finished"):
             status["phase"] = phase
-        logs = record.get("episode/logs")
+        logs = record.get(self.metric_key)
         values = logs if isinstance(logs, list) else [logs]
         self._logs.extend(v for v in map(_finite, values) if v is not None)

@@ -42,6 +42,7 @@ import numpy as np
 import viser
 
 from dip_core.store import PreferenceStore
+from dip_core.task import TaskSpec
 from labeler.metrics import MetricsTail
 from labeler.session import LabelSession, SessionContext
 from labeler.viewlog import ViewLog, views_path
@@ -64,6 +65,8 @@ class LabelerServer:
         lease_seconds: how long a shown pair stays reserved for its tab (renewed while open).
         poll_seconds: period of status refresh, idle-tab polling and lease renewal.
         seed: seed of the generator that picks which side each pair is displayed on.
+        task: the task record to write into the store (a training run's own labeler, which may
+            start before the run writes it); otherwise the store's own record is shown.
     """
 
     def __init__(
@@ -77,7 +80,9 @@ class LabelerServer:
         poll_seconds: float = 2.0,
         seed: int | None = None,
         create: bool = False,
+        task: TaskSpec | None = None,
     ) -> None:
+        self.task = task
         self.store_path = Path(store_path)
         self.create = create
         """Start a new store if none exists (a training run's own labeler); else refuse."""
@@ -106,10 +111,14 @@ class LabelerServer:
         if self._server is not None:
             return self.url
         store = PreferenceStore.open(self.store_path, create=self.create)
+        if self.task is not None:
+            store.set_task(self.task)
+        task = store.task()
+        metric = "logs" if task is None else task.metric
         self._ctx = SessionContext(
             store=store,
             views=ViewLog(views_path(self.store_path)),
-            metrics=None if self.metrics_path is None else MetricsTail(self.metrics_path),
+            metrics=None if self.metrics_path is None else MetricsTail(self.metrics_path, metric),
             rng=np.random.default_rng(self.seed),
             rng_lock=threading.Lock(),
             lease_seconds=self.lease_seconds,

@@ -24,6 +24,7 @@ import numpy as np
 import viser
 
 from dip_core.store import PreferenceStore, Query, StoreError
+from dip_core.task import TaskSpec
 from labeler.clips import PairFrames
 from labeler.metrics import MetricsTail
 from labeler.status import status_markdown
@@ -110,6 +111,10 @@ def check_name(value: object) -> str:
     return value
 
 
+GENERIC_QUESTION = "Which clip is closer to doing the task well?"
+"""Asked when the store names no task (a store written before task records existed)."""
+
+
 @dataclasses.dataclass
 class SessionContext:
     """What every session of one labeler server shares."""
@@ -122,6 +127,24 @@ class SessionContext:
     lease_seconds: float = 300.0
     sides: dict[tuple[str, int], bool] = dataclasses.field(default_factory=dict)
     """(labeler, pair) -> whether the pair was shown mirrored to that person."""
+    _task: TaskSpec | None = None
+
+    def task(self) -> TaskSpec | None:
+        """The store's task record (action names, the question); ``None`` until a run or the
+        server writes one."""
+        if self._task is None:
+            self._task = self.store.task()
+        return self._task
+
+    @property
+    def question(self) -> str:
+        task = self.task()
+        return GENERIC_QUESTION if task is None else task.question
+
+    @property
+    def metric(self) -> str:
+        task = self.task()
+        return "return" if task is None else task.metric
 
     def flipped(self, labeler_id: str, pair_id: int) -> bool:
         """Whether to mirror the pair for this person: a fair coin the first time, the same
@@ -176,7 +199,8 @@ class LabelSession:
         gui.configure_theme(show_share_button=False, control_width="large", show_logo=False)
         gui.main_panel.dock_left()
         gui.main_panel.set_width(MAIN_WIDTH_PX)
-        gui.add_markdown("**DIP-RL labeler**: which clip is closer to chopping trees well?")
+        question = self.ctx.question
+        gui.add_markdown(f"**DIP-RL labeler**: {question[:1].lower()}{question[1:]}")
         gui.add_html(
             f'<div class="dip-keys" style="font-size:0.85em;color:#555">{SHORTCUT_HELP}</div>'
             + _shortcut_html()
@@ -198,14 +222,15 @@ class LabelSession:
     def _build_status_panel(self) -> None:
         gui = self.client.gui
         panel = gui.add_panel()
+        metric = self.ctx.metric
         with panel.add_tab("Status"):
             self.gui_status = gui.add_markdown("")
             self.gui_plot = gui.add_uplot(
                 data=(np.zeros(1), np.zeros(1)),
-                series=({"label": "episode"}, {"label": "logs", "stroke": "#2f9e44", "width": 2}),
-                title="Logs per training episode",
+                series=({"label": "episode"}, {"label": metric, "stroke": "#2f9e44", "width": 2}),
+                title=f"{metric.capitalize()} per training episode",
                 scales={"x": {"time": False}},
-                axes=({"label": "episode"}, {"label": "logs"}),
+                axes=({"label": "episode"}, {"label": metric}),
                 aspect=1.6,
                 visible=False,
             )
@@ -236,7 +261,11 @@ class LabelSession:
             self._shown = None
         else:
             first, second = (query.right, query.left) if flipped else (query.left, query.right)
-            frames = PairFrames.build(first.clip, second.clip, first.actions, second.actions)
+            task = self.ctx.task()
+            frames = PairFrames.build(
+                first.clip, second.clip, first.actions, second.actions,
+                () if task is None else task.action_names,
+            )  # fmt: skip
             self._shown = Shown(query, token, flipped, frames, time.time())
             self._position = 0.0
         with self.client.atomic():
@@ -486,7 +515,7 @@ class LabelSession:
             if phase_note != self._phase_note:
                 self._phase_note = phase_note
                 self._render_header()
-            logs = training.episode_logs if training is not None else ()
+            logs = training.episode_returns if training is not None else ()
             if len(logs) >= 2:
                 x = np.arange(1, len(logs) + 1, dtype=np.float64)
                 self.gui_plot.data = (x, np.asarray(logs, np.float64))

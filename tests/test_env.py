@@ -228,11 +228,11 @@ def test_env_batch_workers_match_in_process_stepping() -> None:
             for a in actions:
                 envs.step_async(a)
                 s = envs.step_wait()
-                trace += [s.next_obs, s.obs, s.terminated, s.truncated, s.task_reward, s.logs]
+                trace += [s.next_obs, s.obs, s.terminated, s.truncated, s.task_reward]
         finally:
             envs.close()
         runs.append(trace)
-    ended = np.stack(runs[0][4::6]) | np.stack(runs[0][3::6])
+    ended = np.stack(runs[0][3::5]) | np.stack(runs[0][4::5])
     assert ended.sum() >= 8  # resets happened, in every env
     for other in runs[1:]:
         assert all(np.array_equal(x, y) for x, y in zip(runs[0], other, strict=True))

@@ -17,13 +17,16 @@ from labeler.session import check_name
 from labeler.status import status_markdown
 from labeler.viewlog import ViewLog, ViewRecord, views_path
 
+NAMES = ("noop", "left", "right", "up", "down", "do")
+"""Action names as a store's task record gives them (the labeler imports no env code)."""
+
 
 def test_pair_frames_compose_both_clips_at_the_same_step() -> None:
     left = np.zeros((3, 64, 64, 3), np.uint8)
     right = np.zeros((3, 64, 64, 3), np.uint8)
     left[1] = 10
     right[1] = 20
-    pair = PairFrames.build(left, right, [0, 1, 5], [2, 3, 4])
+    pair = PairFrames.build(left, right, [0, 1, 5], [2, 3, 4], NAMES)
     frame = pair.composed(1)
     assert frame.shape == (64, 128 + GAP_PX, 3)
     assert (frame[:, :64] == 10).all() and (frame[:, 64 + GAP_PX :] == 20).all()
@@ -36,7 +39,7 @@ def test_pair_frames_compose_both_clips_at_the_same_step() -> None:
 
 def test_pair_frames_pad_shorter_clip_and_placeholder_for_missing() -> None:
     left = np.full((2, 64, 64, 3), 7, np.uint8)
-    pair = PairFrames.build(left, None, [0, 1], [5, 5, 5, 5])
+    pair = PairFrames.build(left, None, [0, 1], [5, 5, 5, 5], NAMES)
     assert len(pair) == 4
     assert (pair.composed(3)[:, :64] == 7).all(), "a short clip holds its last frame"
     assert (pair.composed(0)[:, 64 + GAP_PX :] == PLACEHOLDER).all()
@@ -51,7 +54,7 @@ def test_pair_frames_upscale_smaller_clip_to_match() -> None:
 
 @pytest.mark.parametrize(("action", "name"), [(0, "noop"), (5, "do"), (9, "a9"), (-1, "a-1")])
 def test_action_name(action: int, name: str) -> None:
-    assert action_name(action) == name
+    assert action_name(action, NAMES) == name
 
 
 @pytest.mark.parametrize("name", ["alice", "tab-3", "B.o_b@lab", "x" * 40])
@@ -81,13 +84,13 @@ def test_metrics_tail_reads_new_lines_only_and_handles_partial_and_bad_lines(tmp
     path.write_text(text + '\n{"step": 40, "reward/acc')  # last line half-written
     status = tail.poll()
     assert (status.step, status.acc_human, status.retrained_at) == (30, 0.75, 1000.0)
-    assert status.episode_logs == (2.0, 1.0, 3.5)
+    assert status.episode_returns == (2.0, 1.0, 3.5)
     with path.open("a") as f:
         f.write('_human": 0.5}\n')
     assert tail.poll().acc_human == 0.5 and tail.poll().step == 40
     path.write_text(json.dumps({"step": 1}) + "\n")  # truncated/replaced: start over
     status = tail.poll()
-    assert status.step == 1 and status.acc_human is None and status.episode_logs == ()
+    assert status.step == 1 and status.acc_human is None and status.episode_returns == ()
 
 
 def _tiny_store(path) -> tuple[PreferenceStore, int]:
@@ -125,7 +128,7 @@ def test_status_text_with_training(tmp_path) -> None:
 
     store, _ = _tiny_store(tmp_path / "s.sqlite")
     training = TrainingStatus(
-        step=500, acc_human=0.8, human_pairs=15, retrained_at=1000.0, episode_logs=(1.0,)
+        step=500, acc_human=0.8, human_pairs=15, retrained_at=1000.0, episode_returns=(1.0,)
     )
     text = status_markdown("bob", PersonCounts(0, None), store.stats(), training, now=1030.0)
     assert "agrees with people:** 80% of 15 answered pairs it trained on; no held-out" in text

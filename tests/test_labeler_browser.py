@@ -16,8 +16,8 @@ from pathlib import Path
 
 import pytest
 
+from dip_core.sample_store import record_segments
 from dip_core.store import PreferenceStore
-from labeler.sample_store import record_segments
 from labeler.server import LabelerServer
 from labeler.session import ANSWER_GUARD_S
 from labeler.viewlog import ViewLog, views_path

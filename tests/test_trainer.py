@@ -179,6 +179,7 @@ def test_dip_run_writes_store_metrics_and_checkpoint(assets, tmp_path: Path) -> 
     assert summary["eval_train_sampled"]["episodes"] == 2
     assert all(s in TEST_ENV.train_seeds for s in result.evals["eval_train_greedy"].world_seeds)
     assert summary["worlds"] == {
+        "env_id": "dip_core/TreeChop-v0",
         "setting": "procedural",
         "logs_target": 4,
         "train_seeds": [TEST_ENV.train_seeds[0], TEST_ENV.train_seeds[-1]],
@@ -396,7 +397,7 @@ def test_short_run_beats_random_policy(assets, tmp_path: Path) -> None:
     trained = evaluate(trainer.agent, trainer.encoder, cfg.env, **kw)
     uniform = evaluate(Uniform(), trainer.encoder, cfg.env, **kw)
     assert set(trained.world_seeds) == {FIXED_ENV.world_seed}
-    assert trained.mean_logs > uniform.mean_logs + 0.5, (trained.logs, uniform.logs)
+    assert trained.mean_return > uniform.mean_return + 0.5, (trained.returns, uniform.returns)
 
 
 def test_demos_of_other_worlds_are_refused(assets, tmp_path: Path) -> None:

@@ -8,7 +8,7 @@ segments are paired with each other as agent-vs-agent ``query`` pairs. Embedding
 
 Example (takes a few seconds)::
 
-    python -m labeler.sample_store /tmp/prefs.sqlite && dip-rl label --store /tmp/prefs.sqlite
+    python -m dip_core.sample_store /tmp/prefs.sqlite && dip-rl label --store /tmp/prefs.sqlite
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dip_core.env import TreeChopEnv
+from dip_core.env import TreeChopConfig, TreeChopEnv
 from dip_core.expert import TreeChopExpert
 from dip_core.recording import rollout
 from dip_core.store import PreferenceStore, SegmentIn
@@ -96,6 +96,7 @@ def make_sample_store(
         n_auto, n_auto + 2 * n_query, segment_length=segment_length, seed=seed
     )
     with PreferenceStore.open(path) as store:
+        store.set_task(TreeChopConfig().task())
         auto = store.add_auto_pairs(demos, agents[:n_auto])
         ids = store.add_segments(agents[n_auto:])
         query = store.add_pairs(list(zip(ids[0::2], ids[1::2], strict=True)), "query")

@@ -1,0 +1,115 @@
+"""Env families: what an env id alone does not say about a task, filled in per family.
+
+A family matches ids by prefix and supplies action names, the metric's name and success
+threshold, the question people are asked, a scripted expert, how frames are laid out, and the run
+settings that suit its frames (the autoencoder's patch size, the reward model's view). Anything
+unknown falls back to generic defaults, and every field can be set in the run config instead.
+
+To add a family, append a :class:`Family` to ``FAMILIES``; nothing else changes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import re
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from dip_core.task import TaskSpec
+
+
+def _no_kwargs(probe: dict[str, Any], size: int) -> dict[str, Any]:
+    return {}
+
+
+@dataclasses.dataclass(frozen=True)
+class Family:
+    """Defaults for the envs whose id starts with one of ``prefixes``."""
+
+    name: str
+    prefixes: tuple[str, ...] = ()
+    module: str | None = None
+    """The package that registers these ids (imported before ``gym.make``)."""
+    action_names: tuple[str, ...] | None = None
+    metric: str = "return"
+    success_threshold: float | None = None
+    question: str = "Which clip is closer to doing the task well?"
+    expert: str | None = None
+    """``module:Class`` of the scripted expert (``Class.for_env(env, noise=, rng=)``)."""
+    pad_frames: bool = False
+    """Pad smaller frames at the bottom right instead of resizing them (pixel-art tiles)."""
+    make_kwargs: Callable[[dict[str, Any], int], dict[str, Any]] = _no_kwargs
+    """Extra ``gym.make`` kwargs from the probed env facts and the frame size."""
+    patch_size: Callable[[dict[str, Any], int], int] = lambda probe, size: 8
+    """The patch autoencoder's patch side for these frames."""
+
+    def matches(self, env_id: str) -> bool:
+        return any(env_id.startswith(p) for p in self.prefixes)
+
+    def register(self) -> None:
+        """Import the package that registers the family's ids (a clear error if missing)."""
+        if self.module is None:
+            return
+        try:
+            importlib.import_module(self.module)
+        except ImportError as exc:
+            raise ValueError(
+                f"{self.name} envs need the {self.module!r} package: pip install"
+                f" 'dip-rl[{self.name}]'"
+            ) from exc
+
+
+def _minigrid_tile(probe: dict[str, Any], size: int) -> int:
+    width, height = probe.get("grid") or (None, None)
+    return max(1, size // max(width or 8, height or 8))
+
+
+MINIGRID = Family(
+    name="minigrid",
+    prefixes=("MiniGrid-", "BabyAI-"),
+    module="minigrid",
+    action_names=("left", "right", "forward", "pickup", "drop", "toggle", "done"),
+    metric="return",
+    success_threshold=0.1,
+    question="Which clip gets closer to reaching the green goal square?",
+    expert="dip_core.envs.minigrid_expert:MiniGridExpert",
+    pad_frames=True,
+    # The whole grid, one tile per patch: tiles of size // grid px, no view-cone highlight.
+    make_kwargs=lambda probe, size: {"tile_size": _minigrid_tile(probe, size), "highlight": False},
+    patch_size=_minigrid_tile,
+)
+"""MiniGrid and BabyAI: frames are the full grid drawn at ``size // grid`` px per tile (padded
+to ``size``), so each autoencoder patch is one tile. The env's reward is ``1 - 0.9 * steps /
+max_steps`` on reaching the goal and 0 otherwise, so any success scores at least 0.1."""
+
+GENERIC = Family(name="generic")
+
+FAMILIES: tuple[Family, ...] = (MINIGRID,)
+
+
+def family_of(env_id: str) -> Family:
+    """The family of ``env_id`` (``GENERIC`` when none matches)."""
+    for fam in FAMILIES:
+        if fam.matches(env_id):
+            return fam
+    return GENERIC
+
+
+def slug(env_id: str) -> str:
+    """A folder name for an env id: ``MiniGrid-DoorKey-6x6-v0`` -> ``minigrid-doorkey-6x6-v0``."""
+    return re.sub(r"[^a-z0-9]+", "-", env_id.split(":")[-1].lower()).strip("-")
+
+
+def load_expert(task: TaskSpec, env: Any, *, noise: float, rng: np.random.Generator) -> Any:
+    """The task's scripted expert for ``env``; a clear error when the task has none."""
+    if task.expert is None:
+        raise ValueError(
+            f"env {task.env_id!r} has no scripted expert: bring demonstrations instead (dip-rl"
+            " demos import-minari, or a dataset folder in field 'demos')"
+        )
+    module, _, name = task.expert.partition(":")
+    cls = getattr(importlib.import_module(module), name)
+    return cls.for_env(env, noise=noise, rng=rng)
