@@ -1,4 +1,8 @@
-"""TreeChop: random, expert, BC, SAC (task reward), SQIL, DIP-RL and a PPO reference side by side.
+"""TreeChop (or any env, ``--env``): random, expert, BC, SAC (task reward), SQIL, DIP-RL and a PPO
+reference side by side.
+
+Figures are named after the task's metric: ``mean_logs`` on TreeChop, ``mean_return`` on envs
+whose metric is their own return (MiniGrid: ``benchmarks/minigrid.py``).
 
 Two settings (``--worlds``): ``procedural`` (default) trains on worlds drawn from the training
 pool and evaluates on the held-out worlds, never trained on; ``fixed`` is the paper's setting (one
@@ -35,11 +39,12 @@ import numpy as np
 from _common import parse_set, print_json_last, with_overrides
 
 from dip_core.config import INVENTORY_REWARD_VIEW, TrainConfig, load_config
-from dip_core.env import TreeChopConfig, TreeChopEnv
+from dip_core.envs import EnvConfig, env_data, parse_env_kwargs
 from dip_core.evaluate import EvalResult, eval_worlds, evaluate
-from dip_core.expert import TreeChopExpert
 from dip_core.recording import rollout
+from dip_core.registration import TREECHOP_ID
 from dip_core.runs import MetricsLog
+from dip_core.task import TaskSpec
 from dip_core.train_cli import prepare
 from dip_core.trainer import EVAL_KINDS, Trainer, eval_key, worlds_record
 
@@ -51,16 +56,24 @@ NO_TRAINING = ("random", "expert", "bc")
 """Methods without training episodes of their own."""
 
 
-def _eval_summary(evals: dict[str, EvalResult], target: int) -> dict[str, Any]:
+def _eval_summary(evals: dict[str, EvalResult], task: TaskSpec) -> dict[str, Any]:
+    m = task.metric
     return {
-        key: {"mean_logs": r.mean_logs, "max_logs": r.max_logs, "success": r.success_rate(target)}
+        key: {
+            f"mean_{m}": r.mean_return,
+            f"max_{m}": r.max_return,
+            "success": r.success_rate(task.success_threshold),
+        }
         for key, r in evals.items()
     }
 
 
 class _Uniform:
+    def __init__(self, actions: int) -> None:
+        self.actions = actions
+
     def act(self, z, *, greedy, rng):
-        return rng.integers(0, 6, len(z))
+        return rng.integers(0, self.actions, len(z))
 
 
 def random_summary(cfg: TrainConfig) -> dict[str, Any]:
@@ -68,35 +81,37 @@ def random_summary(cfg: TrainConfig) -> dict[str, Any]:
     from dip_core.autoencoder import load_encoder
 
     encoder = load_encoder(cfg.encoder)
+    task = cfg.env.task()
     evals = {
         eval_key(split, greedy): evaluate(
-            _Uniform(), encoder, cfg.env, episodes=cfg.episodes_for(split), greedy=greedy,
+            _Uniform(len(task.action_names)), encoder, cfg.env, episodes=cfg.episodes_for(split), greedy=greedy,
             seed=cfg.seed + 7, split=split,
         )
         for split, greedy in EVAL_KINDS
         if not greedy  # a uniform policy has no greedy action
     }  # fmt: skip
-    return {"method": "random", "seed": cfg.seed} | _eval_summary(evals, cfg.env.logs_target)
+    return {"method": "random", "seed": cfg.seed} | _eval_summary(evals, task)
 
 
 def expert_summary(cfg: TrainConfig, noise: float = 0.1) -> dict[str, Any]:
     """The scripted expert (the demos' policy, noise 0.1) on the evaluation worlds; it reads the
-    world's semantic map, so it is the ceiling of the task, not a learner."""
-    env = TreeChopEnv(cfg.env, semantic_info=True)
+    world's true state (map, positions), so it is the ceiling of the task, not a learner."""
+    env = cfg.env.make(expert=True)
     rng = np.random.default_rng([cfg.seed, 5])
-    expert = TreeChopExpert.for_env(env, noise=noise, rng=rng)
+    expert = cfg.env.make_expert(env, noise=noise, rng=rng)
+    task = cfg.env.task()
     out: dict[str, Any] = {"method": "expert", "seed": cfg.seed}
     for split in ("heldout", "train"):
         worlds = eval_worlds(cfg.env, split, cfg.episodes_for(split), cfg.seed + 7)
         eps = [rollout(env, expert, seed=i, rng=rng, world_seed=w) for i, w in enumerate(worlds)]
-        r = EvalResult(tuple(e.logs for e in eps), tuple(e.length for e in eps), greedy=False)
-        out |= _eval_summary({eval_key(split, False): r}, cfg.env.logs_target)
+        r = EvalResult(tuple(e.ret for e in eps), tuple(e.length for e in eps), greedy=False)
+        out |= _eval_summary({eval_key(split, False): r}, task)
         out[eval_key(split, False)]["mean_steps"] = float(np.mean(r.lengths))
     return out
 
 
-def _task_reward_env(env_cfg: TreeChopConfig):
-    """TreeChop with the task reward as the reward (the PPO reference only)."""
+def _task_reward_env(env_cfg: EnvConfig):
+    """The env with the task reward as the reward (the PPO reference only)."""
     import gymnasium as gym
 
     class TaskRewardEnv(gym.Wrapper):
@@ -104,7 +119,7 @@ def _task_reward_env(env_cfg: TreeChopConfig):
             obs, _, terminated, truncated, info = self.env.step(action)
             return obs, float(info["task_reward"]), terminated, truncated, info
 
-    return TaskRewardEnv(TreeChopEnv(env_cfg))
+    return TaskRewardEnv(env_cfg.make())
 
 
 class _Pixels:
@@ -150,14 +165,19 @@ def ppo_summary(cfg: TrainConfig, run_dir: Path, *, fresh: bool) -> dict[str, An
     shutil.rmtree(run_dir, ignore_errors=True)  # PPO does not resume: start over
     run_dir.mkdir(parents=True)
     metrics = MetricsLog(run_dir / "metrics.jsonl")
-    logs: list[int] = []
+    task = cfg.env.task()
+    logs: list[float] = []
+    running = np.zeros(cfg.num_envs)
 
     class EpisodeLogs(BaseCallback):
         def _on_step(self) -> bool:
-            for done, info in zip(self.locals["dones"], self.locals["infos"], strict=True):
+            infos = self.locals["infos"]
+            running[:] += [float(info["task_reward"]) for info in infos]
+            for i, done in enumerate(self.locals["dones"]):
                 if done:
-                    logs.append(int(info["logs"]))
-                    metrics.write(self.num_timesteps, {"episode/logs": int(info["logs"])})
+                    logs.append(float(running[i]))
+                    metrics.write(self.num_timesteps, {f"episode/{task.metric}": logs[-1]})
+                    running[i] = 0.0
             return True
 
     print(f"training ppo (seed {cfg.seed}) in {run_dir}", flush=True)
@@ -184,11 +204,11 @@ def ppo_summary(cfg: TrainConfig, run_dir: Path, *, fresh: bool) -> dict[str, An
         "method": "ppo",
         "seed": cfg.seed,
         "training_episodes": len(logs),
-        "training_mean_logs": float(np.mean(logs)) if logs else 0.0,
-        "training_max_logs": max(logs) if logs else 0,
+        f"training_mean_{task.metric}": float(np.mean(logs)) if logs else 0.0,
+        f"training_max_{task.metric}": max(logs) if logs else 0.0,
         "worlds": worlds_record(cfg.env),
         "seconds": round(seconds, 1),
-    } | _eval_summary(evals, cfg.env.logs_target)
+    } | _eval_summary(evals, task)
     summary_path.write_text(json.dumps(summary | {"config": cfg.model_dump(mode="json")}))
     return summary
 
@@ -219,15 +239,16 @@ def run_one(cfg: TrainConfig, run_dir: Path, *, fresh: bool) -> dict[str, Any]:
     return json.loads(summary.read_text())
 
 
-def learning_curve(run_dir: Path, grid: np.ndarray, smooth: int) -> np.ndarray:
-    """Logs per training episode, trailing mean over ``smooth`` episodes, on ``grid`` env steps
-    (NaN until ``smooth`` episodes ended: the first episodes to end are the early successes, so a
-    mean over fewer is biased upwards)."""
-    rows = [r for r in MetricsLog.read(run_dir / "metrics.jsonl") if "episode/logs" in r]
+def learning_curve(run_dir: Path, grid: np.ndarray, smooth: int, metric: str) -> np.ndarray:
+    """The metric per training episode, trailing mean over ``smooth`` episodes, on ``grid`` env
+    steps (NaN until ``smooth`` episodes ended: the first episodes to end are the early
+    successes, so a mean over fewer is biased upwards)."""
+    key = f"episode/{metric}"
+    rows = [r for r in MetricsLog.read(run_dir / "metrics.jsonl") if key in r]
     if len(rows) < smooth:
         return np.full(len(grid), np.nan)
     step = np.array([r["step"] for r in rows], float)
-    logs = np.array([r["episode/logs"] for r in rows], float)
+    logs = np.array([r[key] for r in rows], float)
     cs = np.concatenate([[0.0], np.cumsum(logs)])
     idx = np.arange(1, len(logs) + 1)
     lo = np.maximum(idx - smooth, 0)
@@ -242,25 +263,25 @@ def _mean(values: list[float | None]) -> float | None:
     return float(np.mean(vals)) if vals else None
 
 
-def aggregate(summaries: list[dict[str, Any]]) -> dict[str, Any]:
-    """Mean over seeds of a method's figures, with the per-seed values of the evaluations."""
+def aggregate(summaries: list[dict[str, Any]], m: str) -> dict[str, Any]:
+    """Mean over seeds of a method's figures (metric ``m``), with the per-seed evaluations."""
     trains = summaries[0]["method"] not in NO_TRAINING
 
-    def per_seed(name: str, key: str = "mean_logs") -> list[float | None]:
+    def per_seed(name: str, key: str = f"mean_{m}") -> list[float | None]:
         return [(s.get(name) or {}).get(key) for s in summaries]
 
     out: dict[str, Any] = {
         "seeds": len(summaries),
         "training_episodes": _mean([s["training_episodes"] for s in summaries]) if trains else None,
-        "max_logs": _mean([s["training_max_logs"] for s in summaries]) if trains else None,
-        "mean_logs": _mean([s["training_mean_logs"] for s in summaries]) if trains else None,
+        f"max_{m}": _mean([s[f"training_max_{m}"] for s in summaries]) if trains else None,
+        f"mean_{m}": _mean([s[f"training_mean_{m}"] for s in summaries]) if trains else None,
     }
     for split, greedy in EVAL_KINDS:
         name = eval_key(split, greedy)
         short = name.removeprefix("eval_")
-        out[f"{short}_mean_logs"] = _mean(per_seed(name))
+        out[f"{short}_mean_{m}"] = _mean(per_seed(name))
         out[f"{short}_success"] = _mean(per_seed(name, "success"))
-        out[f"{short}_mean_logs_per_seed"] = per_seed(name)
+        out[f"{short}_mean_{m}_per_seed"] = per_seed(name)
     out["seconds"] = _mean([s.get("seconds") for s in summaries])
     out["per_seed"] = summaries
     return out
@@ -272,28 +293,31 @@ def _cell(value: float | None, pct: float | None = None, fmt: str = ".2f") -> st
     return f"{value:{fmt}}" + (f" ({pct:.0f}%)" if pct is not None else "")
 
 
-def _eval_cell(f: dict[str, Any], key: str) -> str:
-    v, rate = f.get(f"{key}_mean_logs"), f.get(f"{key}_success")
+def _eval_cell(f: dict[str, Any], key: str, m: str) -> str:
+    v, rate = f.get(f"{key}_mean_{m}"), f.get(f"{key}_success")
     return "-" if v is None else f"{v:.2f} [{100 * (rate or 0):.0f}%]"
 
 
-def print_table(results: dict[str, dict[str, Any]], steps: int, worlds: str) -> None:
+def print_table(
+    results: dict[str, dict[str, Any]], steps: int, worlds: str, task: TaskSpec
+) -> None:
     held = "held-out"  # the fixed setting is judged on the held-out worlds too
-    print(f"\nTreeChop ({worlds} worlds), {steps} env steps per run; means over seeds")
+    m = task.metric
+    print(f"\n{task.env_id} ({worlds} worlds), {steps} env steps per run; means over seeds")
     head = (f"{'method':<18} {'seeds':>5} {held + ' sampled':>20} {'greedy':>12}"
-            f" {'train world' + ('s' if worlds == 'procedural' else ''):>13} {'logs/ep (train)':>16} {'time s':>7}  {held} sampled per seed")  # fmt: skip
+            f" {'train world' + ('s' if worlds == 'procedural' else ''):>13} {m + '/ep (train)':>16} {'time s':>7}  {held} sampled per seed")  # fmt: skip
     print(head)
     print("-" * len(head))
     for method, f in results.items():
         seeds = ", ".join("-" if v is None else f"{v:.2f}"
-                          for v in f["heldout_sampled_mean_logs_per_seed"])  # fmt: skip
+                          for v in f[f"heldout_sampled_mean_{m}_per_seed"])  # fmt: skip
         print(
-            f"{LABELS[method]:<18} {f['seeds']:>5} {_eval_cell(f, 'heldout_sampled'):>20}"
-            f" {_eval_cell(f, 'heldout_greedy'):>12} {_eval_cell(f, 'train_sampled'):>13}"
-            f" {_cell(f['mean_logs']):>16} {_cell(f['seconds'], fmt='.0f'):>7}  {seeds}"
+            f"{LABELS[method]:<18} {f['seeds']:>5} {_eval_cell(f, 'heldout_sampled', m):>20}"
+            f" {_eval_cell(f, 'heldout_greedy', m):>12} {_eval_cell(f, 'train_sampled', m):>13}"
+            f" {_cell(f[f'mean_{m}']):>16} {_cell(f['seconds'], fmt='.0f'):>7}  {seeds}"
         )
-    print("mean logs [share of episodes reaching 4 logs]; train worlds: sampled actions;"
-          " random, expert and BC have no training episodes")  # fmt: skip
+    print(f"mean {m} [share of episodes reaching {task.success_threshold:g}]; train worlds:"
+          " sampled actions; random, expert and BC have no training episodes")  # fmt: skip
 
 
 def plot_curves(
@@ -302,6 +326,7 @@ def plot_curves(
     results: dict[str, Any],
     path: Path,
     smooth: int,
+    task: TaskSpec,
 ) -> Path:
     """One line per method (mean over seeds, band = min..max), expert and BC as levels."""
     import matplotlib
@@ -319,16 +344,18 @@ def plot_curves(
         if len(per_seed) > 1:
             ax.fill_between(grid, lo, hi, color=line.get_color(), alpha=0.15)
     for method, style in (("expert", "--"), ("bc", ":"), ("random", "-.")):
-        level = (results.get(method) or {}).get("heldout_sampled_mean_logs")
+        level = (results.get(method) or {}).get(f"heldout_sampled_mean_{task.metric}")
         if level is not None:
             ax.axhline(level, ls=style, c="k" if method == "expert" else "tab:gray", lw=1.2,
                        label=f"{LABELS[method]} (held-out eval, sampled)")  # fmt: skip
     ax.set_xlabel("env step")
-    ax.set_ylabel(f"logs per training episode (mean of last {smooth} episodes)")
-    ax.set_ylim(0, 4.3)
+    ax.set_ylabel(f"{task.metric} per training episode (mean of last {smooth} episodes)")
+    top = 4.3 if task.metric == "logs" else 1.05 * max(1.0, task.success_threshold)
+    ax.set_ylim(0, top)
     ax.set_xlim(0, grid[-1])
     seeds = max((len(c) for c in curves.values()), default=0)
-    ax.set_title(f"TreeChop learning curves (mean over {seeds} seed{'s' if seeds != 1 else ''})")
+    name = "TreeChop" if task.env_id == TREECHOP_ID else task.env_id
+    ax.set_title(f"{name} learning curves (mean over {seeds} seed{'s' if seeds != 1 else ''})")
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
@@ -339,10 +366,13 @@ def plot_curves(
 
 def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default=TREECHOP_ID, help="Gymnasium env id (default TreeChop)")
+    p.add_argument("--env-kwargs", default=None, metavar="JSON", help="the env's kwargs")
     p.add_argument("--steps", type=int, default=40_000, help="env steps per run (not BC)")
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--methods", default=",".join(METHODS), help=f"comma list of {METHODS}")
-    p.add_argument("--worlds", choices=("procedural", "fixed"), default="procedural")
+    p.add_argument("--worlds", choices=("procedural", "fixed"), default="procedural",
+                   help="TreeChop only")  # fmt: skip
     p.add_argument("--eval-episodes", type=int, default=100,
                    help="held-out episodes of each of sampled and greedy (one per world)")  # fmt: skip
     p.add_argument("--eval-train-episodes", type=int, default=20)
@@ -367,9 +397,11 @@ def _base_config(args: argparse.Namespace) -> TrainConfig:
         "total_steps": args.steps,
         "eval_episodes": args.eval_episodes,
         "eval_train_episodes": args.eval_train_episodes,
-        "env.worlds": args.worlds,
     }
-    if args.worlds == "fixed":  # the paper's world has demos and an encoder of its own
+    treechop = args.env == TREECHOP_ID
+    if treechop:
+        overrides["env.worlds"] = args.worlds
+    if treechop and args.worlds == "fixed":  # the paper's world has demos and an encoder of its own
         overrides["demos"] = "datasets/treechop_demos_fixed"
         overrides["encoder"] = "runs/autoencoder-fixed"
         overrides["env.max_steps"] = 250  # the time limit of the fixed-world table
@@ -380,12 +412,17 @@ def _base_config(args: argparse.Namespace) -> TrainConfig:
         overrides["encoder"] = args.encoder
     if args.ae_steps is not None:
         overrides["ae.steps"] = args.ae_steps
-    return with_overrides(TrainConfig(), overrides | parse_set(args.set))
+    base = TrainConfig.model_validate(
+        {"env": env_data(args.env, parse_env_kwargs(args.env_kwargs))}
+    )
+    return with_overrides(base, overrides | parse_set(args.set))
 
 
 def main() -> None:
     args = _parse_args()
     base = _base_config(args)
+    task = base.env.task()
+    m = task.metric
     prepare(base)
     args.out.mkdir(parents=True, exist_ok=True)
     grid = np.linspace(0, args.steps, 200)
@@ -405,14 +442,16 @@ def main() -> None:
                 summaries.append(ppo_summary(cfg, run_dir, fresh=args.fresh))
             else:
                 summaries.append(run_one(cfg, run_dir, fresh=args.fresh))
-        results[method] = aggregate(summaries)
+        results[method] = aggregate(summaries, m)
         if method not in NO_TRAINING:
             runs = [args.out / f"{method}-s{s}" for s in range(args.seeds)]
-            curves[method] = np.stack([learning_curve(r, grid, args.smooth) for r in runs])
-    print_table(results, args.steps, args.worlds)
-    png = plot_curves(curves, grid, results, args.out / "learning_curves.png", args.smooth)
+            curves[method] = np.stack([learning_curve(r, grid, args.smooth, m) for r in runs])
+    setting = "procedural" if base.env.procedural else "fixed"
+    print_table(results, args.steps, setting, task)
+    png = plot_curves(curves, grid, results, args.out / "learning_curves.png", args.smooth, task)
     payload = {
-        "benchmark": "treechop",
+        "benchmark": "treechop" if args.env == TREECHOP_ID else args.env,
+        "metric": m,
         "steps": args.steps,
         "seeds": args.seeds,
         "worlds": worlds_record(base.env),
