@@ -2,7 +2,7 @@
 reference side by side.
 
 Figures are named after the task's metric: ``mean_logs`` on TreeChop, ``mean_return`` on envs
-whose metric is their own return (MiniGrid: ``benchmarks/minigrid.py``).
+whose metric is their own return (MiniGrid: ``benchmarks/minigrid_doorkey.py``).
 
 Two settings (``--worlds``): ``procedural`` (default) trains on worlds drawn from the training
 pool and evaluates on the held-out worlds, never trained on; ``fixed`` is the paper's setting (one

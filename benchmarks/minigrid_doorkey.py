@@ -7,11 +7,13 @@ defaults: ``MiniGrid-DoorKey-6x6-v0`` with a 100-step time limit, trained on lay
 goal, else 0), so the JSON keys are ``heldout_sampled_mean_return`` and friends; an episode
 succeeds at 0.1 (any success scores at least that).
 
-    python benchmarks/minigrid.py                       # defaults: 20k steps, 3 seeds
-    python benchmarks/minigrid.py --steps 3000 --seeds 1 --eval-episodes 10   # smoke run
+    python benchmarks/minigrid_doorkey.py                       # defaults: 20k steps, 3 seeds
+    python benchmarks/minigrid_doorkey.py --steps 3000 --seeds 1 --eval-episodes 10   # smoke run
 """
 
 from __future__ import annotations
+
+# Not named minigrid.py: this folder is first on sys.path and would shadow the package.
 
 import sys
 
