@@ -14,7 +14,6 @@ succeeds at 0.1 (any success scores at least that).
 from __future__ import annotations
 
 # Not named minigrid.py: this folder is first on sys.path and would shadow the package.
-
 import sys
 
 from treechop import main

@@ -10,20 +10,27 @@ import json
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from dip_core.autoencoder import AEConfig
 from dip_core.demos import write_atomic
 from dip_core.env import TreeChopConfig
 from dip_core.envs import EnvConfig
 from dip_core.envs.families import slug
+from dip_core.methods import Method, method
 from dip_core.registration import TREECHOP_ID
 from dip_core.reward_model import PatchWindow, RewardConfig
 from dip_core.sac import SACConfig
 from dip_core.teacher import TeacherConfig
 from dip_core.validation import describe
 
-Method = Literal["dip", "sqil", "sac", "bc"]
 TREECHOP_REWARD_VIEW = (
     PatchWindow(rows=(2, 5), cols=(3, 6)),
     PatchWindow(rows=(7, 8), cols=(5, 6)),
@@ -87,8 +94,9 @@ class TrainConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    method: Method = "dip"
-    """dip: DIP-RL; sqil: demo 1 / agent 0; sac: task reward (the only one that sees it); bc."""
+    method: str = "dip"
+    """A method of :mod:`dip_core.methods`: dip (DIP-RL), sqil (demo 1 / agent 0), sac (task
+    reward: the only one that sees it) or bc."""
     seed: int = 0
     total_steps: int = Field(20_000, ge=1)
     """Env steps of training (BC: gradient steps are ``bc_steps`` instead). On procedural worlds
@@ -196,9 +204,20 @@ class TrainConfig(BaseModel):
                 data[name] = {**default.model_dump(), **given}
         return data
 
+    @field_validator("method")
+    @classmethod
+    def _known_method(cls, name: str) -> str:
+        method(name)  # a clear error naming the known methods
+        return name
+
+    @property
+    def algo(self) -> Method:
+        """The method's record (what it learns from)."""
+        return method(self.method)
+
     @property
     def uses_demos(self) -> bool:
-        return self.method in ("dip", "sqil", "bc")
+        return self.algo.uses_demos
 
     def episodes_for(self, split: Literal["train", "heldout"]) -> int:
         """Final-evaluation episodes of each kind on ``split``'s worlds."""
@@ -206,7 +225,7 @@ class TrainConfig(BaseModel):
 
     @property
     def effective_demo_fraction(self) -> float:
-        return 0.0 if self.method == "sac" else self.demo_fraction
+        return self.demo_fraction if self.algo.mixes_demos else 0.0
 
 
 def _patch_size(env: dict[str, Any]) -> int:

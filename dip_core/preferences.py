@@ -41,7 +41,6 @@ from dip_core.diagnostics import (
 from dip_core.replay import DemoBuffer, EmbeddingReplay
 from dip_core.reward_model import PreferencePairs, RewardModel, train_reward
 from dip_core.store import PreferenceData, PreferenceStore, SegmentIn
-from dip_core.teacher import answerable_pairs
 
 DIAGNOSTIC_HOLDOUT = 0.1
 """Share of demo episodes and replay ranges (a fixed hash of their names) never trained on: every
@@ -388,8 +387,8 @@ class PreferenceRounds:
 
     def _set_query_priorities(self) -> None:
         """Pending agent-vs-agent queries: the ones the ensemble disagrees on go first."""
-        pending = answerable_pairs(self.store, "teacher")
-        pending = [p for p in pending if p.kind == "query"]
+        ids = self.store.answerable("teacher", kinds=("query",))  # anyone may still answer
+        pending = self.store.pairs(ids) if ids else []
         if not pending:
             return
         left = [self.store.segment(p.left_id) for p in pending]

@@ -14,17 +14,21 @@ from typing import Literal
 from dip_core.store_reads import PRECEDENCE
 from dip_core.store_records import CHOICES, Query, StoreError, check_choice
 
-_NEXT_PAIR_SQL = """
+_ELIGIBLE_SQL = """
 SELECT p.id FROM pairs AS p
-WHERE p.kind IN ({kinds}){with_clips}
-  AND NOT EXISTS (SELECT 1 FROM leases AS le WHERE le.pair_id = p.id)
+WHERE p.kind IN ({kinds}){with_clips}{one_pair}
+  AND NOT EXISTS (
+      SELECT 1 FROM leases AS le
+      WHERE le.pair_id = p.id AND le.expires_at > :now AND le.labeler != :me)
   AND NOT EXISTS (
       SELECT 1 FROM live_labels AS l
       WHERE l.pair_id = p.id AND l.source IN ('human', 'teacher')
         AND (l.choice != 'skip' OR l.labeler = :me))
 ORDER BY p.priority DESC, p.id
-LIMIT 1
-"""
+{limit}"""
+"""THE rule of who may be given a pair (people and simulated teachers alike): it is of a kind
+the caller asks for, nobody holds a lease on it, nobody holds a live answer on it, and the caller
+has not skipped it. Every way to lease a pair goes through this one query."""
 _WITH_CLIPS = """
   AND EXISTS (SELECT 1 FROM clips AS c WHERE c.segment_id = p.left_id)
   AND EXISTS (SELECT 1 FROM clips AS c WHERE c.segment_id = p.right_id)"""
@@ -33,6 +37,24 @@ _TIERS: tuple[tuple[Literal["pending", "review"], str], ...] = (
     ("review", "'auto'"),
 )
 _PERSON_SOURCES = ("human", "teacher")
+
+
+def _kinds_sql(kinds: tuple[str, ...]) -> str:
+    allowed = ("query", "added", "auto")
+    if not kinds or any(k not in allowed for k in kinds):
+        raise StoreError(f"pair kinds must be some of {allowed}, got {kinds!r}")
+    return ", ".join(f"'{k}'" for k in kinds)
+
+
+def _eligible(
+    kinds: str, with_clips: bool, *, one_pair: bool = False, limit: int | None = None
+) -> str:
+    return _ELIGIBLE_SQL.format(
+        kinds=kinds,
+        with_clips=_WITH_CLIPS if with_clips else "",
+        one_pair="\n  AND p.id = :pair" if one_pair else "",
+        limit="" if limit is None else f"LIMIT {int(limit)}",
+    )
 
 
 def _check_labeler(labeler_id: object) -> str:
@@ -66,7 +88,11 @@ class LabelQueue:
         leased = self._write(lambda: self._acquire(labeler_id, lease_seconds, with_clips))
         if leased is None:
             return None
-        pair_id, tier, now = leased
+        pair_id, _, now = leased
+        return self._query(pair_id, labeler_id, now, lease_seconds)
+
+    def _query(self, pair_id: int, labeler_id: str, now: float, lease_seconds: float) -> Query:
+        """The leased pair with both segments (and clips) as a :class:`Query`."""
         with self.snapshot():
             pair = self._load_pairs([pair_id])[0]
             left = self._load_segment(pair.left_id, True)
@@ -79,7 +105,7 @@ class LabelQueue:
             auto_choice=pair.auto_choice,
             demo_side=pair.demo_side,
             priority=pair.priority,
-            tier=tier,
+            tier="review" if pair.kind == "auto" else "pending",
             labeler_id=labeler_id,
             leased_at=now,
             lease_expires=now + lease_seconds,
@@ -104,8 +130,9 @@ class LabelQueue:
             return held[0], "review" if held[1] == "auto" else "pending", now
         conn.execute("DELETE FROM leases WHERE labeler = ?", (labeler_id,))
         for tier, kinds in _TIERS:
-            sql = _NEXT_PAIR_SQL.format(kinds=kinds, with_clips=_WITH_CLIPS if with_clips else "")
-            row = conn.execute(sql, {"me": labeler_id}).fetchone()
+            row = conn.execute(
+                _eligible(kinds, with_clips, limit=1), {"me": labeler_id, "now": now}
+            ).fetchone()
             if row is not None:
                 conn.execute(
                     "INSERT INTO leases (pair_id, labeler, leased_at, expires_at)"
@@ -114,6 +141,50 @@ class LabelQueue:
                 )
                 return row[0], tier, now
         return None
+
+    def answerable(
+        self, labeler_id: str, *, kinds: tuple[str, ...] = ("query", "added")
+    ) -> list[int]:
+        """Ids of the pairs ``labeler_id`` may be given now (the queue's rule), best first.
+
+        A scripted label source (the simulated teacher) picks among these in its own order and
+        takes each with :meth:`lease`, as the queue would.
+        """
+        _check_labeler(labeler_id)
+        sql = _eligible(_kinds_sql(kinds), False)
+        rows = self._read(
+            lambda: self._conn.execute(sql, {"me": labeler_id, "now": time.time()}).fetchall()
+        )
+        return [int(r[0]) for r in rows]
+
+    def lease(self, pair_id: int, labeler_id: str, lease_seconds: float = 120.0) -> Query | None:
+        """Lease pair ``pair_id`` to ``labeler_id`` if the queue's rule lets them have it now
+        (``None`` otherwise: someone holds it or answered it). Drops the labeler's other lease."""
+        _check_labeler(labeler_id)
+        lease_seconds = _check_seconds(lease_seconds, "lease_seconds")
+
+        def txn() -> float | None:
+            now = time.time()
+            conn = self._conn
+            conn.execute("DELETE FROM leases WHERE expires_at <= ?", (now,))
+            conn.execute("DELETE FROM leases WHERE labeler = ?", (labeler_id,))
+            kinds = _kinds_sql(("query", "added", "auto"))
+            row = conn.execute(
+                _eligible(kinds, False, one_pair=True, limit=1),
+                {"me": labeler_id, "now": now, "pair": int(pair_id)},
+            ).fetchone()
+            if row is None:
+                return None
+            conn.execute(
+                "INSERT INTO leases (pair_id, labeler, leased_at, expires_at) VALUES (?, ?, ?, ?)",
+                (int(pair_id), labeler_id, now, now + lease_seconds),
+            )
+            return now
+
+        now = self._write(txn)
+        if now is None:
+            return None
+        return self._query(int(pair_id), labeler_id, now, lease_seconds)
 
     def _answered_by(self, pair_id: int, labeler_id: str) -> bool:
         row = self._conn.execute(

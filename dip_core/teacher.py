@@ -57,14 +57,13 @@ from __future__ import annotations
 
 import logging
 import math
-import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Literal
 
 import numpy as np
 import pydantic
 
-from dip_core.store import LabelRecord, PairRecord, PreferenceStore, Segment, StoreError
+from dip_core.store import PairRecord, PreferenceStore, Segment
 
 logger = logging.getLogger(__name__)
 
@@ -219,28 +218,11 @@ def choose(
 # ----------------------------------------------------------------------------- store side
 
 
-def has_live_human_label(history: Sequence[LabelRecord]) -> bool:
-    """Whether a person (source ``human``) answered the pair, skips included, and did not undo it."""
-    return any(r.kind == "label" and r.source == "human" and not r.undone for r in history)
-
-
-def _answerable(history: Sequence[LabelRecord], labeler_id: str) -> bool:
-    for r in history:
-        if r.kind != "label" or r.undone:
-            continue
-        if r.source == "human" or r.labeler == labeler_id:
-            return False
-        if r.source == "teacher" and r.choice != "skip":
-            return False  # another teacher answered it: the queue would not serve it either
-    return True
-
-
 def answerable_pairs(store: PreferenceStore, labeler_id: str) -> list[PairRecord]:
-    """Pending pairs a teacher may answer, by id: ``query``/``added`` pairs without a live human
-    label, a live answer of this labeler, or a live non-skip answer of another teacher."""
-    pending = [p for p in store.pairs() if p.kind in PENDING_KINDS]
-    histories = store.histories([p.id for p in pending]) if pending else {}
-    return [p for p in pending if _answerable(histories.get(p.id, []), labeler_id)]
+    """Pending agent-vs-agent pairs ``labeler_id`` may answer now: the queue's own rule
+    (``PreferenceStore.answerable``), so a teacher and a person are never both given a pair."""
+    ids = store.answerable(labeler_id, kinds=PENDING_KINDS)
+    return store.pairs(ids) if ids else []
 
 
 class SimulatedTeacher:
@@ -322,25 +304,25 @@ class SimulatedTeacher:
         return label_ids
 
     def _answer(self, store: PreferenceStore, pair: PairRecord) -> int | None:
-        """Label one pair; ``None`` if a person answered or holds it meanwhile."""
-        if has_live_human_label(store.history(pair.id)):
+        """Label one pair through the queue, as a person does: lease it, look, answer. ``None``
+        if the queue no longer gives it to this teacher (a person took or answered it)."""
+        query = store.lease(pair.id, self.labeler_id, lease_seconds=60.0)
+        if query is None:
             return None
-        shown_at = time.time()
-        left = self._rewards(store.segment(pair.left_id), pair)
-        right = self._rewards(store.segment(pair.right_id), pair)
-        choice = str(scripted_labels(self.cfg, left[None], right[None], self._rng)[0])
         try:
+            left = self._rewards(query.left, pair)
+            right = self._rewards(query.right, pair)
+            choice = str(scripted_labels(self.cfg, left[None], right[None], self._rng)[0])
             return store.submit_label(
                 pair.id,
                 choice,
                 source="teacher",
                 labeler_id=self.labeler_id,
-                shown_at=shown_at,
-                require_lease=False,
+                shown_at=query.leased_at,
             )
-        except StoreError as err:  # leased to a person right now: leave it to them
-            logger.debug("teacher %s skipped pair %d: %s", self.labeler_id, pair.id, err)
-            return None
+        except BaseException:
+            store.release(self.labeler_id)
+            raise
 
     def _rewards(self, seg: Segment, pair: PairRecord) -> np.ndarray:
         """Per-step rewards (L,) for a myopic teacher, else the segment return as shape (1,)."""

@@ -17,13 +17,19 @@ from pydantic import ValidationError
 
 from dip_core.config import TrainConfig, load_config
 from dip_core.envs import add_env_arguments, env_data, parse_env_kwargs
+from dip_core.methods import METHODS
 from dip_core.registration import TREECHOP_ID
 from dip_core.validation import describe
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     train = subparsers.add_parser("train", help="train DIP-RL or a baseline (the main job)")
-    train.add_argument("--method", choices=("dip", "sqil", "sac", "bc"), default=None)
+    train.add_argument(
+        "--method",
+        choices=tuple(METHODS),
+        default=None,
+        help="; ".join(f"{m.name}: {m.summary}" for m in METHODS.values()) + " (default dip)",
+    )
     add_env_arguments(train)
     train.add_argument("--steps", type=int, default=None, help="env steps (default 20000)")
     train.add_argument("--seed", type=int, default=None)
@@ -131,8 +137,9 @@ def _train(args: argparse.Namespace) -> int:
     else:
         cfg = build_config(args)
         run_dir = args.run_dir or Path("runs") / f"{cfg.method}-{time.strftime('%Y%m%d-%H%M%S')}"
-    if args.labeler and cfg.method != "dip":
-        raise ValueError("--labeler needs --method dip (only DIP-RL learns from preferences)")
+    if args.labeler and not cfg.algo.learns_reward:
+        learners = [m.name for m in METHODS.values() if m.learns_reward]
+        raise ValueError(f"--labeler needs a method that learns from preferences: {learners}")
     prepare(cfg)
     trainer = Trainer(cfg, run_dir, progress=not args.quiet)
     server = None
@@ -189,10 +196,10 @@ def format_summary(s: dict, cfg: TrainConfig) -> str:
         f"{held.stop - 1}; sampled is the policy's way of acting)",
         f"  training worlds   : {row('train')}",
         f"  outputs           : {run}/ (config.json, metrics.jsonl, summary.json, checkpoints/"
-        + (", store.sqlite" if cfg.method == "dip" else "")
+        + (", store.sqlite" if cfg.algo.learns_reward else "")
         + ")",
     ]
-    if cfg.method == "dip":
+    if cfg.algo.learns_reward:
         lines.append(f"  label it          : dip-rl label --store {run}/store.sqlite")
         lines.append(f"  export prefs      : dip-rl export {run}/store.sqlite --format jsonl OUT")
     return "\n".join(lines)

@@ -31,13 +31,10 @@ from dip_core.demos import DatasetError, check_demo_worlds, load_dataset, load_m
 from dip_core.envs import EnvConfig
 from dip_core.evaluate import EvalResult, evaluate
 from dip_core.mixing import (
-    env_reward,
-    model_reward,
     refresh_rewards,
     relabel,
     rewards_of,
     sample_mixed,
-    sqil_reward,
 )
 from dip_core.preferences import PreferenceRounds
 from dip_core.replay import DemoBuffer, EmbeddingReplay
@@ -233,13 +230,6 @@ class Trainer:
                 step_rewards=self._step_rewards,
             )
 
-    def _reward_fn(self):
-        method = self.cfg.method
-        if method == "dip":
-            # Stored per transition and kept current by _reward_round; 0 before the first round.
-            return model_reward
-        return {"sqil": sqil_reward, "sac": env_reward}[method]
-
     # ------------------------------------------------------------------ main entry
     def train(self, *, resume: bool = False) -> TrainResult:
         t0 = time.time()
@@ -256,13 +246,13 @@ class Trainer:
                 f"{self.run.root}: this run is finished (summary.json is written); nothing to "
                 "resume. Read its summary.json, or start a new run with another --run-dir"
             )
-        if self.cfg.method == "dip":
+        if self.cfg.algo.learns_reward:
             self._open_store()
         if resume:
             self._load_checkpoint()
         self.metrics = MetricsLog(self.run.metrics)
         try:
-            if self.cfg.method == "bc":
+            if not self.cfg.algo.env_loop:
                 self._train_bc()
             else:
                 self._loop()
@@ -270,7 +260,7 @@ class Trainer:
             result = self._finish(time.time() - t0)
         finally:
             self.metrics.close()
-            if self.cfg.method == "dip":
+            if self.cfg.algo.learns_reward:
                 self.store.close()
         return result
 
@@ -444,12 +434,13 @@ class Trainer:
             return
         start = max(prev_step, cfg.learning_starts)
         updates = new_step // cfg.update_every - start // cfg.update_every
-        reward_fn = self._reward_fn()
+        reward_fn = cfg.algo.reward
+        assert reward_fn is not None, f"{cfg.method} makes no SAC updates"
         frac = cfg.effective_demo_fraction
         for _ in range(updates):
             mixed = sample_mixed(self.replay, self.demos, cfg.sac.batch_size, frac, self.rng)
             batch = relabel(mixed, reward_fn)
-            if cfg.bootstrap_terminal and cfg.method in ("dip", "sqil"):
+            if cfg.bootstrap_terminal and cfg.algo.imitation:
                 batch = dataclasses.replace(batch, done=torch.zeros_like(batch.done))
             self._update_metrics.append(self.agent.update(batch))
         if len(self._update_metrics) >= 100:

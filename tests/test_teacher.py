@@ -204,7 +204,7 @@ def teacher_labels(store: PreferenceStore, pair_id: int) -> list[str]:
     return [r.choice for r in store.history(pair_id) if r.source == "teacher"]
 
 
-def test_teacher_never_answers_a_pair_a_person_answered(store):
+def test_teacher_goes_through_the_queue_like_a_person(store):
     pairs = add_queries(store, [(3.0, 1.0), (2.0, 0.0), (0.0, 1.0), (1.0, 2.0), (0.0, 0.0)])
     lease = store.next_query("bob")  # a person looking at the first pair right now
     assert lease is not None and lease.pair_id == pairs[0]
@@ -217,13 +217,19 @@ def test_teacher_never_answers_a_pair_a_person_answered(store):
     cfg = make_teacher("oracle", labels_per_1000_steps=1000)
     teacher = SimulatedTeacher(cfg, np.random.default_rng())
     label_ids = teacher.maybe_label(store, env_step=100)
-    assert teacher_labels(store, pairs[0]) == []  # leased to bob: refused by the store
-    assert teacher_labels(store, pairs[1]) == [] and teacher_labels(store, pairs[2]) == []
+    assert teacher_labels(store, pairs[0]) == []  # leased to bob: the queue does not give it
+    assert teacher_labels(store, pairs[1]) == []  # alice answered it
+    # alice skipped pairs[2]: as for any other person, the queue gives it to the teacher.
+    assert teacher_labels(store, pairs[2]) == ["right"]
     assert teacher_labels(store, pairs[3]) == ["right"]
     assert teacher_labels(store, pairs[4]) in (["left"], ["right"])  # a coin on the tie
-    assert len(label_ids) == 2
+    assert len(label_ids) == 3
     assert store.pair(pairs[1]).effective.source == "human"
+    assert answerable_pairs(store, teacher.labeler_id) == []  # pairs[0] is still bob's
+    assert store.answerable("carol") == [], "the teacher's answers close the pairs to people"
+    store.release("bob")
     assert [p.id for p in answerable_pairs(store, teacher.labeler_id)] == [pairs[0]]
+    assert store.next_query("bob").pair_id == pairs[0], "queue and teacher see one rule"
 
 
 def test_teacher_answers_only_pending_pairs(store):

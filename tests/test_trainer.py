@@ -440,4 +440,7 @@ def test_train_serves_the_labeler_from_the_training_process(assets, tmp_path: Pa
     with pytest.raises(OSError):  # the run's labeler ends with the run
         urllib.request.urlopen(url, timeout=5)
     bad = subprocess.run(_cli(*args, "--method", "sqil"), capture_output=True, text=True)
-    assert bad.returncode == 2 and "--labeler needs --method dip" in bad.stderr
+    assert (
+        bad.returncode == 2
+        and "--labeler needs a method that learns from preferences" in bad.stderr
+    )
