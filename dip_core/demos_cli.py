@@ -172,12 +172,13 @@ def summary_table(ds: DemoDataset) -> str:
     m = ds.manifest
     lines = [
         f"{ds.root}  kind={m.kind}  env={m.env_id}  frames={m.obs_shape}  episodes={len(m.episodes)}",
-        f"{'episode':>7} {'world':>8} {'steps':>6} {'logs':>5} {'success':>8}  source",
+        f"{'episode':>7} {'world':>8} {'steps':>6} {'return':>7} {'success':>8}  source",
     ]
     for e in m.episodes:
         world = "-" if e.world_seed is None else str(e.world_seed)
+        ret = e.logs if e.task_return is None else e.task_return
         lines.append(
-            f"{e.index:>7} {world:>8} {e.length:>6} {e.logs:>5} {e.success!s:>8}  {e.source}"
+            f"{e.index:>7} {world:>8} {e.length:>6} {ret:>7.3g} {e.success!s:>8}  {e.source}"
         )
     if m.episodes:
         lengths = np.array([e.length for e in m.episodes])

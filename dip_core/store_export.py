@@ -133,6 +133,7 @@ def export_store(
         histories = store.histories()
         segments = [store.segment(i, with_clip=True) for i in store.segment_ids()]
         stats = store.stats()
+        task = store.task()
     seg_rows = _segment_rows(segments)
     pair_rows = [_pair_row(p, histories.get(p.id, []), seg_rows) for p in pairs]
     _write_arrays(out, segments, seg_rows)
@@ -146,6 +147,7 @@ def export_store(
         exported_at=time.time(),
         source_store=str(Path(store_path).resolve()),
         counts={"pairs": stats.pairs, "segments": stats.segments, "clips": stats.clips},
+        task=task,
     )
     (out / INFO_FILE).write_text(info.model_dump_json(indent=2) + "\n")
     summary = ExportSummary.of(out, stats)
@@ -296,6 +298,8 @@ def import_export(
     try:
         with PreferenceStore.open(tmp, clip_cap_bytes=clip_cap_bytes) as store:
             store.restore(segments, pairs, labels)
+            if info.task is not None:
+                store.set_task(info.task)
             summary = ExportSummary.of(dest, store.stats())
         os.replace(tmp, dest)
     finally:

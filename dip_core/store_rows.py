@@ -14,6 +14,7 @@ from typing import Any, Literal, TypeVar
 import pydantic
 
 from dip_core.store_records import LABEL_PRECEDENCE, StoreError, demo_side_of
+from dip_core.task import TaskSpec
 
 EXPORT_FORMAT = "dip-rl-preferences"
 EXPORT_FORMAT_VERSION = 1
@@ -35,6 +36,9 @@ class ExportInfo(_Row):
     exported_at: float
     source_store: str
     counts: dict[str, int]
+    task: TaskSpec | None = None
+    """The task the pairs come from (env, action names, metric, the question people saw);
+    ``None`` for a store no run wrote a task into."""
 
 
 class SegmentRef(_Row):

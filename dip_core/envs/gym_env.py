@@ -111,6 +111,7 @@ class GymEnvConfig(BaseModel):
 
     def task(self) -> TaskSpec:
         fam = self.family
+        n = self._probe()["actions"]  # first: an env that does not fit says so before anything
         threshold = self.success_threshold
         if threshold is None:
             threshold = fam.success_threshold
@@ -121,7 +122,6 @@ class GymEnvConfig(BaseModel):
                 f"env {self.id!r}: no success threshold is known for it; set field"
                 " 'env.success_threshold' (e.g. --set env.success_threshold=1)"
             )
-        n = self._probe()["actions"]
         names = self.action_names or fam.action_names or tuple(f"a{i}" for i in range(n))
         if len(names) != n:
             raise ValueError(

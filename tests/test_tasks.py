@@ -1,0 +1,137 @@
+"""The task record, any Gymnasium env as a task, the method registry, and the labeler's
+independence from env code."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dip_core.config import TrainConfig
+from dip_core.env import TreeChopConfig
+from dip_core.envs import GymEnvConfig, env_config, parse_env_kwargs
+from dip_core.methods import METHODS, method
+from dip_core.store import PreferenceStore, StoreError
+from dip_core.task import TaskSpec
+
+DOORKEY = "MiniGrid-DoorKey-5x5-v0"
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_treechop_and_minigrid_task_records() -> None:
+    tree = TreeChopConfig().task()
+    assert tree.metric == "logs" and tree.success_threshold == 4 and len(tree.action_names) == 6
+    assert "chopping trees" in tree.question and tree.expert == "dip_core.expert:TreeChopExpert"
+    grid = GymEnvConfig(id=DOORKEY).task()
+    assert grid.action_names[:3] == ("left", "right", "forward") and len(grid.action_names) == 7
+    assert grid.metric == "return" and grid.success_threshold == pytest.approx(0.1)
+    assert TaskSpec.from_json(grid.to_json()) == grid
+
+
+def test_any_registered_env_becomes_a_task_with_generic_defaults() -> None:
+    cart = GymEnvConfig(id="CartPole-v1")  # no family: render frames, a0.., the spec threshold
+    task = cart.task()
+    assert task.action_names == ("a0", "a1") and task.success_threshold == 475
+    env = cart.make()
+    obs, info = env.reset(seed=0)
+    assert (
+        obs.shape == (64, 64, 3)
+        and obs.dtype == np.uint8
+        and info["world_seed"] in range(10_000, 11_000)
+    )
+    _, reward, *_, info = env.step(0)
+    assert reward == 0.0 and info["task_reward"] == 1.0, (
+        "the task reward is hidden from the learner"
+    )
+
+
+def test_envs_that_do_not_fit_are_refused_with_the_field_to_change() -> None:
+    with pytest.raises(ValueError, match="not Discrete"):
+        GymEnvConfig(id="Pendulum-v1").task()
+    with pytest.raises(ValueError, match="env 'NoSuchEnv-v0'.*field 'env.id'"):
+        GymEnvConfig(id="NoSuchEnv-v0").task()
+    with pytest.raises(ValueError, match="overlap the held-out layouts"):
+        GymEnvConfig(id=DOORKEY, train_seed_start=1_000_050)
+    with pytest.raises(ValueError, match="action_names"):
+        GymEnvConfig(id=DOORKEY, action_names=("a", "b")).task()
+    with pytest.raises(ValueError, match="not valid JSON"):
+        parse_env_kwargs("{max_steps: 3}")
+    with pytest.raises(ValueError, match="field 'max_steps'"):
+        env_config("dip_core/TreeChop-v0", {"max_steps": -1})
+
+
+def test_layouts_train_and_heldout_are_disjoint_and_reproducible() -> None:
+    cfg = GymEnvConfig(id=DOORKEY, train_layouts=5)
+    env = cfg.make()
+    seen = set()
+    env.reset(seed=3)
+    for _ in range(30):
+        seen.add(env.reset()[1]["world_seed"])
+    assert seen <= set(cfg.train_seeds) and len(seen) > 1
+    held = cfg.make(split="heldout")
+    assert held.reset(seed=1)[1]["world_seed"] in cfg.heldout_seeds
+    a = env.reset(options={"world_seed": 1_000_007})[0]
+    b = cfg.make().reset(seed=99, options={"world_seed": 1_000_007})[0]
+    assert np.array_equal(a, b), "a named layout is the same frame in any env instance"
+    frames = [cfg.make().reset(options={"world_seed": s})[0] for s in (10_000, 10_001)]
+    assert not np.array_equal(*frames), "different seeds, different layouts"
+
+
+def test_run_config_takes_the_env_family_defaults() -> None:
+    cfg = TrainConfig.model_validate({"env": {"id": DOORKEY, "kwargs": {"max_steps": 50}}})
+    assert isinstance(cfg.env, GymEnvConfig) and cfg.env.kwargs == {"max_steps": 50}
+    assert cfg.demos == "datasets/minigrid-doorkey-5x5-v0/demos"
+    assert cfg.reward.view is None and cfg.ae.patch_size == 12  # 64 // 5: one tile per patch
+    assert cfg.reward.hidden == TrainConfig().reward.hidden, "the rest of the group is kept"
+    old = TrainConfig.model_validate({"env": {"worlds": "fixed"}})  # configs without an id
+    assert isinstance(old.env, TreeChopConfig) and old.env.worlds == "fixed"
+    partial = TrainConfig.model_validate({"sac": {"lr": 1e-4}})
+    assert partial.sac.hidden == 128 and partial.sac.gamma == 0.95 and partial.sac.lr == 1e-4
+
+
+def test_store_keeps_one_task(tmp_path: Path) -> None:
+    tree, grid = TreeChopConfig().task(), GymEnvConfig(id=DOORKEY).task()
+    with PreferenceStore.open(tmp_path / "s.sqlite") as store:
+        assert store.task() is None
+        store.set_task(tree)
+        store.set_task(tree)  # the same task again (a resumed run) is fine
+        with pytest.raises(StoreError, match="meta.task.*another store"):
+            store.set_task(grid)
+    with PreferenceStore.open(tmp_path / "s.sqlite", create=False) as store:
+        assert store.task() == tree
+
+
+def test_method_registry_drives_config_and_trainer() -> None:
+    assert set(METHODS) == {"dip", "sqil", "sac", "bc"}
+    assert [m.name for m in METHODS.values() if m.sees_task_reward] == ["sac"]
+    assert [m.name for m in METHODS.values() if m.learns_reward] == ["dip"]
+    assert all(m.reward is not None for m in METHODS.values() if m.env_loop)
+    assert TrainConfig(method="sac").effective_demo_fraction == 0.0
+    assert TrainConfig(method="sqil").effective_demo_fraction == TrainConfig().demo_fraction
+    with pytest.raises(ValueError, match="unknown method 'ppo'; known: dip, sqil, sac, bc"):
+        TrainConfig(method="ppo")
+    assert method("bc").env_loop is False
+    # The trainer, config and CLI read the record's fields; none tests a method's name.
+    for name in ("trainer.py", "config.py", "train_cli.py"):
+        text = (ROOT / "dip_core" / name).read_text()
+        for m in METHODS:
+            assert f'method == "{m}"' not in text and f'method != "{m}"' not in text, name
+
+
+def test_labeler_imports_no_env_code() -> None:
+    code = (
+        "import sys\n"
+        "import labeler.server, labeler.session, labeler.clips, labeler.report\n"
+        "import labeler.status, labeler.metrics, labeler.viewlog\n"
+        "env = ('crafter', 'minigrid', 'minari', 'dip_core.env', 'dip_core.envs',\n"
+        "       'dip_core.expert', 'dip_core.worlds', 'dip_core.recording', 'dip_core.config')\n"
+        "print(sorted(m for m in sys.modules if m in env or m.split('.')[0] in env))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT
+    )
+    assert json.loads(out.stdout.replace("'", '"')) == []
