@@ -50,6 +50,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from dip_core.demos import write_atomic
+from dip_core.versioned import read_versioned, validate
 
 logger = logging.getLogger(__name__)
 ENCODER_FILE, DECODER_FILE, CONFIG_FILE = "encoder.pt", "decoder.pt", "config.json"
@@ -450,24 +451,14 @@ def load_config(directory: str | Path) -> AEConfig:
     path = Path(directory) / CONFIG_FILE
     if not path.is_file():
         raise FileNotFoundError(f"autoencoder config {path} not found: run save_autoencoder")
-    try:
-        meta = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc}); delete the folder and retrain") from exc
-    version = meta.get("schema_version") if isinstance(meta, dict) else None
-    if version not in (1, 2, AE_SCHEMA_VERSION):
-        raise ValueError(
-            f"{path}: field 'schema_version' is {version!r}, expected {AE_SCHEMA_VERSION}"
-        )
+    fix = "delete the folder and retrain (dip-rl pretrain-ae)"
+    meta, version = read_versioned(path, (1, 2, AE_SCHEMA_VERSION), fix=fix)
     config = dict(meta.get("config", {}))
     if version == 1:  # written before ``downsample_layers`` existed: SAC-AE's single stride 2
         config.setdefault("downsample_layers", 1)
     if version in (1, 2):  # written before ``arch`` existed: the conv autoencoder
         config.setdefault("arch", "conv")
-    try:
-        return AEConfig.model_validate(config)
-    except pydantic.ValidationError as exc:
-        raise ValueError(f"{path}: invalid field in 'config': {exc}") from exc
+    return validate(AEConfig, config, path, where="config")
 
 
 class FrozenEncoder:

@@ -14,7 +14,6 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
-    ValidationError,
     field_validator,
     model_validator,
 )
@@ -29,7 +28,7 @@ from dip_core.registration import TREECHOP_ID
 from dip_core.reward_model import PatchWindow, RewardConfig
 from dip_core.sac import SACConfig
 from dip_core.teacher import TeacherConfig
-from dip_core.validation import describe
+from dip_core.versioned import read_versioned, validate
 
 TREECHOP_REWARD_VIEW = (
     PatchWindow(rows=(2, 5), cols=(3, 6)),
@@ -248,18 +247,6 @@ def load_config(run_dir: str | Path) -> TrainConfig:
     path = Path(run_dir) / CONFIG_NAME
     if not path.is_file():
         raise FileNotFoundError(f"{path}: not a run folder (no {CONFIG_NAME})")
-    try:
-        payload = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
-    if payload.get("schema_version") != CONFIG_SCHEMA_VERSION:
-        raise ValueError(
-            f"{path}: field 'schema_version' is {payload.get('schema_version')!r}, expected"
-            f" {CONFIG_SCHEMA_VERSION}"
-        )
-    if not isinstance(payload.get("config"), dict):
-        raise ValueError(f"{path}: field 'config' is missing or not an object")
-    try:
-        return TrainConfig.model_validate(payload["config"])
-    except ValidationError as exc:
-        raise ValueError(describe(exc, f"{path}: config", TrainConfig)) from exc
+    fix = "restore the file or start a new run"
+    payload, _ = read_versioned(path, (CONFIG_SCHEMA_VERSION,), fix=fix)
+    return validate(TrainConfig, payload.get("config"), path, where="config")

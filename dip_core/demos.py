@@ -26,7 +26,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
+
+from dip_core.versioned import read_versioned, validate
 
 SCHEMA_VERSION = 1
 MANIFEST_NAME = "manifest.json"
@@ -283,22 +285,9 @@ def load_manifest(root: str | Path) -> DemoManifest:
     path = Path(root) / MANIFEST_NAME
     if not path.is_file():
         raise DatasetError(f"{path}: no dataset manifest here; record one with dip-rl demos record")
-    try:
-        raw = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: not valid JSON ({exc}); the file is corrupt") from exc
-    version = raw.get("schema_version") if isinstance(raw, dict) else None
-    if version != SCHEMA_VERSION:
-        raise DatasetError(
-            f"{path}: field 'schema_version' is {version!r}, this dip-rl reads version"
-            f" {SCHEMA_VERSION}; upgrade dip-rl or re-record the dataset"
-        )
-    try:
-        return DemoManifest.model_validate(raw)
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        field = ".".join(str(p) for p in err["loc"])
-        raise DatasetError(f"{path}: field {field!r}: {err['msg']}") from exc
+    fix = "the file is corrupt or from another dip-rl version: re-record the dataset"
+    raw, _ = read_versioned(path, (SCHEMA_VERSION,), fix=fix, error=DatasetError)
+    return validate(DemoManifest, raw, path, error=DatasetError)
 
 
 class DemoDataset:

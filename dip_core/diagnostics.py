@@ -37,11 +37,10 @@ import dataclasses
 import math
 import zlib
 from collections.abc import Callable, Sequence
-from typing import Protocol
 
 import numpy as np
 
-from dip_core.reward_model import PreferenceDataLike as PreferencePairsLike
+from dip_core.pairs import PreferenceData
 from dip_core.store import PreferenceStore
 
 SegmentReturns = Callable[[np.ndarray, np.ndarray], object]
@@ -49,14 +48,6 @@ SegmentReturns = Callable[[np.ndarray, np.ndarray], object]
 tensor, e.g. ``RewardModel.segment_returns``."""
 
 PERSON_SOURCES = ("human", "teacher")
-
-
-class PreferenceDataLike(PreferencePairsLike, Protocol):
-    """What the diagnostics read of :class:`~dip_core.store_records.PreferenceData`: the reward
-    trainer's pairs plus each pair's id and label source."""
-
-    pair_ids: np.ndarray
-    label_source: np.ndarray
 
 
 @dataclasses.dataclass(frozen=True)
@@ -247,7 +238,7 @@ def _as_rows(holdout: np.ndarray, n: int) -> np.ndarray:
 
 
 def reward_diagnostics(
-    data: PreferenceDataLike,
+    data: PreferenceData,
     holdout: np.ndarray,
     segment_returns: SegmentReturns,
     *,

@@ -19,7 +19,6 @@ import copy
 import dataclasses
 import logging
 import time
-from typing import Protocol
 
 import numpy as np
 import pydantic
@@ -28,6 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dip_core.nets import EnsembleMLP, seeded_generator
+from dip_core.pairs import PreferencePairs
 
 logger = logging.getLogger(__name__)
 
@@ -93,46 +93,6 @@ class RewardConfig(pydantic.BaseModel):
     """Patches of a patch encoder's embedding the model sees (``None``: the whole embedding). A
     window around the agent keeps the reward on what the agent does: with the whole frame, a
     demo-vs-agent model can tell demos apart by their worlds' layout alone."""
-
-
-@dataclasses.dataclass(frozen=True)
-class PreferencePairs:
-    """Labelled segment pairs (the store's ``PreferenceData`` has the same fields)."""
-
-    left_emb: np.ndarray
-    """Left segments' embeddings, float32 (N, L, D)."""
-    left_act: np.ndarray
-    """Left segments' actions, int64 (N, L)."""
-    right_emb: np.ndarray
-    """Right segments' embeddings, float32 (N, L, D)."""
-    right_act: np.ndarray
-    """Right segments' actions, int64 (N, L)."""
-    target: np.ndarray
-    """P(left preferred): 1.0, 0.0 or 0.5 for equal; float32 (N,)."""
-    weight: np.ndarray
-    """Per-pair loss weight, float32 (N,)."""
-
-    def __post_init__(self) -> None:
-        n, length, d = self.left_emb.shape
-        checks = {
-            "left_act": (self.left_act.shape, (n, length)),
-            "right_emb": (self.right_emb.shape[::2], (n, d)),
-            "right_act": (self.right_act.shape[:1], (n,)),
-            "target": (self.target.shape, (n,)),
-            "weight": (self.weight.shape, (n,)),
-        }
-        for name, (got, want) in checks.items():
-            if tuple(got) != want:
-                raise ValueError(f"PreferencePairs.{name}: shape {got} does not match {want}")
-
-
-class PreferenceDataLike(Protocol):
-    left_emb: np.ndarray
-    left_act: np.ndarray
-    right_emb: np.ndarray
-    right_act: np.ndarray
-    target: np.ndarray
-    weight: np.ndarray
 
 
 @dataclasses.dataclass(frozen=True)
@@ -276,7 +236,7 @@ class _Tensors:
     weight: torch.Tensor
 
     @classmethod
-    def of(cls, data: PreferenceDataLike, rows: np.ndarray) -> _Tensors:
+    def of(cls, data: PreferencePairs, rows: np.ndarray) -> _Tensors:
         def t(x: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
             return torch.as_tensor(np.asarray(x)[rows], dtype=dtype)
 
@@ -315,7 +275,7 @@ def _split(n: int, holdout_fraction: float, rng: np.random.Generator) -> tuple[n
 
 def train_reward(
     model: RewardModel,
-    data: PreferenceDataLike,
+    data: PreferencePairs,
     cfg: RewardConfig | None = None,
     rng: np.random.Generator | None = None,
     *,

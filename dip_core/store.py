@@ -67,6 +67,7 @@ from typing import Literal, TypeVar
 import numpy as np
 
 from dip_core import store_schema
+from dip_core.pairs import PreferenceData
 from dip_core.store_queue import LabelQueue
 from dip_core.store_reads import (
     LABEL_COLUMNS,
@@ -81,7 +82,6 @@ from dip_core.store_records import (
     LabelRecord,
     PairRecord,
     PersonCounts,
-    PreferenceData,
     Query,
     Segment,
     SegmentIn,

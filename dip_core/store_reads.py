@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
+from dip_core.pairs import PreferenceData
 from dip_core.store_records import (
     LABEL_PRECEDENCE,
     TARGET_OF_CHOICE,
     PersonCounts,
-    PreferenceData,
     StoreError,
     StoreStats,
 )

@@ -247,31 +247,6 @@ class Query:
 
 
 @dataclasses.dataclass(frozen=True)
-class PreferenceData:
-    """Effective labels as arrays for the reward trainer (skip-only pairs are excluded)."""
-
-    left_emb: np.ndarray
-    """Shape (N, L, D), float32."""
-    left_act: np.ndarray
-    """Shape (N, L), int64."""
-    right_emb: np.ndarray
-    """Shape (N, L, D), float32."""
-    right_act: np.ndarray
-    """Shape (N, L), int64."""
-    target: np.ndarray
-    """Shape (N,), float32: probability that LEFT is preferred (1.0, 0.0, or 0.5 for equal)."""
-    weight: np.ndarray
-    """Shape (N,), float32: ``human_weight`` for human and teacher labels, 1.0 for auto ones."""
-    pair_ids: np.ndarray
-    """Shape (N,), int64."""
-    label_source: np.ndarray
-    """Shape (N,), str: ``"auto" | "human" | "teacher"``."""
-
-    def __len__(self) -> int:
-        return int(self.pair_ids.shape[0])
-
-
-@dataclasses.dataclass(frozen=True)
 class StoreStats:
     """Summary numbers of a store."""
 

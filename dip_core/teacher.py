@@ -58,17 +58,18 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable, Mapping, Sequence
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import pydantic
 
-from dip_core.store import PairRecord, PreferenceStore, Segment
+if TYPE_CHECKING:  # the run config imports TeacherConfig: keep SQLite out of it
+    from dip_core.store import PairRecord, PreferenceStore, Segment
 
 logger = logging.getLogger(__name__)
 
 Selection = Literal["uniform", "disagreement"]
-StepRewards = Callable[[Segment], np.ndarray]
+StepRewards = Callable[["Segment"], np.ndarray]
 """Per-step task rewards of a stored segment, shape (L,), float (e.g. looked up by episode and
 start in the trainer's rollout log). Only needed for a myopic teacher (``gamma < 1``)."""
 
