@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from dip_core.config import TrainConfig
-from dip_core.env import ACTION_NAMES, TreeChopConfig, TreeChopEnv
+from dip_core.envs.treechop.env import ACTION_NAMES, TreeChopConfig, TreeChopEnv
 
 CHROMIUM = "/usr/bin/chromium"
 """Debian's Chromium: the benchmarks that drive the labeler never download a browser."""

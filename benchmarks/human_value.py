@@ -43,11 +43,11 @@ from _common import parse_set, print_json_last, with_overrides
 from treechop import learning_curve, run_one
 
 from dip_core.autoencoder import load_encoder
+from dip_core.cli.train import prepare
 from dip_core.config import TrainConfig
 from dip_core.runs import MetricsLog
 from dip_core.store import PreferenceStore
 from dip_core.teacher import make_teacher
-from dip_core.train_cli import prepare
 
 SELECTIONS = ("uniform", "disagreement")
 

@@ -50,13 +50,13 @@ from _common import (
 import dip_core.preferences as preferences_mod
 import dip_core.trainer as trainer_mod
 from dip_core.autoencoder import FrozenEncoder, load_encoder
+from dip_core.cli.train import prepare
 from dip_core.config import TrainConfig
-from dip_core.env import ACTION_NAMES, TreeChopEnv
+from dip_core.envs.treechop.env import ACTION_NAMES, TreeChopEnv
 from dip_core.preferences import PreferenceRounds
 from dip_core.replay import EmbeddingReplay
 from dip_core.runs import MetricsLog
 from dip_core.sac import DiscreteSAC
-from dip_core.train_cli import prepare
 
 TARGET_RATIO = 0.4
 ROUND_KEYS = ("round", "pairs", "iterations", "seconds", "fit_seconds")

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from _common import parse_set, print_json_last, with_overrides
 
+from dip_core.cli.train import prepare
 from dip_core.config import INVENTORY_REWARD_VIEW, TrainConfig, load_config
 from dip_core.envs import EnvConfig, env_data, parse_env_kwargs
 from dip_core.evaluate import EvalResult, eval_worlds, evaluate
@@ -45,7 +46,6 @@ from dip_core.recording import rollout
 from dip_core.registration import TREECHOP_ID
 from dip_core.runs import MetricsLog
 from dip_core.task import TaskSpec
-from dip_core.train_cli import prepare
 from dip_core.trainer import EVAL_KINDS, Trainer, eval_key, worlds_record
 
 METHODS = ("random", "expert", "bc", "sac", "sqil", "dip", "ppo")

@@ -20,9 +20,9 @@ from pydantic import (
 
 from dip_core.autoencoder import AEConfig
 from dip_core.demos import write_atomic
-from dip_core.env import TreeChopConfig
 from dip_core.envs import EnvConfig
 from dip_core.envs.families import slug
+from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.methods import Method, method
 from dip_core.registration import TREECHOP_ID
 from dip_core.reward_model import PatchWindow, RewardConfig

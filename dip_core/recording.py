@@ -11,8 +11,8 @@ import numpy as np
 from tqdm import tqdm
 
 from dip_core.demos import DemoWriter, Episode, EpisodeEntry
-from dip_core.env import TreeChopConfig
 from dip_core.envs import EnvConfig
+from dip_core.envs.treechop.env import TreeChopConfig
 
 DiversePolicy = Literal["random", "noisy-expert"]
 

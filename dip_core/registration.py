@@ -10,4 +10,4 @@ TREECHOP_ID = "dip_core/TreeChop-v0"
 def register_envs() -> None:
     """Register ``dip_core/TreeChop-v0`` (idempotent)."""
     if TREECHOP_ID not in gym.registry:
-        gym.register(id=TREECHOP_ID, entry_point="dip_core.env:TreeChopEnv")
+        gym.register(id=TREECHOP_ID, entry_point="dip_core.envs.treechop.env:TreeChopEnv")

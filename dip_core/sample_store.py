@@ -1,6 +1,6 @@
 """A small preference store with real TreeChop clips, for trying, testing and benchmarking the UI.
 
-Expert episodes (the scripted :class:`~dip_core.expert.TreeChopExpert`) and uniform-random episodes
+Expert episodes (the scripted :class:`~dip_core.envs.treechop.expert.TreeChopExpert`) and uniform-random episodes
 are cut into segments of ``segment_length`` steps; demo segments are paired with random ones as
 auto-labelled ``auto`` pairs (demo side alternating, as the trainer does by default), and random
 segments are paired with each other as agent-vs-agent ``query`` pairs. Embeddings are a stand-in
@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dip_core.env import TreeChopConfig, TreeChopEnv
-from dip_core.expert import TreeChopExpert
+from dip_core.envs.treechop.env import TreeChopConfig, TreeChopEnv
+from dip_core.envs.treechop.expert import TreeChopExpert
 from dip_core.recording import rollout
 from dip_core.store import PreferenceStore, SegmentIn
 

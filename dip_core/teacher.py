@@ -4,7 +4,7 @@ One more label source (``source="teacher"`` in the store, labeler id ``teacher-<
 the auto-labeler and the people in the web UI; the trainer calls :meth:`SimulatedTeacher.maybe_label`
 every so often and does not know whether people or a teacher fill the queue. Besides the SAC
 baseline and evaluation, it is the only component that reads task rewards
-(:attr:`~dip_core.store_records.Segment.task_return`).
+(:attr:`~dip_core.store.records.Segment.task_return`).
 
 Noise models (Lee et al. 2021, "B-Pref", Sec. 3; their ``get_label``), applied in this order:
 

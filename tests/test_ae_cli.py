@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from dip_core.ae_cli import (
+from dip_core.autoencoder import AEConfig, load_encoder
+from dip_core.cli.ae import (
     PLAYER_TILE,
     ensure_encoder,
     linear_probe,
@@ -20,10 +21,9 @@ from dip_core.ae_cli import (
     tree_pixels,
     tree_tiles,
 )
-from dip_core.autoencoder import AEConfig, load_encoder
 from dip_core.demos import load_dataset
-from dip_core.env import TreeChopEnv
-from dip_core.expert import TreeChopExpert
+from dip_core.envs.treechop.env import TreeChopEnv
+from dip_core.envs.treechop.expert import TreeChopExpert
 
 TINY = AEConfig(num_filters=8, num_layers=3, downsample_layers=2, batch_size=8, steps=3)
 
@@ -53,8 +53,8 @@ def test_cli_records_trains_and_reports(cli_run) -> None:
     assert report["steps"] == 5 and report["seed"] == 1 and report["train_seconds"] > 0
     assert report["holdout_frames"]["task"] > 0 and report["holdout_frames"]["diverse"] > 0
     # the reported errors are those of the saved model on the held-out (last) episodes
-    from dip_core.ae_cli import _episode_split
     from dip_core.autoencoder import load_autoencoder, reconstruction_error
+    from dip_core.cli.ae import _episode_split
 
     model = load_autoencoder(root / "ae")
     for name, folder in (("task", "demos"), ("diverse", "diverse")):

@@ -9,7 +9,6 @@ import pytest
 import torch
 from PIL import Image
 
-from dip_core.ae_cli import tree_pixels
 from dip_core.autoencoder import (
     AEConfig,
     Autoencoder,
@@ -21,8 +20,9 @@ from dip_core.autoencoder import (
     save_reconstructions,
     train_autoencoder,
 )
-from dip_core.env import TreeChopEnv
-from dip_core.expert import TreeChopExpert
+from dip_core.cli.ae import tree_pixels
+from dip_core.envs.treechop.env import TreeChopEnv
+from dip_core.envs.treechop.expert import TreeChopExpert
 
 torch.set_num_threads(1)
 TINY = AEConfig(
@@ -175,8 +175,8 @@ def test_patch_architecture_codes_each_patch_on_its_own(size: int, patch: int) -
 
 
 def test_patch_autoencoder_keeps_trees_on_unseen_worlds() -> None:
-    from dip_core.ae_cli import heldout_world_frames
-    from dip_core.env import TreeChopConfig
+    from dip_core.cli.ae import heldout_world_frames
+    from dip_core.envs.treechop.env import TreeChopConfig
 
     train = crafter_frames(300)  # the paper's world
     unseen = heldout_world_frames(TreeChopConfig(), worlds=2, steps=40)
@@ -193,8 +193,8 @@ def test_patch_autoencoder_keeps_trees_on_unseen_worlds() -> None:
 
 def test_tree_probe_on_held_out_worlds() -> None:
     """The frozen patch embedding tells "a tree is next to the player" on worlds it never saw."""
-    from dip_core.ae_cli import heldout_world_frames, tree_probe
-    from dip_core.env import TreeChopConfig
+    from dip_core.cli.ae import heldout_world_frames, tree_probe
+    from dip_core.envs.treechop.env import TreeChopConfig
 
     # frames of ten other worlds (seeds 20000-20009) to train the encoder and fit the probe on
     train = heldout_world_frames(TreeChopConfig(heldout_seed_start=20_000), worlds=10, steps=40)

@@ -10,9 +10,9 @@ import crafter
 import numpy as np
 import pytest
 
-from dip_core.crafter_import import import_crafter
 from dip_core.demos import DatasetError, load_dataset
-from dip_core.expert import TreeChopExpert
+from dip_core.envs.treechop.crafter_import import import_crafter
+from dip_core.envs.treechop.expert import TreeChopExpert
 
 SLEEP = crafter.constants.actions.index("sleep")
 PLACE_STONE = crafter.constants.actions.index("place_stone")

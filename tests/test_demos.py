@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dip_core.demos import DatasetError, load_dataset, load_manifest
-from dip_core.env import TreeChopConfig
+from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.recording import record_demos, record_diverse
 
 

@@ -11,8 +11,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import dip_core  # noqa: F401  (registers the env)
-from dip_core.env import ACTION_NAMES, TreeChopConfig, TreeChopEnv, make_vector_env
-from dip_core.expert import TreeChopExpert
+from dip_core.envs.treechop.env import ACTION_NAMES, TreeChopConfig, TreeChopEnv, make_vector_env
+from dip_core.envs.treechop.expert import TreeChopExpert
 from dip_core.recording import rollout
 
 
@@ -105,7 +105,7 @@ def test_overlapping_train_and_heldout_worlds_are_refused() -> None:
 
 
 def test_world_bank_caches_on_disk_and_regenerates_a_damaged_file(tmp_path) -> None:
-    from dip_core.worlds import WorldBank
+    from dip_core.envs.treechop.worlds import WorldBank
 
     bank = WorldBank(tmp_path, peaceful=True)
     assert bank.ensure([5, 6], workers=1, progress=False) == 2
@@ -126,7 +126,7 @@ def test_world_bank_caches_on_disk_and_regenerates_a_damaged_file(tmp_path) -> N
 _CHILD = """
 import hashlib, sys
 import numpy as np
-from dip_core.env import TreeChopEnv
+from dip_core.envs.treechop.env import TreeChopEnv
 env = TreeChopEnv()
 digest = hashlib.sha256()
 obs, _ = env.reset(seed=4)
@@ -254,7 +254,7 @@ def test_env_batch_reports_a_worker_error() -> None:
 def test_world_cache_fills_even_when_workers_cannot_start(tmp_path) -> None:
     # a script read from stdin cannot be re-imported by spawned workers: the bank falls back
     script = (
-        "from dip_core.worlds import WorldBank\n"
+        "from dip_core.envs.treechop.worlds import WorldBank\n"
         f"bank = WorldBank({str(tmp_path)!r}, peaceful=True)\n"
         "print(bank.ensure([7, 8, 9], workers=2, progress=False))\n"
     )

@@ -22,8 +22,8 @@ import gymnasium as gym  # noqa: E402
 from gymnasium.envs.registration import EnvSpec  # noqa: E402
 
 from dip_core import minari_io  # noqa: E402
+from dip_core.cli.minari import register  # noqa: E402
 from dip_core.demos import DatasetError, DemoWriter, Episode, load_dataset  # noqa: E402
-from dip_core.minari_cli import register  # noqa: E402
 from dip_core.minari_io import export_minari, import_minari, validate_dataset_id  # noqa: E402
 
 SIZE = 16
@@ -322,7 +322,7 @@ def test_minari_is_optional(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> 
     import subprocess
     import sys
 
-    code = "import sys, dip_core.minari_io, dip_core.minari_cli; print('minari' in sys.modules)"
+    code = "import sys, dip_core.minari_io, dip_core.cli.minari; print('minari' in sys.modules)"
     repo = Path(__file__).resolve().parents[1]
     done = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=repo

@@ -18,7 +18,7 @@ from minigrid.core.actions import Actions
 from minigrid.core.world_object import Key, Lava
 from minigrid.wrappers import ImgObsWrapper
 
-from dip_core.envs.minigrid_expert import ACTION_NAMES, MiniGridExpert
+from dip_core.envs.minigrid.expert import ACTION_NAMES, MiniGridExpert
 
 SEEDS = range(30)
 SOLVED_ENV_IDS = (

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dip_core import store_cli
+from dip_core.cli import store as store_cli
 from dip_core.store import PreferenceStore, SegmentIn, StoreError
-from dip_core.store_export import export_store, import_export
+from dip_core.store.export import export_store, import_export
 
 
 def _seg(rng: np.random.Generator, source: str, clip: bool = False) -> SegmentIn:

@@ -19,7 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dip_core.store import PreferenceStore, SegmentIn
-from dip_core.store_export import export_store, import_export
+from dip_core.store.export import export_store, import_export
 
 PEOPLE = {"alice": "human", "bob": "human", "oracle": "teacher"}
 PRECEDENCE = {"human": 0, "teacher": 1, "auto": 2}

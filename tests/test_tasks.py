@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from dip_core.config import TrainConfig
-from dip_core.env import TreeChopConfig
 from dip_core.envs import GymEnvConfig, env_config, parse_env_kwargs
+from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.methods import METHODS, method
 from dip_core.store import PreferenceStore, StoreError
 from dip_core.task import TaskSpec
@@ -25,7 +25,10 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_treechop_and_minigrid_task_records() -> None:
     tree = TreeChopConfig().task()
     assert tree.metric == "logs" and tree.success_threshold == 4 and len(tree.action_names) == 6
-    assert "chopping trees" in tree.question and tree.expert == "dip_core.expert:TreeChopExpert"
+    assert (
+        "chopping trees" in tree.question
+        and tree.expert == "dip_core.envs.treechop.expert:TreeChopExpert"
+    )
     grid = GymEnvConfig(id=DOORKEY).task()
     assert grid.action_names[:3] == ("left", "right", "forward") and len(grid.action_names) == 7
     assert grid.metric == "return" and grid.success_threshold == pytest.approx(0.1)
@@ -116,7 +119,7 @@ def test_method_registry_drives_config_and_trainer() -> None:
         TrainConfig(method="ppo")
     assert method("bc").env_loop is False
     # The trainer, config and CLI read the record's fields; none tests a method's name.
-    for name in ("trainer.py", "config.py", "train_cli.py"):
+    for name in ("trainer.py", "config.py", "cli/train.py"):
         text = (ROOT / "dip_core" / name).read_text()
         for m in METHODS:
             assert f'method == "{m}"' not in text and f'method != "{m}"' not in text, name
@@ -127,8 +130,8 @@ def test_labeler_imports_no_env_code() -> None:
         "import sys\n"
         "import labeler.server, labeler.session, labeler.clips, labeler.report\n"
         "import labeler.status, labeler.metrics, labeler.viewlog\n"
-        "env = ('crafter', 'minigrid', 'minari', 'dip_core.env', 'dip_core.envs',\n"
-        "       'dip_core.expert', 'dip_core.worlds', 'dip_core.recording', 'dip_core.config')\n"
+        "env = ('crafter', 'minigrid', 'minari', 'dip_core.envs.treechop.env', 'dip_core.envs',\n"
+        "       'dip_core.envs.treechop.expert', 'dip_core.envs.treechop.worlds', 'dip_core.recording', 'dip_core.config')\n"
         "print(sorted(m for m in sys.modules if m in env or m.split('.')[0] in env))\n"
     )
     out = subprocess.run(

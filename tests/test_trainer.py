@@ -17,7 +17,7 @@ import torch
 
 from dip_core.autoencoder import AEConfig, Autoencoder, save_autoencoder
 from dip_core.config import DipConfig, TrainConfig, load_config
-from dip_core.env import TreeChopConfig, TreeChopEnv
+from dip_core.envs.treechop.env import TreeChopConfig, TreeChopEnv
 from dip_core.recording import record_demos
 from dip_core.reward_model import RewardConfig
 from dip_core.runs import MetricsLog

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from dip_core.cli import build_parser
-from dip_core.train_cli import build_config
+from dip_core.cli.train import build_config
 
 
 def _error(*argv: str) -> str:

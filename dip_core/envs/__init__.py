@@ -1,6 +1,6 @@
 """Environments as tasks: one config type per kind of env, and one protocol they all follow.
 
-``EnvConfig`` is what a run's config holds: :class:`~dip_core.env.TreeChopConfig` for TreeChop
+``EnvConfig`` is what a run's config holds: :class:`~dip_core.envs.treechop.env.TreeChopConfig` for TreeChop
 (Crafter worlds, its own cache and settings) or :class:`~dip_core.envs.gym_env.GymEnvConfig` for
 any other registered Gymnasium env (MiniGrid and BabyAI among them). Both offer the same
 methods, which is all the trainer, evaluation and recording use:
@@ -22,8 +22,8 @@ from typing import Annotated, Any
 
 from pydantic import Discriminator, Tag, TypeAdapter, ValidationError
 
-from dip_core.env import TreeChopConfig
 from dip_core.envs.gym_env import GymEnvConfig
+from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.registration import TREECHOP_ID
 from dip_core.validation import describe
 

@@ -75,7 +75,7 @@ MINIGRID = Family(
     metric="return",
     success_threshold=0.1,
     question="Which clip gets closer to reaching the green goal square?",
-    expert="dip_core.envs.minigrid_expert:MiniGridExpert",
+    expert="dip_core.envs.minigrid.expert:MiniGridExpert",
     pad_frames=True,
     # The whole grid, one tile per patch: tiles of size // grid px, no view-cone highlight.
     make_kwargs=lambda probe, size: {"tile_size": _minigrid_tile(probe, size), "highlight": False},

@@ -13,7 +13,7 @@ from typing import Any, Literal, TypeVar
 
 import pydantic
 
-from dip_core.store_records import LABEL_PRECEDENCE, StoreError, demo_side_of
+from dip_core.store.records import LABEL_PRECEDENCE, StoreError, demo_side_of
 from dip_core.task import TaskSpec
 
 EXPORT_FORMAT = "dip-rl-preferences"

@@ -39,7 +39,7 @@ import numpy as np
 import pydantic
 
 from dip_core.store import DEFAULT_CLIP_CAP_BYTES, PreferenceStore
-from dip_core.store_records import (
+from dip_core.store.records import (
     LabelRecord,
     PairRecord,
     Segment,
@@ -47,7 +47,7 @@ from dip_core.store_records import (
     StoreError,
     StoreStats,
 )
-from dip_core.store_rows import (
+from dip_core.store.rows import (
     EXPORT_FORMAT,
     EXPORT_FORMAT_VERSION,
     ExportInfo,

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from dip_core.env import ACTION_NAMES, TreeChopEnv
+from dip_core.envs.treechop.env import ACTION_NAMES, TreeChopEnv
 
 _MOVES: dict[tuple[int, int], int] = {
     (-1, 0): ACTION_NAMES.index("left"),

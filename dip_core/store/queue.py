@@ -11,8 +11,8 @@ import math
 import time
 from typing import Literal
 
-from dip_core.store_reads import PRECEDENCE
-from dip_core.store_records import CHOICES, Query, StoreError, check_choice
+from dip_core.store.reads import PRECEDENCE
+from dip_core.store.records import CHOICES, Query, StoreError, check_choice
 
 _ELIGIBLE_SQL = """
 SELECT p.id FROM pairs AS p

@@ -8,7 +8,7 @@ backoff inside the store, so "database is locked" never reaches a caller. Every 
 returns only after its transaction committed (``synchronous=FULL``): an acknowledged label id
 survives a killed process.
 
-Tables (schema in :mod:`dip_core.store_schema`): ``segments`` (embeddings and actions as raw
+Tables (schema in :mod:`dip_core.store.schema`): ``segments`` (embeddings and actions as raw
 little-endian blobs with dtype/shape columns; never pickle), ``clips`` (zlib-compressed frames,
 bounded), ``pairs``, ``labels`` (append-only), ``leases`` and ``meta``.
 
@@ -47,7 +47,7 @@ Preference data
 ``task_return`` of a segment is EVALUATION ONLY (simulated teacher, diagnostics): the learner
 never reads it and ``preference_data`` does not return it.
 
-Export and import to a dataset folder (JSONL or Parquet) live in :mod:`dip_core.store_export`.
+Export and import to a dataset folder (JSONL or Parquet) live in :mod:`dip_core.store.export`.
 """
 
 from __future__ import annotations
@@ -66,17 +66,16 @@ from typing import Literal, TypeVar
 
 import numpy as np
 
-from dip_core import store_schema
 from dip_core.pairs import PreferenceData
-from dip_core.store_queue import LabelQueue
-from dip_core.store_reads import (
+from dip_core.store import schema as store_schema
+from dip_core.store.meta import StoreMeta
+from dip_core.store.queue import LabelQueue
+from dip_core.store.reads import (
     LABEL_COLUMNS,
     effective_labels_sql,
-    load_person_counts,
     load_preference_data,
-    load_stats,
 )
-from dip_core.store_records import (
+from dip_core.store.records import (
     PAIR_KINDS,
     SIDES,
     LabelRecord,
@@ -92,7 +91,6 @@ from dip_core.store_records import (
     check_segments,
     demo_side_of,
 )
-from dip_core.task import TASK_META_KEY, TaskSpec
 
 __all__ = [
     "LabelRecord",
@@ -143,7 +141,7 @@ def _label_from_row(row: Sequence, undone: bool = False) -> LabelRecord:
     return LabelRecord(*row, undone=undone)
 
 
-class PreferenceStore(LabelQueue):
+class PreferenceStore(LabelQueue, StoreMeta):
     """Preference pairs and their label history in one SQLite file (see module docstring).
 
     Safe to share between threads (one lock per store object) and between processes (one store
@@ -247,114 +245,6 @@ class PreferenceStore(LabelQueue):
             (f"high_water:{table}",),
         ).fetchone()
         return int(row[0])
-
-    # ----------------------------------------------------------------- resume
-
-    def marks(self) -> dict[str, int]:
-        """The largest segment, pair and label ids now in the store (a checkpoint keeps them)."""
-
-        return self._read(
-            lambda: {t: self._next_id(t) - 1 for t in ("segments", "pairs", "labels")}
-        )
-
-    def set_task(self, task: TaskSpec) -> None:
-        """Record the task the store's pairs come from; the labeler reads its action names and
-        question from here, so it needs no env code. A store keeps one task: a different one is
-        refused (labels about one task say nothing about another)."""
-        have = self.task()
-        if have == task:
-            return
-        if have is not None:
-            raise StoreError(
-                f"{self.path}: field 'meta.task' is for env {have.env_id!r}"
-                f" ({have.env_kwargs}), this run's task is {task.env_id!r} ({task.env_kwargs});"
-                " use another store (--run-dir) for another task"
-            )
-        self._write(
-            lambda: self._conn.execute(
-                "INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)",
-                (TASK_META_KEY, task.to_json()),
-            )
-        )
-
-    def task(self) -> TaskSpec | None:
-        """The task recorded by ``set_task`` (``None`` for a store no run has written to)."""
-        row = self._read(
-            lambda: (
-                self._db()
-                .execute("SELECT value FROM meta WHERE key = ?", (TASK_META_KEY,))
-                .fetchone()
-            )
-        )
-        if row is None:
-            return None
-        try:
-            return TaskSpec.from_json(row[0])
-        except ValueError as exc:
-            raise StoreError(
-                f"{self.path}: field 'meta.task' is not a valid task record ({exc})"
-            ) from exc
-
-    def bump_counter(self, key: str) -> int:
-        """Add one to the counter ``key`` in the store's metadata; return the new value."""
-
-        def txn() -> int:
-            row = self._conn.execute(
-                "SELECT CAST(value AS INTEGER) FROM meta WHERE key = ?", (f"counter:{key}",)
-            ).fetchone()
-            value = (0 if row is None else int(row[0])) + 1
-            self._conn.execute(
-                "INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)",
-                (f"counter:{key}", str(value)),
-            )
-            return value
-
-        return self._write(txn)
-
-    def rewind(self, marks: dict[str, int]) -> tuple[int, int]:
-        """Remove what a killed trainer wrote after ``marks`` (from :meth:`marks`) and no person
-        has touched; return (pairs removed, pairs kept).
-
-        A resumed run continues from a checkpoint and runs the rounds after it again, so the
-        killed run's later auto-labelled pairs and queries would be trained on twice. Removed:
-        pairs newer than the mark with no human or teacher label (even undone) and no lease,
-        their auto labels, and newer segments no remaining pair uses (with their clips). A pair
-        a person labelled is kept with its segments. This is the one place rows are deleted:
-        what goes is the trainer's derived data, which the resumed run writes again.
-        """
-
-        def txn() -> tuple[int, int]:
-            conn = self._conn
-            for table in ("segments", "pairs", "labels"):  # ids are never reused
-                conn.execute(
-                    "INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)",
-                    (f"high_water:{table}", str(self._next_id(table) - 1)),
-                )
-            newer = conn.execute(
-                "SELECT count(*) FROM pairs WHERE id > ?", (marks["pairs"],)
-            ).fetchone()[0]
-            # Untouched by people: no human or teacher label and no lease (neither is deleted
-            # below, so the same query names the same pairs before and after the labels go).
-            untouched = (
-                "SELECT p.id FROM pairs AS p WHERE p.id > ?"
-                " AND NOT EXISTS (SELECT 1 FROM labels AS l WHERE l.pair_id = p.id"
-                "                 AND l.source IN ('human', 'teacher'))"
-                " AND NOT EXISTS (SELECT 1 FROM leases AS le WHERE le.pair_id = p.id)"
-            )
-            at = (marks["pairs"],)
-            removed = conn.execute(f"SELECT count(*) FROM ({untouched})", at).fetchone()[0]
-            conn.execute(f"DELETE FROM labels WHERE pair_id IN ({untouched})", at)
-            conn.execute(f"DELETE FROM pairs WHERE id IN ({untouched})", at)
-            orphans = (
-                "SELECT s.id FROM segments AS s WHERE s.id > ?"
-                " AND NOT EXISTS (SELECT 1 FROM pairs AS p"
-                "                 WHERE p.left_id = s.id OR p.right_id = s.id)"
-            )
-            conn.execute(f"DELETE FROM clips WHERE segment_id IN ({orphans})", (marks["segments"],))
-            conn.execute(f"DELETE FROM segments WHERE id IN ({orphans})", (marks["segments"],))
-            return int(removed), int(newer - removed)
-
-        return self._write(txn)
 
     # ----------------------------------------------------------------- segments
 
@@ -677,28 +567,6 @@ class PreferenceStore(LabelQueue):
         return self._read(
             lambda: load_preference_data(self._conn, self._path, human_weight, pair_ids)
         )
-
-    # ----------------------------------------------------------------- summaries
-
-    def stats(self) -> StoreStats:
-        """Counts, labels by source, human-vs-auto agreement and the last update time."""
-        return self._read(lambda: load_stats(self._conn))
-
-    def person_counts(self, labeler_id: str) -> PersonCounts:
-        """``labeler_id``'s live answers (and everyone's), for a labeller's status panel."""
-        return self._read(lambda: load_person_counts(self._conn, labeler_id))
-
-    def integrity_check(self) -> str:
-        """``"ok"``, or the problems reported by sqlite's integrity and foreign-key checks."""
-
-        def check() -> str:
-            problems = [r[0] for r in self._conn.execute("PRAGMA integrity_check")]
-            problems = [p for p in problems if p != "ok"]
-            for table, rowid, parent, _ in self._conn.execute("PRAGMA foreign_key_check"):
-                problems.append(f"{table} row {rowid} refers to a missing {parent} row")
-            return "; ".join(problems) or "ok"
-
-        return self._read(check)
 
     def restore(
         self,

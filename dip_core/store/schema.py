@@ -17,7 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
 
-from dip_core.store_records import StoreError
+from dip_core.store.records import StoreError
 
 logger = logging.getLogger(__name__)
 

@@ -32,8 +32,9 @@ from tqdm import tqdm
 logger = logging.getLogger(__name__)
 AREA = (64, 64)
 CHUNK = (12, 12)
-GENERATOR_VERSION = 1
-"""Bump when the stored state of a world changes (invalidates every cache)."""
+GENERATOR_VERSION = 2
+"""Bump when the stored state of a world changes (invalidates every cache). 2: the pickles name
+``PeacefulPlayer`` by its module, which moved to ``dip_core.envs.treechop.worlds``."""
 
 
 class PeacefulPlayer(objects.Player):

@@ -12,7 +12,7 @@ Two settings of the worlds (``TreeChopConfig.worlds``):
   ``split="heldout"`` draws from it, and ``reset(options={"world_seed": s})`` plays world ``s``.
 - ``fixed``: the paper's setting, one world (``world_seed``) in every episode.
 
-Worlds come from :mod:`dip_core.worlds`: generated once, cached on disk, and unpickled fresh at
+Worlds come from :mod:`dip_core.envs.treechop.worlds`: generated once, cached on disk, and unpickled fresh at
 each reset (~0.3 ms); the first frame after a reset equals a fresh generation bit for bit. Crafter
 picks creatures to despawn from a Python ``set``, whose order depends on memory addresses; this env
 orders them by position so runs are identical across processes.
@@ -35,12 +35,12 @@ import numpy as np
 from crafter import constants, engine, objects
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from dip_core import worlds
+from dip_core.envs.treechop import worlds
+from dip_core.envs.treechop.worlds import AREA as _AREA
+from dip_core.envs.treechop.worlds import CHUNK as _CHUNK
+from dip_core.envs.treechop.worlds import PeacefulPlayer as _PeacefulPlayer
 from dip_core.registration import TREECHOP_ID
 from dip_core.task import TaskSpec
-from dip_core.worlds import AREA as _AREA
-from dip_core.worlds import CHUNK as _CHUNK
-from dip_core.worlds import PeacefulPlayer as _PeacefulPlayer
 
 ACTION_NAMES: tuple[str, ...] = ("noop", "left", "right", "up", "down", "do")
 """The reduced action set, in order; index i maps to Crafter's action ``CRAFTER_ACTIONS[i]``."""
@@ -129,7 +129,7 @@ class TreeChopConfig(BaseModel):
             metric="logs",
             success_threshold=float(self.logs_target),
             question="Which clip is closer to chopping trees well?",
-            expert="dip_core.expert:TreeChopExpert",
+            expert="dip_core.envs.treechop.expert:TreeChopExpert",
         )
 
     def make(
@@ -140,7 +140,7 @@ class TreeChopConfig(BaseModel):
         return TreeChopEnv(cfg, semantic_info=expert)
 
     def make_expert(self, env: TreeChopEnv, *, noise: float, rng: np.random.Generator):
-        from dip_core.expert import TreeChopExpert  # the expert imports this module
+        from dip_core.envs.treechop.expert import TreeChopExpert  # the expert imports this module
 
         return TreeChopExpert.for_env(env, noise=noise, rng=rng)
 

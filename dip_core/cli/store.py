@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dip_core.store_export import export_store, import_export
+from dip_core.store.export import export_store, import_export
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from dip_core import minari_cli
-from dip_core.crafter_import import import_crafter
+from dip_core.cli import minari as minari_cli
 from dip_core.demos import DemoDataset, load_dataset
-from dip_core.env import TreeChopConfig
 from dip_core.envs import add_env_arguments, env_config, parse_env_kwargs
+from dip_core.envs.treechop.crafter_import import import_crafter
+from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.recording import record_demos, record_diverse
 from dip_core.registration import TREECHOP_ID
 

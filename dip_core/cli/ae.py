@@ -33,8 +33,8 @@ from dip_core.autoencoder import (
     train_autoencoder,
 )
 from dip_core.demos import load_dataset
-from dip_core.env import TreeChopConfig
 from dip_core.envs import EnvConfig, add_env_arguments, env_config, parse_env_kwargs
+from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.recording import record_demos, record_diverse, rollout
 
 logger = logging.getLogger(__name__)

@@ -13,11 +13,11 @@ import sys
 
 # Modules that provide ``register(subparsers)``. Add a line here for a new command group.
 COMMAND_MODULES: tuple[str, ...] = (
-    "dip_core.demos_cli",
-    "dip_core.store_cli",
-    "dip_core.label_cli",
-    "dip_core.ae_cli",
-    "dip_core.train_cli",
+    "dip_core.cli.demos",
+    "dip_core.cli.store",
+    "dip_core.cli.label",
+    "dip_core.cli.ae",
+    "dip_core.cli.train",
 )
 
 

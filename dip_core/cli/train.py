@@ -115,7 +115,7 @@ def load_config_file(path: Path) -> dict:
 
 def prepare(cfg: TrainConfig) -> None:
     """Record demos / diverse frames and pre-train the encoder where missing."""
-    from dip_core.ae_cli import ensure_encoder
+    from dip_core.cli.ae import ensure_encoder
     from dip_core.recording import record_demos
 
     if cfg.uses_demos and not (Path(cfg.demos) / "manifest.json").is_file():

@@ -30,7 +30,7 @@ from dip_core.demos import (
     file_sha256,
     load_manifest,
 )
-from dip_core.env import ACTION_NAMES, CRAFTER_ACTIONS
+from dip_core.envs.treechop.env import ACTION_NAMES, CRAFTER_ACTIONS
 
 OnUnmapped = Literal["refuse", "noop", "drop-episode"]
 IMPORT_ENV_ID = "crafter/Recorder"
