@@ -357,7 +357,7 @@ def plot_curves(
     name = "TreeChop" if task.env_id == TREECHOP_ID else task.env_id
     ax.set_title(f"{name} learning curves (mean over {seeds} seed{'s' if seeds != 1 else ''})")
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
+    ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -18,10 +18,10 @@ from pydantic import (
     model_validator,
 )
 
+from dip_core import paths
 from dip_core.autoencoder import AEConfig
 from dip_core.demos import write_atomic
 from dip_core.envs import EnvConfig
-from dip_core.envs.families import slug
 from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.methods import Method, method
 from dip_core.registration import TREECHOP_ID
@@ -113,13 +113,13 @@ class TrainConfig(BaseModel):
     env: EnvConfig = TreeChopConfig()
     """The task's env: TreeChop's settings, or ``{"id": ..., "kwargs": ...}`` for any
     Gymnasium env (``dip_core.envs``)."""
-    demos: str = "datasets/treechop_demos"
+    demos: str = paths.TREECHOP_DEMOS
     """Demonstration dataset folder (recorded with the defaults when missing). Other envs:
     ``datasets/<env>/demos`` unless set."""
-    diverse: str = "datasets/diverse_frames"
+    diverse: str = paths.TREECHOP_DIVERSE
     """Diverse frames for the autoencoder (recorded when missing). Other envs:
     ``datasets/<env>/diverse`` unless set."""
-    encoder: str = "runs/autoencoder"
+    encoder: str = paths.TREECHOP_ENCODER
     """Pre-trained autoencoder folder (trained with ``ae`` when missing). Other envs:
     ``runs/autoencoder-<env>`` unless set."""
     ae: AEConfig = AEConfig()
@@ -187,10 +187,8 @@ class TrainConfig(BaseModel):
         env = data.get("env")
         env_id = env.get("id", TREECHOP_ID) if isinstance(env, dict) else getattr(env, "id", None)
         if env_id is not None and env_id != TREECHOP_ID:
-            name = slug(env_id)
-            data.setdefault("demos", f"datasets/{name}/demos")
-            data.setdefault("diverse", f"datasets/{name}/diverse")
-            data.setdefault("encoder", f"runs/autoencoder-{name}")
+            for key, folder in paths.env_folders(env_id).items():
+                data.setdefault(key, folder)
             if isinstance(data.get("reward", {}), dict):
                 data["reward"] = {"view": None, **data.get("reward", {})}
             if isinstance(data.get("ae", {}), dict) and isinstance(env, dict):

@@ -40,6 +40,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from dip_core.metric_keys import diagnostic_key
 from dip_core.pairs import PreferenceData
 from dip_core.store import PreferenceStore
 
@@ -94,7 +95,7 @@ class RewardDiagnostics:
     def to_metrics(self) -> dict[str, float]:
         """Namespaced metrics (``reward/...``); undefined ones are left out."""
         values = {
-            f"reward/{f.name}": float(getattr(self, f.name)) for f in dataclasses.fields(self)
+            diagnostic_key(f.name): float(getattr(self, f.name)) for f in dataclasses.fields(self)
         }
         return {key: value for key, value in values.items() if not math.isnan(value)}
 

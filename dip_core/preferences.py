@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dip_core import metric_keys
 from dip_core.config import TrainConfig
 from dip_core.diagnostics import (
     holdout_agent_segments,
@@ -234,14 +235,14 @@ class PreferenceRounds:
             "reward/round": self.rounds,
             "reward/pairs": len(data.target),
             "reward/train_acc": report.train_accuracy,
-            "reward/holdout_acc": report.holdout_accuracy
+            metric_keys.HOLDOUT_ACC: report.holdout_accuracy
             if report.holdout_accuracy is not None
             else float("nan"),
             "reward/iterations": report.iterations,
             "reward/fit_seconds": report.seconds,
             "reward/agent_preferred": agent_preferred,
             "reward/auto_ties": caught_up,
-            "reward/retrained_at": time.time(),
+            metric_keys.RETRAINED_AT: time.time(),
         }
         metrics |= catch_up | self._drift(demo_segs, agent_segs)
         metrics |= self._human_accuracy(data)
@@ -367,7 +368,10 @@ class PreferenceRounds:
                 torch.from_numpy(data.right_emb[rows]), torch.from_numpy(data.right_act[rows])
             ).numpy()
         correct = (left > right) == (data.target[rows] > 0.5)
-        return {"reward/acc_human": float(correct.mean()), "reward/human_pairs": int(rows.size)}
+        return {
+            metric_keys.ACC_HUMAN: float(correct.mean()),
+            metric_keys.HUMAN_PAIRS: int(rows.size),
+        }
 
     def _segment_returns(self, emb: np.ndarray, act: np.ndarray) -> torch.Tensor:
         with torch.no_grad():

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from dip_core import metric_keys
 from dip_core.autoencoder import FrozenEncoder, load_encoder
 from dip_core.config import TrainConfig, save_config
 from dip_core.demos import DatasetError, check_demo_worlds, load_dataset, load_manifest
@@ -351,7 +352,7 @@ class Trainer:
             self._reward_round()
             self._next_round = self._next_round_step()
             if self._next_round >= cfg.total_steps:  # people: later answers wait for a next run
-                self.metrics.write(self.step, {"run/phase": "last_round_done"})
+                self.metrics.write(self.step, {metric_keys.RUN_PHASE: "last_round_done"})
         if self.teacher is not None and self.step // cfg.teacher_every > prev // cfg.teacher_every:
             answered = self.teacher.maybe_label(self.store, self.step)
             if answered:
@@ -394,7 +395,7 @@ class Trainer:
         self.metrics.write(
             self.step,
             {
-                f"episode/{self.task.metric}": ret,
+                metric_keys.episode_key(self.task.metric): ret,
                 "episode/length": len(tr.act),
                 "episode/index": len(self.episode_returns),
             },
@@ -544,7 +545,7 @@ class Trainer:
     # ------------------------------------------------------------------ the end
     def _finish(self, seconds: float) -> TrainResult:
         cfg = self.cfg
-        self.metrics.write(self.step, {"run/phase": "evaluating"})
+        self.metrics.write(self.step, {metric_keys.RUN_PHASE: "evaluating"})
         evals: dict[str, EvalResult] = {}
         for split, greedy in EVAL_KINDS:
             episodes = cfg.episodes_for(split)
@@ -573,5 +574,5 @@ class Trainer:
                 self.step,
                 {f"eval/{name}_mean_{m}": ev.mean_return, f"eval/{name}_max": ev.max_return},
             )
-        self.metrics.write(self.step, {"run/phase": "finished"})
+        self.metrics.write(self.step, {metric_keys.RUN_PHASE: "finished"})
         return result

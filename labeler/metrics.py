@@ -1,7 +1,7 @@
 """Reading a training run's metrics JSONL for the labeler's status panel.
 
-The trainer appends one JSON object per line. The labeler reads only these keys (all optional;
-other keys and unparsable lines are ignored):
+The trainer appends one JSON object per line. The labeler reads only these keys, declared in
+:mod:`dip_core.metric_keys` (all optional; other keys and unparsable lines are ignored):
 
 ``step``
     Env step of the line (int).
@@ -35,6 +35,8 @@ import logging
 import math
 import threading
 from pathlib import Path
+
+from dip_core import metric_keys
 
 logger = logging.getLogger(__name__)
 
@@ -79,20 +81,7 @@ class TrainingStatus:
     episode, oldest first (at most MAX_EPISODES)."""
 
 
-_KEYS: dict[str, tuple[str, type]] = {
-    "reward/acc_human": ("acc_human", float),
-    "reward/retrained_at": ("retrained_at", float),
-    "reward/holdout_acc": ("holdout_acc", float),
-    "reward/acc_human_holdout": ("acc_human_holdout", float),
-    "reward/spearman": ("spearman", float),
-    "reward/auc_has_log": ("auc_has_log", float),
-    "reward/agent_preferred": ("agent_preferred", float),
-    "reward/acc_auto_holdout": ("acc_auto_holdout", float),
-    "reward/human_pairs": ("human_pairs", int),
-    "reward/n_auto_holdout": ("n_auto_holdout", int),
-    "reward/n_human_holdout": ("n_human_holdout", int),
-    "reward/n_segments": ("n_segments", int),
-}
+_KEYS = metric_keys.STATUS_KEYS
 """Metrics key -> (TrainingStatus field, type); the newest finite value wins."""
 
 
@@ -107,7 +96,7 @@ class MetricsTail:
 
     def __init__(self, path: str | Path, metric: str = "logs") -> None:
         self.path = Path(path)
-        self.metric_key = f"episode/{metric}"
+        self.metric_key = metric_keys.episode_key(metric)
         self._lock = threading.Lock()
         self._offset = 0
         self._inode: int | None = None
@@ -155,8 +144,8 @@ class MetricsTail:
             value = _finite(record.get(key))
             if value is not None:
                 status[field] = cast(value)
-        phase = record.get("run/phase")
-        if phase in ("last_round_done", "evaluating", "finished"):
+        phase = record.get(metric_keys.RUN_PHASE)
+        if phase in metric_keys.PHASES:
             status["phase"] = phase
         logs = record.get(self.metric_key)
         values = logs if isinstance(logs, list) else [logs]

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+from dip_core import metric_keys
 from dip_core.autoencoder import AEConfig, Autoencoder, save_autoencoder
 from dip_core.config import DipConfig, TrainConfig, load_config
 from dip_core.envs.treechop.env import TreeChopConfig, TreeChopEnv
@@ -166,6 +167,19 @@ def test_dip_run_writes_store_metrics_and_checkpoint(assets, tmp_path: Path) -> 
     assert "reward/drift" not in rounds[0]  # no earlier round to compare with
     assert -1.0 <= rounds[1]["reward/drift_spearman"] <= 1.0 and rounds[1]["reward/drift"] > 0
     assert "reward/logged_agent_segments" in rounds[1]  # scored from the second round on
+    # The metrics other programs read (dip_core.metric_keys) are named as declared: what every
+    # round writes, the phases and the episodes (human-label figures need human labels, the
+    # held-out diagnostics a held-out split: other tests cover them).
+    every_round = {metric_keys.HOLDOUT_ACC, metric_keys.RETRAINED_AT}
+    every_round.add(metric_keys.diagnostic_key("agent_preferred"))
+    assert every_round <= set(metric_keys.STATUS_KEYS)
+    assert all(every_round <= r.keys() for r in rounds)
+    assert [r[metric_keys.RUN_PHASE] for r in rows if metric_keys.RUN_PHASE in r] == [
+        "last_round_done",
+        "evaluating",
+        "finished",
+    ]
+    assert any(metric_keys.episode_key("logs") in r for r in rows)
     assert any("losses/qf" in r for r in rows)
     with PreferenceStore.open(tmp_path / "run" / "store.sqlite") as store:
         stats = store.stats()

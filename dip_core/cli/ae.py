@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from crafter import constants, engine
 
+from dip_core import paths
 from dip_core.autoencoder import (
     CONFIG_FILE,
     ENCODER_FILE,
@@ -38,9 +39,9 @@ from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.recording import record_demos, record_diverse, rollout
 
 logger = logging.getLogger(__name__)
-DEFAULT_DEMOS = Path("datasets/treechop_demos")
-DEFAULT_DIVERSE = Path("datasets/diverse_frames")
-DEFAULT_OUT = Path("runs/autoencoder")
+DEFAULT_DEMOS = Path(paths.TREECHOP_DEMOS)
+DEFAULT_DIVERSE = Path(paths.TREECHOP_DIVERSE)
+DEFAULT_OUT = Path(paths.TREECHOP_ENCODER)
 REPORT_FILE, RECONSTRUCTIONS_FILE = "report.json", "reconstructions.png"
 TILE, VIEW_TILES, PLAYER_TILE = 7, (9, 7), (4, 3)
 """Tile size in px at 64x64, local view (columns, rows) and the player's tile (column, row)."""

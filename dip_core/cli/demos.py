@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from dip_core import paths
 from dip_core.cli import minari as minari_cli
 from dip_core.demos import DemoDataset, load_dataset
 from dip_core.envs import add_env_arguments, env_config, parse_env_kwargs
@@ -16,8 +17,8 @@ from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.recording import record_demos, record_diverse
 from dip_core.registration import TREECHOP_ID
 
-DEFAULT_DEMOS = Path("datasets/treechop_demos")
-DEFAULT_DIVERSE = Path("datasets/diverse_frames")
+DEFAULT_DEMOS = Path(paths.TREECHOP_DEMOS)
+DEFAULT_DIVERSE = Path(paths.TREECHOP_DIVERSE)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -69,7 +70,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     imp = sub.add_parser("import-crafter", help="convert crafter.Recorder .npz files to a dataset")
     imp.add_argument("src", type=Path, help="folder of .npz files written by crafter.Recorder")
-    imp.add_argument("--out", type=Path, default=Path("datasets/crafter_import"))
+    imp.add_argument("--out", type=Path, default=Path(paths.CRAFTER_IMPORT))
     imp.add_argument(
         "--unmapped",
         choices=("refuse", "noop", "drop-episode"),

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
+from dip_core import paths
 from dip_core.config import TrainConfig, load_config
 from dip_core.envs import add_env_arguments, env_data, parse_env_kwargs
 from dip_core.methods import METHODS
@@ -136,7 +137,9 @@ def _train(args: argparse.Namespace) -> int:
             return 0
     else:
         cfg = build_config(args)
-        run_dir = args.run_dir or Path("runs") / f"{cfg.method}-{time.strftime('%Y%m%d-%H%M%S')}"
+        run_dir = (
+            args.run_dir or Path(paths.RUNS) / f"{cfg.method}-{time.strftime('%Y%m%d-%H%M%S')}"
+        )
     if args.labeler and not cfg.algo.learns_reward:
         learners = [m.name for m in METHODS.values() if m.learns_reward]
         raise ValueError(f"--labeler needs a method that learns from preferences: {learners}")

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-import re
 from collections.abc import Callable
 from typing import Any
 
@@ -96,11 +95,6 @@ def family_of(env_id: str) -> Family:
         if fam.matches(env_id):
             return fam
     return GENERIC
-
-
-def slug(env_id: str) -> str:
-    """A folder name for an env id: ``MiniGrid-DoorKey-6x6-v0`` -> ``minigrid-doorkey-6x6-v0``."""
-    return re.sub(r"[^a-z0-9]+", "-", env_id.split(":")[-1].lower()).strip("-")
 
 
 def load_expert(task: TaskSpec, env: Any, *, noise: float, rng: np.random.Generator) -> Any:

@@ -35,6 +35,7 @@ import numpy as np
 from crafter import constants, engine, objects
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from dip_core import paths
 from dip_core.envs.treechop import worlds
 from dip_core.envs.treechop.worlds import AREA as _AREA
 from dip_core.envs.treechop.worlds import CHUNK as _CHUNK
@@ -70,7 +71,7 @@ class TreeChopConfig(BaseModel):
     heldout_seed_start: int = Field(1_000_000, ge=0)
     split: Literal["train", "heldout"] = "train"
     """Which worlds a ``procedural`` reset draws from (``heldout`` for evaluation)."""
-    world_cache: str | None = "datasets/worlds"
+    world_cache: str | None = paths.WORLDS
     """Folder of generated worlds (shared by every run); ``None`` keeps them in memory only."""
     size: Literal[64, 128] = 64
     """Observation height and width in pixels (RGB uint8)."""
