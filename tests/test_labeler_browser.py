@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 
+from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.sample_store import record_segments
 from dip_core.store import PreferenceStore
 from labeler.server import LabelerServer
@@ -42,6 +43,9 @@ def browser() -> Iterator[object]:
         browser.close()
 
 
+TREECHOP_TASK = TreeChopConfig().task()
+
+
 @pytest.fixture(scope="module")
 def template(tmp_path_factory) -> dict[str, Path]:
     """Two store files: 'mixed' (3 agent-vs-agent + 3 auto pairs) and 'auto' (3 auto pairs)."""
@@ -50,6 +54,7 @@ def template(tmp_path_factory) -> dict[str, Path]:
     out = {}
     for name, n_query in (("mixed", 3), ("auto", 0)):
         with PreferenceStore.open(folder / f"{name}.sqlite") as store:
+            store.set_task(TREECHOP_TASK)  # as a training run writes it: names, question
             store.add_auto_pairs(demos, agents[:3])
             ids = store.add_segments(agents[3 : 3 + 2 * n_query])
             store.add_pairs(list(zip(ids[0::2], ids[1::2], strict=True)), "query")
@@ -167,7 +172,9 @@ def test_page_shows_two_clips_and_records_named_label(browser, mixed) -> None:
     assert src.startswith("data:image/png;base64,")
     assert (width, height) == (132, 64), "both 64x64 clips side by side in one picture"
     assert shown_width > 400, "scaled up on the page"
-    assert page.locator(".act-left").inner_text() in {"noop", "left", "right", "up", "down", "do"}
+    # Action names and the question come from the store's task record (no env code).
+    assert page.locator(".act-left").inner_text() in set(TREECHOP_TASK.action_names)
+    assert page.get_by_text("which clip is closer to chopping trees well?").count() == 1
     assert page.locator(".act-right").inner_text() != ""
     assert "agent vs agent" in page.locator("[data-token]").inner_text(), "query pairs first"
     assert page.get_by_role("button", name="Show auto label").count() == 0
