@@ -235,7 +235,12 @@ def _patch_size(env: dict[str, Any]) -> int:
 
 def save_config(cfg: TrainConfig, run_dir: Path) -> Path:
     path = run_dir / CONFIG_NAME
-    payload = {"schema_version": CONFIG_SCHEMA_VERSION, "config": cfg.model_dump(mode="json")}
+    payload = {
+        "schema_version": CONFIG_SCHEMA_VERSION,
+        "config": cfg.model_dump(mode="json"),
+        # The task record, for readers that know nothing of envs (derived: not read back).
+        "task": cfg.env.task().model_dump(mode="json"),
+    }
     write_atomic(path, json.dumps(payload, indent=2))
     return path
 

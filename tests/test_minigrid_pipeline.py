@@ -59,6 +59,10 @@ def test_every_method_trains_and_evaluates_on_heldout_layouts(assets, name: str)
     assert "of MiniGrid-DoorKey-5x5-v0" in out and "return" in out, out
     summary = json.loads((run / "summary.json").read_text())
     assert summary["task"]["env_id"] == "MiniGrid-DoorKey-5x5-v0"
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["task"] == summary["task"] and saved["config"]["env"]["kwargs"] == {
+        "max_steps": 40
+    }
     held = summary["eval_heldout_sampled"]
     assert held["episodes"] == 4 and held["worlds"] == 4 and 0.0 <= held["mean_return"] <= 1.0
     assert summary["worlds"]["heldout_seeds"] == [1_000_000, 1_000_099]
