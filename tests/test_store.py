@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import dip_core.store.schema as store_schema
 from dip_core.store import PreferenceStore, SegmentIn, StoreError
-from dip_core.store import schema as store_schema
 
 REPO = Path(__file__).resolve().parents[1]
 

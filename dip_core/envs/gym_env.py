@@ -31,7 +31,7 @@ import gymnasium as gym
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from dip_core.envs import families
+import dip_core.envs.families as families
 from dip_core.task import TaskSpec
 
 Split = Literal["train", "heldout"]

@@ -66,8 +66,8 @@ from typing import Literal, TypeVar
 
 import numpy as np
 
+import dip_core.store.schema as store_schema
 from dip_core.pairs import PreferenceData
-from dip_core.store import schema as store_schema
 from dip_core.store.meta import StoreMeta
 from dip_core.store.queue import LabelQueue
 from dip_core.store.reads import (
