@@ -83,8 +83,9 @@ def record_demos(
     generator, so a dataset is reproducible and an interrupted recording resumes where it stopped.
     """
     cfg = config or TreeChopConfig()
-    writer = _writer(Path(out), "task", cfg, overwrite)
     env = cfg.make(expert=True)
+    cfg.make_expert(env, noise=noise, rng=np.random.default_rng(0))  # no expert: fail here,
+    writer = _writer(Path(out), "task", cfg, overwrite)  # before a dataset folder exists
     worlds = distinct_worlds(cfg, episodes, seed)
     entries: list[EpisodeEntry] = []
     bar = tqdm(total=episodes, initial=len(writer), desc="demos", unit="ep", disable=not progress)

@@ -138,3 +138,23 @@ def test_labeler_imports_no_env_code() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT
     )
     assert json.loads(out.stdout.replace("'", '"')) == []
+
+
+def test_env_without_an_expert_records_nothing_and_pretrains_on_diverse_frames(tmp_path) -> None:
+    from dip_core.autoencoder import AEConfig
+    from dip_core.cli.ae import ensure_frames, pretrain
+    from dip_core.recording import record_demos
+
+    cart = GymEnvConfig(id="CartPole-v1", kwargs={"max_episode_steps": 20})
+    with pytest.raises(ValueError, match="no scripted expert: bring demonstrations"):
+        record_demos(tmp_path / "demos", config=cart, episodes=2, progress=False)
+    assert not (tmp_path / "demos").exists(), "a failed recording leaves no empty dataset"
+    ensure_frames(tmp_path / "demos", tmp_path / "diverse", env_cfg=cart, worlds=4)
+    assert not (tmp_path / "demos").exists() and (tmp_path / "diverse" / "manifest.json").is_file()
+    tiny = AEConfig(steps=3, batch_size=4, patch_size=8)
+    report = pretrain(
+        tmp_path / "ae", tmp_path / "demos", tmp_path / "diverse", tiny, seed=0,
+        env_cfg=cart, progress=False,
+    )  # fmt: skip
+    assert report["steps"] == 3 and report["tree_adjacent_probe"] is None
+    assert report["holdout_mse_heldout_worlds"] >= 0

@@ -132,8 +132,12 @@ def ensure_frames(
     demo_episodes: int = 25,
     worlds: int = 40,
 ) -> None:
-    """Record the demos / diverse frames (recording defaults) where a folder has no dataset."""
-    if not (demos_dir / "manifest.json").is_file():
+    """Record the demos / diverse frames (recording defaults) where a folder has no dataset.
+    Demos need the task's scripted expert; without one the autoencoder trains on diverse frames
+    alone (bring demos for the methods that use them)."""
+    env_cfg = env_cfg or TreeChopConfig()
+    has_expert = env_cfg.task().expert is not None
+    if not (demos_dir / "manifest.json").is_file() and has_expert:
         logger.info("no demos at %s: recording %d", demos_dir, demo_episodes)
         record_demos(demos_dir, episodes=demo_episodes, config=env_cfg)
     if not (diverse_dir / "manifest.json").is_file():
@@ -191,8 +195,12 @@ def pretrain(
     """
     env_cfg = env_cfg or TreeChopConfig(size=cfg.image_size)
     treechop = isinstance(env_cfg, TreeChopConfig) and cfg.image_size == 64
-    task, task_hold = _episode_split(demos_dir, holdout_episodes)
     div, div_hold = _episode_split(diverse_dir, holdout_episodes)
+    if (demos_dir / "manifest.json").is_file():
+        task, task_hold = _episode_split(demos_dir, holdout_episodes)
+    else:  # no demos (an env without a scripted expert): diverse frames stand in for them
+        logger.info("no demos at %s: the autoencoder trains on diverse frames only", demos_dir)
+        task, task_hold = div, div_hold
     model, rep = train_autoencoder(
         task, div, cfg, seed=seed, holdout=(task_hold, div_hold), progress=progress
     )
