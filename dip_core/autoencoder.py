@@ -263,16 +263,17 @@ class Autoencoder(nn.Module):
     def reconstruct(self, frames: np.ndarray) -> np.ndarray:
         """uint8 (B, H, W, 3) -> reconstructed uint8 (B, H, W, 3)."""
         self.eval()
-        _, rec = self(torch.from_numpy(np.ascontiguousarray(frames)))
+        device = next(self.parameters()).device
+        _, rec = self(torch.from_numpy(np.ascontiguousarray(frames)).to(device))
         rec = ((rec + 0.5).clamp(0, 1) * 255).round().byte()
-        return rec.permute(0, 2, 3, 1).numpy()
+        return rec.permute(0, 2, 3, 1).cpu().numpy()
 
 
 def pixel_weights(frames: torch.Tensor, cfg: AEConfig) -> torch.Tensor:
     """Per-pixel loss weights (B, 1, H, W) for uint8 frames (B, H, W, 3), mean 1."""
     b, h, w, _ = frames.shape
     if cfg.loss_weighting == "mse":
-        return torch.ones(b, 1, h, w)
+        return torch.ones(b, 1, h, w, device=frames.device)
     if cfg.loss_weighting == "rarity":
         q = (frames >> 5).long()  # 3 bits per channel -> 512 colour bins
         codes = (q[..., 0] * 64 + q[..., 1] * 8 + q[..., 2]).reshape(-1)
@@ -350,12 +351,14 @@ def train_autoencoder(
     seed: int,
     holdout: tuple[np.ndarray, np.ndarray | None] | None = None,
     progress: bool = True,
+    device: str | torch.device = "cpu",
 ) -> tuple[Autoencoder, AEReport]:
     """Train an autoencoder on batches mixing task frames (``cfg.task_fraction``) and diverse frames.
 
     Both frame sets are uint8 (N, H, W, 3). Without diverse frames every row is a task frame.
     ``holdout`` = (task, diverse) frames the caller kept out (e.g. whole episodes) for the report;
-    without it, ``cfg.holdout_fraction`` of each set is split off at random.
+    without it, ``cfg.holdout_fraction`` of each set is split off at random. The model trains
+    on ``device`` and is returned on the CPU (where it is saved and probed).
     """
     cfg = cfg or AEConfig()
     rng = np.random.default_rng(seed)
@@ -365,7 +368,7 @@ def train_autoencoder(
     n_task = cfg.batch_size if not len(div) else int(round(cfg.batch_size * cfg.task_fraction))
     with torch.random.fork_rng(devices=[]):  # torch's initialisers use the global generator
         torch.manual_seed(seed)
-        model = Autoencoder(cfg)
+        model = Autoencoder(cfg).to(device)
     opt = _optimizer(model, cfg)
     t0, losses = time.perf_counter(), []
     model.train()
@@ -373,8 +376,10 @@ def train_autoencoder(
         rows = [task[rng.integers(0, len(task), n_task)]]
         if len(div):
             rows.append(div[rng.integers(0, len(div), cfg.batch_size - n_task)])
-        losses.append(_train_step(model, opt, torch.from_numpy(np.concatenate(rows)), cfg))
+        batch = torch.from_numpy(np.concatenate(rows)).to(device)
+        losses.append(_train_step(model, opt, batch, cfg))
     seconds = time.perf_counter() - t0
+    model = model.cpu()
     report = AEReport(
         steps=cfg.steps,
         final_loss=float(np.mean(losses[-100:])),
@@ -464,9 +469,10 @@ def load_config(directory: str | Path) -> AEConfig:
 class FrozenEncoder:
     """A trained encoder in eval mode with frozen parameters: frames -> float32 embeddings."""
 
-    def __init__(self, encoder: nn.Module, cfg: AEConfig):
+    def __init__(self, encoder: nn.Module, cfg: AEConfig, device: str | torch.device = "cpu"):
         self.cfg = cfg
-        self.net = encoder.eval().requires_grad_(False)
+        self.device = torch.device(device)
+        self.net = encoder.eval().requires_grad_(False).to(self.device)
 
     @property
     def latent_dim(self) -> int:
@@ -486,7 +492,7 @@ class FrozenEncoder:
                 chunk = torch.from_numpy(
                     np.ascontiguousarray(frames[i : i + self.cfg.encode_batch])
                 )
-                out[i : i + len(chunk)] = self.net(chunk).numpy()
+                out[i : i + len(chunk)] = self.net(chunk.to(self.device)).cpu().numpy()
         return out
 
 
@@ -506,8 +512,11 @@ def _load_state(path: Path, module: nn.Module, cfg: AEConfig) -> None:
     module.load_state_dict(state)
 
 
-def load_encoder(directory: str | Path, expected: AEConfig | None = None) -> FrozenEncoder:
-    """Load ``encoder.pt`` + ``config.json`` from ``directory`` as a ``FrozenEncoder``.
+def load_encoder(
+    directory: str | Path, expected: AEConfig | None = None, device: str | torch.device = "cpu"
+) -> FrozenEncoder:
+    """Load ``encoder.pt`` + ``config.json`` from ``directory`` as a ``FrozenEncoder`` on
+    ``device``.
 
     With ``expected``, architecture fields must match it (e.g. the run config's encoder).
     """
@@ -523,7 +532,7 @@ def load_encoder(directory: str | Path, expected: AEConfig | None = None) -> Fro
             raise ValueError(f"{d / CONFIG_FILE}: encoder config mismatch: {detail}")
     encoder = make_encoder(cfg)
     _load_state(d / ENCODER_FILE, encoder, cfg)
-    return FrozenEncoder(encoder, cfg)
+    return FrozenEncoder(encoder, cfg, device)
 
 
 def load_autoencoder(directory: str | Path) -> Autoencoder:

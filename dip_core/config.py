@@ -21,6 +21,7 @@ from pydantic import (
 from dip_core import paths
 from dip_core.autoencoder import AEConfig
 from dip_core.demos import write_atomic
+from dip_core.devices import Device
 from dip_core.envs import EnvConfig
 from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.methods import Method, method
@@ -151,6 +152,10 @@ class TrainConfig(BaseModel):
     """Final evaluation on training worlds: episodes of each kind (sampled, greedy)."""
     threads: int = Field(1, ge=1)
     """Torch CPU threads."""
+    device: Device = "auto"
+    """Where the encoder, SAC, the evaluation and the autoencoder's pre-training compute:
+    ``cpu``, ``cuda``, or ``auto`` (CUDA when this torch has a device). The reward model's fit
+    stays on the CPU. Results on CPU do not depend on this setting."""
     sac: SACConfig = SACConfig(hidden=128, gamma=0.95)
     """Discrete SAC; 128 hidden units (not 256) cost a third per update on a CPU core (256 gave
     the same 2.74 held-out logs). Discount 0.95, not 0.99: on procedural worlds SAC with the task

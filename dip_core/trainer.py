@@ -29,6 +29,7 @@ from dip_core import metric_keys
 from dip_core.autoencoder import FrozenEncoder, load_encoder
 from dip_core.config import TrainConfig, save_config
 from dip_core.demos import DatasetError, check_demo_worlds, load_dataset, load_manifest
+from dip_core.devices import resolve as resolve_device
 from dip_core.envs import EnvConfig
 from dip_core.evaluate import EvalResult, evaluate
 from dip_core.mixing import (
@@ -155,10 +156,13 @@ class Trainer:
         # E.g. TreeChop: every world a run may play, generated once and cached for every run.
         cfg.env.prepare(progress=progress)
         self.task = cfg.env.task()
-        self.encoder: FrozenEncoder = load_encoder(cfg.encoder)
+        self.device = resolve_device(cfg.device)
+        logger.info("%s on %s: computing on %s", cfg.method, self.task.env_id, self.device)
+        self.encoder: FrozenEncoder = load_encoder(cfg.encoder, device=self.device)
         self.agent = DiscreteSAC(
-            self.encoder.latent_dim, len(self.task.action_names), cfg.sac, "cpu", seed=cfg.seed
-        )
+            self.encoder.latent_dim, len(self.task.action_names), cfg.sac, self.device,
+            seed=cfg.seed,
+        )  # fmt: skip
         self._episode_rewards: dict[str, np.ndarray] = {}
         """Per-step task rewards of demo and agent episodes by name. EVALUATION ONLY: read by
         a myopic simulated teacher, never by the learner."""
@@ -440,7 +444,7 @@ class Trainer:
         frac = cfg.effective_demo_fraction
         for _ in range(updates):
             mixed = sample_mixed(self.replay, self.demos, cfg.sac.batch_size, frac, self.rng)
-            batch = relabel(mixed, reward_fn)
+            batch = relabel(mixed, reward_fn, self.device)
             if cfg.bootstrap_terminal and cfg.algo.imitation:
                 batch = dataclasses.replace(batch, done=torch.zeros_like(batch.done))
             self._update_metrics.append(self.agent.update(batch))
@@ -462,7 +466,8 @@ class Trainer:
         cfg = self.cfg
         for it in tqdm(range(self.step, cfg.bc_steps), desc="bc", disable=not self.progress):
             b = self.demos.sample(cfg.sac.batch_size, self.rng)
-            m = self.agent.bc_update(torch.from_numpy(b.z), torch.from_numpy(b.a))
+            z, a = torch.from_numpy(b.z).to(self.device), torch.from_numpy(b.a).to(self.device)
+            m = self.agent.bc_update(z, a)
             if (it + 1) % 500 == 0:
                 self.metrics.write(it + 1, m)
         self.step = cfg.bc_steps
@@ -508,9 +513,13 @@ class Trainer:
         if ckpt is None:
             MetricsLog.truncate_after(self.run.metrics, 0)
             return
-        self.agent.load_state_dict(torch.load(ckpt / "agent.pt", weights_only=True))
+        where = self.device
+        self.agent.load_state_dict(
+            torch.load(ckpt / "agent.pt", map_location=where, weights_only=True)
+        )
         if self.reward_model is not None:
-            self.reward_model.load_state_dict(torch.load(ckpt / "reward.pt", weights_only=True))
+            saved = torch.load(ckpt / "reward.pt", map_location="cpu", weights_only=True)
+            self.reward_model.load_state_dict(saved)
         self.replay = EmbeddingReplay.load(ckpt / "replay.npz")
         self.step = int(state["step"])
         # Checkpoints written before other envs existed call them episode_logs.

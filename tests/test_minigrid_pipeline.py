@@ -66,7 +66,7 @@ def test_every_method_trains_and_evaluates_on_heldout_layouts(assets, name: str)
     held = summary["eval_heldout_sampled"]
     assert held["episodes"] == 4 and held["worlds"] == 4 and 0.0 <= held["mean_return"] <= 1.0
     assert summary["worlds"]["heldout_seeds"] == [1_000_000, 1_000_099]
-    shown = cli("eval", str(run), "--episodes", "2", "--split", "heldout")
+    shown = cli("eval", str(run), "--episodes", "2", "--split", "heldout", "--device", "cpu")
     assert "mean return" in shown and "reach 0.1" in shown, shown
     if METHODS[name].learns_reward:
         with PreferenceStore.open(run / "store.sqlite", create=False) as store:

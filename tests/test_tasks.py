@@ -158,3 +158,21 @@ def test_env_without_an_expert_records_nothing_and_pretrains_on_diverse_frames(t
     )  # fmt: skip
     assert report["steps"] == 3 and report["tree_adjacent_probe"] is None
     assert report["holdout_mse_heldout_worlds"] >= 0
+
+
+def test_device_setting_resolves_or_says_why_not() -> None:
+    import torch
+
+    from dip_core.devices import resolve
+
+    assert resolve("cpu") == torch.device("cpu")
+    cuda = torch.cuda.is_available()
+    assert resolve("auto") == torch.device("cuda" if cuda else "cpu")
+    if cuda:
+        assert resolve("cuda") == torch.device("cuda")
+    else:
+        with pytest.raises(ValueError, match="field 'device' is 'cuda'.*--device cpu or auto"):
+            resolve("cuda")
+    with pytest.raises(ValueError, match="device"):
+        TrainConfig(device="gpu")
+    assert TrainConfig().device == "auto"

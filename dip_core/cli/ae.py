@@ -34,6 +34,7 @@ from dip_core.autoencoder import (
     train_autoencoder,
 )
 from dip_core.demos import load_dataset
+from dip_core.devices import resolve as resolve_device
 from dip_core.envs import EnvConfig, add_env_arguments, env_config, parse_env_kwargs
 from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.recording import record_demos, record_diverse, rollout
@@ -187,6 +188,7 @@ def pretrain(
     holdout_episodes: float = 0.15,
     env_cfg: EnvConfig | None = None,
     progress: bool = True,
+    device: str = "cpu",
 ) -> dict:
     """Train on all but the last ``holdout_episodes`` of each dataset; write model, report, PNG.
 
@@ -202,8 +204,9 @@ def pretrain(
         logger.info("no demos at %s: the autoencoder trains on diverse frames only", demos_dir)
         task, task_hold = div, div_hold
     model, rep = train_autoencoder(
-        task, div, cfg, seed=seed, holdout=(task_hold, div_hold), progress=progress
-    )
+        task, div, cfg, seed=seed, holdout=(task_hold, div_hold), progress=progress,
+        device=resolve_device(device),
+    )  # fmt: skip
     t0 = time.perf_counter()
     probe_train = np.concatenate([task, div[:: max(1, len(div) // 4000)]])
     world_frames = heldout_world_frames(env_cfg)
@@ -247,6 +250,7 @@ def ensure_encoder(
     cfg: AEConfig,
     seed: int,
     env_cfg: EnvConfig | None = None,
+    device: str = "cpu",
 ) -> Path:
     """The folder of a trained encoder for ``cfg``: ``out_dir`` as is when it holds one, else
     train one there (recording the datasets first if they are missing).
@@ -272,7 +276,7 @@ def ensure_encoder(
         logger.info("reusing the encoder in %s%s", out, f" (differs: {diff})" if diff else "")
         return out
     ensure_frames(demos, diverse, env_cfg=env_cfg)
-    pretrain(out, demos, diverse, cfg, seed=seed, env_cfg=env_cfg)
+    pretrain(out, demos, diverse, cfg, seed=seed, env_cfg=env_cfg, device=device)
     return out
 
 
@@ -294,6 +298,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="share of each batch from the task demos",
     )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="auto")
     p.add_argument("--demo-episodes", type=int, default=25, help="demos recorded if missing")
     p.add_argument("--diverse-worlds", type=int, default=40, help="worlds recorded if missing")
     p.set_defaults(func=_pretrain_cmd)
@@ -312,7 +317,7 @@ def _pretrain_cmd(args: argparse.Namespace) -> int:
         demos, diverse, env_cfg=run.env, demo_episodes=args.demo_episodes,
         worlds=args.diverse_worlds,
     )  # fmt: skip
-    report = pretrain(out, demos, diverse, cfg, seed=args.seed, env_cfg=run.env)
+    report = pretrain(out, demos, diverse, cfg, seed=args.seed, env_cfg=run.env, device=args.device)
     print(summary(report, out))
     return 0
 

@@ -58,6 +58,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--host", default="127.0.0.1", help="labeler host (with --labeler)")
     train.add_argument("--port", type=int, default=8080, help="labeler port (with --labeler)")
     train.add_argument("--quiet", action="store_true", help="no progress bars")
+    train.add_argument(
+        "--device", choices=("cpu", "cuda", "auto"), default=None,
+        help="where the encoder, SAC and evaluation compute (default auto: CUDA when present)",
+    )  # fmt: skip
     train.set_defaults(func=_train)
 
     ev = subparsers.add_parser("eval", help="roll a trained policy out, sampled and greedy")
@@ -67,6 +71,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     ev.add_argument("--split", choices=("heldout", "train", "both"), default="both")
     ev.add_argument("--seed", type=int, default=12345)
+    ev.add_argument(
+        "--device", choices=("cpu", "cuda", "auto"), default=None, help="default: the run's"
+    )
     ev.set_defaults(func=_eval)
 
 
@@ -95,6 +102,8 @@ def build_config(args: argparse.Namespace) -> TrainConfig:
             data[key] = getattr(args, flag)
     if args.num_envs is not None:
         data["num_envs"] = args.num_envs
+    if args.device is not None:
+        data["device"] = args.device
     if args.env is not None or args.env_kwargs is not None:
         env_id = args.env or data.get("env", {}).get("id", TREECHOP_ID)
         data["env"] = env_data(env_id, parse_env_kwargs(args.env_kwargs))
@@ -121,7 +130,9 @@ def prepare(cfg: TrainConfig) -> None:
 
     if cfg.uses_demos and not (Path(cfg.demos) / "manifest.json").is_file():
         record_demos(cfg.demos, config=cfg.env)
-    ensure_encoder(cfg.encoder, cfg.demos, cfg.diverse, cfg.ae, cfg.seed, env_cfg=cfg.env)
+    ensure_encoder(
+        cfg.encoder, cfg.demos, cfg.diverse, cfg.ae, cfg.seed, env_cfg=cfg.env, device=cfg.device
+    )
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -212,6 +223,7 @@ def _eval(args: argparse.Namespace) -> int:
     import torch
 
     from dip_core.autoencoder import load_encoder
+    from dip_core.devices import resolve as resolve_device
     from dip_core.evaluate import evaluate
     from dip_core.runs import RunDir
     from dip_core.sac import DiscreteSAC
@@ -221,10 +233,12 @@ def _eval(args: argparse.Namespace) -> int:
     ckpt = RunDir(args.run).latest_checkpoint()
     if ckpt is None:
         raise FileNotFoundError(f"{args.run}: no checkpoint yet (checkpoints/latest.json)")
-    encoder = load_encoder(cfg.encoder)
+    device = resolve_device(args.device or cfg.device)
+    encoder = load_encoder(cfg.encoder, device=device)
     n_actions = len(task.action_names)
-    agent = DiscreteSAC(encoder.latent_dim, n_actions, cfg.sac, "cpu", seed=cfg.seed)
-    agent.load_state_dict(torch.load(ckpt / "agent.pt", weights_only=True))
+    agent = DiscreteSAC(encoder.latent_dim, n_actions, cfg.sac, device, seed=cfg.seed)
+    state = torch.load(ckpt / "agent.pt", map_location=device, weights_only=True)
+    agent.load_state_dict(state)
     splits = ("heldout", "train") if args.split == "both" else (args.split,)
     rows = []
     for split in splits:
