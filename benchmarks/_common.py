@@ -20,6 +20,16 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
 
 
+def give_name(page, name: str) -> None:
+    """Type ``name`` into the labeler's name field and press *Use this name* (nobody answers
+    before that; the browser remembers it for the next visit)."""
+    row = page.locator(".mantine-Flex-root", has=page.locator("label", has_text="Labeler name"))
+    field = row.locator("input").first
+    field.wait_for(timeout=60_000)
+    field.fill(name)
+    page.get_by_role("button", name="Use this name", exact=True).click()
+
+
 def raw_env_steps_per_s(cfg: TreeChopConfig, steps: int, seed: int = 0) -> float:
     """Env steps/s of one ``TreeChopEnv`` under uniform random actions, resets included."""
     env = TreeChopEnv(cfg)

@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _common import CHROMIUM, CHROMIUM_ARGS
+from _common import CHROMIUM, CHROMIUM_ARGS, give_name
 from playwright.sync_api import sync_playwright
 
 from dip_core.sample_store import record_segments
@@ -71,8 +71,15 @@ def measure(url: str, clicks: int, loads: int) -> tuple[list[float], list[float]
     click_ms: list[float] = []
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        # A returning labeller: the browser remembers the name given on the first visit.
+        context = browser.new_context(viewport={"width": 1280, "height": 900})
+        first = context.new_page()
+        first.goto(url)
+        give_name(first, "bench")
+        first.get_by_role("button", name="Left better", exact=True).wait_for(timeout=60_000)
+        first.close()
         for _ in range(loads):
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page = context.new_page()
             t0 = time.perf_counter()
             page.goto(url)
             page.get_by_role("button", name="Left better", exact=True).wait_for(timeout=60_000)

@@ -41,6 +41,7 @@ from _common import (
     CHROMIUM,
     CHROMIUM_ARGS,
     PhaseProfiler,
+    give_name,
     parse_set,
     print_json_last,
     raw_env_steps_per_s,
@@ -178,6 +179,7 @@ class _LabelerTab:
                 browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
                 page = browser.new_page(viewport={"width": 1280, "height": 900})
                 page.goto(url)
+                give_name(page, "bench")
                 page.get_by_role("button", name="Undo last answer").wait_for(timeout=60_000)
                 self._ready.set()
                 answer = page.get_by_role("button", name="Left better", exact=True)

@@ -1,7 +1,10 @@
 """One browser tab's labeling session: its query, its player and its buttons.
 
 Every tab gets its own :class:`LabelSession`, built in ``on_client_connect`` on ``client.gui`` (never
-the shared ``server.gui``), with its own labeler id (a text field, ``tab-<client id>`` by default).
+the shared ``server.gui``). A session shows no pair until the person gives a name (the labeler
+id its answers are stored under); the browser remembers the name and gives it again on reload,
+in a new tab and after a server restart (:func:`_page_script_html`). Before that the session has
+a one-off ``unnamed-<random>`` id that never labels, so no generated identity is ever reused.
 Viser runs callbacks on a thread pool, so all session state sits behind ``self._lock``.
 
 Each shown query gets a fresh *token* and freshly created answer buttons bound to it; a click whose
@@ -18,6 +21,7 @@ import logging
 import re
 import threading
 import time
+import uuid
 from collections.abc import Callable
 
 import numpy as np
@@ -71,24 +75,61 @@ SHORTCUT_HELP = (
 )
 
 
-def _shortcut_html() -> str:
-    """A hidden image whose load-error handler installs one keydown listener per page.
+NAME_STORAGE_KEY = "dip-rl.labeler"
+"""Browser storage key under which a tab remembers its person's name (reload, restart)."""
 
-    Viser renders HTML without running ``<script>``; an inline handler is how a page-level
-    listener gets in. The handler presses the labelled button, so every rule of a click (the
-    query token, the answer guard) applies to keys too. Keys typed into a text field are left
-    alone. Only constant text goes in here: nothing a user typed."""
+
+def _page_script_html() -> str:
+    """A hidden image whose load-error handler runs the page's two scripts.
+
+    Viser renders HTML without running ``<script>``; an inline handler is how page-level code
+    gets in. Only constant text goes in here: nothing a user typed.
+
+    1. Keyboard shortcuts (installed once per page): a key presses the labelled button, so every
+       rule of a click (the query token, the answer guard) applies to keys too. Keys typed into
+       a text field are left alone.
+    2. Identity that holds: pressing *Use this name* with a valid name saves it in the browser's
+       storage; each time the GUI is built (a new tab, a reload, a reconnect, a new server
+       process) the saved name is typed into the empty name field and *Use this name* pressed,
+       so the server learns who it is before any pair is shown.
+    """
     keys = {key: label for keys, label in SHORTCUTS for key in keys}
+    find_button = (
+        "function dipBtn(w){return [].slice.call(document.querySelectorAll('button'))"
+        ".find(function(x){var s=x.textContent.trim();"
+        "return w==='PLAY_PAUSE'?(s==='Pause'||s==='Play'):s===w;});}"
+        "function dipName(){var l=[].slice.call(document.querySelectorAll('label'))"
+        ".find(function(x){return x.textContent.trim()==='Labeler name';});"
+        "var r=l&&l.closest('.mantine-Flex-root');return r?r.querySelector('input'):null;}"
+    )
+    pattern = f"new RegExp({json.dumps('^(?:' + NAME_PATTERN.pattern + ')$')})"
+    key = json.dumps(NAME_STORAGE_KEY)
     js = (
-        "if(!window.__dipKeys){window.__dipKeys=1;"
+        find_button + "if(!window.__dipKeys){window.__dipKeys=1;"
         f"var m={json.dumps(keys)};"
         "document.addEventListener('keydown',function(e){"
         "var t=e.target&&e.target.tagName;if(t==='INPUT'||t==='TEXTAREA'||e.ctrlKey||e.metaKey"
         "||e.altKey)return;var want=m[e.key];if(!want)return;"
-        "var bs=[].slice.call(document.querySelectorAll('button'));"
-        "var b=bs.find(function(x){var s=x.textContent.trim();"
-        "return want==='PLAY_PAUSE'?(s==='Pause'||s==='Play'):s===want;});"
-        "if(b){e.preventDefault();b.click();}});}"
+        "var b=dipBtn(want);if(b){e.preventDefault();b.click();}});"
+        f"var re={pattern};"
+        "document.addEventListener('click',function(e){"
+        "var b=e.target&&e.target.closest&&e.target.closest('button');"
+        "if(!b||b.textContent.trim()!=='Use this name')return;"
+        "var f=dipName(),v=f?f.value.trim():'';"
+        f"if(re.test(v)&&v!=='auto'){{try{{localStorage.setItem({key},v);}}catch(_){{}}}}}},true);}}"
+        f"var n=null;try{{n=localStorage.getItem({key});}}catch(_){{}}"
+        # Type the saved name into an empty field and press the button; press again while the
+        # page still asks who is labelling (the first press can beat the field's value).
+        f"if(n&&{pattern}.test(n)){{var k=0,last=0,iv=setInterval(function(){{"
+        "if(++k>150){clearInterval(iv);return;}"
+        "var f=dipName(),b=dipBtn('Use this name'),who=document.querySelector('.dip-who');"
+        "if(!f||!b)return;if(last&&!who){clearInterval(iv);return;}"
+        "var now=Date.now();if(last&&now-last<1500)return;"
+        "if(!last&&f.value&&f.value!==n){clearInterval(iv);return;}"
+        "if(f.value!==n){"
+        "Object.getOwnPropertyDescriptor(HTMLInputElement.prototype,'value').set.call(f,n);"
+        "f.dispatchEvent(new Event('input',{bubbles:true}));}"
+        "last=now;setTimeout(function(){b.click();},300);},100);}"
     )
     return f'<img src="data:," alt="" style="display:none" onerror="{html.escape(js)}">'
 
@@ -176,7 +217,10 @@ class LabelSession:
     def __init__(self, ctx: SessionContext, client: viser.ClientHandle) -> None:
         self.ctx = ctx
         self.client = client
-        self.labeler_id = f"tab-{client.client_id}"
+        self.labeler_id = f"unnamed-{uuid.uuid4().hex[:12]}"
+        """Until the person gives a name: a one-off id that never labels (no pair is shown)."""
+        self.identified = False
+        """Whether the person gave a name; nobody answers before that."""
         self._lock = threading.RLock()
         self._token = 0
         self._shown: Shown | None = None
@@ -203,9 +247,11 @@ class LabelSession:
         gui.add_markdown(f"**DIP-RL labeler**: {question[:1].lower()}{question[1:]}")
         gui.add_html(
             f'<div class="dip-keys" style="font-size:0.85em;color:#555">{SHORTCUT_HELP}</div>'
-            + _shortcut_html()
+            + _page_script_html()
         )
-        self.gui_name = gui.add_text("Labeler name", initial_value=self.labeler_id)
+        self.gui_name = gui.add_text(
+            "Labeler name", initial_value="", hint="Your name: your answers are stored under it"
+        )
         self.gui_set_name = gui.add_button("Use this name", color="gray")
         self.gui_set_name.on_click(self._on_rename)
         self.gui_header = gui.add_html("")
@@ -243,6 +289,9 @@ class LabelSession:
         """Lease the next query for this labeler and show it (or the empty state)."""
         with self._lock:
             if self._closed:
+                return
+            if not self.identified:
+                self._show(None)
                 return
             try:
                 query = self.ctx.store.next_query(
@@ -283,6 +332,8 @@ class LabelSession:
         gui = self.client.gui
         made = []
         with self.gui_answers:
+            if not self.identified:
+                return made
             if self._shown is not None:
                 for label, choice in CHOICE_BUTTONS:
                     button = gui.add_button(label)
@@ -411,6 +462,13 @@ class LabelSession:
                 f'border-radius:4px;margin-bottom:4px">{html.escape(self._phase_note)}</div>' + note
             )
         shown = self._shown
+        if not self.identified:
+            self.gui_header.content = (
+                '<p class="dip-who"><b>Who is labelling?</b> Type your name under "Labeler name"'
+                " and press <i>Use this name</i> to start. Your answers are stored under it; this"
+                " browser remembers it.</p>"
+            )
+            return
         if shown is None:
             self.gui_header.content = (
                 f"{note}<p><b>Nothing to label right now.</b> New pairs appear here as the "
@@ -493,10 +551,11 @@ class LabelSession:
                 self.client.add_notification("Name not changed", str(exc), color="red")
                 self.gui_name.value = self.labeler_id
                 return
-            if name == self.labeler_id:
+            if name == self.labeler_id and self.identified:
                 return
             self.ctx.store.release(self.labeler_id)
             self.labeler_id = name
+            self.identified = True
             self.show_next()
             self.refresh_status()
 
@@ -524,7 +583,7 @@ class LabelSession:
     def poll(self) -> None:
         """Periodic work: show a query if idle, renew a lease that is getting old."""
         with self._lock:
-            if self._closed:
+            if self._closed or not self.identified:
                 return
             shown = self._shown
             if shown is None:

@@ -41,11 +41,10 @@ def _label_and_shoot(url: str, out: Path) -> None:
         browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
         page = browser.new_page(viewport={"width": 1280, "height": 900})
         page.goto(url)
-        button = page.get_by_role("button", name="Left better", exact=True)
-        button.wait_for(timeout=60_000)
         row = page.locator(".mantine-Flex-root", has=page.locator("label", has_text="Labeler name"))
         row.locator("input").first.fill("alice")
         page.get_by_role("button", name="Use this name", exact=True).click()
+        page.get_by_role("button", name="Left better", exact=True).wait_for(timeout=60_000)
         page.get_by_text("Your answers (alice)").wait_for(timeout=10_000)
         time.sleep(0.5)  # the renamed pair takes no answer in its first 0.3 s
         for name in ("Left better", "Skip", "Right better"):

@@ -100,9 +100,15 @@ _CLIP_JS = """() => {
 }"""
 
 
-def _open(browser, url: str, context=None):
+def _open(browser, url: str, context=None, name: str | None = "tester"):
+    """A new tab on ``url``; with ``name``, the person gives it (nobody answers before)."""
     page = context.new_page() if context is not None else browser.new_page(viewport=VIEWPORT)
     page.goto(url)
+    if name is None:
+        page.get_by_text("Who is labelling?").wait_for(timeout=READY_TIMEOUT_MS)
+        return page
+    _name_field(page).wait_for(timeout=READY_TIMEOUT_MS)
+    _set_name(page, name)
     _button(page, "Undo last answer").wait_for(timeout=READY_TIMEOUT_MS)
     return page
 
@@ -148,6 +154,14 @@ def _human_labels(store_path: Path) -> list[tuple]:
         return conn.execute(
             "SELECT id, pair_id, kind, choice, labeler, shown_at, answered_at FROM labels"
             " WHERE source = 'human' ORDER BY id"
+        ).fetchall()
+
+
+def _live_human_labels(store_path: Path) -> list[tuple]:
+    """Human labels not undone: (id, pair_id, kind, choice, labeler)."""
+    with sqlite3.connect(store_path) as conn:
+        return conn.execute(
+            "SELECT id, pair_id, kind, choice, labeler FROM live_labels WHERE source = 'human'"
         ).fetchall()
 
 
@@ -206,20 +220,75 @@ def test_page_shows_two_clips_and_records_named_label(browser, mixed) -> None:
     assert page.get_by_text("Logs per training episode").count() == 1
 
 
-def test_bad_name_is_refused(browser, mixed) -> None:
-    page = _open(browser, mixed.url)
-    default = _name_field(page).input_value()
-    assert default.startswith("tab-")
+def test_nobody_answers_before_giving_a_valid_name(browser, mixed) -> None:
+    page = _open(browser, mixed.url, name=None)
+    assert (
+        _button(page, "Left better").count() == 0 and _button(page, "Undo last answer").count() == 0
+    )
+    page.keyboard.press("1")  # shortcuts press buttons: there are none yet
+    assert _leases(mixed.store_path) == {}, "no pair is leased to an unnamed tab"
     _set_name(page, "<b>x</b> y")
     page.get_by_text("Name not changed").wait_for(timeout=READY_TIMEOUT_MS)
+    assert _button(page, "Left better").count() == 0
+    _set_name(page, "fay")
     _answer(page, "Equal")
-    assert [row[4] for row in _human_labels(mixed.store_path)] == [default]
+    assert [row[4] for row in _human_labels(mixed.store_path)] == ["fay"]
+
+
+def test_name_survives_reload_and_a_new_tab(browser, mixed) -> None:
+    context = browser.new_context(viewport=VIEWPORT)
+    page = _open(browser, mixed.url, context, name="gus")
+    _answer(page, "Left better")
+    page.reload()  # the browser remembers the name and gives it before any pair is shown
+    _button(page, "Undo last answer").wait_for(timeout=READY_TIMEOUT_MS)
+    assert _name_field(page).input_value() == "gus"
+    page.get_by_text("Your answers (gus): 1").wait_for(timeout=READY_TIMEOUT_MS)
+    other = _open(browser, mixed.url, context, name=None).context.pages[-1]
+    _button(other, "Undo last answer").wait_for(timeout=READY_TIMEOUT_MS)
+    assert _name_field(other).input_value() == "gus", "a new tab of the same browser too"
+    assert {row[4] for row in _human_labels(mixed.store_path)} == {"gus"}
+    context.close()
+
+
+def test_name_survives_a_server_restart_and_undo_stays_personal(
+    browser, template, tmp_path
+) -> None:
+    first = _serve(template["mixed"], tmp_path)
+    port = int(first.url.rsplit(":", 1)[1])
+    try:
+        other = _open(browser, first.url, name="hal")  # another person, another browser
+        _answer(other, "Right better")
+        context = browser.new_context(viewport=VIEWPORT)
+        page = _open(browser, first.url, context, name="ivy")
+        _answer(page, "Left better")
+    finally:
+        first.stop()
+    second = LabelerServer(first.store_path, port=port, seed=0, poll_seconds=0.5)
+    second.start()  # a new process would start the same way: same store, same port
+    try:
+        # The page reconnects by itself to a new session, which starts unnamed (until then the
+        # old page stays on screen); the browser then gives the name again.
+        page.get_by_text("Who is labelling?").wait_for(timeout=3 * READY_TIMEOUT_MS)
+        _button(page, "Undo last answer").wait_for(timeout=READY_TIMEOUT_MS)
+        assert _name_field(page).input_value() == "ivy"
+        page.get_by_text("Your answers (ivy): 1").wait_for(timeout=READY_TIMEOUT_MS)
+        _answer(page, "Undo last answer")
+        _wait_for(lambda: {r[4] for r in _live_human_labels(second.store_path)} == {"hal"})
+        time.sleep(ANSWER_GUARD_S + 0.1)
+        _button(page, "Undo last answer").click()  # ivy has nothing left to undo
+        time.sleep(1.0)
+        assert {r[4] for r in _live_human_labels(second.store_path)} == {"hal"}, (
+            "undo never touches another person's labels"
+        )
+        context.close()
+    finally:
+        second.stop()
 
 
 def test_two_tabs_get_different_pairs_and_disconnect_releases(browser, mixed) -> None:
     context = browser.new_context(viewport=VIEWPORT)
-    first = _open(browser, mixed.url, context)
-    second = _open(browser, mixed.url, context)
+    first = _open(browser, mixed.url, context, name="jo")
+    second = _open(browser, mixed.url, browser.new_context(viewport=VIEWPORT), name="kim")
     pair_a, _ = _current(first)
     pair_b, _ = _current(second)
     assert pair_a != pair_b
