@@ -3,7 +3,7 @@
 Every tab gets its own :class:`LabelSession`, built in ``on_client_connect`` on ``client.gui`` (never
 the shared ``server.gui``). A session shows no pair until the person gives a name (the labeler
 id its answers are stored under); the browser remembers the name and gives it again on reload,
-in a new tab and after a server restart (:func:`_page_script_html`). Before that the session has
+in a new tab and after a server restart (:func:`labeler.page_script.page_script_html`). Before that the session has
 a one-off ``unnamed-<random>`` id that never labels, so no generated identity is ever reused.
 Viser runs callbacks on a thread pool, so all session state sits behind ``self._lock``.
 
@@ -16,9 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import html
-import json
 import logging
-import re
 import threading
 import time
 import uuid
@@ -31,13 +29,13 @@ from dip_core.store import PreferenceStore, Query, StoreError
 from dip_core.task import TaskSpec
 from labeler.clips import PairFrames
 from labeler.metrics import MetricsTail
+from labeler.names import check_name
+from labeler.page_script import SHORTCUT_HELP, page_script_html
 from labeler.status import status_markdown
 from labeler.viewlog import ViewLog, ViewRecord
 
 logger = logging.getLogger(__name__)
 
-NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.@-]{0,39}")
-"""Labeler names: 1-40 characters, letters, digits and ``_.@-``, starting with a letter or digit."""
 SPEEDS: dict[str, float] = {"1x": 1.0, "0.5x": 0.5, "0.25x": 0.25}
 BASE_FPS = 10.0
 """Playback rate at speed 1x (the env's ``render_fps``)."""
@@ -61,95 +59,12 @@ PHASE_HEADLINES = {
     "or an export, but this run will not train on them.",
     "finished": "This run has finished: your answers are stored for the next run or an export.",
 }
-SHORTCUTS: tuple[tuple[tuple[str, ...], str], ...] = (
-    (("ArrowLeft", "1", "l"), "Left better"),
-    (("ArrowRight", "2", "r"), "Right better"),
-    (("3", "e"), "Equal"),
-    (("4", "s"), "Skip"),
-    (("u", "Backspace"), "Undo last answer"),
-    ((" ",), "PLAY_PAUSE"),
-)
-"""Keys -> the button they press (``PLAY_PAUSE``: the Pause/Play button)."""
-SHORTCUT_HELP = (
-    "Keys: ← or 1 left, → or 2 right, 3 or e equal, 4 or s skip, u undo, space pause/play"
-)
-
-
-NAME_STORAGE_KEY = "dip-rl.labeler"
-"""Browser storage key under which a tab remembers its person's name (reload, restart)."""
-
-
-def _page_script_html() -> str:
-    """A hidden image whose load-error handler runs the page's two scripts.
-
-    Viser renders HTML without running ``<script>``; an inline handler is how page-level code
-    gets in. Only constant text goes in here: nothing a user typed.
-
-    1. Keyboard shortcuts (installed once per page): a key presses the labelled button, so every
-       rule of a click (the query token, the answer guard) applies to keys too. Keys typed into
-       a text field are left alone.
-    2. Identity that holds: pressing *Use this name* with a valid name saves it in the browser's
-       storage; each time the GUI is built (a new tab, a reload, a reconnect, a new server
-       process) the saved name is typed into the empty name field and *Use this name* pressed,
-       so the server learns who it is before any pair is shown.
-    """
-    keys = {key: label for keys, label in SHORTCUTS for key in keys}
-    find_button = (
-        "function dipBtn(w){return [].slice.call(document.querySelectorAll('button'))"
-        ".find(function(x){var s=x.textContent.trim();"
-        "return w==='PLAY_PAUSE'?(s==='Pause'||s==='Play'):s===w;});}"
-        "function dipName(){var l=[].slice.call(document.querySelectorAll('label'))"
-        ".find(function(x){return x.textContent.trim()==='Labeler name';});"
-        "var r=l&&l.closest('.mantine-Flex-root');return r?r.querySelector('input'):null;}"
-    )
-    pattern = f"new RegExp({json.dumps('^(?:' + NAME_PATTERN.pattern + ')$')})"
-    key = json.dumps(NAME_STORAGE_KEY)
-    js = (
-        find_button + "if(!window.__dipKeys){window.__dipKeys=1;"
-        f"var m={json.dumps(keys)};"
-        "document.addEventListener('keydown',function(e){"
-        "var t=e.target&&e.target.tagName;if(t==='INPUT'||t==='TEXTAREA'||e.ctrlKey||e.metaKey"
-        "||e.altKey)return;var want=m[e.key];if(!want)return;"
-        "var b=dipBtn(want);if(b){e.preventDefault();b.click();}});"
-        f"var re={pattern};"
-        "document.addEventListener('click',function(e){"
-        "var b=e.target&&e.target.closest&&e.target.closest('button');"
-        "if(!b||b.textContent.trim()!=='Use this name')return;"
-        "var f=dipName(),v=f?f.value.trim():'';"
-        f"if(re.test(v)&&v!=='auto'){{try{{localStorage.setItem({key},v);}}catch(_){{}}}}}},true);}}"
-        f"var n=null;try{{n=localStorage.getItem({key});}}catch(_){{}}"
-        # Type the saved name into an empty field and press the button; press again while the
-        # page still asks who is labelling (the first press can beat the field's value).
-        f"if(n&&{pattern}.test(n)){{var k=0,last=0,iv=setInterval(function(){{"
-        "if(++k>150){clearInterval(iv);return;}"
-        "var f=dipName(),b=dipBtn('Use this name'),who=document.querySelector('.dip-who');"
-        "if(!f||!b)return;if(last&&!who){clearInterval(iv);return;}"
-        "var now=Date.now();if(last&&now-last<1500)return;"
-        "if(!last&&f.value&&f.value!==n){clearInterval(iv);return;}"
-        "if(f.value!==n){"
-        "Object.getOwnPropertyDescriptor(HTMLInputElement.prototype,'value').set.call(f,n);"
-        "f.dispatchEvent(new Event('input',{bubbles:true}));}"
-        "last=now;setTimeout(function(){b.click();},300);},100);}"
-    )
-    return f'<img src="data:," alt="" style="display:none" onerror="{html.escape(js)}">'
-
-
 _MIRROR = {"left": "right", "right": "left", "equal": "equal", "skip": "skip"}
 _KIND_TEXT = {
     "query": "agent vs agent: only a person can answer",
     "added": "added pair: only a person can answer",
     "auto": "demo vs agent: review the auto label",
 }
-
-
-def check_name(value: object) -> str:
-    """Return a valid labeler name or raise ``ValueError`` saying what is allowed."""
-    if not isinstance(value, str) or not NAME_PATTERN.fullmatch(value) or value == "auto":
-        raise ValueError(
-            "a labeler name has 1-40 characters: letters, digits and _ . @ -, starting with a "
-            f"letter or digit (and is not 'auto'); got {str(value)[:60]!r}"
-        )
-    return value
 
 
 GENERIC_QUESTION = "Which clip is closer to doing the task well?"
@@ -247,7 +162,7 @@ class LabelSession:
         gui.add_markdown(f"**DIP-RL labeler**: {question[:1].lower()}{question[1:]}")
         gui.add_html(
             f'<div class="dip-keys" style="font-size:0.85em;color:#555">{SHORTCUT_HELP}</div>'
-            + _page_script_html()
+            + page_script_html()
         )
         self.gui_name = gui.add_text(
             "Labeler name", initial_value="", hint="Your name: your answers are stored under it"

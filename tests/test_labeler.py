@@ -13,7 +13,7 @@ import pytest
 from dip_core.store import PersonCounts, PreferenceStore, SegmentIn
 from labeler.clips import GAP_PX, PLACEHOLDER, PairFrames, action_name
 from labeler.metrics import MetricsTail
-from labeler.session import check_name
+from labeler.names import check_name
 from labeler.status import status_markdown
 from labeler.viewlog import ViewLog, ViewRecord, views_path
 

@@ -129,7 +129,7 @@ def test_labeler_imports_no_env_code() -> None:
     code = (
         "import sys\n"
         "import labeler.server, labeler.session, labeler.clips, labeler.report\n"
-        "import labeler.status, labeler.metrics, labeler.viewlog\n"
+        "import labeler.status, labeler.metrics, labeler.viewlog, labeler.names, labeler.page_script\n"
         "env = ('crafter', 'minigrid', 'minari', 'dip_core.envs.treechop.env', 'dip_core.envs',\n"
         "       'dip_core.envs.treechop.expert', 'dip_core.envs.treechop.worlds', 'dip_core.recording', 'dip_core.config')\n"
         "print(sorted(m for m in sys.modules if m in env or m.split('.')[0] in env))\n"

@@ -1,0 +1,84 @@
+"""The labeler page's own scripts: keyboard shortcuts and the remembered labeller name.
+
+Viser renders HTML without running ``<script>``, so both arrive as the load-error handler of a
+hidden image (:func:`page_script_html`), built from constant text only.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+
+from labeler.names import NAME_PATTERN
+
+SHORTCUTS: tuple[tuple[tuple[str, ...], str], ...] = (
+    (("ArrowLeft", "1", "l"), "Left better"),
+    (("ArrowRight", "2", "r"), "Right better"),
+    (("3", "e"), "Equal"),
+    (("4", "s"), "Skip"),
+    (("u", "Backspace"), "Undo last answer"),
+    ((" ",), "PLAY_PAUSE"),
+)
+"""Keys -> the button they press (``PLAY_PAUSE``: the Pause/Play button)."""
+SHORTCUT_HELP = (
+    "Keys: ← or 1 left, → or 2 right, 3 or e equal, 4 or s skip, u undo, space pause/play"
+)
+
+
+NAME_STORAGE_KEY = "dip-rl.labeler"
+"""Browser storage key under which a tab remembers its person's name (reload, restart)."""
+
+
+def page_script_html() -> str:
+    """A hidden image whose load-error handler runs the page's two scripts.
+
+    Viser renders HTML without running ``<script>``; an inline handler is how page-level code
+    gets in. Only constant text goes in here: nothing a user typed.
+
+    1. Keyboard shortcuts (installed once per page): a key presses the labelled button, so every
+       rule of a click (the query token, the answer guard) applies to keys too. Keys typed into
+       a text field are left alone.
+    2. Identity that holds: pressing *Use this name* with a valid name saves it in the browser's
+       storage; each time the GUI is built (a new tab, a reload, a reconnect, a new server
+       process) the saved name is typed into the empty name field and *Use this name* pressed,
+       so the server learns who it is before any pair is shown.
+    """
+    keys = {key: label for keys, label in SHORTCUTS for key in keys}
+    find_button = (
+        "function dipBtn(w){return [].slice.call(document.querySelectorAll('button'))"
+        ".find(function(x){var s=x.textContent.trim();"
+        "return w==='PLAY_PAUSE'?(s==='Pause'||s==='Play'):s===w;});}"
+        "function dipName(){var l=[].slice.call(document.querySelectorAll('label'))"
+        ".find(function(x){return x.textContent.trim()==='Labeler name';});"
+        "var r=l&&l.closest('.mantine-Flex-root');return r?r.querySelector('input'):null;}"
+    )
+    pattern = f"new RegExp({json.dumps('^(?:' + NAME_PATTERN.pattern + ')$')})"
+    key = json.dumps(NAME_STORAGE_KEY)
+    js = (
+        find_button + "if(!window.__dipKeys){window.__dipKeys=1;"
+        f"var m={json.dumps(keys)};"
+        "document.addEventListener('keydown',function(e){"
+        "var t=e.target&&e.target.tagName;if(t==='INPUT'||t==='TEXTAREA'||e.ctrlKey||e.metaKey"
+        "||e.altKey)return;var want=m[e.key];if(!want)return;"
+        "var b=dipBtn(want);if(b){e.preventDefault();b.click();}});"
+        f"var re={pattern};"
+        "document.addEventListener('click',function(e){"
+        "var b=e.target&&e.target.closest&&e.target.closest('button');"
+        "if(!b||b.textContent.trim()!=='Use this name')return;"
+        "var f=dipName(),v=f?f.value.trim():'';"
+        f"if(re.test(v)&&v!=='auto'){{try{{localStorage.setItem({key},v);}}catch(_){{}}}}}},true);}}"
+        f"var n=null;try{{n=localStorage.getItem({key});}}catch(_){{}}"
+        # Type the saved name into an empty field and press the button; press again while the
+        # page still asks who is labelling (the first press can beat the field's value).
+        f"if(n&&{pattern}.test(n)){{var k=0,last=0,iv=setInterval(function(){{"
+        "if(++k>150){clearInterval(iv);return;}"
+        "var f=dipName(),b=dipBtn('Use this name'),who=document.querySelector('.dip-who');"
+        "if(!f||!b)return;if(last&&!who){clearInterval(iv);return;}"
+        "var now=Date.now();if(last&&now-last<1500)return;"
+        "if(!last&&f.value&&f.value!==n){clearInterval(iv);return;}"
+        "if(f.value!==n){"
+        "Object.getOwnPropertyDescriptor(HTMLInputElement.prototype,'value').set.call(f,n);"
+        "f.dispatchEvent(new Event('input',{bubbles:true}));}"
+        "last=now;setTimeout(function(){b.click();},300);},100);}"
+    )
+    return f'<img src="data:," alt="" style="display:none" onerror="{html.escape(js)}">'
