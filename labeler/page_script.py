@@ -42,6 +42,7 @@ def page_script_html() -> str:
        storage; each time the GUI is built (a new tab, a reload, a reconnect, a new server
        process) the saved name is typed into the empty name field and *Use this name* pressed,
        so the server learns who it is before any pair is shown.
+    3. Viser's "software WebGL rendering" notice is closed: the page draws no 3-D scene.
     """
     keys = {key: label for keys, label in SHORTCUTS for key in keys}
     find_button = (
@@ -80,5 +81,11 @@ def page_script_html() -> str:
         "Object.getOwnPropertyDescriptor(HTMLInputElement.prototype,'value').set.call(f,n);"
         "f.dispatchEvent(new Event('input',{bubbles:true}));}"
         "last=now;setTimeout(function(){b.click();},300);},100);}"
+        # The page draws no 3-D scene: close Viser's notice about software WebGL rendering,
+        # which would cover the status panel on machines without a GPU.
+        "var wk=0,wv=setInterval(function(){if(++wk>100){clearInterval(wv);return;}"
+        "[].slice.call(document.querySelectorAll('.mantine-Notification-root'))"
+        ".forEach(function(x){if(/WebGL/.test(x.textContent)){"
+        "var c=x.querySelector('button');if(c){c.click();}else{x.style.display='none';}}});},100);"
     )
     return f'<img src="data:," alt="" style="display:none" onerror="{html.escape(js)}">'

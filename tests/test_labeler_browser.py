@@ -192,6 +192,9 @@ def test_page_shows_two_clips_and_records_named_label(browser, mixed) -> None:
     assert page.locator(".act-right").inner_text() != ""
     assert "agent vs agent" in page.locator("[data-token]").inner_text(), "query pairs first"
     assert page.get_by_role("button", name="Show auto label").count() == 0
+    # Headless Chromium renders WebGL in software: Viser's notice about it is closed (the page
+    # draws no 3-D scene), so it does not cover the status panel.
+    _wait_for(lambda: page.get_by_text("Software WebGL rendering detected").count() == 0)
 
     _, token = _current(page)
     _set_name(page, "alice")
