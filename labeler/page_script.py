@@ -43,6 +43,8 @@ def page_script_html() -> str:
        process) the saved name is typed into the empty name field and *Use this name* pressed,
        so the server learns who it is before any pair is shown.
     3. Viser's "software WebGL rendering" notice is closed: the page draws no 3-D scene.
+    4. While the server cannot be reached, a banner says so and names the last answer the
+       server confirmed (every confirmed answer is in the store; none waits in the page).
     """
     keys = {key: label for keys, label in SHORTCUTS for key in keys}
     find_button = (
@@ -87,5 +89,21 @@ def page_script_html() -> str:
         "[].slice.call(document.querySelectorAll('.mantine-Notification-root'))"
         ".forEach(function(x){if(/WebGL/.test(x.textContent)){"
         "var c=x.querySelector('button');if(c){c.click();}else{x.style.display='none';}}});},100);"
+        # While the server cannot be reached (Viser's header says "Connecting..."), say so
+        # above everything, and what was saved: the last answer the server acknowledged.
+        "if(!window.__dipOutage){window.__dipOutage=1;setInterval(function(){"
+        "var down=[].slice.call(document.querySelectorAll('div,span,p')).some(function(x){"
+        "var t=x.textContent.trim();return x.children.length===0&&"
+        "(t==='Connecting...'||t==='Inactive');});"
+        "var o=document.getElementById('dip-outage');"
+        "if(!down){if(o)o.remove();return;}if(o)return;"
+        "var fb=document.querySelector('.dip-feedback'),last=fb?fb.textContent.trim():'';"
+        "o=document.createElement('div');o.id='dip-outage';"
+        "o.style.cssText='position:fixed;top:0;left:0;right:0;z-index:100000;padding:8px 12px;"
+        "background:#fff3bf;color:#5c3c00;font:14px sans-serif;border-bottom:1px solid #e8b600';"
+        "o.textContent='The labeler server cannot be reached; reconnecting. '+"
+        "(last.indexOf('Recorded')>=0?'Saved: '+last.replace('\\u2713','').trim()+'. ':'')+"
+        "'Every answer the page confirmed as Recorded is in the store; nothing else is waiting.';"
+        "document.body.appendChild(o);},500);}"
     )
     return f'<img src="data:," alt="" style="display:none" onerror="{html.escape(js)}">'

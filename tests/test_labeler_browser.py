@@ -264,8 +264,13 @@ def test_name_survives_a_server_restart_and_undo_stays_personal(
         context = browser.new_context(viewport=VIEWPORT)
         page = _open(browser, first.url, context, name="ivy")
         _answer(page, "Left better")
+        saved = page.locator(".dip-feedback").inner_text().removeprefix("✓ ")
     finally:
         first.stop()
+    # While the server is down the page says so, and which answer was saved.
+    outage = page.locator("#dip-outage")
+    outage.wait_for(timeout=READY_TIMEOUT_MS)
+    assert "cannot be reached" in outage.inner_text() and f"Saved: {saved}." in outage.inner_text()
     second = LabelerServer(first.store_path, port=port, seed=0, poll_seconds=0.5)
     second.start()  # a new process would start the same way: same store, same port
     try:
@@ -275,6 +280,7 @@ def test_name_survives_a_server_restart_and_undo_stays_personal(
         _button(page, "Undo last answer").wait_for(timeout=READY_TIMEOUT_MS)
         assert _name_field(page).input_value() == "ivy"
         page.get_by_text("Your answers (ivy): 1").wait_for(timeout=READY_TIMEOUT_MS)
+        outage.wait_for(state="detached", timeout=READY_TIMEOUT_MS)  # gone once reconnected
         _answer(page, "Undo last answer")
         _wait_for(lambda: {r[4] for r in _live_human_labels(second.store_path)} == {"hal"})
         time.sleep(ANSWER_GUARD_S + 0.1)
