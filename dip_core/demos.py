@@ -15,10 +15,12 @@ field and what was expected; a failed load never writes to disk.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
 import os
+import shutil
 import time
 import zipfile
 from collections.abc import Iterator, Mapping
@@ -143,6 +145,24 @@ def write_atomic(path: Path, data: bytes | str) -> None:
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
+
+
+@contextlib.contextmanager
+def replacing_folder(out: Path) -> Iterator[Path]:
+    """A temporary folder beside ``out`` to build a dataset in; on success it replaces ``out``
+    (an existing one is swapped out, then removed), on an error it is removed and ``out`` is
+    left as it was."""
+    tmp = out.with_name(f".{out.name}.importing-{os.getpid()}")
+    old = out.with_name(f".{out.name}.replaced-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        yield tmp
+        if out.exists():
+            os.replace(out, old)
+        os.replace(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(old, ignore_errors=True)
 
 
 class DemoWriter:

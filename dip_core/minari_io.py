@@ -42,6 +42,7 @@ from dip_core.demos import (
     Episode,
     EpisodeEntry,
     load_dataset,
+    replacing_folder,
 )
 
 log = logging.getLogger(__name__)
@@ -409,10 +410,7 @@ def import_minari(
                 _convert(ep, dataset_id, key, n, start, shape)
                 bar.update()
         out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(f".{out.name}.importing-{os.getpid()}")
-        old = out.with_name(f".{out.name}.replaced-{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        try:
+        with replacing_folder(out) as tmp:
             writer = DemoWriter(
                 tmp,
                 kind=kind,
@@ -431,12 +429,6 @@ def import_minari(
                     )
                     bar.update()
             entries = list(writer.manifest.episodes)
-            if out.exists():
-                os.replace(out, old)
-            os.replace(tmp, out)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
-            shutil.rmtree(old, ignore_errors=True)
     return entries
 
 

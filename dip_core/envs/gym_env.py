@@ -32,6 +32,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 import dip_core.envs.families as families
+from dip_core.envs.seeds import check_disjoint
 from dip_core.task import TaskSpec
 
 Split = Literal["train", "heldout"]
@@ -73,13 +74,10 @@ class GymEnvConfig(BaseModel):
 
     @model_validator(mode="after")
     def _disjoint(self) -> GymEnvConfig:
-        train, held = self.train_seeds, self.heldout_seeds
-        if train.start < held.stop and held.start < train.stop:
-            raise ValueError(
-                f"training layouts {train.start}-{train.stop - 1} overlap the held-out layouts"
-                f" {held.start}-{held.stop - 1}: move train_seed_start, heldout_seed_start or"
-                " fixed_layout"
-            )
+        check_disjoint(
+            self.train_seeds, self.heldout_seeds, what="layouts",
+            fix="train_seed_start, heldout_seed_start or fixed_layout",
+        )  # fmt: skip
         return self
 
     # ------------------------------------------------------------------ layouts

@@ -9,13 +9,12 @@ given a pair, leases, labels, undo), ``meta`` (resume marks, the task record, su
 
 from __future__ import annotations
 
-from dip_core.store.core import (
-    DEFAULT_CLIP_CAP_BYTES,
+from dip_core.pairs import PreferenceData
+from dip_core.store.core import DEFAULT_CLIP_CAP_BYTES, PreferenceStore
+from dip_core.store.records import (
     LabelRecord,
     PairRecord,
     PersonCounts,
-    PreferenceData,
-    PreferenceStore,
     Query,
     Segment,
     SegmentIn,

@@ -80,30 +80,14 @@ from dip_core.store.records import (
     SIDES,
     LabelRecord,
     PairRecord,
-    PersonCounts,
-    Query,
     Segment,
     SegmentIn,
     StoreError,
-    StoreStats,
     check_choice,
     check_pair,
     check_segments,
     demo_side_of,
 )
-
-__all__ = [
-    "LabelRecord",
-    "PairRecord",
-    "PersonCounts",
-    "PreferenceData",
-    "PreferenceStore",
-    "Query",
-    "Segment",
-    "SegmentIn",
-    "StoreError",
-    "StoreStats",
-]
 
 logger = logging.getLogger(__name__)
 T = TypeVar("T")

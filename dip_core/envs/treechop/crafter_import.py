@@ -11,7 +11,6 @@ Episodes are cut at the step that collects the ``logs_target``-th log (the task'
 from __future__ import annotations
 
 import dataclasses
-import os
 import shutil
 import zipfile
 from pathlib import Path
@@ -29,6 +28,7 @@ from dip_core.demos import (
     Episode,
     file_sha256,
     load_manifest,
+    replacing_folder,
 )
 from dip_core.envs.treechop.env import ACTION_NAMES, CRAFTER_ACTIONS
 
@@ -188,10 +188,7 @@ def _write_dataset(
     ``digests``: each source file's SHA-256, recorded in the manifest."""
     if not out.parent.is_dir():
         raise DatasetError(f"{out}: folder {out.parent} does not exist; create it first")
-    tmp = out.with_name(f".{out.name}.importing-{os.getpid()}")
-    old = out.with_name(f".{out.name}.replaced-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
+    with replacing_folder(out) as tmp:
         if existing is not None:
             shutil.copytree(out, tmp)
         writer = DemoWriter(
@@ -206,9 +203,3 @@ def _write_dataset(
             writer.append(
                 episode, source="crafter-import", source_file=f.name, source_sha256=digests[f]
             )
-        if out.exists():
-            os.replace(out, old)
-        os.replace(tmp, out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-        shutil.rmtree(old, ignore_errors=True)

@@ -36,6 +36,7 @@ from crafter import constants, engine, objects
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from dip_core import paths
+from dip_core.envs.seeds import check_disjoint
 from dip_core.envs.treechop import worlds
 from dip_core.envs.treechop.worlds import AREA as _AREA
 from dip_core.envs.treechop.worlds import CHUNK as _CHUNK
@@ -89,12 +90,10 @@ class TreeChopConfig(BaseModel):
 
     @model_validator(mode="after")
     def _disjoint(self) -> TreeChopConfig:
-        train, held = self.train_seeds, self.heldout_seeds
-        if train.start < held.stop and held.start < train.stop:
-            raise ValueError(
-                f"training worlds {_span(train)} overlap the held-out worlds {_span(held)}: move"
-                " train_seed_start, heldout_seed_start or world_seed"
-            )
+        check_disjoint(
+            self.train_seeds, self.heldout_seeds, what="worlds",
+            fix="train_seed_start, heldout_seed_start or world_seed",
+        )  # fmt: skip
         return self
 
     @property
@@ -175,10 +174,6 @@ class TreeChopConfig(BaseModel):
             "logs_target": self.logs_target,
             "max_steps": self.max_steps,
         }
-
-
-def _span(seeds: range) -> str:
-    return f"{seeds[0]}-{seeds[-1]}" if len(seeds) > 1 else str(seeds[0])
 
 
 class TreeChopEnv(gym.Env):
