@@ -83,6 +83,16 @@ class DipConfig(BaseModel):
     """Train on an auto pair as a tie (0.5) while the model, before its refit, already rates
     the agent segment at or above the demo segment: once the agent acts like the demos, the
     model need not separate them on spurious cues. Off: the paper's rule."""
+    stopping_holdout: Literal["pairs", "episodes"] = "pairs"
+    """What the reward fit's early stopping is scored on (never trained on, the same every
+    round). ``pairs``: a hash of the pair id, so its demo windows are also training windows
+    (25 demos hold a few hundred distinct windows) and its accuracy stays ~1.0. ``episodes``:
+    whole demo episodes and replay ranges (a hash of their names, apart from the diagnostics'),
+    so stopping fires once the fit memorises the training demos."""
+    reward_ema: float = Field(0.0, ge=0, lt=1)
+    """Share of the previous reward kept at each round: the agent's reward is an exponential
+    moving average of the fitted models' parameters (the fit itself warm-starts from its own
+    last parameters). 0: the agent gets each round's fit as it is (the paper, PEBBLE)."""
     fit_threads: int = Field(1, ge=1)
     """Torch threads of the reward fit (the envs are idle meanwhile). 2 saved 0.3 s of a 1.3 s
     fit on an idle 2-core machine, but with another process busy the fit took 9-10 s: OpenMP

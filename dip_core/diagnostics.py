@@ -34,8 +34,8 @@ Metrics that have no data this round (e.g. no human labels yet) are left out of 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
-import zlib
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -171,7 +171,11 @@ REPLAY_BLOCK = 2000
 
 
 def _group_held(group: str, fraction: float, salt: int) -> bool:
-    return zlib.crc32(f"{salt}:{group}".encode()) / 2**32 < fraction
+    # A cryptographic digest, not CRC32: CRC32 is linear, so names that differ in one
+    # character (replay-env0@3, replay-env1@3, ...) got nearly the same value and were held out
+    # all together or not at all.
+    digest = hashlib.blake2b(f"{salt}:{group}".encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "big") / 2**64 < fraction
 
 
 def origin_groups(source: str, episode: str, start: int, length: int) -> list[str]:

@@ -101,6 +101,9 @@ class PreferenceRounds:
         self._probe: tuple[np.ndarray, np.ndarray] | None = None
         """Fixed probe segments (embeddings, actions) for the reward-drift metric."""
         self._probe_returns: np.ndarray | None = None
+        self.fit_state: dict[str, torch.Tensor] | None = None
+        """With ``dip.reward_ema``: the last fit's own parameters (the model holds the average
+        the agent sees); checkpointed beside the model."""
 
     # ------------------------------------------------------------------ clip pool
     def add_episode(
@@ -219,7 +222,7 @@ class PreferenceRounds:
         self._add_queries()
         data = self.store.preference_data(human_weight=d.human_weight)
         held = holdout_by_origin(self.store, data.pair_ids, DIAGNOSTIC_HOLDOUT)
-        stopping = holdout_mask(data.pair_ids[~held], STOPPING_HOLDOUT, salt=1)
+        stopping = self._stopping_holdout(data.pair_ids[~held])
         # Scored before the refit, on pairs the model has not trained on yet.
         agent_preferred = self._agent_preferred(bulk)
         threads = torch.get_num_threads()
@@ -227,7 +230,9 @@ class PreferenceRounds:
         targets, caught_up = self._auto_targets(data)
         try:
             rows = _rows(data, ~held, targets)
+            served = self._start_fit()
             report = train_reward(self.model, rows, self.cfg.reward, self.rng, holdout=stopping)
+            self._serve(served, rows)
         finally:
             torch.set_num_threads(threads)
         self.rounds += 1
@@ -251,6 +256,42 @@ class PreferenceRounds:
         self._set_query_priorities()
         metrics["reward/seconds"] = time.perf_counter() - t0
         return metrics
+
+    def _stopping_holdout(self, pair_ids: np.ndarray) -> np.ndarray:
+        """The fit's early-stopping hold-out over ``pair_ids`` (``dip.stopping_holdout``)."""
+        if self.cfg.dip.stopping_holdout == "episodes":
+            return holdout_by_origin(self.store, pair_ids, STOPPING_HOLDOUT, salt=1)
+        return holdout_mask(pair_ids, STOPPING_HOLDOUT, salt=1)
+
+    def _start_fit(self) -> dict[str, torch.Tensor] | None:
+        """With ``dip.reward_ema``: put the fit's own last parameters into the model (it holds
+        the averaged ones between rounds) and return the averaged ones."""
+        if self.cfg.dip.reward_ema == 0 or self.fit_state is None:
+            return None
+        served = {k: v.clone() for k, v in self.model.state_dict().items()}
+        self.model.load_state_dict(self.fit_state)
+        return served
+
+    def _serve(self, served: dict[str, torch.Tensor] | None, rows: PreferencePairs) -> None:
+        """With ``dip.reward_ema``: keep the fit's parameters for the next fit and leave in the
+        model their average with the previous round's, standardised on the fit's transitions."""
+        keep = self.cfg.dip.reward_ema
+        if keep == 0:
+            return
+        self.fit_state = {k: v.clone() for k, v in self.model.state_dict().items()}
+        if served is None:
+            return
+        blended = {
+            k: keep * served[k] + (1 - keep) * v if v.is_floating_point() else v
+            for k, v in self.fit_state.items()
+        }
+        self.model.load_state_dict(blended)
+        if self.model.cfg.normalise:
+            z = np.concatenate([rows.left_emb, rows.right_emb]).reshape(-1, self.model.emb_dim)
+            a = np.concatenate([rows.left_act, rows.right_act]).reshape(-1)
+            self.model.fit_normaliser(
+                torch.as_tensor(z, dtype=torch.float32), torch.as_tensor(a, dtype=torch.int64)
+            )
 
     def _catch_up(self, demo: list[SegmentIn], agent: list[SegmentIn]) -> dict[str, float]:
         """``reward/logged_agent_minus_demo``: mean learned return of the round's new agent

@@ -480,6 +480,8 @@ class Trainer:
         torch.save(self.agent.state_dict(), partial / "agent.pt")
         if self.reward_model is not None:
             torch.save(self.reward_model.state_dict(), partial / "reward.pt")
+        if self.rounds is not None and self.rounds.fit_state is not None:
+            torch.save(self.rounds.fit_state, partial / "reward_fit.pt")
         self.replay.save(partial / "replay.npz")
         state = {
             "step": self.step,
@@ -528,6 +530,9 @@ class Trainer:
         self.rng.bit_generator.state = state["rng"]
         if self.rounds is not None:
             self.rounds.rounds = int(state["rounds"])
+            if (ckpt / "reward_fit.pt").is_file():
+                fit = torch.load(ckpt / "reward_fit.pt", map_location="cpu", weights_only=True)
+                self.rounds.fit_state = fit
             if (ckpt / "clip_pool.npz").is_file():
                 self.rounds.load_pool(ckpt / "clip_pool.npz")
             if (ckpt / "episode_rewards.npz").is_file():
