@@ -147,6 +147,11 @@ class TrainConfig(BaseModel):
     """Imitation methods (dip, sqil): bootstrap through the 4-log termination, so a positive
     imitation reward does not teach the agent to avoid finishing. The SAC baseline always
     treats termination as terminal."""
+    death: Literal["bootstrap", "absorbing"] = "bootstrap"
+    """Imitation methods with ``bootstrap_terminal``: what an episode that ended in the agent's
+    death (the env's ``info["died"]``; TreeChop: health 0) leads to. ``bootstrap``: like any
+    termination, the target bootstraps through it. ``absorbing``: an absorbing state paying the
+    batch's lowest reward forever (``mixing.through_terminal``), so dying never pays."""
     bc_steps: int = Field(5000, ge=1)
     """BC: actor gradient steps on the demos."""
     checkpoint_every: int = Field(10_000, ge=100)

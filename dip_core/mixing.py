@@ -52,6 +52,8 @@ class TrainBatch:
     """Next embeddings, float32 (B, D)."""
     done: torch.Tensor
     """1.0 where the transition terminated (no bootstrap), float32 (B,)."""
+    died: torch.Tensor
+    """1.0 where that termination was the agent's death, float32 (B,)."""
     is_demo: torch.Tensor
     """1.0 for demo rows, float32 (B,)."""
     env_reward: torch.Tensor
@@ -106,6 +108,7 @@ def relabel(
         r=torch.zeros(len(b.a), device=device),
         z_next=t(b.z_next),
         done=t(b.done),
+        died=t(b.died),
         is_demo=t(mixed.is_demo.astype(np.float32)),
         env_reward=t(b.env_reward),
         model_reward=t(b.model_reward),
@@ -115,6 +118,20 @@ def relabel(
     if r.shape != unlabelled.r.shape:
         raise ValueError(f"reward_fn returned shape {tuple(r.shape)}, expected ({len(b.a)},)")
     return dataclasses.replace(unlabelled, r=r)
+
+
+def through_terminal(batch: TrainBatch, death: str, gamma: float) -> TrainBatch:
+    """An imitation method's batch: the target bootstraps through every termination (a 4-log
+    success must not end a positive reward), except, with ``death="absorbing"``, a death: it
+    leads to an absorbing state paying the batch's lowest reward at every step forever, i.e.
+    the target is ``r + gamma * min(r) / (1 - gamma)`` (DAC's absorbing state, with its reward
+    set pessimistically rather than learnt). With a learnt reward below zero a plain terminal
+    death would pay (it ends the negative rewards); this one never does."""
+    if death == "bootstrap" or not bool(batch.died.any()):
+        return dataclasses.replace(batch, done=torch.zeros_like(batch.done))
+    floor = batch.r.min()
+    r = batch.r + batch.died * (gamma * floor / (1.0 - gamma))
+    return dataclasses.replace(batch, r=r, done=batch.died.clone())
 
 
 def sqil_reward(batch: TrainBatch) -> torch.Tensor:

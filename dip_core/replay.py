@@ -10,11 +10,12 @@ and the next episode starts one slot later. If an ``add`` brings a ``z`` that di
 stored ``z_next`` (say, the envs were reset on resume), the previous step is marked truncated and
 a new episode starts, so a transition never points at a foreign next embedding.
 
-Per slot: ``emb`` float16 (D,), ``act`` uint8, ``valid`` / ``terminated`` / ``truncated`` bool,
+Per slot: ``emb`` float16 (D,), ``act`` uint8, ``valid`` / ``terminated`` / ``truncated`` /
+``died`` (the termination was the agent's death) bool,
 ``env_reward`` float32 (the task reward; only the SAC baseline reads it) and ``model_reward``
 float32 (the current reward model's reward of the transition, for DIP-RL; derived data, not
 saved: :func:`dip_core.mixing.refresh_rewards` rebuilds it). That is ``2 * D + 12`` bytes per
-slot, plus one tail slot per episode: with D = 50 about **112 bytes per transition, ~112 MB per
+slot, plus one tail slot per episode: with D = 50 about **113 bytes per transition, ~113 MB per
 million** (``BYTES_PER_TRANSITION_D50``). Frames are never stored.
 
 ``done`` in sampled batches is ``terminated`` only: the target bootstraps through truncation
@@ -31,8 +32,10 @@ from pathlib import Path
 import numpy as np
 
 REPLAY_SCHEMA_VERSION = 1
-BYTES_PER_TRANSITION_D50 = 2 * 50 + 12
-_ARRAYS = ("emb", "act", "valid", "terminated", "truncated", "env_reward")
+BYTES_PER_TRANSITION_D50 = 2 * 50 + 13
+_ARRAYS = ("emb", "act", "valid", "terminated", "truncated", "died", "env_reward")
+_OPTIONAL = {"died"}
+"""Arrays a buffer file written before they existed lacks (read as zeros)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +50,8 @@ class Batch:
     """Next embeddings (same env stream, same episode), float32 (B, D)."""
     done: np.ndarray
     """1.0 where the transition terminated the episode (no bootstrap), else 0.0; float32 (B,)."""
+    died: np.ndarray
+    """1.0 where that termination was the agent's death, float32 (B,)."""
     env_reward: np.ndarray
     """Task reward recorded with the transition, float32 (B,). Only the SAC baseline uses it."""
     model_reward: np.ndarray
@@ -79,6 +84,7 @@ class _StepRings:
         self.valid = np.zeros(shape, dtype=bool)
         self.terminated = np.zeros(shape, dtype=bool)
         self.truncated = np.zeros(shape, dtype=bool)
+        self.died = np.zeros(shape, dtype=bool)
         self.env_reward = np.zeros(shape, dtype=np.float32)
         self.model_reward = np.zeros(shape, dtype=np.float32)
 
@@ -121,6 +127,7 @@ class _StepRings:
             a=self.act[env, slot].astype(np.int64),
             z_next=self.emb[env, nxt].astype(np.float32),
             done=self.terminated[env, slot].astype(np.float32),
+            died=self.died[env, slot].astype(np.float32),
             env_reward=self.env_reward[env, slot].copy(),
             model_reward=self.model_reward[env, slot].copy(),
             indices=idx,
@@ -212,6 +219,8 @@ class _StepRings:
     def _fill(self, path: Path | str, arrays: dict[str, np.ndarray]) -> None:
         for name in _ARRAYS:
             have = getattr(self, name)
+            if name in _OPTIONAL and name not in arrays:
+                continue  # written before the array existed: it stays zeros
             if name not in arrays or arrays[name].shape != have.shape:
                 got = arrays[name].shape if name in arrays else "missing"
                 raise ValueError(f"{path}: array '{name}' is {got}, expected {have.shape}")
@@ -247,6 +256,7 @@ class EmbeddingReplay(_StepRings):
         truncated: np.ndarray,
         env_reward: np.ndarray | None = None,
         model_reward: np.ndarray | None = None,
+        died: np.ndarray | None = None,
     ) -> None:
         """Add one step of every env: ``z``/``z_next`` (num_envs, D), the rest (num_envs,).
 
@@ -263,6 +273,7 @@ class EmbeddingReplay(_StepRings):
         self.valid[e, h] = True
         self.terminated[e, h] = terminated
         self.truncated[e, h] = truncated
+        self.died[e, h] = False if died is None else np.asarray(died, bool) & terminated
         self.env_reward[e, h] = 0.0 if env_reward is None else env_reward
         self.model_reward[e, h] = 0.0 if model_reward is None else model_reward
         self.emb[e, nxt] = z_next
@@ -290,6 +301,7 @@ class EmbeddingReplay(_StepRings):
         self.valid[env, slot] = False
         self.terminated[env, slot] = False
         self.truncated[env, slot] = False
+        self.died[env, slot] = False
 
     def _meta(self) -> dict:
         return super()._meta() | {"capacity": self.capacity, "steps_added": self.steps_added}

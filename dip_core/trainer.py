@@ -37,6 +37,7 @@ from dip_core.mixing import (
     relabel,
     rewards_of,
     sample_mixed,
+    through_terminal,
 )
 from dip_core.preferences import PreferenceRounds
 from dip_core.replay import DemoBuffer, EmbeddingReplay
@@ -332,6 +333,7 @@ class Trainer:
         self.replay.add(
             z, actions, done.z_final, step.terminated, step.truncated,
             env_reward=step.task_reward, model_reward=self._model_rewards(z, actions),
+            died=step.died,
         )  # fmt: skip
         ep_return += step.task_reward
         for i in range(n):
@@ -446,7 +448,7 @@ class Trainer:
             mixed = sample_mixed(self.replay, self.demos, cfg.sac.batch_size, frac, self.rng)
             batch = relabel(mixed, reward_fn, self.device)
             if cfg.bootstrap_terminal and cfg.algo.imitation:
-                batch = dataclasses.replace(batch, done=torch.zeros_like(batch.done))
+                batch = through_terminal(batch, cfg.death, cfg.sac.gamma)
             self._update_metrics.append(self.agent.update(batch))
         if len(self._update_metrics) >= 100:
             self._flush_updates()

@@ -43,6 +43,9 @@ class BatchStep:
     truncated: np.ndarray
     task_reward: np.ndarray
     """Task reward of the step, float32 (evaluation, the SAC baseline and the teacher only)."""
+    died: np.ndarray
+    """The episode ended in the agent's death, bool (the env's ``info["died"]``, which the
+    agent sees on screen; envs that do not report it never die)."""
 
     @property
     def ended(self) -> np.ndarray:
@@ -68,15 +71,18 @@ class _Envs:
         task_reward = np.asarray(info["task_reward"], np.float32).copy()
         ended = np.flatnonzero(np.asarray(terminated) | np.asarray(truncated))
         final_obs = []
+        died = np.zeros(len(task_reward), bool)
         if ended.size:
             final: dict[str, Any] = info["final_info"]
             for i in ended:
                 final_obs.append(np.asarray(info["final_obs"][i]))
                 task_reward[i] = final["task_reward"][i]
+                died[i] = "died" in final and bool(final["died"][i])
         rest = {
             "terminated": np.asarray(terminated, bool),
             "truncated": np.asarray(truncated, bool),
             "task_reward": task_reward,
+            "died": died,
             "final_obs": final_obs,
         }
         return np.asarray(obs), rest
@@ -168,7 +174,7 @@ class _WorkerPool:
         parts = [self._receive(i) for i in range(len(self.chunks))]
         rest = {
             k: np.concatenate([p[k] for p in parts])
-            for k in ("terminated", "truncated", "task_reward")
+            for k in ("terminated", "truncated", "task_reward", "died")
         }
         rest["final_obs"] = [f for p in parts for f in p["final_obs"]]
         return np.concatenate(self.frames), rest
@@ -243,6 +249,7 @@ class EnvBatch:
             terminated=rest["terminated"],
             truncated=rest["truncated"],
             task_reward=rest["task_reward"],
+            died=rest["died"],
         )
 
     def close(self) -> None:

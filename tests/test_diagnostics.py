@@ -278,3 +278,16 @@ def test_diagnostics_record_is_frozen():
     }
     with pytest.raises(dataclasses.FrozenInstanceError):
         diag.spearman = 1.0  # type: ignore[misc]
+
+
+def test_replay_ranges_of_different_envs_are_held_out_independently():
+    from dip_core.diagnostics import _group_held
+
+    for salt in (0, 1):
+        held = np.array(
+            [[_group_held(f"replay-env{e}@{b}", 0.1, salt) for e in range(8)] for b in range(300)]
+        )
+        assert abs(held.mean() - 0.1) < 0.03
+        # names one character apart are not held out together (CRC32 held all 8 or none)
+        per_block = held.sum(1)
+        assert ((per_block > 0) & (per_block < 8)).mean() > 0.3

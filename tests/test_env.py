@@ -264,3 +264,14 @@ def test_world_cache_fills_even_when_workers_cannot_start(tmp_path) -> None:
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip() == "3"
     assert len(list(tmp_path.rglob("world_*.pkl.z"))) == 3
+
+
+def test_a_death_is_reported_apart_from_success() -> None:
+    from dip_core.vector import _Envs
+
+    envs = _Envs(TreeChopConfig(worlds="fixed"), 2)
+    envs.reset(0)
+    envs.venv.envs[0]._player.health = 0  # the agent dies on its next step
+    _, rest = envs.step(np.array([0, 0]))
+    assert rest["terminated"].tolist() == [True, False]
+    assert rest["died"].tolist() == [True, False]

@@ -60,3 +60,77 @@ def test_reward_round_schedule_even_or_growing() -> None:
     assert grown == [0, 2500, 6250, 11875, 20312]
     gaps = [b - a for a, b in zip(grown, grown[1:], strict=False)]
     assert all(abs(g2 / g1 - 1.5) < 0.01 for g1, g2 in zip(gaps, gaps[1:], strict=False))
+
+
+def test_early_stopping_can_hold_out_whole_demo_episodes(tmp_path) -> None:
+    from dip_core.diagnostics import _group_held
+    from dip_core.store import PreferenceStore, SegmentIn
+
+    rng = np.random.default_rng(0)
+
+    def seg(source: str, episode: str, start: int) -> SegmentIn:
+        return SegmentIn(source, episode, start, rng.standard_normal((4, 2)), np.zeros(4, int))
+
+    with PreferenceStore.open(tmp_path / "run.db") as store:
+        demos = [seg("demo", f"demo-{i % 25}", i % 5) for i in range(500)]
+        agents = [seg("agent", "replay-env0", 3) for _ in range(500)]  # one range, not held
+        assert not _group_held("replay-env0@0", 0.1, 1)
+        ids = np.array(store.add_auto_pairs(demos, agents))
+        episode = np.array([f"demo-{i % 25}" for i in range(500)])
+        held_episode = np.array([_group_held(e, 0.1, 1) for e in episode])
+        assert held_episode.any()
+
+        def stopping(**dip) -> np.ndarray:
+            rounds = PreferenceRounds(TrainConfig(dip=DipConfig(**dip)), store, None, None, [],
+                                      np.random.default_rng(0))  # fmt: skip
+            return rounds._stopping_holdout(ids)
+
+        # by episode: exactly the pairs of the held-out demo episodes
+        np.testing.assert_array_equal(stopping(stopping_holdout="episodes"), held_episode)
+        # by pair id (the default): every episode lands in training and in the hold-out
+        by_pair = stopping()
+        assert 0.05 < by_pair.mean() < 0.2
+        assert all(by_pair[episode == e].any() and not by_pair[episode == e].all()
+                   for e in ("demo-0", "demo-1", "demo-2"))  # fmt: skip
+
+
+def test_reward_ema_serves_an_average_while_the_fit_keeps_its_own_parameters() -> None:
+    from dip_core.pairs import PreferencePairs
+    from dip_core.reward_model import RewardConfig, RewardModel
+
+    model = RewardModel(2, 3, RewardConfig(hidden=4, ensemble_size=2), seed=0)
+    rounds = PreferenceRounds(TrainConfig(dip=DipConfig(reward_ema=0.75)), None, model, None,
+                              [], np.random.default_rng(0))  # fmt: skip
+    g = np.random.default_rng(1)
+    rows = PreferencePairs(
+        left_emb=g.standard_normal((6, 4, 2)).astype(np.float32), left_act=g.integers(0, 3, (6, 4)),
+        right_emb=g.standard_normal((6, 4, 2)).astype(np.float32), right_act=g.integers(0, 3, (6, 4)),
+        target=np.ones(6, np.float32), weight=np.ones(6, np.float32),
+    )  # fmt: skip
+
+    def params() -> dict[str, torch.Tensor]:
+        return {k: v.clone() for k, v in model.net.state_dict().items()}
+
+    def fit(shift: float) -> dict[str, torch.Tensor]:
+        """What a refit does: move the parameters the fit started from."""
+        with torch.no_grad():
+            for p in model.net.parameters():
+                p.add_(shift)
+        return params()
+
+    assert rounds._start_fit() is None  # round 1: nothing to average with
+    first = fit(1.0)
+    rounds._serve(None, rows)
+    assert all(torch.equal(v, first[k]) for k, v in params().items())
+    served = rounds._start_fit()
+    assert all(torch.equal(v, first[k]) for k, v in params().items())  # the fit's own start
+    second = fit(2.0)
+    rounds._serve(served, rows)
+    for k, v in params().items():  # the agent's reward: 0.75 of the old, 0.25 of the new
+        torch.testing.assert_close(v, 0.75 * first[k] + 0.25 * second[k])
+    z = torch.from_numpy(np.concatenate([rows.left_emb, rows.right_emb]).reshape(-1, 2))
+    a = torch.from_numpy(np.concatenate([rows.left_act, rows.right_act]).reshape(-1))
+    raw = model.raw_members(z, a).mean(0)
+    torch.testing.assert_close(model.norm_mean, raw.mean())  # standardised for what it serves
+    rounds._start_fit()
+    assert all(torch.equal(v, second[k]) for k, v in params().items())  # the next fit: its own

@@ -164,3 +164,45 @@ def test_mixed_batches_and_relabel() -> None:
     assert torch.equal(task.r, torch.from_numpy(mixed.batch.env_reward))
     with pytest.raises(ValueError, match="no demos buffer"):
         sample_mixed(rb, None, 8, 0.5, np.random.default_rng(0))
+
+
+def test_deaths_are_kept_apart_from_other_terminations(tmp_path) -> None:
+    rb = EmbeddingReplay(capacity=40, emb_dim=D, num_envs=2)
+    z = np.zeros((2, D), np.float32)
+    # env 0 dies, env 1 reports a death flag without terminating (cut off by the time limit)
+    rb.add(z, np.array([1, 2]), z + 1, np.array([True, False]), np.array([False, True]),
+           died=np.array([True, True]))  # fmt: skip
+    rb.add(z + 2, np.array([1, 2]), z + 3, np.array([True, False]), np.array([False, False]))
+    assert rb.died[:, 0].tolist() == [True, False] and not rb.died[:, 2:].any()
+    batch = rb.sample(64, np.random.default_rng(0))
+    assert np.array_equal(batch.died, batch.done * (batch.z[:, 0] == 0))
+    # a buffer file written before deaths were recorded reads with none
+    path = rb.save(tmp_path / "replay.npz")
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files if k != "died"}
+    np.savez(tmp_path / "old.npz", **arrays)
+    old = EmbeddingReplay.load(tmp_path / "old.npz")
+    assert not old.died.any() and np.array_equal(old.terminated, rb.terminated)
+    assert np.array_equal(EmbeddingReplay.load(path).died, rb.died)
+
+
+def test_an_imitation_target_bootstraps_through_success_not_through_death() -> None:
+    from dip_core.mixing import through_terminal
+
+    rb = EmbeddingReplay(capacity=40, emb_dim=D, num_envs=3)
+    z = np.arange(3, dtype=np.float32)[:, None] * np.ones((3, D), np.float32)
+    # env 0 dies, env 1 succeeds (terminates), env 2 goes on
+    rb.add(z, np.zeros(3), z + 10, np.array([True, True, False]), np.zeros(3, bool),
+           model_reward=np.array([-2.0, 1.0, 0.5], np.float32),
+           died=np.array([True, False, False]))  # fmt: skip
+    idx = np.array([0, rb.slots_per_env, 2 * rb.slots_per_env])
+    from dip_core.mixing import MixedBatch, model_reward
+
+    batch = relabel(MixedBatch(batch=rb._gather(idx), is_demo=np.zeros(3, bool)), model_reward)
+    assert batch.done.tolist() == [1.0, 1.0, 0.0] and batch.died.tolist() == [1.0, 0.0, 0.0]
+    kept = through_terminal(batch, "bootstrap", 0.9)
+    assert kept.done.tolist() == [0.0, 0.0, 0.0] and torch.equal(kept.r, batch.r)
+    absorbing = through_terminal(batch, "absorbing", 0.9)
+    # death: its reward, then the batch's lowest reward (-2) forever: -2 + 0.9 * -2 / 0.1
+    assert absorbing.done.tolist() == [1.0, 0.0, 0.0]
+    np.testing.assert_allclose(absorbing.r.numpy(), [-2.0 - 18.0, 1.0, 0.5], rtol=1e-6)
