@@ -158,16 +158,21 @@ class RewardModel(nn.Module):
         self.register_buffer("norm_mean", torch.zeros(()))
         self.register_buffer("norm_std", torch.ones(()))
 
+    def view(self, z: torch.Tensor) -> torch.Tensor:
+        """The dims of embeddings ``z`` (..., D) the model reads (``cfg.view``)."""
+        return z if self.input_index is None else z.index_select(-1, self.input_index)
+
     def raw_members(
-        self, z: torch.Tensor, a: torch.Tensor, *, per_member: bool = False
+        self, z: torch.Tensor, a: torch.Tensor, *, per_member: bool = False, viewed: bool = False
     ) -> torch.Tensor:
         """Unnormalised per-member rewards (k, *batch) for ``z`` (*batch, D), ``a`` (*batch,).
 
         With ``per_member`` the inputs carry a leading member axis, (k, *batch, D) and
-        (k, *batch), and member ``i`` scores its own rows.
+        (k, *batch), and member ``i`` scores its own rows. ``viewed``: ``z`` already went
+        through :meth:`view`.
         """
-        if self.input_index is not None:
-            z = z.index_select(-1, self.input_index)
+        if not viewed:
+            z = self.view(z)
         x = torch.cat([z, F.one_hot(a.long(), self.n_actions).to(z.dtype)], dim=-1)
         k = self.cfg.ensemble_size
         if per_member:
@@ -204,9 +209,11 @@ class RewardModel(nn.Module):
         return diff.std(0)
 
     @torch.no_grad()
-    def fit_normaliser(self, z: torch.Tensor, a: torch.Tensor) -> tuple[float, float]:
+    def fit_normaliser(
+        self, z: torch.Tensor, a: torch.Tensor, *, viewed: bool = False
+    ) -> tuple[float, float]:
         """Set the reward standardisation from transitions ``z`` (B, D), ``a`` (B,)."""
-        r = self.raw_members(z, a).mean(0)
+        r = self.raw_members(z, a, viewed=viewed).mean(0)
         mean, std = float(r.mean()), float(r.std()) if r.numel() > 1 else 1.0
         self.norm_mean.fill_(mean)
         self.norm_std.fill_(max(std, 1e-6))
@@ -220,8 +227,9 @@ def _bt_terms(model: RewardModel, data: _Tensors, idx: torch.Tensor) -> tuple[to
     Returns ``(diff (k, B), sq (k, B))``.
     """
     per_member = idx.dim() == 2
-    r_left = model.raw_members(data.left_emb[idx], data.left_act[idx], per_member=per_member)
-    r_right = model.raw_members(data.right_emb[idx], data.right_act[idx], per_member=per_member)
+    kw = {"per_member": per_member, "viewed": True}
+    r_left = model.raw_members(data.left_emb[idx], data.left_act[idx], **kw)
+    r_right = model.raw_members(data.right_emb[idx], data.right_act[idx], **kw)
     sq = (r_left**2).sum(-1) + (r_right**2).sum(-1)
     return r_left.sum(-1) - r_right.sum(-1), sq
 
@@ -236,14 +244,17 @@ class _Tensors:
     weight: torch.Tensor
 
     @classmethod
-    def of(cls, data: PreferencePairs, rows: np.ndarray) -> _Tensors:
+    def of(cls, data: PreferencePairs, rows: np.ndarray, model: RewardModel) -> _Tensors:
+        """Rows ``rows`` of ``data``; embeddings cut to the dims ``model`` reads, once per fit
+        (not per minibatch: the gather of full embeddings was a quarter of the fit's time)."""
+
         def t(x: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
             return torch.as_tensor(np.asarray(x)[rows], dtype=dtype)
 
         return cls(
-            left_emb=t(data.left_emb, torch.float32),
+            left_emb=model.view(t(data.left_emb, torch.float32)),
             left_act=t(data.left_act, torch.int64),
-            right_emb=t(data.right_emb, torch.float32),
+            right_emb=model.view(t(data.right_emb, torch.float32)),
             right_act=t(data.right_act, torch.int64),
             target=t(data.target, torch.float32),
             weight=t(data.weight, torch.float32),
@@ -299,7 +310,7 @@ def train_reward(
         train_rows, hold_rows = _split(len(data.target), holdout_fraction, rng)
     if train_rows.size == 0:
         raise ValueError("train_reward needs at least one training pair")
-    train, hold = _Tensors.of(data, train_rows), _Tensors.of(data, hold_rows)
+    train, hold = _Tensors.of(data, train_rows, model), _Tensors.of(data, hold_rows, model)
     opt = torch.optim.AdamW(model.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(int(rng.integers(2**31)))
     best = (float("inf"), copy.deepcopy(model.net.state_dict()))
@@ -331,9 +342,9 @@ def train_reward(
 
 
 def _report(model, train: _Tensors, hold: _Tensors, it: int, stopped: bool, secs: float):
-    z = torch.cat([train.left_emb, train.right_emb]).reshape(-1, model.emb_dim)
+    z = torch.cat([train.left_emb, train.right_emb]).flatten(0, -2)  # viewed dims
     a = torch.cat([train.left_act, train.right_act]).reshape(-1)
-    mean, std = model.fit_normaliser(z, a) if model.cfg.normalise else (0.0, 1.0)
+    mean, std = model.fit_normaliser(z, a, viewed=True) if model.cfg.normalise else (0.0, 1.0)
     train_loss, train_acc = _evaluate(model, train)
     hold_loss, hold_acc = _evaluate(model, hold) if len(hold) else (None, None)
     report = RewardTrainReport(
