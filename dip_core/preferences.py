@@ -222,17 +222,20 @@ class PreferenceRounds:
         self._add_queries()
         data = self.store.preference_data(human_weight=d.human_weight)
         held = holdout_by_origin(self.store, data.pair_ids, DIAGNOSTIC_HOLDOUT)
-        stopping = self._stopping_holdout(data.pair_ids[~held])
+        stopping = np.zeros_like(held)
+        stopping[~held] = self._stopping_holdout(data.pair_ids[~held])
         # Scored before the refit, on pairs the model has not trained on yet.
         agent_preferred = self._agent_preferred(bulk)
         threads = torch.get_num_threads()
         torch.set_num_threads(max(threads, d.fit_threads))
         targets, caught_up = self._auto_targets(data)
         try:
-            rows = _rows(data, ~held, targets)
             served = self._start_fit()
-            report = train_reward(self.model, rows, self.cfg.reward, self.rng, holdout=stopping)
-            self._serve(served, rows)
+            pairs = dataclasses.replace(data, target=targets)  # no copy of the arrays
+            report = train_reward(
+                self.model, pairs, self.cfg.reward, self.rng, holdout=stopping, exclude=held
+            )
+            self._serve(served, data, ~held & ~stopping)
         finally:
             torch.set_num_threads(threads)
         self.rounds += 1
@@ -272,9 +275,12 @@ class PreferenceRounds:
         self.model.load_state_dict(self.fit_state)
         return served
 
-    def _serve(self, served: dict[str, torch.Tensor] | None, rows: PreferencePairs) -> None:
+    def _serve(
+        self, served: dict[str, torch.Tensor] | None, data: PreferencePairs, rows: np.ndarray
+    ) -> None:
         """With ``dip.reward_ema``: keep the fit's parameters for the next fit and leave in the
-        model their average with the previous round's, standardised on the fit's transitions."""
+        model their average with the previous round's, standardised on the transitions of the
+        pairs the fit trained on (``rows``, a mask over ``data``)."""
         keep = self.cfg.dip.reward_ema
         if keep == 0:
             return
@@ -287,8 +293,9 @@ class PreferenceRounds:
         }
         self.model.load_state_dict(blended)
         if self.model.cfg.normalise:
-            z = np.concatenate([rows.left_emb, rows.right_emb]).reshape(-1, self.model.emb_dim)
-            a = np.concatenate([rows.left_act, rows.right_act]).reshape(-1)
+            z = np.concatenate([data.left_emb[rows], data.right_emb[rows]])
+            a = np.concatenate([data.left_act[rows], data.right_act[rows]]).reshape(-1)
+            z = z.reshape(-1, self.model.emb_dim)
             self.model.fit_normaliser(
                 torch.as_tensor(z, dtype=torch.float32), torch.as_tensor(a, dtype=torch.int64)
             )
@@ -454,15 +461,3 @@ def _stack(segs: list[SegmentIn]) -> tuple[np.ndarray, np.ndarray]:
     """Embeddings (N, L, D) float32 and actions (N, L) int64 of same-length segments."""
     emb = np.stack([s.embeddings for s in segs]).astype(np.float32)
     return emb, np.stack([s.actions for s in segs]).astype(np.int64)
-
-
-def _rows(data: PreferenceData, mask: np.ndarray, target: np.ndarray) -> PreferencePairs:
-    """The pairs of ``data`` where ``mask`` is true, with training ``target``s."""
-    return PreferencePairs(
-        left_emb=data.left_emb[mask],
-        left_act=data.left_act[mask],
-        right_emb=data.right_emb[mask],
-        right_act=data.right_act[mask],
-        target=target[mask],
-        weight=data.weight[mask],
-    )

@@ -292,12 +292,14 @@ def train_reward(
     *,
     holdout_fraction: float = 0.1,
     holdout: np.ndarray | None = None,
+    exclude: np.ndarray | None = None,
 ) -> RewardTrainReport:
     """Fit ``model`` to preference pairs ``data`` with Bradley-Terry, early-stopping on a holdout.
 
     The early-stopping holdout is ``holdout`` (a bool mask over the pairs) when given, else a
     random ``holdout_fraction``. A model refit every round must be given the same holdout each
-    round (a fixed mask), or last round's training pairs land in it. Keeps the parameters with
+    round (a fixed mask), or last round's training pairs land in it. Pairs where ``exclude`` (a
+    bool mask) is true are neither trained nor scored on. Keeps the parameters with
     the best held-out loss; refits the normaliser on all transitions of the training pairs.
     ``model`` is updated in place.
     """
@@ -308,6 +310,8 @@ def train_reward(
         train_rows, hold_rows = np.flatnonzero(~holdout), np.flatnonzero(holdout)
     else:
         train_rows, hold_rows = _split(len(data.target), holdout_fraction, rng)
+    if exclude is not None:
+        train_rows, hold_rows = train_rows[~exclude[train_rows]], hold_rows[~exclude[hold_rows]]
     if train_rows.size == 0:
         raise ValueError("train_reward needs at least one training pair")
     train, hold = _Tensors.of(data, train_rows, model), _Tensors.of(data, hold_rows, model)

@@ -120,12 +120,12 @@ def test_reward_ema_serves_an_average_while_the_fit_keeps_its_own_parameters() -
 
     assert rounds._start_fit() is None  # round 1: nothing to average with
     first = fit(1.0)
-    rounds._serve(None, rows)
+    rounds._serve(None, rows, np.ones(6, bool))
     assert all(torch.equal(v, first[k]) for k, v in params().items())
     served = rounds._start_fit()
     assert all(torch.equal(v, first[k]) for k, v in params().items())  # the fit's own start
     second = fit(2.0)
-    rounds._serve(served, rows)
+    rounds._serve(served, rows, np.ones(6, bool))
     for k, v in params().items():  # the agent's reward: 0.75 of the old, 0.25 of the new
         torch.testing.assert_close(v, 0.75 * first[k] + 0.25 * second[k])
     z = torch.from_numpy(np.concatenate([rows.left_emb, rows.right_emb]).reshape(-1, 2))

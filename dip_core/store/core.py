@@ -72,6 +72,7 @@ from dip_core.store.meta import StoreMeta
 from dip_core.store.queue import LabelQueue
 from dip_core.store.reads import (
     LABEL_COLUMNS,
+    SegmentArrays,
     effective_labels_sql,
     load_preference_data,
 )
@@ -139,6 +140,9 @@ class PreferenceStore(LabelQueue, StoreMeta):
         self._clip_cap = int(clip_cap_bytes)
         self._lock = threading.RLock()
         self._snapshot_depth = 0
+        self._arrays: SegmentArrays = {}
+        """Segment arrays read so far (for ``preference_data``: a reward round reads only the
+        new segments' arrays)."""
 
     @classmethod
     def open(
@@ -549,7 +553,9 @@ class PreferenceStore(LabelQueue, StoreMeta):
         same-length pairs with ``pair_ids``).
         """
         return self._read(
-            lambda: load_preference_data(self._conn, self._path, human_weight, pair_ids)
+            lambda: load_preference_data(
+                self._conn, self._path, human_weight, pair_ids, self._arrays
+            )
         )
 
     def restore(

@@ -28,16 +28,19 @@ PRECEDENCE = (
 )
 """ORDER BY of a pair's live labels for the effective one: human > teacher > auto, newest first."""
 _DATA_SQL = """
-SELECT p.id, e.choice, e.source,
-       ls.emb, ls.emb_dtype, ls.emb_shape, ls.act, ls.act_dtype,
-       rs.emb, rs.emb_dtype, rs.emb_shape, rs.act, rs.act_dtype
+SELECT p.id, e.choice, e.source, p.left_id, p.right_id
 FROM ({effective}) AS e
 JOIN pairs AS p ON p.id = e.pair_id
-JOIN segments AS ls ON ls.id = p.left_id
-JOIN segments AS rs ON rs.id = p.right_id
 {where}
 ORDER BY p.id
 """
+_ARRAYS_SQL = """
+SELECT id, emb, emb_dtype, emb_shape, act, act_dtype FROM segments
+WHERE id IN (SELECT value FROM json_each(?))
+"""
+SegmentArrays = dict[int, tuple[np.ndarray, np.ndarray]]
+"""Embeddings (L, D) float32 and actions (L,) int64 of segments by id (segments never change
+and ids are never reused, so a reader may keep them between calls)."""
 
 _AGREEMENT_SQL = """
 WITH human AS (
@@ -64,19 +67,15 @@ def effective_labels_sql(condition: str = "") -> str:
     )
 
 
-def _stack(blobs: list[bytes], dtype: str, shape: tuple[int, ...]) -> np.ndarray:
-    """Concatenate same-shape raw blobs into one writable (N, *shape) array."""
-    joined = bytearray().join(blobs)
-    return np.frombuffer(joined, dtype=np.dtype(dtype)).reshape((len(blobs), *shape))
-
-
 def load_preference_data(
     conn: sqlite3.Connection,
     path: Path,
     human_weight: float,
     pair_ids: Sequence[int] | None,
+    arrays: SegmentArrays,
 ) -> PreferenceData:
-    """Read effective labels and their segments (call inside a read transaction)."""
+    """Read effective labels and their segments (call inside a read transaction). Segment
+    arrays come from ``arrays`` where it has them; the others are read and added to it."""
     if not np.isfinite(human_weight) or human_weight < 0:
         raise StoreError(f"preference_data: human_weight must be >= 0, got {human_weight!r}")
     where, params = "", ()
@@ -98,14 +97,14 @@ def load_preference_data(
             pair_ids=np.zeros(0, np.int64),
             label_source=np.zeros(0, "<U7"),
         )
-    _check_uniform(rows, path)
-    emb_shape = tuple(int(n) for n in rows[0][5].split(","))
+    _read_arrays(conn, path, {s for r in rows for s in r[3:5]} - arrays.keys(), arrays)
+    _check_uniform(rows, arrays, path)
     source = np.array([r[2] for r in rows], dtype="<U7")
     return PreferenceData(
-        left_emb=_stack([r[3] for r in rows], "<f4", emb_shape),
-        left_act=_stack([r[6] for r in rows], "<i8", emb_shape[:1]),
-        right_emb=_stack([r[8] for r in rows], "<f4", emb_shape),
-        right_act=_stack([r[11] for r in rows], "<i8", emb_shape[:1]),
+        left_emb=np.stack([arrays[r[3]][0] for r in rows]),
+        left_act=np.stack([arrays[r[3]][1] for r in rows]),
+        right_emb=np.stack([arrays[r[4]][0] for r in rows]),
+        right_act=np.stack([arrays[r[4]][1] for r in rows]),
         target=np.array([TARGET_OF_CHOICE[r[1]] for r in rows], dtype=np.float32),
         weight=np.where(
             np.isin(source, ("human", "teacher")), np.float32(human_weight), np.float32(1.0)
@@ -115,16 +114,33 @@ def load_preference_data(
     )
 
 
-def _check_uniform(rows: list[tuple], path: Path) -> None:
-    """All segments must be float32/int64 with one (L, D); name the odd pairs otherwise."""
+def _read_arrays(
+    conn: sqlite3.Connection, path: Path, seg_ids: set[int], arrays: SegmentArrays
+) -> None:
+    """Add the arrays of segments ``seg_ids`` to ``arrays``; refuse other dtypes."""
+    if not seg_ids:
+        return
+    for seg_id, emb, emb_dtype, emb_shape, act, act_dtype in conn.execute(
+        _ARRAYS_SQL, (json.dumps(sorted(seg_ids)),)
+    ):
+        if (emb_dtype, act_dtype) != ("<f4", "<i8"):
+            raise StoreError(
+                f"{path}: segment {seg_id}: arrays are stored as {emb_dtype}/{act_dtype}, expected"
+                " <f4 embeddings and <i8 actions; re-add the segments"
+            )
+        shape = tuple(int(n) for n in emb_shape.split(","))
+        arrays[seg_id] = (
+            np.frombuffer(emb, np.float32).reshape(shape),
+            np.frombuffer(act, np.int64).reshape(shape[:1]),
+        )
+
+
+def _check_uniform(rows: list[tuple], arrays: SegmentArrays, path: Path) -> None:
+    """All segments must have one (L, D); name the odd pairs otherwise."""
     shapes: dict[str, list[int]] = {}
     for r in rows:
-        if (r[4], r[7], r[9], r[12]) != ("<f4", "<i8", "<f4", "<i8"):
-            raise StoreError(
-                f"{path}: pair {r[0]}: segment arrays are stored as {r[4]}/{r[7]}, expected "
-                "<f4 embeddings and <i8 actions; re-add the segments"
-            )
-        for shape in (r[5], r[10]):
+        for seg_id in r[3:5]:
+            shape = ",".join(str(n) for n in arrays[seg_id][0].shape)
             shapes.setdefault(shape, []).append(r[0])
     if len(shapes) > 1:
         found = ", ".join(f"(L, D) = ({s}) in pairs {ids[:5]}" for s, ids in shapes.items())
