@@ -19,6 +19,7 @@ import copy
 import dataclasses
 import logging
 import time
+from typing import Literal
 
 import numpy as np
 import pydantic
@@ -87,6 +88,10 @@ class RewardConfig(pydantic.BaseModel):
     """Gradient steps between held-out evaluations (early stopping checks)."""
     patience: int = pydantic.Field(5, ge=1)
     """Stop after this many evaluations without a held-out loss improvement; keep the best."""
+    precision: Literal["float32", "bfloat16"] = "float32"
+    """Arithmetic of the fit's gradient steps (the weights, evaluation and the reward the agent
+    gets stay float32). bfloat16 uses the CPU's matrix units where it has them (AMX, AVX-512
+    BF16), several times faster per step; elsewhere it is emulated and slower."""
     normalise: bool = True
     """Standardise ``reward`` with the mean/std of the raw reward over the training transitions."""
     view: tuple[PatchWindow, ...] | None = None
@@ -213,7 +218,10 @@ class RewardModel(nn.Module):
         self, z: torch.Tensor, a: torch.Tensor, *, viewed: bool = False
     ) -> tuple[float, float]:
         """Set the reward standardisation from transitions ``z`` (B, D), ``a`` (B,)."""
-        r = self.raw_members(z, a, viewed=viewed).mean(0)
+        return self._set_normaliser(self.raw_members(z, a, viewed=viewed).mean(0))
+
+    def _set_normaliser(self, r: torch.Tensor) -> tuple[float, float]:
+        """Standardise with the mean/std of raw ensemble-mean rewards ``r`` (B,)."""
         mean, std = float(r.mean()), float(r.std()) if r.numel() > 1 else 1.0
         self.norm_mean.fill_(mean)
         self.norm_std.fill_(max(std, 1e-6))
@@ -248,13 +256,22 @@ class _Tensors:
         """Rows ``rows`` of ``data``; embeddings cut to the dims ``model`` reads, once per fit
         (not per minibatch: the gather of full embeddings was a quarter of the fit's time)."""
 
+        index = torch.as_tensor(rows, dtype=torch.int64)
+
         def t(x: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
             return torch.as_tensor(np.asarray(x)[rows], dtype=dtype)
 
+        def emb(x: np.ndarray) -> torch.Tensor:
+            # the model's dims first, then the rows: no copy of whole embeddings (at 10k pairs
+            # that was ~0.5 GB of fresh memory per fit)
+            x = np.asarray(x, np.float32)
+            whole = torch.from_numpy(x if x.flags.writeable else x.copy())
+            return model.view(whole).index_select(0, index)
+
         return cls(
-            left_emb=model.view(t(data.left_emb, torch.float32)),
+            left_emb=emb(data.left_emb),
             left_act=t(data.left_act, torch.int64),
-            right_emb=model.view(t(data.right_emb, torch.float32)),
+            right_emb=emb(data.right_emb),
             right_act=t(data.right_act, torch.int64),
             target=t(data.target, torch.float32),
             weight=t(data.weight, torch.float32),
@@ -267,8 +284,25 @@ class _Tensors:
 @torch.no_grad()
 def _evaluate(model: RewardModel, data: _Tensors) -> tuple[float, float]:
     """(weighted BT loss, accuracy on non-tie pairs) of the ensemble mean."""
-    diff, _ = _bt_terms(model, data, torch.arange(len(data)))
-    diff = diff.mean(0)
+    n, length = data.left_act.shape
+    z = torch.cat([data.left_emb, data.right_emb]).flatten(0, -2)
+    a = torch.cat([data.left_act, data.right_act]).reshape(-1)
+    returns = _chunked_raw(model, z, a).reshape(2, n, length).sum(-1)
+    return _scores(returns[0] - returns[1], data)
+
+
+@torch.no_grad()
+def _chunked_raw(model: RewardModel, z: torch.Tensor, a: torch.Tensor, chunk: int = 8192):
+    """Raw ensemble-mean rewards (B,) of viewed transitions, ``chunk`` rows at a time: hidden
+    activations of a whole 10k-pair store would take ~0.3 GB per layer, and fresh memory is
+    slow to fault in."""
+    parts = [model.raw_members(z[i : i + chunk], a[i : i + chunk], viewed=True).mean(0)
+             for i in range(0, len(a), chunk)]  # fmt: skip
+    return torch.cat(parts) if parts else torch.zeros(0)
+
+
+def _scores(diff: torch.Tensor, data: _Tensors) -> tuple[float, float]:
+    """(weighted BT loss, accuracy on non-tie pairs) of ensemble-mean return differences."""
     loss = F.binary_cross_entropy_with_logits(diff, data.target, reduction="none")
     loss = float((loss * data.weight).sum() / data.weight.sum().clamp_min(1e-8))
     decided = data.target != 0.5
@@ -323,7 +357,9 @@ def train_reward(
     model.train()
     for it in range(1, cfg.max_iters + 1):
         idx = torch.randint(0, n, (k, min(cfg.batch_size, n)), generator=gen)
-        diff, sq = _bt_terms(model, train, idx)
+        with torch.autocast("cpu", torch.bfloat16, enabled=cfg.precision == "bfloat16"):
+            diff, sq = _bt_terms(model, train, idx)
+        diff, sq = diff.float(), sq.float()
         bce = F.binary_cross_entropy_with_logits(diff, train.target[idx], reduction="none")
         w = train.weight[idx]
         loss = (bce * w).sum(-1) / w.sum(-1).clamp_min(1e-8) + cfg.reward_l2 * sq.mean(-1)
@@ -346,10 +382,13 @@ def train_reward(
 
 
 def _report(model, train: _Tensors, hold: _Tensors, it: int, stopped: bool, secs: float):
+    # One pass over the training transitions for both the normaliser and the training scores.
     z = torch.cat([train.left_emb, train.right_emb]).flatten(0, -2)  # viewed dims
     a = torch.cat([train.left_act, train.right_act]).reshape(-1)
-    mean, std = model.fit_normaliser(z, a, viewed=True) if model.cfg.normalise else (0.0, 1.0)
-    train_loss, train_acc = _evaluate(model, train)
+    raw = _chunked_raw(model, z, a)
+    mean, std = model._set_normaliser(raw) if model.cfg.normalise else (0.0, 1.0)
+    returns = raw.reshape(2, len(train), -1).sum(-1)  # (left / right, pairs)
+    train_loss, train_acc = _scores(returns[0] - returns[1], train)
     hold_loss, hold_acc = _evaluate(model, hold) if len(hold) else (None, None)
     report = RewardTrainReport(
         iterations=it,

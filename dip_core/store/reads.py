@@ -38,9 +38,10 @@ _ARRAYS_SQL = """
 SELECT id, emb, emb_dtype, emb_shape, act, act_dtype FROM segments
 WHERE id IN (SELECT value FROM json_each(?))
 """
-SegmentArrays = dict[int, tuple[np.ndarray, np.ndarray]]
-"""Embeddings (L, D) float32 and actions (L,) int64 of segments by id (segments never change
-and ids are never reused, so a reader may keep them between calls)."""
+SegmentArrays = dict[int, tuple[bytes, bytes, str]]
+"""Raw embeddings (float32) and actions (int64) and the (L, D) shape of segments by id, as
+stored (segments never change and ids are never reused, so a reader may keep them between
+calls). Kept as bytes: joining bytes is ~10x faster than ``np.stack`` of arrays over them."""
 
 _AGREEMENT_SQL = """
 WITH human AS (
@@ -99,12 +100,19 @@ def load_preference_data(
         )
     _read_arrays(conn, path, {s for r in rows for s in r[3:5]} - arrays.keys(), arrays)
     _check_uniform(rows, arrays, path)
+    shape = tuple(int(n) for n in arrays[rows[0][3]][2].split(","))
     source = np.array([r[2] for r in rows], dtype="<U7")
+
+    def stack(side: int, field: int, dtype: str, item: tuple[int, ...]) -> np.ndarray:
+        """One writable (N, *item) array of a field of the pairs' left (3) or right (4) side."""
+        joined = bytearray().join(arrays[r[side]][field] for r in rows)
+        return np.frombuffer(joined, dtype=np.dtype(dtype)).reshape((len(rows), *item))
+
     return PreferenceData(
-        left_emb=np.stack([arrays[r[3]][0] for r in rows]),
-        left_act=np.stack([arrays[r[3]][1] for r in rows]),
-        right_emb=np.stack([arrays[r[4]][0] for r in rows]),
-        right_act=np.stack([arrays[r[4]][1] for r in rows]),
+        left_emb=stack(3, 0, "<f4", shape),
+        left_act=stack(3, 1, "<i8", shape[:1]),
+        right_emb=stack(4, 0, "<f4", shape),
+        right_act=stack(4, 1, "<i8", shape[:1]),
         target=np.array([TARGET_OF_CHOICE[r[1]] for r in rows], dtype=np.float32),
         weight=np.where(
             np.isin(source, ("human", "teacher")), np.float32(human_weight), np.float32(1.0)
@@ -128,11 +136,7 @@ def _read_arrays(
                 f"{path}: segment {seg_id}: arrays are stored as {emb_dtype}/{act_dtype}, expected"
                 " <f4 embeddings and <i8 actions; re-add the segments"
             )
-        shape = tuple(int(n) for n in emb_shape.split(","))
-        arrays[seg_id] = (
-            np.frombuffer(emb, np.float32).reshape(shape),
-            np.frombuffer(act, np.int64).reshape(shape[:1]),
-        )
+        arrays[seg_id] = (bytes(emb), bytes(act), emb_shape)
 
 
 def _check_uniform(rows: list[tuple], arrays: SegmentArrays, path: Path) -> None:
@@ -140,8 +144,7 @@ def _check_uniform(rows: list[tuple], arrays: SegmentArrays, path: Path) -> None
     shapes: dict[str, list[int]] = {}
     for r in rows:
         for seg_id in r[3:5]:
-            shape = ",".join(str(n) for n in arrays[seg_id][0].shape)
-            shapes.setdefault(shape, []).append(r[0])
+            shapes.setdefault(arrays[seg_id][2], []).append(r[0])
     if len(shapes) > 1:
         found = ", ".join(f"(L, D) = ({s}) in pairs {ids[:5]}" for s, ids in shapes.items())
         raise StoreError(
