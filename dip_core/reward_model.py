@@ -88,6 +88,10 @@ class RewardConfig(pydantic.BaseModel):
     """Gradient steps between held-out evaluations (early stopping checks)."""
     patience: int = pydantic.Field(5, ge=1)
     """Stop after this many evaluations without a held-out loss improvement; keep the best."""
+    actions: bool = True
+    """The reward reads the action (``r(z, a)``, the paper); ``False``: the state only
+    (``r(z)``). A demo-vs-agent model can tell a sampling agent from a scripted expert by its
+    actions alone; a state-only reward cannot."""
     precision: Literal["float32", "bfloat16"] = "float32"
     """Arithmetic of the fit's gradient steps (the weights, evaluation and the reward the agent
     gets stay float32). bfloat16 uses the CPU's matrix units where it has them (AMX, AVX-512
@@ -159,7 +163,8 @@ class RewardModel(nn.Module):
         self.input_index = index
         in_dim = emb_dim if index is None else len(index)
         g = seeded_generator(seed)
-        self.net = EnsembleMLP(c.ensemble_size, in_dim + n_actions, c.hidden, 1, c.n_hidden, g)
+        in_dim += n_actions if c.actions else 0
+        self.net = EnsembleMLP(c.ensemble_size, in_dim, c.hidden, 1, c.n_hidden, g)
         self.register_buffer("norm_mean", torch.zeros(()))
         self.register_buffer("norm_std", torch.ones(()))
 
@@ -178,7 +183,10 @@ class RewardModel(nn.Module):
         """
         if not viewed:
             z = self.view(z)
-        x = torch.cat([z, F.one_hot(a.long(), self.n_actions).to(z.dtype)], dim=-1)
+        if self.cfg.actions:
+            x = torch.cat([z, F.one_hot(a.long(), self.n_actions).to(z.dtype)], dim=-1)
+        else:
+            x = z
         k = self.cfg.ensemble_size
         if per_member:
             return self.net(x.reshape(k, -1, x.shape[-1])).reshape(k, *x.shape[1:-1])

@@ -165,3 +165,17 @@ def test_a_fixed_holdout_is_never_trained_on_and_early_stopping_fires() -> None:
     report = train_reward(RewardModel(D, A, stop, seed=0), flipped, stop,
                           np.random.default_rng(0), holdout=hold)  # fmt: skip
     assert report.stopped_early and report.iterations < 400  # held-out loss rises: it stops
+
+
+def test_a_state_only_reward_ignores_the_action() -> None:
+    z = torch.randn(5, 4)
+    state_only = RewardModel(4, 3, RewardConfig(hidden=8, actions=False), seed=0)
+    np.testing.assert_array_equal(
+        state_only.reward(z, torch.zeros(5, dtype=torch.int64)),
+        state_only.reward(z, torch.full((5,), 2, dtype=torch.int64)),
+    )
+    with_actions = RewardModel(4, 3, RewardConfig(hidden=8), seed=0)
+    assert not torch.equal(
+        with_actions.reward(z, torch.zeros(5, dtype=torch.int64)),
+        with_actions.reward(z, torch.full((5,), 2, dtype=torch.int64)),
+    )
