@@ -517,18 +517,19 @@ def test_older_schema_is_migrated_and_a_failed_migration_changes_nothing(
         conn.execute("ALTER TABLE pairs ADD COLUMN other TEXT")
         raise RuntimeError("migration bug")
 
-    monkeypatch.setitem(store_schema.MIGRATIONS, 2, broken)
+    now = store_schema.schema_version()  # the file's version; the code pretends one newer
+    monkeypatch.setitem(store_schema.MIGRATIONS, now + 1, broken)
     with pytest.raises(RuntimeError, match="migration bug"):
         PreferenceStore.open(path)
     conn = sqlite3.connect(path)
-    assert conn.execute("PRAGMA user_version").fetchone()[0] == 1
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == now
     assert "other" not in [r[1] for r in conn.execute("PRAGMA table_info(pairs)")]
     conn.close()
-    monkeypatch.setitem(store_schema.MIGRATIONS, 2, add_note_column)
+    monkeypatch.setitem(store_schema.MIGRATIONS, now + 1, add_note_column)
     with PreferenceStore.open(path) as st:
         assert st.stats().pairs == 3 and st.integrity_check() == "ok"
     conn = sqlite3.connect(path)
-    assert conn.execute("PRAGMA user_version").fetchone()[0] == 2
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == now + 1
     assert "note" in [r[1] for r in conn.execute("PRAGMA table_info(pairs)")]
     conn.close()
 
@@ -695,3 +696,42 @@ def _check_shared_store(path: Path, out: dict) -> None:
             if h.source == "human" and h.kind == "label" and not h.undone and h.choice != "skip"
         }
         assert len(live_people) <= 1, f"pair {pair_id} answered by {live_people}"
+
+
+def test_invites_admit_their_person_until_replaced_or_revoked(tmp_path) -> None:
+    import sqlite3
+
+    path = tmp_path / "run.db"
+    with PreferenceStore.open(path) as store:
+        token = store.invite("carol")
+        assert store.invitee(token) == "carol"
+        assert store.invitee("not-a-token") is None and store.invitee(None) is None
+        other = store.invite("dave")
+        assert store.invitee(other) == "dave" and other != token
+        again = store.invite("carol")  # a new link for carol: the old one stops working
+        assert store.invitee(again) == "carol" and store.invitee(token) is None
+        assert store.revoke("carol") and not store.revoke("carol") and not store.revoke("erin")
+        assert store.invitee(again) is None and store.invitee(other) == "dave"
+        records = {r.name: r for r in store.invites()}
+        assert not records["carol"].active and records["dave"].active
+        with pytest.raises(StoreError, match="name"):
+            store.invite("auto")
+    raw = sqlite3.connect(path).execute("SELECT * FROM invites").fetchall()
+    assert raw and not any(t in repr(raw) for t in (token, other, again))  # digests only
+
+
+def test_a_schema_1_store_gains_invites_when_opened(tmp_path) -> None:
+    import sqlite3
+
+    from dip_core.store.schema import APPLICATION_ID, MIGRATIONS
+
+    path = tmp_path / "old.db"
+    conn = sqlite3.connect(path)
+    MIGRATIONS[1](conn)
+    conn.execute("PRAGMA user_version = 1")
+    conn.execute(f"PRAGMA application_id = {APPLICATION_ID}")
+    conn.commit()
+    conn.close()
+    with PreferenceStore.open(path) as store:
+        assert store.invites() == []
+        assert store.invitee(store.invite("carol")) == "carol"

@@ -68,6 +68,7 @@ import numpy as np
 
 import dip_core.store.schema as store_schema
 from dip_core.pairs import PreferenceData
+from dip_core.store.invites import StoreInvites
 from dip_core.store.meta import StoreMeta
 from dip_core.store.queue import LabelQueue
 from dip_core.store.reads import (
@@ -126,7 +127,7 @@ def _label_from_row(row: Sequence, undone: bool = False) -> LabelRecord:
     return LabelRecord(*row, undone=undone)
 
 
-class PreferenceStore(LabelQueue, StoreMeta):
+class PreferenceStore(LabelQueue, StoreMeta, StoreInvites):
     """Preference pairs and their label history in one SQLite file (see module docstring).
 
     Safe to share between threads (one lock per store object) and between processes (one store

@@ -119,7 +119,21 @@ def _migrate_to_v1(conn: sqlite3.Connection) -> None:
             conn.execute(statement)
 
 
-MIGRATIONS: dict[int, Callable[[sqlite3.Connection], None]] = {1: _migrate_to_v1}
+def _migrate_to_v2(conn: sqlite3.Connection) -> None:
+    """Invites: remote labellers' personal links, kept as SHA-256 digests of their tokens."""
+    conn.execute(
+        "CREATE TABLE invites ("
+        " name         TEXT PRIMARY KEY,"
+        " token_sha256 TEXT NOT NULL UNIQUE,"
+        " created_at   REAL NOT NULL,"
+        " revoked_at   REAL)"
+    )
+
+
+MIGRATIONS: dict[int, Callable[[sqlite3.Connection], None]] = {
+    1: _migrate_to_v1,
+    2: _migrate_to_v2,
+}
 """``MIGRATIONS[v]`` upgrades a store from schema ``v - 1`` to ``v``. Append, never edit."""
 
 
