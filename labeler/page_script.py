@@ -27,9 +27,15 @@ SHORTCUT_HELP = (
 
 NAME_STORAGE_KEY = "dip-rl.labeler"
 """Browser storage key under which a tab remembers its person's name (reload, restart)."""
+INVITE_STORAGE_KEY = "dip-rl.invite"
+"""Browser storage key of the invite token (invite-only labelers, :mod:`labeler.gate`)."""
+NAME_FIELD, NAME_BUTTON = "Labeler name", "Use this name"
+INVITE_FIELD, INVITE_BUTTON = "Invite code", "Use this invite"
+TOKEN_PATTERN = r"[A-Za-z0-9_-]{16,200}"
+"""What an invite token looks like (``secrets.token_urlsafe``)."""
 
 
-def page_script_html() -> str:
+def page_script_html(invites: bool = False) -> str:
     """A hidden image whose load-error handler runs the page's two scripts.
 
     Viser renders HTML without running ``<script>``; an inline handler is how page-level code
@@ -41,22 +47,34 @@ def page_script_html() -> str:
     2. Identity that holds: pressing *Use this name* with a valid name saves it in the browser's
        storage; each time the GUI is built (a new tab, a reload, a reconnect, a new server
        process) the saved name is typed into the empty name field and *Use this name* pressed,
-       so the server learns who it is before any pair is shown.
+       so the server learns who it is before any pair is shown. With ``invites`` the same holds
+       for the invite token instead of a name: the link's ``?invite=`` is saved and taken out of
+       the address bar, and the session asks the store whose token it is.
     3. Viser's "software WebGL rendering" notice is closed: the page draws no 3-D scene.
     4. While the server cannot be reached, a banner says so and names the last answer the
        server confirmed (every confirmed answer is in the store; none waits in the page).
     """
     keys = {key: label for keys, label in SHORTCUTS for key in keys}
+    field, button = (INVITE_FIELD, INVITE_BUTTON) if invites else (NAME_FIELD, NAME_BUTTON)
     find_button = (
         "function dipBtn(w){return [].slice.call(document.querySelectorAll('button'))"
         ".find(function(x){var s=x.textContent.trim();"
         "return w==='PLAY_PAUSE'?(s==='Pause'||s==='Play'):s===w;});}"
         "function dipName(){var l=[].slice.call(document.querySelectorAll('label'))"
-        ".find(function(x){return x.textContent.trim()==='Labeler name';});"
+        f".find(function(x){{return x.textContent.trim()==={json.dumps(field)};}});"
         "var r=l&&l.closest('.mantine-Flex-root');return r?r.querySelector('input'):null;}"
     )
-    pattern = f"new RegExp({json.dumps('^(?:' + NAME_PATTERN.pattern + ')$')})"
-    key = json.dumps(NAME_STORAGE_KEY)
+    valid = TOKEN_PATTERN if invites else NAME_PATTERN.pattern
+    pattern = f"new RegExp({json.dumps('^(?:' + valid + ')$')})"
+    key = json.dumps(INVITE_STORAGE_KEY if invites else NAME_STORAGE_KEY)
+    # An invite link's token goes to storage and out of the address bar (and screenshots).
+    from_link = (
+        "try{var q=new URLSearchParams(location.search).get('invite');"
+        f"if(q){{localStorage.setItem({key},q);history.replaceState(null,'',location.pathname);}}"
+        "}catch(_){}"
+        if invites
+        else ""
+    )
     js = (
         find_button + "if(!window.__dipKeys){window.__dipKeys=1;"
         f"var m={json.dumps(keys)};"
@@ -67,15 +85,16 @@ def page_script_html() -> str:
         f"var re={pattern};"
         "document.addEventListener('click',function(e){"
         "var b=e.target&&e.target.closest&&e.target.closest('button');"
-        "if(!b||b.textContent.trim()!=='Use this name')return;"
+        f"if(!b||b.textContent.trim()!=={json.dumps(button)})return;"
         "var f=dipName(),v=f?f.value.trim():'';"
         f"if(re.test(v)&&v!=='auto'){{try{{localStorage.setItem({key},v);}}catch(_){{}}}}}},true);}}"
-        f"var n=null;try{{n=localStorage.getItem({key});}}catch(_){{}}"
+        + from_link
+        + f"var n=null;try{{n=localStorage.getItem({key});}}catch(_){{}}"
         # Type the saved name into an empty field and press the button; press again while the
         # page still asks who is labelling (the first press can beat the field's value).
         f"if(n&&{pattern}.test(n)){{var k=0,last=0,iv=setInterval(function(){{"
         "if(++k>150){clearInterval(iv);return;}"
-        "var f=dipName(),b=dipBtn('Use this name'),who=document.querySelector('.dip-who');"
+        f"var f=dipName(),b=dipBtn({json.dumps(button)}),who=document.querySelector('.dip-who');"
         "if(!f||!b)return;if(last&&!who){clearInterval(iv);return;}"
         "var now=Date.now();if(last&&now-last<1500)return;"
         "if(!last&&f.value&&f.value!==n){clearInterval(iv);return;}"

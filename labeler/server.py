@@ -23,7 +23,10 @@ Two ways to run it, with the same behaviour (the store file is the only channel 
   also usable as a context manager (``with LabelerServer(...) as labeler:``).
 
 The server binds 127.0.0.1 unless another host is asked for, and hides Viser's share button (the
-only feature that would reach the internet). ``port=0`` takes a free port (see :attr:`url`); a
+only feature that would reach the internet). On any other address it is invite-only: Viser
+binds a free loopback port and :class:`~labeler.gate.InviteGate` serves the address, admitting
+only requests with a valid invite token (``dip-rl invite NAME --store ...``); each person is
+who their invite says. ``port=0`` takes a free port (see :attr:`url`); a
 port in use makes Viser try the next ones. One background thread plays every tab's clips
 (10 frames/s at 1x), and every ``poll_seconds`` refreshes status panels, shows new pairs to idle
 tabs and renews leases held by tabs left open. What the status panel reads from the metrics
@@ -43,6 +46,7 @@ import viser
 
 from dip_core.store import PreferenceStore
 from dip_core.task import TaskSpec
+from labeler.gate import InviteGate, is_loopback
 from labeler.metrics import MetricsTail
 from labeler.session import LabelSession, SessionContext
 from labeler.viewlog import ViewLog, views_path
@@ -67,6 +71,8 @@ class LabelerServer:
         seed: seed of the generator that picks which side each pair is displayed on.
         task: the task record to write into the store (a training run's own labeler, which may
             start before the run writes it); otherwise the store's own record is shown.
+        invites: admit only people with an invite link (:mod:`labeler.gate`); ``None``: on for
+            any address but loopback.
     """
 
     def __init__(
@@ -81,8 +87,10 @@ class LabelerServer:
         seed: int | None = None,
         create: bool = False,
         task: TaskSpec | None = None,
+        invites: bool | None = None,
     ) -> None:
         self.task = task
+        self.invites = not is_loopback(host) if invites is None else bool(invites)
         self.store_path = Path(store_path)
         self.create = create
         """Start a new store if none exists (a training run's own labeler); else refuse."""
@@ -98,12 +106,15 @@ class LabelerServer:
         self._sessions_lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._gate: InviteGate | None = None
 
     @property
     def url(self) -> str:
-        """``http://host:port`` of the running server."""
+        """``http://host:port`` of the running server (the gate's, when invite-only)."""
         if self._server is None:
             raise RuntimeError("LabelerServer is not running; call start() first")
+        if self._gate is not None:
+            return f"http://{self._gate.host}:{self._gate.port}"
         return f"http://{self._server.get_host()}:{self._server.get_port()}"
 
     def start(self) -> str:
@@ -122,8 +133,14 @@ class LabelerServer:
             rng=np.random.default_rng(self.seed),
             rng_lock=threading.Lock(),
             lease_seconds=self.lease_seconds,
+            invites=self.invites,
         )
-        server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
+        if self.invites:  # Viser on loopback only; the gate serves the address asked for
+            server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+            self._gate = InviteGate(store.invitee, self.host, self.port, server.get_port())
+            self._gate.start()
+        else:
+            server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
         server.gui.configure_theme(show_share_button=False, control_width="large")
         server.scene.set_up_direction("+z")
         server.on_client_connect(self._on_connect)
@@ -132,7 +149,13 @@ class LabelerServer:
         self._stop.clear()
         self._thread = threading.Thread(target=self._loop, name="labeler-player", daemon=True)
         self._thread.start()
-        print(f"labeler: open {self.url} (store {self.store_path})", flush=True)
+        if self.invites:
+            active = sum(r.active for r in store.invites())
+            print(f"labeler: invite-only at {self.url} (store {self.store_path}); {active} active"
+                  " invite(s): give each person their link (dip-rl invite NAME --store"
+                  f" {self.store_path} --url {self.url})", flush=True)  # fmt: skip
+        else:
+            print(f"labeler: open {self.url} (store {self.store_path})", flush=True)
         return self.url
 
     def stop(self) -> None:
@@ -151,6 +174,9 @@ class LabelerServer:
             except Exception:
                 logger.exception("labeler: final status of %s failed", session.labeler_id)
             session.close()
+        if self._gate is not None:
+            self._gate.stop()
+            self._gate = None
         self._server.stop()
         self._server = None
         assert self._ctx is not None

@@ -30,7 +30,14 @@ from dip_core.task import TaskSpec
 from labeler.clips import PairFrames
 from labeler.metrics import MetricsTail
 from labeler.names import check_name
-from labeler.page_script import SHORTCUT_HELP, page_script_html
+from labeler.page_script import (
+    INVITE_BUTTON,
+    INVITE_FIELD,
+    NAME_BUTTON,
+    NAME_FIELD,
+    SHORTCUT_HELP,
+    page_script_html,
+)
 from labeler.status import status_markdown
 from labeler.viewlog import ViewLog, ViewRecord
 
@@ -81,6 +88,9 @@ class SessionContext:
     rng: np.random.Generator
     rng_lock: threading.Lock
     lease_seconds: float = 300.0
+    invites: bool = False
+    """Invite-only (:mod:`labeler.gate`): a person is who their invite token says, never a
+    typed name."""
     sides: dict[tuple[str, int], bool] = dataclasses.field(default_factory=dict)
     """(labeler, pair) -> whether the pair was shown mirrored to that person."""
     _task: TaskSpec | None = None
@@ -136,6 +146,8 @@ class LabelSession:
         """Until the person gives a name: a one-off id that never labels (no pair is shown)."""
         self.identified = False
         """Whether the person gave a name; nobody answers before that."""
+        self._invite: str | None = None
+        """Invite-only: the token this person came in with (checked again at each answer)."""
         self._lock = threading.RLock()
         self._token = 0
         self._shown: Shown | None = None
@@ -160,15 +172,23 @@ class LabelSession:
         gui.main_panel.set_width(MAIN_WIDTH_PX)
         question = self.ctx.question
         gui.add_markdown(f"**DIP-RL labeler**: {question[:1].lower()}{question[1:]}")
+        invites = self.ctx.invites
         gui.add_html(
             f'<div class="dip-keys" style="font-size:0.85em;color:#555">{SHORTCUT_HELP}</div>'
-            + page_script_html()
+            + page_script_html(invites)
         )
-        self.gui_name = gui.add_text(
-            "Labeler name", initial_value="", hint="Your name: your answers are stored under it"
-        )
-        self.gui_set_name = gui.add_button("Use this name", color="gray")
-        self.gui_set_name.on_click(self._on_rename)
+        if invites:
+            self.gui_name = gui.add_text(
+                INVITE_FIELD, initial_value="", hint="From your invite link (filled in for you)"
+            )
+            self.gui_set_name = gui.add_button(INVITE_BUTTON, color="gray")
+            self.gui_set_name.on_click(self._on_invite)
+        else:
+            self.gui_name = gui.add_text(
+                NAME_FIELD, initial_value="", hint="Your name: your answers are stored under it"
+            )
+            self.gui_set_name = gui.add_button(NAME_BUTTON, color="gray")
+            self.gui_set_name.on_click(self._on_rename)
         self.gui_header = gui.add_html("")
         self.gui_clip = gui.add_html("")
         self.gui_answers = gui.add_folder("Your answer")
@@ -287,6 +307,9 @@ class LabelSession:
         if time.monotonic() - shown.shown_monotonic < ANSWER_GUARD_S:
             self.dropped_clicks += 1  # e.g. the second click of a double click
             return
+        if self.ctx.invites and self.ctx.store.invitee(self._invite) != self.labeler_id:
+            self._leave("Your invite was revoked or replaced: this answer was not recorded.")
+            return
         choice = _MIRROR[choice_shown] if shown.flipped else choice_shown
         answered_at = time.time()
         try:
@@ -341,6 +364,9 @@ class LabelSession:
         return text
 
     def _undo(self) -> None:
+        if self.ctx.invites and self.ctx.store.invitee(self._invite) != self.labeler_id:
+            self._leave("Your invite was revoked or replaced: nothing was undone.")
+            return
         undone = self.ctx.store.undo_last(self.labeler_id, lease_seconds=self.ctx.lease_seconds)
         self._last_feedback = (
             "Undone: the pair is shown again." if undone is not None else "Nothing to undo."
@@ -379,9 +405,13 @@ class LabelSession:
         shown = self._shown
         if not self.identified:
             self.gui_header.content = (
-                '<p class="dip-who"><b>Who is labelling?</b> Type your name under "Labeler name"'
-                " and press <i>Use this name</i> to start. Your answers are stored under it; this"
-                " browser remembers it.</p>"
+                '<p class="dip-who"><b>Who is labelling?</b> Open your personal invite link, or'
+                f' paste its code under "{INVITE_FIELD}" and press <i>{INVITE_BUTTON}</i>. Your'
+                " answers are stored under the invite's name.</p>"
+                if self.ctx.invites
+                else '<p class="dip-who"><b>Who is labelling?</b> Type your name under'
+                f' "{NAME_FIELD}" and press <i>{NAME_BUTTON}</i> to start. Your answers are'
+                " stored under it; this browser remembers it.</p>"
             )
             return
         if shown is None:
@@ -473,6 +503,31 @@ class LabelSession:
             self.identified = True
             self.show_next()
             self.refresh_status()
+
+    def _on_invite(self, _event: object) -> None:
+        with self._lock:
+            token = self.gui_name.value.strip()
+            self.gui_name.value = ""  # the code is a secret: not left on screen
+            if self.identified and token in ("", self._invite):
+                return  # the page pressed again while the answer was on its way
+            name = self.ctx.store.invitee(token)
+            if name is None:
+                self._leave("This invite is not valid (revoked or replaced); ask for a new link.")
+                return
+            if name != self.labeler_id:
+                self.ctx.store.release(self.labeler_id)
+            self.labeler_id, self._invite, self.identified = name, token, True
+            self.show_next()
+            self.refresh_status()
+
+    def _leave(self, why: str) -> None:
+        """Invite-only: stop labelling here (no pair, no buttons) and say why."""
+        self.client.add_notification("Not admitted", why, color="red", auto_close_seconds=8)
+        if self.identified:
+            self.ctx.store.release(self.labeler_id)
+        self.identified, self._invite = False, None
+        self.labeler_id = f"unnamed-{uuid.uuid4().hex[:12]}"
+        self._show(None)
 
     # ------------------------------------------------------------------ status and lifetime
 
