@@ -1,6 +1,6 @@
-"""The labeler page's own scripts: keyboard shortcuts and the remembered labeller name.
+"""The labeler page's own scripts: keyboard shortcuts, invite links, notices.
 
-Viser renders HTML without running ``<script>``, so both arrive as the load-error handler of a
+Viser renders HTML without running ``<script>``, so they arrive as the load-error handler of a
 hidden image (:func:`page_script_html`), built from constant text only.
 """
 
@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import html
 import json
-
-from labeler.names import NAME_PATTERN
 
 SHORTCUTS: tuple[tuple[tuple[str, ...], str], ...] = (
     (("ArrowLeft", "1", "l"), "Left better"),
@@ -26,13 +24,32 @@ SHORTCUT_HELP = (
 
 
 NAME_STORAGE_KEY = "dip-rl.labeler"
-"""Browser storage key under which a tab remembers its person's name (reload, restart)."""
+"""Browser storage key (Viser's per-app storage) under which the server keeps a tab's name, so
+a reload, a new tab or a new server process knows the person before showing anything."""
 INVITE_STORAGE_KEY = "dip-rl.invite"
-"""Browser storage key of the invite token (invite-only labelers, :mod:`labeler.gate`)."""
+"""The same for an invite token (invite-only labelers, :mod:`labeler.gate`)."""
 NAME_FIELD, NAME_BUTTON = "Labeler name", "Use this name"
 INVITE_FIELD, INVITE_BUTTON = "Invite code", "Use this invite"
 TOKEN_PATTERN = r"[A-Za-z0-9_-]{16,200}"
 """What an invite token looks like (``secrets.token_urlsafe``)."""
+
+
+_FROM_LINK = (
+    # An invite link: take the token out of the address bar, type it into the empty invite
+    # field and press the button; press again while the page still asks who is labelling
+    # (the first press can beat the field's value).
+    "var n=null;try{n=new URLSearchParams(location.search).get('invite');"
+    "if(n){history.replaceState(null,'',location.pathname);}}catch(_){}"
+    "if(n&&PATTERN.test(n)){var k=0,last=0,iv=setInterval(function(){"
+    "if(++k>150){clearInterval(iv);return;}"
+    "var f=dipName(),b=dipBtn(BUTTON),who=document.querySelector('.dip-who');"
+    "if(!f||!b)return;if(last&&!who){clearInterval(iv);return;}"
+    "var now=Date.now();if(last&&now-last<1500)return;"
+    "if(f.value!==n){"
+    "Object.getOwnPropertyDescriptor(HTMLInputElement.prototype,'value').set.call(f,n);"
+    "f.dispatchEvent(new Event('input',{bubbles:true}));}"
+    "last=now;setTimeout(function(){b.click();},300);},100);}"
+)
 
 
 def page_script_html(invites: bool = False) -> str:
@@ -44,37 +61,24 @@ def page_script_html(invites: bool = False) -> str:
     1. Keyboard shortcuts (installed once per page): a key presses the labelled button, so every
        rule of a click (the query token, the answer guard) applies to keys too. Keys typed into
        a text field are left alone.
-    2. Identity that holds: pressing *Use this name* with a valid name saves it in the browser's
-       storage; each time the GUI is built (a new tab, a reload, a reconnect, a new server
-       process) the saved name is typed into the empty name field and *Use this name* pressed,
-       so the server learns who it is before any pair is shown. With ``invites`` the same holds
-       for the invite token instead of a name: the link's ``?invite=`` is saved and taken out of
-       the address bar, and the session asks the store whose token it is.
+    2. With ``invites``, an invite link's token (``?invite=``) is taken out of the address bar
+       (and screenshots), typed into the invite field and *Use this invite* pressed. Remembering
+       the person across reloads is the server's job (it keeps the name or token in the
+       browser's storage through Viser: :meth:`labeler.session.LabelSession.recall`).
     3. Viser's "software WebGL rendering" notice is closed: the page draws no 3-D scene.
     4. While the server cannot be reached, a banner says so and names the last answer the
        server confirmed (every confirmed answer is in the store; none waits in the page).
     """
     keys = {key: label for keys, label in SHORTCUTS for key in keys}
-    field, button = (INVITE_FIELD, INVITE_BUTTON) if invites else (NAME_FIELD, NAME_BUTTON)
     find_button = (
         "function dipBtn(w){return [].slice.call(document.querySelectorAll('button'))"
         ".find(function(x){var s=x.textContent.trim();"
         "return w==='PLAY_PAUSE'?(s==='Pause'||s==='Play'):s===w;});}"
         "function dipName(){var l=[].slice.call(document.querySelectorAll('label'))"
-        f".find(function(x){{return x.textContent.trim()==={json.dumps(field)};}});"
+        f".find(function(x){{return x.textContent.trim()==={json.dumps(INVITE_FIELD)};}});"
         "var r=l&&l.closest('.mantine-Flex-root');return r?r.querySelector('input'):null;}"
     )
-    valid = TOKEN_PATTERN if invites else NAME_PATTERN.pattern
-    pattern = f"new RegExp({json.dumps('^(?:' + valid + ')$')})"
-    key = json.dumps(INVITE_STORAGE_KEY if invites else NAME_STORAGE_KEY)
-    # An invite link's token goes to storage and out of the address bar (and screenshots).
-    from_link = (
-        "try{var q=new URLSearchParams(location.search).get('invite');"
-        f"if(q){{localStorage.setItem({key},q);history.replaceState(null,'',location.pathname);}}"
-        "}catch(_){}"
-        if invites
-        else ""
-    )
+    pattern = f"new RegExp({json.dumps('^(?:' + TOKEN_PATTERN + ')$')})"
     js = (
         find_button + "if(!window.__dipKeys){window.__dipKeys=1;"
         f"var m={json.dumps(keys)};"
@@ -82,29 +86,15 @@ def page_script_html(invites: bool = False) -> str:
         "var t=e.target&&e.target.tagName;if(t==='INPUT'||t==='TEXTAREA'||e.ctrlKey||e.metaKey"
         "||e.altKey)return;var want=m[e.key];if(!want)return;"
         "var b=dipBtn(want);if(b){e.preventDefault();b.click();}});"
-        f"var re={pattern};"
-        "document.addEventListener('click',function(e){"
-        "var b=e.target&&e.target.closest&&e.target.closest('button');"
-        f"if(!b||b.textContent.trim()!=={json.dumps(button)})return;"
-        "var f=dipName(),v=f?f.value.trim():'';"
-        f"if(re.test(v)&&v!=='auto'){{try{{localStorage.setItem({key},v);}}catch(_){{}}}}}},true);}}"
-        + from_link
-        + f"var n=null;try{{n=localStorage.getItem({key});}}catch(_){{}}"
-        # Type the saved name into an empty field and press the button; press again while the
-        # page still asks who is labelling (the first press can beat the field's value).
-        f"if(n&&{pattern}.test(n)){{var k=0,last=0,iv=setInterval(function(){{"
-        "if(++k>150){clearInterval(iv);return;}"
-        f"var f=dipName(),b=dipBtn({json.dumps(button)}),who=document.querySelector('.dip-who');"
-        "if(!f||!b)return;if(last&&!who){clearInterval(iv);return;}"
-        "var now=Date.now();if(last&&now-last<1500)return;"
-        "if(!last&&f.value&&f.value!==n){clearInterval(iv);return;}"
-        "if(f.value!==n){"
-        "Object.getOwnPropertyDescriptor(HTMLInputElement.prototype,'value').set.call(f,n);"
-        "f.dispatchEvent(new Event('input',{bubbles:true}));}"
-        "last=now;setTimeout(function(){b.click();},300);},100);}"
+        "}"
+        + (
+            _FROM_LINK.replace("PATTERN", pattern).replace("BUTTON", json.dumps(INVITE_BUTTON))
+            if invites
+            else ""
+        )  # fmt: skip
         # The page draws no 3-D scene: close Viser's notice about software WebGL rendering,
         # which would cover the status panel on machines without a GPU.
-        "var wk=0,wv=setInterval(function(){if(++wk>100){clearInterval(wv);return;}"
+        + "var wk=0,wv=setInterval(function(){if(++wk>100){clearInterval(wv);return;}"
         "[].slice.call(document.querySelectorAll('.mantine-Notification-root'))"
         ".forEach(function(x){if(/WebGL/.test(x.textContent)){"
         "var c=x.querySelector('button');if(c){c.click();}else{x.style.display='none';}}});},100);"

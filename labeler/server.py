@@ -48,7 +48,7 @@ from dip_core.store import PreferenceStore
 from dip_core.task import TaskSpec
 from labeler.gate import InviteGate, is_loopback
 from labeler.metrics import MetricsTail
-from labeler.session import LabelSession, SessionContext
+from labeler.session import LabelSession, SessionContext, saved_identity
 from labeler.viewlog import ViewLog, views_path
 
 logger = logging.getLogger(__name__)
@@ -192,9 +192,19 @@ class LabelerServer:
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
         assert self._ctx is not None
+        # Ask the browser whom it remembers while the page is built (a round trip saved).
+        saved: list[str | None] = [None]
+        ask = threading.Thread(
+            target=lambda: saved.__setitem__(0, saved_identity(client, self._ctx.invites)),
+            name="labeler-recall",
+            daemon=True,
+        )
+        ask.start()
         session = LabelSession(self._ctx, client)
         with self._sessions_lock:
             self._sessions[client.client_id] = session
+        ask.join()
+        session.recall(saved[0])
         session.show_next()
         session.refresh_status()
 

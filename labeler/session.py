@@ -2,9 +2,11 @@
 
 Every tab gets its own :class:`LabelSession`, built in ``on_client_connect`` on ``client.gui`` (never
 the shared ``server.gui``). A session shows no pair until the person gives a name (the labeler
-id its answers are stored under); the browser remembers the name and gives it again on reload,
-in a new tab and after a server restart (:func:`labeler.page_script.page_script_html`). Before that the session has
-a one-off ``unnamed-<random>`` id that never labels, so no generated identity is ever reused.
+id its answers are stored under) or, on an invite-only labeler, an invite. The session saves
+either in the browser's storage and asks for it when a tab connects (:meth:`LabelSession.recall`):
+a reload, a new tab and a restarted server know the person before showing anything. Before that
+the session has a one-off ``unnamed-<random>`` id that never labels, so no generated identity is
+ever reused.
 Viser runs callbacks on a thread pool, so all session state sits behind ``self._lock``.
 
 Each shown query gets a fresh *token* and freshly created answer buttons bound to it; a click whose
@@ -33,8 +35,10 @@ from labeler.names import check_name
 from labeler.page_script import (
     INVITE_BUTTON,
     INVITE_FIELD,
+    INVITE_STORAGE_KEY,
     NAME_BUTTON,
     NAME_FIELD,
+    NAME_STORAGE_KEY,
     SHORTCUT_HELP,
     page_script_html,
 )
@@ -52,6 +56,8 @@ CHOICE_BUTTONS: tuple[tuple[str, str], ...] = (
     ("Equal", "equal"),
     ("Skip", "skip"),
 )
+RECALL_TIMEOUT_S = 5.0
+"""How long a new tab's session waits for the browser to say whom it remembers."""
 ANSWER_GUARD_S = 0.3
 """A new pair takes no answer in its first 0.3 s: the second click of a double click (~100-200 ms
 apart at human speed) must not answer a pair the person has not seen."""
@@ -134,6 +140,17 @@ class Shown:
     auto_revealed: bool = False
     shown_monotonic: float = dataclasses.field(default_factory=time.monotonic)
     """When the pair appeared (monotonic clock), for the answer guard."""
+
+
+def saved_identity(client: viser.ClientHandle, invites: bool) -> str | None:
+    """The name (or, invite-only, the invite token) a tab's browser keeps for this labeler;
+    ``None`` for a first visit, a tab that left or blocked storage."""
+    key = INVITE_STORAGE_KEY if invites else NAME_STORAGE_KEY
+    try:
+        return client.local_storage.get_item(key, timeout=RECALL_TIMEOUT_S)
+    except (RuntimeError, TimeoutError) as exc:
+        logger.info("labeler: no saved identity for a new tab (%s)", exc)
+        return None
 
 
 class LabelSession:
@@ -501,8 +518,33 @@ class LabelSession:
             self.ctx.store.release(self.labeler_id)
             self.labeler_id = name
             self.identified = True
+            self.client.local_storage.set_item(NAME_STORAGE_KEY, name)
             self.show_next()
             self.refresh_status()
+
+    def recall(self, saved: str | None) -> None:
+        """Identify a returning person from what their browser saved (:func:`saved_identity`:
+        the name or invite token this server or an earlier one stored), before anything is
+        shown."""
+        if saved is None:
+            return
+        key = INVITE_STORAGE_KEY if self.ctx.invites else NAME_STORAGE_KEY
+        with self._lock:
+            if self.identified:  # the person was quicker
+                return
+            if self.ctx.invites:
+                name = self.ctx.store.invitee(saved)
+                if name is None:
+                    self.client.local_storage.remove_item(key)
+                    return
+                self.labeler_id, self._invite = name, saved
+            else:
+                try:
+                    self.labeler_id = check_name(saved)
+                except ValueError:
+                    return
+            self.identified = True
+            self.gui_name.value = "" if self.ctx.invites else self.labeler_id
 
     def _on_invite(self, _event: object) -> None:
         with self._lock:
@@ -517,6 +559,7 @@ class LabelSession:
             if name != self.labeler_id:
                 self.ctx.store.release(self.labeler_id)
             self.labeler_id, self._invite, self.identified = name, token, True
+            self.client.local_storage.set_item(INVITE_STORAGE_KEY, token)
             self.show_next()
             self.refresh_status()
 
@@ -525,6 +568,7 @@ class LabelSession:
         self.client.add_notification("Not admitted", why, color="red", auto_close_seconds=8)
         if self.identified:
             self.ctx.store.release(self.labeler_id)
+        self.client.local_storage.remove_item(INVITE_STORAGE_KEY)
         self.identified, self._invite = False, None
         self.labeler_id = f"unnamed-{uuid.uuid4().hex[:12]}"
         self._show(None)

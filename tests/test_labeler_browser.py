@@ -246,7 +246,8 @@ def test_name_survives_reload_and_a_new_tab(browser, mixed) -> None:
     _button(page, "Undo last answer").wait_for(timeout=READY_TIMEOUT_MS)
     assert _name_field(page).input_value() == "gus"
     page.get_by_text("Your answers (gus): 1").wait_for(timeout=READY_TIMEOUT_MS)
-    other = _open(browser, mixed.url, context, name=None).context.pages[-1]
+    other = context.new_page()
+    other.goto(mixed.url)  # known at once: nobody is asked again
     _button(other, "Undo last answer").wait_for(timeout=READY_TIMEOUT_MS)
     assert _name_field(other).input_value() == "gus", "a new tab of the same browser too"
     assert {row[4] for row in _human_labels(mixed.store_path)} == {"gus"}
@@ -274,13 +275,15 @@ def test_name_survives_a_server_restart_and_undo_stays_personal(
     second = LabelerServer(first.store_path, port=port, seed=0, poll_seconds=0.5)
     second.start()  # a new process would start the same way: same store, same port
     try:
-        # The page reconnects by itself to a new session, which starts unnamed (until then the
-        # old page stays on screen); the browser then gives the name again.
-        page.get_by_text("Who is labelling?").wait_for(timeout=3 * READY_TIMEOUT_MS)
-        _button(page, "Undo last answer").wait_for(timeout=READY_TIMEOUT_MS)
-        assert _name_field(page).input_value() == "ivy"
+        # The page reconnects by itself to a new session, which asks the browser whom it
+        # remembers before it shows anything: ivy, with her one answer.
+        outage.wait_for(state="detached", timeout=3 * READY_TIMEOUT_MS)  # gone once reconnected
+        # the new session's first pair (token 1): shown only to someone it knows
+        page.locator('[data-token="1"]').first.wait_for(timeout=READY_TIMEOUT_MS)
+        _wait_for(lambda: _name_field(page).input_value() == "ivy")
         page.get_by_text("Your answers (ivy): 1").wait_for(timeout=READY_TIMEOUT_MS)
-        outage.wait_for(state="detached", timeout=READY_TIMEOUT_MS)  # gone once reconnected
+        _button(page, "Undo last answer").wait_for(timeout=READY_TIMEOUT_MS)
+        assert page.get_by_text("Who is labelling?").count() == 0
         _answer(page, "Undo last answer")
         _wait_for(lambda: {r[4] for r in _live_human_labels(second.store_path)} == {"hal"})
         time.sleep(ANSWER_GUARD_S + 0.1)
