@@ -9,7 +9,10 @@ the same rounds-per-step and updates-per-step as a full run. Method calls are wr
 again in its round). Raw env speed (one ``TreeChopEnv``, uniform random actions, resets
 included) is measured before and after the loop; the ratio uses their mean.
 
-Target: loop >= 40% of raw env speed. Also prints replay memory per million transitions.
+Target: loop >= 40% of raw env speed. JSON key ``whole_run_ratio_to_raw``: the whole run's env steps/s
+(random warm-up, every reward round and checkpoint; not the final evaluation) over raw env
+steps/s (#14 target >= 0.5; use ``--steps 20000`` for a default-length run). Also prints replay
+memory per million transitions.
 With ``--labeler`` the defaults run once more with the labeler served from the trainer's process
 (as ``dip-rl train --labeler`` does) and one headless Chromium tab open on it: JSON key
 ``labeler_slowdown`` is 1 - (steps/s with the tab) / (steps/s without), target <= 0.05, and
@@ -467,6 +470,7 @@ def _result_json(name: str, cfg: TrainConfig, r: dict[str, Any], raw: float) -> 
         "setting": name,
         "overrides": {},
         "ratio_to_raw": round(r["steps_per_s"] / raw, 3),
+        "whole_run_ratio_to_raw": round(r["whole_loop_steps_per_s"] / raw, 3),
         "meets_target": r["steps_per_s"] / raw >= TARGET_RATIO,
         "env_share": round(_env_share(r), 3),
         "rounds": r["rounds"],
@@ -520,6 +524,7 @@ def main() -> None:
         | {
             "benchmark": "train_speed",
             "raw_env_steps_per_s": round(raw, 1),
+            "whole_run_ratio_to_raw": results[0]["whole_run_ratio_to_raw"],
             "raw_env_before_after": [round(raw_before, 1), round(raw_after, 1)],
             "target_ratio": TARGET_RATIO,
             "runs": results,
