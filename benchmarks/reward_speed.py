@@ -37,8 +37,6 @@ from dip_core.diagnostics import holdout_mask
 from dip_core.reward_model import RewardModel, train_reward
 from dip_core.store import PreferenceStore, SegmentIn
 
-N_ACTIONS = 17
-
 
 def _shape(cfg: TrainConfig) -> tuple[int, tuple[int, int] | None]:
     """Embedding size and patch grid of the run's encoder (the default patch encoder's if it
@@ -49,11 +47,13 @@ def _shape(cfg: TrainConfig) -> tuple[int, tuple[int, int] | None]:
     return 648, (9, 8)
 
 
-def _add_pairs(store: PreferenceStore, n: int, length: int, dim: int, rng, first: int) -> None:
+def _add_pairs(
+    store: PreferenceStore, n: int, length: int, dim: int, n_actions: int, rng, first: int
+) -> None:
     for lo in range(0, n, 1000):
         k = min(1000, n - lo)
         emb = rng.standard_normal((2, k, length, dim), dtype=np.float32)
-        act = rng.integers(0, N_ACTIONS, (2, k, length))
+        act = rng.integers(0, n_actions, (2, k, length))
         demo = [SegmentIn("demo", f"demo-{i % 25}", 0, emb[0, i], act[0, i]) for i in range(k)]
         agent = [SegmentIn("agent", "replay-env0", first + lo + i, emb[1, i], act[1, i])
                  for i in range(k)]  # fmt: skip
@@ -62,19 +62,20 @@ def _add_pairs(store: PreferenceStore, n: int, length: int, dim: int, rng, first
 
 def bench(cfg: TrainConfig, n: int, repeats: int, folder: Path) -> dict[str, float]:
     dim, grid = _shape(cfg)
+    n_actions = len(cfg.env.task().action_names)
     length = cfg.dip.segment_length
     rng = np.random.default_rng(0)
     with PreferenceStore.open(folder / f"store-{n}.sqlite") as store:
-        _add_pairs(store, n, length, dim, rng, 0)
+        _add_pairs(store, n, length, dim, n_actions, rng, 0)
         t0 = time.perf_counter()
         data = store.preference_data()
         read_s = time.perf_counter() - t0
         del data  # a round's arrays go with the round
-        _add_pairs(store, cfg.dip.pairs_per_round, length, dim, rng, n)
+        _add_pairs(store, cfg.dip.pairs_per_round, length, dim, n_actions, rng, n)
         t0 = time.perf_counter()
         data = store.preference_data()
         reread_s = time.perf_counter() - t0
-    model = RewardModel(dim, N_ACTIONS, cfg.reward, seed=0, patch_grid=grid)
+    model = RewardModel(dim, n_actions, cfg.reward, seed=0, patch_grid=grid)
     hold = holdout_mask(data.pair_ids, 0.1, salt=1)
     fits = []
     for i in range(repeats + 1):  # the first fit starts cold; a round's fit is warm
