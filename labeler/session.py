@@ -61,9 +61,10 @@ RECALL_TIMEOUT_S = 5.0
 ANSWER_GUARD_S = 0.3
 """A new pair takes no answer in its first 0.3 s: the second click of a double click (~100-200 ms
 apart at human speed) must not answer a pair the person has not seen."""
-MAIN_WIDTH_PX = 600
-"""Width of the left panel (clips and answers); the clips scale with it."""
-STATUS_WIDTH_PX = 420
+MAIN_WIDTH_PX = 800
+"""Width of the left panel (clips and answers); the clips scale with it. With the status panel
+it fills a 1280-px window, so no empty 3-D viewport shows between them on a laptop screen."""
+STATUS_WIDTH_PX = 440
 """Width of the status panel docked on the right."""
 PHASE_HEADLINES = {
     "last_round_done": "This run has had its last reward round: your answers are stored for the "
@@ -288,7 +289,9 @@ class LabelSession:
                 return made
             if self._shown is not None:
                 for label, choice in CHOICE_BUTTONS:
-                    button = gui.add_button(label)
+                    # the two real answers stand out; equal and skip are secondary
+                    secondary = choice in ("equal", "skip")
+                    button = gui.add_button(label, color="gray" if secondary else None)
                     button.on_click(self._answer_callback(token, choice))
                     made.append(button)
                 if self._shown.query.auto_choice is not None:
