@@ -63,10 +63,16 @@ def rounds_before(cfg: TrainConfig, step: float) -> int:
     return max(1, math.ceil((step - d.first_round_at) / d.reward_every))
 
 
-def dip_settings(base: TrainConfig, budget: int, label_by: float, factor: float) -> dict[str, Any]:
-    """``dip`` overrides so that at least ``factor * budget`` queries exist before the teacher
-    must be done, with a clip pool big enough to draw them from."""
+def dip_settings(
+    base: TrainConfig, budget: int, label_by: float, factor: float, reviews: bool = False
+) -> dict[str, Any]:
+    """``dip`` overrides so that at least ``factor * budget`` queries (``reviews``: demo-vs-agent
+    pairs with clips) exist before the teacher must be done, with a clip pool big enough to draw
+    them from."""
     rounds = rounds_before(base, label_by * base.total_steps)
+    if reviews:
+        r = max(base.dip.review_pairs_per_round, math.ceil(factor * budget / rounds))
+        return {"dip.review_pairs_per_round": r, "dip.clip_pool": max(base.dip.clip_pool, r)}
     q = max(base.dip.queries_per_round, math.ceil(factor * budget / rounds))
     return {"dip.queries_per_round": q, "dip.clip_pool": max(base.dip.clip_pool, 2 * q)}
 
@@ -83,9 +89,10 @@ def method_configs(
     factor: float,
     teacher_name: str = "oracle",
     selections: tuple[str, ...] = SELECTIONS,
+    reviews: bool = False,
 ) -> dict[str, TrainConfig]:
     dip = with_overrides(
-        base, {"method": "dip"} | dip_settings(base, max(budgets), label_by, factor)
+        base, {"method": "dip"} | dip_settings(base, max(budgets), label_by, factor, reviews)
     )
     configs = {"dip-auto": dip}
     for budget in budgets:
@@ -95,6 +102,7 @@ def method_configs(
                 budget=budget,
                 selection=selection,
                 labels_per_1000_steps=teacher_rate(budget, base.total_steps, label_by),
+                reviews=reviews,
             )
             configs[f"dip-{selection}-b{budget}"] = dip.model_copy(update={"teacher": teacher})
     configs["sqil"] = with_overrides(base, {"method": "sqil"})
@@ -342,6 +350,9 @@ def _parse_args() -> argparse.Namespace:
                    help="queries created per label of budget (> 1: disagreement has a choice)")  # fmt: skip
     p.add_argument("--smooth", type=int, default=20, help="episodes in the curves' moving mean")
     p.add_argument("--no-sqil", action="store_true", help="skip the SQIL baseline")
+    p.add_argument("--reviews", action="store_true",
+                   help="the teacher reviews demo-vs-agent pairs (the ones the model doubts"
+                   " first) besides agent-vs-agent queries")  # fmt: skip
     p.add_argument("--fresh", action="store_true", help="delete existing run folders first")
     p.add_argument("--encoder", default=None, help="encoder folder (default: TrainConfig's)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
@@ -385,8 +396,9 @@ def main() -> None:
         overrides["encoder"] = args.encoder
     base = with_overrides(TrainConfig(), overrides | parse_set(args.set))
     configs = method_configs(
-        base, args.budgets, args.label_by, args.query_factor, args.teacher, args.selections
-    )
+        base, args.budgets, args.label_by, args.query_factor, args.teacher, args.selections,
+        reviews=args.reviews,
+    )  # fmt: skip
     if args.no_sqil:
         configs.pop("sqil")
     _check_encoder(base)

@@ -168,6 +168,7 @@ class PreferenceRounds:
     def _demo_segments(self, n: int, with_clips: bool) -> list[SegmentIn]:
         length = self.cfg.dip.segment_length
         emb, act, refs = self.demos.sample_segments(n, length, self.rng)
+        task_return = self.demos.env_rewards(refs, length).sum(1)  # evaluation only
         slots = refs % self.demos.slots_per_env
         episodes = np.searchsorted(self.demos.episode_starts, slots, side="right") - 1
         segs = []
@@ -182,6 +183,7 @@ class PreferenceRounds:
                     start=start,
                     embeddings=emb[i],
                     actions=act[i],
+                    task_return=float(task_return[i]),
                     clip=None if clip is None else np.ascontiguousarray(clip),
                 )
             )

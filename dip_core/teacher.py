@@ -101,6 +101,10 @@ class TeacherConfig(pydantic.BaseModel):
     """Total answers over the run (skips count: B-Pref counts queries asked)."""
     selection: Selection = "uniform"
     """``"uniform"``: pending pairs at random; ``"disagreement"``: highest score first (PEBBLE)."""
+    reviews: bool = False
+    """Also review demo-vs-agent auto pairs, as a person may (highest review priority first with
+    ``"disagreement"``: the pairs where the model doubts the demo is better). Off: agent-vs-agent
+    queries only (B-Pref's setting)."""
 
     @property
     def labeler_id(self) -> str:
@@ -219,10 +223,13 @@ def choose(
 # ----------------------------------------------------------------------------- store side
 
 
-def answerable_pairs(store: PreferenceStore, labeler_id: str) -> list[PairRecord]:
-    """Pending agent-vs-agent pairs ``labeler_id`` may answer now: the queue's own rule
-    (``PreferenceStore.answerable``), so a teacher and a person are never both given a pair."""
-    ids = store.answerable(labeler_id, kinds=PENDING_KINDS)
+def answerable_pairs(
+    store: PreferenceStore, labeler_id: str, kinds: Sequence[str] = PENDING_KINDS
+) -> list[PairRecord]:
+    """Pending pairs of ``kinds`` (agent-vs-agent by default) ``labeler_id`` may answer now: the
+    queue's own rule (``PreferenceStore.answerable``), so a teacher and a person are never both
+    given a pair."""
+    ids = store.answerable(labeler_id, kinds=tuple(kinds))
     return store.pairs(ids) if ids else []
 
 
@@ -288,7 +295,8 @@ class SimulatedTeacher:
         allowance = self.allowance(store, env_step)
         if allowance == 0:
             return []
-        pending = {p.id: p for p in answerable_pairs(store, self.labeler_id)}
+        kinds = (*PENDING_KINDS, "auto") if self.cfg.reviews else PENDING_KINDS
+        pending = {p.id: p for p in answerable_pairs(store, self.labeler_id, kinds)}
         ids = np.fromiter(pending, dtype=np.int64, count=len(pending))
         if scores is None:
             score = [pending[i].priority for i in ids]

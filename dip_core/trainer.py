@@ -210,7 +210,10 @@ class Trainer:
             frames.append(episode.frames)
             term.append(episode.terminated and not self.cfg.bootstrap_terminal)
             self._episode_rewards[f"demo-{len(term) - 1}"] = episode.task_reward.astype(np.float32)
-        return DemoBuffer.from_episodes(embs, acts, terminated=term), frames
+        # Demo task rewards ride along for evaluation and the teacher's reviews only (the
+        # store's task_return column); no learner reads a buffer's env_reward of demos.
+        rewards = [self._episode_rewards[f"demo-{i}"] for i in range(len(term))]
+        return DemoBuffer.from_episodes(embs, acts, terminated=term, env_rewards=rewards), frames
 
     def _open_store(self) -> None:
         self.store = PreferenceStore.open(

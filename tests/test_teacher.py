@@ -311,3 +311,35 @@ def test_missing_task_return_is_an_error(store):
     teacher = SimulatedTeacher(make_teacher("oracle"), rng)
     with pytest.raises(ValueError, match="has no task_return"):
         teacher.maybe_label(store, env_step=1000)
+
+
+def test_a_reviewing_teacher_also_answers_demo_vs_agent_pairs(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+
+    def seg(source: str, task_return: float) -> SegmentIn:
+        emb = rng.standard_normal((4, 2)).astype(np.float32)
+        return SegmentIn(source, f"{source}-0", 0, emb, np.zeros(4, int), task_return)
+
+    with PreferenceStore.open(tmp_path / "run.db") as store:
+        # the demo chopped twice, the first agent three times: the auto label is wrong there
+        auto = store.add_auto_pairs([seg("demo", 2.0), seg("demo", 2.0)],
+                                    [seg("agent", 3.0), seg("agent", 0.0)])  # fmt: skip
+        ids = store.add_segments([seg("agent", 1.0), seg("agent", 0.0)])
+        (query,) = store.add_pairs([(ids[0], ids[1])], "query")
+        plain = SimulatedTeacher(make_teacher("oracle", labels_per_1000_steps=1000),
+                                 np.random.default_rng(0))  # fmt: skip
+        assert len(plain.maybe_label(store, 10)) == 1  # agent-vs-agent only
+        assert {p for p, h in store.histories().items() if h[-1].source == "teacher"} == {query}
+        reviewer = SimulatedTeacher(
+            make_teacher("oracle", labels_per_1000_steps=1000, reviews=True).model_copy(
+                update={"name": "reviewer"}
+            ),
+            np.random.default_rng(0),
+        )
+        # both auto pairs (the query has its answer already)
+        assert len(reviewer.maybe_label(store, 10)) == 2
+        mine = {p.id: p for p in store.pairs(auto)}
+        for pair_id, agent_better in zip(auto, (True, False), strict=True):
+            label = [h for h in store.histories()[pair_id] if h.labeler == "teacher-reviewer"][0]
+            demo_side = mine[pair_id].demo_side
+            assert (label.choice != demo_side) == agent_better
