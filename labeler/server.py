@@ -46,9 +46,10 @@ import viser
 
 from dip_core.store import PreferenceStore
 from dip_core.task import TaskSpec
+from labeler.context import SessionContext
 from labeler.gate import InviteGate, is_loopback
 from labeler.metrics import MetricsTail
-from labeler.session import LabelSession, SessionContext, saved_identity
+from labeler.session import LabelSession, saved_identity
 from labeler.viewlog import ViewLog, views_path
 
 logger = logging.getLogger(__name__)

@@ -27,10 +27,9 @@ from collections.abc import Callable
 import numpy as np
 import viser
 
-from dip_core.store import PreferenceStore, Query, StoreError
-from dip_core.task import TaskSpec
+from dip_core.store import Query, StoreError
 from labeler.clips import PairFrames
-from labeler.metrics import MetricsTail
+from labeler.context import SessionContext
 from labeler.names import check_name
 from labeler.page_script import (
     INVITE_BUTTON,
@@ -43,7 +42,7 @@ from labeler.page_script import (
     page_script_html,
 )
 from labeler.status import status_markdown
-from labeler.viewlog import ViewLog, ViewRecord
+from labeler.viewlog import ViewRecord
 
 logger = logging.getLogger(__name__)
 
@@ -79,54 +78,6 @@ _KIND_TEXT = {
     "added": "added pair: only a person can answer",
     "auto": "demo vs agent: review the auto label",
 }
-
-
-GENERIC_QUESTION = "Which clip is closer to doing the task well?"
-"""Asked when the store names no task (a store written before task records existed)."""
-
-
-@dataclasses.dataclass
-class SessionContext:
-    """What every session of one labeler server shares."""
-
-    store: PreferenceStore
-    views: ViewLog
-    metrics: MetricsTail | None
-    rng: np.random.Generator
-    rng_lock: threading.Lock
-    lease_seconds: float = 300.0
-    invites: bool = False
-    """Invite-only (:mod:`labeler.gate`): a person is who their invite token says, never a
-    typed name."""
-    sides: dict[tuple[str, int], bool] = dataclasses.field(default_factory=dict)
-    """(labeler, pair) -> whether the pair was shown mirrored to that person."""
-    _task: TaskSpec | None = None
-
-    def task(self) -> TaskSpec | None:
-        """The store's task record (action names, the question); ``None`` until a run or the
-        server writes one."""
-        if self._task is None:
-            self._task = self.store.task()
-        return self._task
-
-    @property
-    def question(self) -> str:
-        task = self.task()
-        return GENERIC_QUESTION if task is None else task.question
-
-    @property
-    def metric(self) -> str:
-        task = self.task()
-        return "return" if task is None else task.metric
-
-    def flipped(self, labeler_id: str, pair_id: int) -> bool:
-        """Whether to mirror the pair for this person: a fair coin the first time, the same
-        answer after (an undone pair comes back with the clips where they were)."""
-        with self.rng_lock:
-            key = (labeler_id, pair_id)
-            if key not in self.sides:
-                self.sides[key] = bool(self.rng.random() < 0.5)
-            return self.sides[key]
 
 
 @dataclasses.dataclass
