@@ -423,7 +423,8 @@ def main() -> None:
         per_seed[method] = rows
         results[method] = aggregate(rows)
         runs = [args.out / f"{method}-s{s}" for s in range(args.seeds)]
-        curves[method] = np.stack([learning_curve(r, grid, args.smooth) for r in runs])
+        metric = base.env.task().metric
+        curves[method] = np.stack([learning_curve(r, grid, args.smooth, metric) for r in runs])
         if cfg.method == "dip":
             spearman[method] = [r["spearman_curve"] for r in rows]
     comparison = compare(results, per_seed, args.budgets, args.selections)
