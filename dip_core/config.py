@@ -83,6 +83,11 @@ class DipConfig(BaseModel):
     """Train on an auto pair as a tie (0.5) while the model, before its refit, already rates
     the agent segment at or above the demo segment: once the agent acts like the demos, the
     model need not separate them on spurious cues. Off: the paper's rule."""
+    pairing: Literal["random", "same_step"] = "random"
+    """How an auto pair's agent segment is drawn. ``random``: any stored window (the paper).
+    ``same_step``: one that starts at the same step of its episode as the demo segment (the
+    nearest stored step when none does), so both sides are at the same point of an episode and
+    the label says who got further in the same time."""
     stopping_holdout: Literal["pairs", "episodes"] = "pairs"
     """What the reward fit's early stopping is scored on (never trained on, the same every
     round). ``pairs``: a hash of the pair id, so its demo windows are also training windows

@@ -189,9 +189,17 @@ class PreferenceRounds:
             )
         return segs
 
-    def _agent_segments(self, replay: EmbeddingReplay, n: int) -> list[SegmentIn]:
+    def _agent_segments(
+        self, replay: EmbeddingReplay, n: int, steps: list[int] | None = None
+    ) -> list[SegmentIn]:
+        """``n`` agent segments: random windows, or (``steps``) windows starting at those steps
+        of their episodes (``dip.pairing="same_step"``)."""
         length = self.cfg.dip.segment_length
-        emb, act, refs = replay.sample_segments(n, length, self.rng)
+        refs = None if steps is None else self._same_step_refs(replay, steps, length)
+        if refs is None:
+            emb, act, refs = replay.sample_segments(n, length, self.rng)
+        else:
+            emb, act = replay.segments_at(refs, length)
         env, slot = np.divmod(refs, replay.slots_per_env)
         task_return = replay.env_rewards(refs, length).sum(1)  # evaluation only
         return [
@@ -206,13 +214,34 @@ class PreferenceRounds:
             for i in range(n)
         ]
 
+    def _same_step_refs(
+        self, replay: EmbeddingReplay, steps: list[int], length: int
+    ) -> np.ndarray | None:
+        """A stored window start per wanted episode step: a random one of those at that step,
+        else of those at the nearest step stored; ``None`` when no window's step is known."""
+        starts = replay.segment_starts(length)
+        at = replay.episode_steps().reshape(-1)[starts]
+        starts, at = starts[at >= 0], at[at >= 0]
+        if starts.size == 0:
+            return None
+        order = np.argsort(at, kind="stable")
+        starts, at = starts[order], at[order]
+        values = np.unique(at)
+        refs = np.empty(len(steps), np.int64)
+        for i, step in enumerate(steps):
+            nearest = values[np.argmin(np.abs(values - step))]
+            lo, hi = np.searchsorted(at, nearest, "left"), np.searchsorted(at, nearest, "right")
+            refs[i] = starts[self.rng.integers(lo, hi)]
+        return refs
+
     # ------------------------------------------------------------------ a round
     def run(self, replay: EmbeddingReplay, step: int) -> dict[str, float]:
         """One reward round; returns its metrics (namespaced ``reward/...``)."""
         d = self.cfg.dip
         t0 = time.perf_counter()
         demo_segs = self._demo_segments(d.pairs_per_round, False)
-        agent_segs = self._agent_segments(replay, d.pairs_per_round)
+        steps = [s.start for s in demo_segs] if d.pairing == "same_step" else None
+        agent_segs = self._agent_segments(replay, d.pairs_per_round, steps)
         bulk = self.store.add_auto_pairs(
             demo_segs,
             agent_segs,

@@ -167,10 +167,13 @@ class _StepRings:
                 f"({len(self)} transitions): collect longer episodes or shorten the segments"
             )
         refs = rng.choice(starts, size=n)
+        return (*self.segments_at(refs, length), refs)
+
+    def segments_at(self, refs: np.ndarray, length: int) -> tuple[np.ndarray, np.ndarray]:
+        """Embeddings (n, L, D) float32 and actions (n, L) int64 of the segments starting at flat
+        indices ``refs`` (each a start :meth:`segment_starts` gives)."""
         rows, slots = self._windows(refs, length)
-        emb = self.emb[rows, slots].astype(np.float32)
-        act = self.act[rows, slots].astype(np.int64)
-        return emb, act, refs
+        return self.emb[rows, slots].astype(np.float32), self.act[rows, slots].astype(np.int64)
 
     def _windows(self, refs: np.ndarray, length: int) -> tuple[np.ndarray, np.ndarray]:
         """Index arrays (env (n, 1), slot (n, L)) of the segments starting at flat ``refs``."""
@@ -283,6 +286,24 @@ class EmbeddingReplay(_StepRings):
         self._clear(e[ended], self.head[ended])  # the next episode's first slot
         self.pending = ~ended
         self.steps_added += 1
+
+    def episode_steps(self) -> np.ndarray:
+        """Per slot (num_envs, slots_per_env), int64: which step of its episode the slot's
+        transition is (0: the first), or -1 for a slot without a transition and for the steps of
+        an episode whose start the ring has overwritten."""
+        n = self.slots_per_env
+        out = np.full((self.num_envs, n), -1, np.int64)
+        idx = np.arange(n)
+        for e in range(self.num_envs):
+            order = (self.head[e] + 1 + idx) % n  # oldest slot first
+            valid = self.valid[e, order]
+            ended = (self.terminated | self.truncated)[e, order]
+            # an episode starts at a valid slot after an empty or an episode-ending slot; a valid
+            # run at the very start of the order began before the oldest slot kept
+            starts = valid & np.concatenate([[False], ~valid[:-1] | ended[:-1]])
+            last = np.maximum.accumulate(np.where(starts, idx, -1))
+            out[e, order] = np.where(valid & (last >= 0), idx - last, -1)
+        return out
 
     def _break_streams(self, z: np.ndarray) -> None:
         """Where ``z`` is not the ``z_next`` stored by the previous ``add`` (e.g. the envs were

@@ -134,3 +134,24 @@ def test_reward_ema_serves_an_average_while_the_fit_keeps_its_own_parameters() -
     torch.testing.assert_close(model.norm_mean, raw.mean())  # standardised for what it serves
     rounds._start_fit()
     assert all(torch.equal(v, second[k]) for k, v in params().items())  # the next fit: its own
+
+
+def test_same_step_pairing_draws_agent_windows_at_the_demo_segments_steps() -> None:
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_replay import fill
+
+    from dip_core.replay import EmbeddingReplay
+
+    rb = EmbeddingReplay(capacity=400, emb_dim=3, num_envs=2)
+    fill(rb, [[12, 9], [15]], steps=150)  # the embedding holds (env, episode, step) exactly
+    steps = rb.episode_steps()
+    np.testing.assert_array_equal(steps[rb.valid], rb.emb[rb.valid][:, 2].astype(int))
+    rounds = _rounds(pairing="same_step", segment_length=4)
+    wanted = [0, 3, 5, 8, 30]  # no 4-step window starts at step 30 here: the nearest one (11)
+    refs = rounds._same_step_refs(rb, wanted, 4)
+    emb, _ = rb.segments_at(refs, 4)
+    np.testing.assert_array_equal(emb[:, 0, 2], [0, 3, 5, 8, 11])
+    assert np.all(np.diff(emb[:, :, 2], axis=1) == 1), "each window within one episode"
