@@ -3,7 +3,10 @@
 Builds a store of real TreeChop clips (64x64, 20-step segments), serves it with
 :class:`labeler.server.LabelerServer`, and drives Debian's /usr/bin/chromium with Playwright.
 
-* load: ``page.goto`` until the answer buttons and the clip picture are on the page;
+* load: from the navigation's start until the answer buttons and the clip picture are on the
+  page, timed inside the page (``performance.now()`` in a MutationObserver installed before the
+  page's own scripts run), so Playwright's polling of its locators (which added 0.3-0.5 s) is not
+  counted;
 * click: measured inside the page (``performance.now()``), from a button's ``click()`` to the
   moment the next pair's header and clip are in the DOM (a MutationObserver watches for the next
   query token), so Playwright's own round trips are not counted. The label is committed to the
@@ -21,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +68,21 @@ def build_store(path: Path, n_pairs: int, seed: int) -> None:
             store.add_auto_pairs(demos[:k], agents[start % 12 : start % 12 + k])
 
 
+_READY_JS = """(() => {
+  const ready = () => [...document.querySelectorAll('button')].some(
+      b => b.textContent.trim() === 'Left better') && document.querySelector('.dip-pair img');
+  const watch = new MutationObserver(() => {
+    if (window.__dipReadyMs === undefined && ready()) {
+      window.__dipReadyMs = performance.now();
+      watch.disconnect();
+    }
+  });
+  watch.observe(document, {childList: true, subtree: true, attributes: true});
+})();"""
+"""Records in ``window.__dipReadyMs`` when the page first shows a pair with its answers
+(milliseconds since the navigation started)."""
+
+
 def measure(url: str, clicks: int, loads: int) -> tuple[list[float], list[float]]:
     load_ms: list[float] = []
     click_ms: list[float] = []
@@ -78,13 +95,14 @@ def measure(url: str, clicks: int, loads: int) -> tuple[list[float], list[float]
         give_name(first, "bench")
         first.get_by_role("button", name="Left better", exact=True).wait_for(timeout=60_000)
         first.close()
+        context.add_init_script(_READY_JS)
         for _ in range(loads):
             page = context.new_page()
-            t0 = time.perf_counter()
             page.goto(url)
             page.get_by_role("button", name="Left better", exact=True).wait_for(timeout=60_000)
             page.locator(".dip-pair img").first.wait_for(timeout=60_000)
-            load_ms.append((time.perf_counter() - t0) * 1e3)
+            page.wait_for_function("window.__dipReadyMs !== undefined", timeout=60_000)
+            load_ms.append(float(page.evaluate("window.__dipReadyMs")))
             if len(load_ms) < loads:
                 page.close()
         for i in range(clicks):
