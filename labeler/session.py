@@ -41,7 +41,7 @@ from labeler.page_script import (
     SHORTCUT_HELP,
     page_script_html,
 )
-from labeler.status import status_markdown
+from labeler.status import researcher_markdown, status_markdown
 from labeler.viewlog import ViewRecord
 
 logger = logging.getLogger(__name__)
@@ -175,6 +175,8 @@ class LabelSession:
         metric = self.ctx.metric
         with panel.add_tab("Status"):
             self.gui_status = gui.add_markdown("")
+            with gui.add_folder("For the researcher: the reward model", expand_by_default=False):
+                self.gui_research = gui.add_markdown("")
             self.gui_plot = gui.add_uplot(
                 data=(np.zeros(1), np.zeros(1)),
                 series=({"label": "episode"}, {"label": metric, "stroke": "#2f9e44", "width": 2}),
@@ -533,12 +535,15 @@ class LabelSession:
         """Redraw the status panel from the store and the metrics file."""
         training = self.ctx.metrics.poll() if self.ctx.metrics is not None else None
         person = self.ctx.store.person_counts(self.labeler_id)
-        text = status_markdown(self.labeler_id, person, self.ctx.store.stats(), training)
+        stats = self.ctx.store.stats()
+        text = status_markdown(self.labeler_id, person, stats, training)
+        research = researcher_markdown(stats, training)
         phase_note = "" if training is None else PHASE_HEADLINES.get(training.phase, "")
         with self._lock:
             if self._closed:
                 return
             self.gui_status.content = text
+            self.gui_research.content = research
             if phase_note != self._phase_note:
                 self._phase_note = phase_note
                 self._render_header()

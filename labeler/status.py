@@ -1,5 +1,8 @@
 """The labeler's status panel text, from the store's figures (``PreferenceStore.stats`` and
-``person_counts``) and the training run's metrics; every rate is shown with its count."""
+``person_counts``) and the training run's metrics; every rate is shown with its count.
+
+:func:`status_markdown` is what a labeller needs (their answers, everyone's, whether and when
+the run uses them); :func:`researcher_markdown` the reward model's figures, shown folded."""
 
 from __future__ import annotations
 
@@ -51,26 +54,36 @@ def status_markdown(
     lines += [
         f"**Your answers ({labeler_id}):** {person.labels}{skips}{pace}",
         f"**All people's answers:** {person.team_labels} by {person.people} "
-        f"{'person' if person.people == 1 else 'people'} &nbsp; **pairs without a label:** "
+        f"{'person' if person.people == 1 else 'people'} &nbsp; **pairs waiting for an answer:** "
         f"{stats.unlabelled_pairs}",
+    ]
+    if training is None:
+        lines.append("*No training run attached: answers are stored for a later run.*")
+        return "  \n".join(lines)
+    if training.retrained_at is None:
+        lines.append("**Your answers last used:** not yet (at the run's next reward round)")
+    else:
+        stamp = time.strftime("%H:%M:%S", time.localtime(training.retrained_at))
+        lines.append(
+            "**Your answers last used:** the reward model retrained at "
+            f"{stamp} ({_ago(max(0.0, now - training.retrained_at))})"
+        )
+    return "  \n".join(lines)
+
+
+def researcher_markdown(stats: StoreStats, training: TrainingStatus | None) -> str:
+    """The reward model's figures for the researcher (markdown), each rate with its count."""
+    lines = [
         f"**People agree with the auto label:** "
         f"{_rate(stats.agreement, stats.agreement_pairs, 'reviewed demo-vs-agent pairs')}",
     ]
     if training is None:
-        lines.append("*No training run attached (no metrics file).*")
         return "  \n".join(lines)
     lines.append(
         "**The reward model agrees with people:** "
         f"{_rate(training.acc_human, training.human_pairs, 'answered pairs it trained on')}; "
         f"{_rate(training.acc_human_holdout, training.n_human_holdout, 'held-out answers')}"
     )
-    if training.retrained_at is None:
-        lines.append("**Reward model retrained:** not yet")
-    else:
-        stamp = time.strftime("%H:%M:%S", time.localtime(training.retrained_at))
-        lines.append(
-            f"**Reward model retrained:** {stamp} ({_ago(max(0.0, now - training.retrained_at))})"
-        )
     lines.append(_diagnostics_line(training))
     if training.step is not None:
         lines.append(f"**Training step:** {training.step}")

@@ -14,7 +14,7 @@ from dip_core.store import PersonCounts, PreferenceStore, SegmentIn
 from labeler.clips import GAP_PX, PLACEHOLDER, PairFrames, action_name
 from labeler.metrics import MetricsTail
 from labeler.names import check_name
-from labeler.status import status_markdown
+from labeler.status import researcher_markdown, status_markdown
 from labeler.viewlog import ViewLog, ViewRecord, views_path
 
 NAMES = ("noop", "left", "right", "up", "down", "do")
@@ -115,7 +115,9 @@ def test_labeler_counts_and_status_text(tmp_path) -> None:
     text = status_markdown("alice", store.person_counts("alice"), store.stats(), None)
     assert "Your answers (alice):** 1, 3.0 s each" in text
     assert "All people's answers:** 1 by 1 person" in text
-    assert "0% of 1 reviewed demo-vs-agent pairs" in text, "alice disagreed with the auto label"
+    assert "0% of 1 reviewed demo-vs-agent pairs" in researcher_markdown(store.stats(), None), (
+        "alice disagreed with the auto label"
+    )
     assert "No training run attached" in text
     store.undo_last("alice")
     assert store.person_counts("alice").labels == 0, "undone labels do not count"
@@ -131,10 +133,12 @@ def test_status_text_with_training(tmp_path) -> None:
         step=500, acc_human=0.8, human_pairs=15, retrained_at=1000.0, episode_returns=(1.0,)
     )
     text = status_markdown("bob", PersonCounts(0, None), store.stats(), training, now=1030.0)
-    assert "agrees with people:** 80% of 15 answered pairs it trained on; no held-out" in text
-    assert "(30 s ago)" in text and "Training step:** 500" in text
-    assert "auto label on no pairs yet; no held-out agent segments yet" in text
+    research = researcher_markdown(store.stats(), training)
+    assert "agrees with people:** 80% of 15 answered pairs it trained on; no held-out" in research
+    assert "(30 s ago)" in text and "Training step:** 500" in research
+    assert "auto label on no pairs yet; no held-out agent segments yet" in research
     assert "last reward round" not in text
+    assert "agrees" not in text and "Spearman" not in text + research  # a labeller's words
     for phase, note in (
         ("last_round_done", "has had its last reward round"),
         ("evaluating", "in its final evaluation"),
@@ -163,7 +167,7 @@ def test_status_shows_reward_diagnostics_from_metrics(tmp_path) -> None:
     training = MetricsTail(metrics).poll()
     assert training.phase == "training" and training.step == 2600  # an unknown phase is ignored
     store, _ = _tiny_store(tmp_path / "s.sqlite")
-    text = status_markdown("bob", PersonCounts(0, None), store.stats(), training, now=0.0)
+    text = researcher_markdown(store.stats(), training)
     assert "78% of 18 answered pairs it trained on; 75% of 4 held-out answers" in text
     assert (
         "auto label on 93% of 120 pairs; rank agreement with logs collected 0.31 over 300" in text

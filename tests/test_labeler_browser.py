@@ -218,8 +218,12 @@ def test_page_shows_two_clips_and_records_named_label(browser, mixed) -> None:
 
     page.get_by_text("Your answers (alice): 1").wait_for(timeout=READY_TIMEOUT_MS)
     panel = page.locator("body").inner_text()
-    assert "The reward model agrees with people: 62% of 8 answered pairs" in panel
-    assert "Reward model retrained:" in panel and "s ago" in panel
+    assert "Your answers last used: the reward model retrained at" in panel and "s ago" in panel
+    assert "agrees with people" not in panel, "the reward model's figures are folded away"
+    page.get_by_text("For the researcher: the reward model").click()
+    page.get_by_text("The reward model agrees with people: 62% of 8 answered pairs").wait_for(
+        timeout=READY_TIMEOUT_MS
+    )
     assert page.get_by_text("Logs per training episode").count() == 1
 
 
@@ -467,7 +471,8 @@ def test_counts_leave_out_undone_answers_and_rates_show_counts(browser, mixed) -
     page.get_by_text("Your answers (erin): 1").wait_for(timeout=READY_TIMEOUT_MS)
     panel = page.locator("body").inner_text()
     assert "All people's answers: 1 by 1 person" in panel
-    assert "of 8 answered pairs it trained on" in panel
+    page.get_by_text("For the researcher: the reward model").click()
+    page.get_by_text("of 8 answered pairs it trained on").wait_for(timeout=READY_TIMEOUT_MS)
 
 
 def test_the_page_says_when_the_run_will_not_use_answers(browser, clipless) -> None:
