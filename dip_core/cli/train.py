@@ -55,7 +55,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         " skip); tune with --set teacher.budget=200 --set teacher.selection=disagreement",
     )
     train.add_argument("--labeler", action="store_true", help="serve the labeler web UI too")
-    train.add_argument("--host", default="127.0.0.1", help="labeler host (with --labeler)")
+    train.add_argument("--host", default="127.0.0.1",
+                       help="labeler host (with --labeler); any but loopback is invite-only:"
+                       " dip-rl invite")  # fmt: skip
     train.add_argument("--port", type=int, default=8080, help="labeler port (with --labeler)")
     train.add_argument("--quiet", action="store_true", help="no progress bars")
     train.add_argument(
