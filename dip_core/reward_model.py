@@ -222,11 +222,9 @@ class RewardModel(nn.Module):
         return diff.std(0)
 
     @torch.no_grad()
-    def fit_normaliser(
-        self, z: torch.Tensor, a: torch.Tensor, *, viewed: bool = False
-    ) -> tuple[float, float]:
+    def fit_normaliser(self, z: torch.Tensor, a: torch.Tensor) -> tuple[float, float]:
         """Set the reward standardisation from transitions ``z`` (B, D), ``a`` (B,)."""
-        return self._set_normaliser(self.raw_members(z, a, viewed=viewed).mean(0))
+        return self._set_normaliser(self.raw_members(z, a).mean(0))
 
     def _set_normaliser(self, r: torch.Tensor) -> tuple[float, float]:
         """Standardise with the mean/std of raw ensemble-mean rewards ``r`` (B,)."""

@@ -39,6 +39,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -194,18 +195,12 @@ class LabelerServer:
     def _on_connect(self, client: viser.ClientHandle) -> None:
         assert self._ctx is not None
         # Ask the browser whom it remembers while the page is built (a round trip saved).
-        saved: list[str | None] = [None]
-        ask = threading.Thread(
-            target=lambda: saved.__setitem__(0, saved_identity(client, self._ctx.invites)),
-            name="labeler-recall",
-            daemon=True,
-        )
-        ask.start()
-        session = LabelSession(self._ctx, client)
-        with self._sessions_lock:
-            self._sessions[client.client_id] = session
-        ask.join()
-        session.recall(saved[0])
+        with ThreadPoolExecutor(1, thread_name_prefix="labeler-recall") as pool:
+            saved = pool.submit(saved_identity, client, self._ctx.invites)
+            session = LabelSession(self._ctx, client)
+            with self._sessions_lock:
+                self._sessions[client.client_id] = session
+            session.recall(saved.result())
         session.show_next()
         session.refresh_status()
 

@@ -81,10 +81,7 @@ def _invite(args: argparse.Namespace) -> int:
     from dip_core.store import PreferenceStore
     from labeler.names import check_name
 
-    if (
-        sum(x is not None and x is not False for x in (args.name, args.revoke, args.list or None))
-        != 1
-    ):
+    if (args.name is not None) + (args.revoke is not None) + args.list != 1:
         raise ValueError("dip-rl invite: give a NAME to invite, or --revoke NAME, or --list")
     with PreferenceStore.open(args.store, create=False) as store:
         if args.list:
