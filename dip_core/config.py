@@ -157,6 +157,10 @@ class TrainConfig(BaseModel):
     death (the env's ``info["died"]``; TreeChop: health 0) leads to. ``bootstrap``: like any
     termination, the target bootstraps through it. ``absorbing``: an absorbing state paying the
     batch's lowest reward forever (``mixing.through_terminal``), so dying never pays."""
+    changed_flag: bool = False
+    """Append one input dim, 1.0 where the step changed the frame's embedding (and at an
+    episode's first step), for the agent and the reward model alike (``dip_core.step_encoder``):
+    a memoryless greedy policy otherwise repeats an action that changes nothing."""
     bc_steps: int = Field(5000, ge=1)
     """BC: actor gradient steps on the demos."""
     checkpoint_every: int = Field(10_000, ge=100)

@@ -16,6 +16,7 @@ from typing import Literal
 import numpy as np
 
 from dip_core.envs import EnvConfig
+from dip_core.step_encoder import as_step_encoder
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,7 +68,8 @@ def evaluate(
     seed: int,
     split: Literal["train", "heldout"] = "heldout",
 ) -> EvalResult:
-    """Roll out ``policy`` (``act(z, greedy=, rng=)``) on embeddings from ``encoder``.
+    """Roll out ``policy`` (``act(z, greedy=, rng=)``) on embeddings from ``encoder`` (a
+    :class:`~dip_core.step_encoder.StepEncoder`, or any ``encode(frames)``).
 
     All episodes run side by side in one batch of envs (one encoder and policy call per step).
     """
@@ -85,9 +87,11 @@ def evaluate(
     alive = np.ones(episodes, bool)
     returns = np.zeros(episodes, np.float64)
     lengths = np.zeros(episodes, np.int64)
+    step_encoder = as_step_encoder(encoder)
+    z = step_encoder.encode(obs)
     while alive.any():
         idx = np.flatnonzero(alive)
-        actions = policy.act(encoder.encode(obs[idx]), greedy=greedy, rng=rng)
+        actions = policy.act(z[idx], greedy=greedy, rng=rng)
         for j, i in enumerate(idx):
             o, _, terminated, truncated, info = envs[i].step(int(actions[j]))
             obs[i] = o
@@ -95,6 +99,9 @@ def evaluate(
             returns[i] += info["task_reward"]
             if terminated or truncated:
                 alive[i] = False
+        if alive.any():
+            idx = np.flatnonzero(alive)
+            z[idx] = step_encoder.encode_next(obs[idx], z[idx])
     for env in envs:
         env.close()
     return EvalResult(

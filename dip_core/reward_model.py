@@ -159,7 +159,11 @@ class RewardModel(nn.Module):
                     "reward.view needs a patch encoder (ae.arch='patch'); set reward.view=null"
                     " for this encoder"
                 )
-            index = torch.from_numpy(view_index(c.view, *patch_grid))
+            dims = view_index(c.view, *patch_grid)
+            # Dims past the patch codes are extra inputs (the step encoder's ``changed``):
+            # always read.
+            extra = np.arange(patch_grid[0] ** 2 * patch_grid[1], emb_dim)
+            index = torch.from_numpy(np.concatenate([dims, extra]))
         self.input_index = index
         in_dim = emb_dim if index is None else len(index)
         g = seeded_generator(seed)

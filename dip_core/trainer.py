@@ -26,7 +26,7 @@ import torch
 from tqdm import tqdm
 
 from dip_core import metric_keys
-from dip_core.autoencoder import FrozenEncoder, load_encoder
+from dip_core.autoencoder import load_encoder
 from dip_core.config import TrainConfig, save_config
 from dip_core.demos import DatasetError, check_demo_worlds, load_dataset, load_manifest
 from dip_core.devices import resolve as resolve_device
@@ -44,6 +44,7 @@ from dip_core.replay import DemoBuffer, EmbeddingReplay
 from dip_core.reward_model import RewardModel
 from dip_core.runs import MetricsLog, RunDir
 from dip_core.sac import DiscreteSAC
+from dip_core.step_encoder import StepEncoder
 from dip_core.store import PreferenceStore, Segment
 from dip_core.task import TaskSpec
 from dip_core.teacher import SimulatedTeacher
@@ -159,7 +160,8 @@ class Trainer:
         self.task = cfg.env.task()
         self.device = resolve_device(cfg.device)
         logger.info("%s on %s: computing on %s", cfg.method, self.task.env_id, self.device)
-        self.encoder: FrozenEncoder = load_encoder(cfg.encoder, device=self.device)
+        frozen = load_encoder(cfg.encoder, device=self.device)
+        self.encoder = StepEncoder(frozen, changed_flag=cfg.changed_flag)
         self.agent = DiscreteSAC(
             self.encoder.latent_dim, len(self.task.action_names), cfg.sac, self.device,
             seed=cfg.seed,
@@ -205,7 +207,7 @@ class Trainer:
             check_demo_worlds(ds, env.train_seeds, env.heldout_seeds)
         embs, acts, frames, term = [], [], [], []
         for episode in ds:
-            embs.append(self.encoder.encode(episode.frames))
+            embs.append(self.encoder.encode_episode(episode.frames))
             acts.append(episode.actions)
             frames.append(episode.frames)
             term.append(episode.terminated and not self.cfg.bootstrap_terminal)
@@ -313,7 +315,7 @@ class Trainer:
             prev = self.step
             self._maybe_update(prev, prev + n)
             step = envs.step_wait()
-            z_final = self.encoder.encode(step.next_obs)
+            z_final = self.encoder.encode_next(step.next_obs, z)
             z_next = z_final.copy()
             ended = np.flatnonzero(step.ended)
             if ended.size:

@@ -229,6 +229,7 @@ def _eval(args: argparse.Namespace) -> int:
     from dip_core.evaluate import evaluate
     from dip_core.runs import RunDir
     from dip_core.sac import DiscreteSAC
+    from dip_core.step_encoder import StepEncoder
 
     cfg = load_config(args.run)
     task = cfg.env.task()
@@ -236,7 +237,7 @@ def _eval(args: argparse.Namespace) -> int:
     if ckpt is None:
         raise FileNotFoundError(f"{args.run}: no checkpoint yet (checkpoints/latest.json)")
     device = resolve_device(args.device or cfg.device)
-    encoder = load_encoder(cfg.encoder, device=device)
+    encoder = StepEncoder(load_encoder(cfg.encoder, device=device), changed_flag=cfg.changed_flag)
     n_actions = len(task.action_names)
     agent = DiscreteSAC(encoder.latent_dim, n_actions, cfg.sac, device, seed=cfg.seed)
     state = torch.load(ckpt / "agent.pt", map_location=device, weights_only=True)
