@@ -1,0 +1,65 @@
+"""The step encoder's ``changed`` dim: what it says, who reads it, and that it is off by default."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from dip_core.autoencoder import AEConfig, FrozenEncoder, PatchEncoder
+from dip_core.reward_model import PatchWindow, RewardConfig, RewardModel
+from dip_core.step_encoder import StepEncoder, as_step_encoder
+
+AE = AEConfig(patch_latent=3, num_filters=4)
+
+
+def _encoder() -> FrozenEncoder:
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        return FrozenEncoder(PatchEncoder(AE), AE)
+
+
+def _frames() -> np.ndarray:
+    rng = np.random.default_rng(0)
+    a, b = rng.integers(0, 256, size=(2, 64, 64, 3), dtype=np.uint8)
+    return np.stack([a, a, b, b, a])
+
+
+def test_changed_is_one_where_the_frame_changed_and_at_an_episode_start() -> None:
+    enc = StepEncoder(_encoder(), changed_flag=True)
+    frames = _frames()
+    assert enc.latent_dim == AE.embedding_dim + 1
+    z = enc.encode_episode(frames)
+    assert z.shape == (5, AE.embedding_dim + 1)
+    assert z[:, -1].tolist() == [1.0, 0.0, 1.0, 0.0, 1.0]
+    np.testing.assert_array_equal(z[:, :-1], enc.inner.encode(frames))
+    first = enc.encode(frames[:2])
+    assert first[:, -1].tolist() == [1.0, 1.0]  # a first frame is always 'changed'
+    step = enc.encode_next(frames[[1, 2]], prev=first)
+    assert step[:, -1].tolist() == [0.0, 1.0]  # frame a after a; frame b after a
+    np.testing.assert_array_equal(step, z[[1, 2]])
+
+
+def test_without_the_flag_the_embedding_is_the_encoders() -> None:
+    inner = _encoder()
+    for enc in (StepEncoder(inner, changed_flag=False), as_step_encoder(inner)):
+        frames = _frames()
+        assert enc.latent_dim == AE.embedding_dim
+        np.testing.assert_array_equal(enc.encode_episode(frames), inner.encode(frames))
+        np.testing.assert_array_equal(enc.encode_next(frames, prev=None), inner.encode(frames))
+    wrapped = StepEncoder(inner, changed_flag=True)
+    assert as_step_encoder(wrapped) is wrapped
+
+
+def test_the_reward_view_always_reads_the_changed_dim() -> None:
+    view = (PatchWindow(rows=(3, 6), cols=(3, 6)),)
+    cfg = RewardConfig(hidden=8, ensemble_size=2, view=view)
+    grid = (AE.patches, AE.patch_latent)
+    model = RewardModel(AE.embedding_dim + 1, 6, cfg, seed=0, patch_grid=grid)
+    assert model.input_index.numel() == 9 * AE.patch_latent + 1
+    assert int(model.input_index[-1]) == AE.embedding_dim
+    z = torch.zeros(2, AE.embedding_dim + 1)
+    z[1, -1] = 1.0
+    r = model.reward(z, torch.zeros(2, dtype=torch.int64))
+    assert float(r[0]) != float(r[1])  # the model's reward depends on the flag
+    plain = RewardModel(AE.embedding_dim, 6, cfg, seed=0, patch_grid=grid)
+    assert plain.input_index.numel() == 9 * AE.patch_latent
