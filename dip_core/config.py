@@ -161,6 +161,9 @@ class TrainConfig(BaseModel):
     """Append one input dim, 1.0 where the step changed the frame's embedding (and at an
     episode's first step), for the agent and the reward model alike (``dip_core.step_encoder``):
     a memoryless greedy policy otherwise repeats an action that changes nothing."""
+    previous_action: bool = False
+    """Append a one-hot of the action that led to each frame (zeros at an episode's first step)
+    to the embedding the agent and the reward model read (``dip_core.step_encoder``)."""
     bc_steps: int = Field(5000, ge=1)
     """BC: actor gradient steps on the demos."""
     checkpoint_every: int = Field(10_000, ge=100)

@@ -99,9 +99,10 @@ def evaluate(
             returns[i] += info["task_reward"]
             if terminated or truncated:
                 alive[i] = False
-        if alive.any():
-            idx = np.flatnonzero(alive)
-            z[idx] = step_encoder.encode_next(obs[idx], z[idx])
+        going = alive[idx]
+        if going.any():
+            idx = idx[going]
+            z[idx] = step_encoder.encode_next(obs[idx], z[idx], actions[going])
     for env in envs:
         env.close()
     return EvalResult(

@@ -9,8 +9,9 @@ still from walking on open grass, and may pay for the former.
 With ``changed_flag`` the embedding gains one last dim, ``changed``: 1.0 where the frame's
 embedding differs from the previous step's of the same episode (and at an episode's first step),
 0.0 where the step left it as it was. Both the agent and the reward model read it, so "that did
-nothing" is something the reward can learn to price and the policy can react to. Without it the
-embedding is the encoder's, unchanged.
+nothing" is something the reward can learn to price and the policy can react to. With ``previous_action`` it
+also gains, before ``changed``, a one-hot of the action that led to the frame (zeros at an
+episode's first step). Without either the embedding is the encoder's, unchanged.
 """
 
 from __future__ import annotations
@@ -33,44 +34,81 @@ class _Encoder(Protocol):
 class StepEncoder:
     """Wraps a frozen encoder; ``encode`` starts episodes, ``encode_next`` continues them."""
 
-    def __init__(self, encoder: _Encoder, *, changed_flag: bool) -> None:
+    def __init__(self, encoder: _Encoder, *, changed_flag: bool, previous_action: int = 0) -> None:
         self.inner = encoder
         self.changed_flag = changed_flag
+        self.previous_action = previous_action
+        """Actions to one-hot the previous action over (0: no previous-action dims)."""
+
+    @property
+    def extra_dims(self) -> int:
+        return self.previous_action + int(self.changed_flag)
 
     @property
     def latent_dim(self) -> int:
-        return self.inner.latent_dim + int(self.changed_flag)
+        return self.inner.latent_dim + self.extra_dims
 
     @property
     def patch_grid(self) -> tuple[int, int] | None:
         """The inner encoder's patch layout; any dims past its codes are extra inputs."""
         return getattr(self.inner, "patch_grid", None)
 
-    def _with_flag(self, z: np.ndarray, changed: np.ndarray) -> np.ndarray:
-        return np.concatenate([z, changed.astype(np.float32)[:, None]], axis=1)
+    def _extend(self, z: np.ndarray, changed: np.ndarray, actions: np.ndarray | None) -> np.ndarray:
+        parts = [z]
+        if self.previous_action:
+            one_hot = np.zeros((len(z), self.previous_action), np.float32)
+            if actions is not None:
+                one_hot[np.arange(len(z)), np.asarray(actions, np.int64)] = 1.0
+            parts.append(one_hot)
+        if self.changed_flag:
+            parts.append(changed.astype(np.float32)[:, None])
+        return np.concatenate(parts, axis=1) if len(parts) > 1 else z
 
     def encode(self, frames: np.ndarray) -> np.ndarray:
-        """Embeddings of first frames of episodes (B, latent_dim): ``changed`` is 1."""
+        """Embeddings of first frames of episodes (B, latent_dim): ``changed`` is 1, no
+        previous action."""
         z = self.inner.encode(frames)
-        return self._with_flag(z, np.ones(len(z), bool)) if self.changed_flag else z
+        return self._extend(z, np.ones(len(z), bool), None)
 
-    def encode_next(self, frames: np.ndarray, prev: np.ndarray) -> np.ndarray:
+    def encode_next(
+        self, frames: np.ndarray, prev: np.ndarray, actions: np.ndarray | None = None
+    ) -> np.ndarray:
         """Embeddings of frames that follow ``prev`` (this encoder's embeddings, (B, latent_dim))
-        in the same episodes."""
+        in the same episodes, reached by ``actions`` (B,) (needed with ``previous_action``)."""
         z = self.inner.encode(frames)
-        if not self.changed_flag:
+        if not self.extra_dims:
             return z
+        if self.previous_action and actions is None:
+            raise ValueError("StepEncoder.encode_next: previous_action needs the actions taken")
         base = np.asarray(prev, np.float32)[:, : z.shape[1]]
-        return self._with_flag(z, np.abs(z - base).max(axis=1) > CHANGE_TOLERANCE)
+        return self._extend(z, np.abs(z - base).max(axis=1) > CHANGE_TOLERANCE, actions)
 
-    def encode_episode(self, frames: np.ndarray) -> np.ndarray:
-        """Embeddings of one episode's frames in order (T, latent_dim)."""
+    def encode_episode(self, frames: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
+        """Embeddings of one episode's frames in order (T, latent_dim); ``actions`` (T - 1,)
+        lead from each frame to the next (needed with ``previous_action``)."""
         z = self.inner.encode(frames)
-        if not self.changed_flag:
+        if not self.extra_dims:
             return z
         changed = np.ones(len(z), bool)
         changed[1:] = np.abs(z[1:] - z[:-1]).max(axis=1) > CHANGE_TOLERANCE
-        return self._with_flag(z, changed)
+        out = self._extend(z, changed, None)
+        if self.previous_action:
+            if actions is None or len(actions) != len(z) - 1:
+                raise ValueError(
+                    f"StepEncoder.encode_episode: previous_action needs {len(z) - 1} actions"
+                )
+            d = z.shape[1]
+            out[np.arange(1, len(z)), d + np.asarray(actions, np.int64)] = 1.0
+        return out
+
+
+def run_encoder(encoder: _Encoder, cfg, n_actions: int) -> StepEncoder:
+    """The step encoder of a run's ``TrainConfig`` (its ``changed_flag`` and ``previous_action``)."""
+    return StepEncoder(
+        encoder,
+        changed_flag=cfg.changed_flag,
+        previous_action=n_actions if cfg.previous_action else 0,
+    )
 
 
 def as_step_encoder(encoder: _Encoder | StepEncoder) -> StepEncoder:

@@ -44,7 +44,7 @@ from dip_core.replay import DemoBuffer, EmbeddingReplay
 from dip_core.reward_model import RewardModel
 from dip_core.runs import MetricsLog, RunDir
 from dip_core.sac import DiscreteSAC
-from dip_core.step_encoder import StepEncoder
+from dip_core.step_encoder import run_encoder
 from dip_core.store import PreferenceStore, Segment
 from dip_core.task import TaskSpec
 from dip_core.teacher import SimulatedTeacher
@@ -161,7 +161,7 @@ class Trainer:
         self.device = resolve_device(cfg.device)
         logger.info("%s on %s: computing on %s", cfg.method, self.task.env_id, self.device)
         frozen = load_encoder(cfg.encoder, device=self.device)
-        self.encoder = StepEncoder(frozen, changed_flag=cfg.changed_flag)
+        self.encoder = run_encoder(frozen, cfg, len(self.task.action_names))
         self.agent = DiscreteSAC(
             self.encoder.latent_dim, len(self.task.action_names), cfg.sac, self.device,
             seed=cfg.seed,
@@ -207,7 +207,7 @@ class Trainer:
             check_demo_worlds(ds, env.train_seeds, env.heldout_seeds)
         embs, acts, frames, term = [], [], [], []
         for episode in ds:
-            embs.append(self.encoder.encode_episode(episode.frames))
+            embs.append(self.encoder.encode_episode(episode.frames, episode.actions))
             acts.append(episode.actions)
             frames.append(episode.frames)
             term.append(episode.terminated and not self.cfg.bootstrap_terminal)
@@ -315,7 +315,7 @@ class Trainer:
             prev = self.step
             self._maybe_update(prev, prev + n)
             step = envs.step_wait()
-            z_final = self.encoder.encode_next(step.next_obs, z)
+            z_final = self.encoder.encode_next(step.next_obs, z, actions)
             z_next = z_final.copy()
             ended = np.flatnonzero(step.ended)
             if ended.size:

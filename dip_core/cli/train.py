@@ -229,7 +229,7 @@ def _eval(args: argparse.Namespace) -> int:
     from dip_core.evaluate import evaluate
     from dip_core.runs import RunDir
     from dip_core.sac import DiscreteSAC
-    from dip_core.step_encoder import StepEncoder
+    from dip_core.step_encoder import run_encoder
 
     cfg = load_config(args.run)
     task = cfg.env.task()
@@ -237,8 +237,8 @@ def _eval(args: argparse.Namespace) -> int:
     if ckpt is None:
         raise FileNotFoundError(f"{args.run}: no checkpoint yet (checkpoints/latest.json)")
     device = resolve_device(args.device or cfg.device)
-    encoder = StepEncoder(load_encoder(cfg.encoder, device=device), changed_flag=cfg.changed_flag)
     n_actions = len(task.action_names)
+    encoder = run_encoder(load_encoder(cfg.encoder, device=device), cfg, n_actions)
     agent = DiscreteSAC(encoder.latent_dim, n_actions, cfg.sac, device, seed=cfg.seed)
     state = torch.load(ckpt / "agent.pt", map_location=device, weights_only=True)
     agent.load_state_dict(state)
