@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from dip_core.autoencoder import AEConfig, FrozenEncoder, PatchEncoder
@@ -63,3 +64,21 @@ def test_the_reward_view_always_reads_the_changed_dim() -> None:
     assert float(r[0]) != float(r[1])  # the model's reward depends on the flag
     plain = RewardModel(AE.embedding_dim, 6, cfg, seed=0, patch_grid=grid)
     assert plain.input_index.numel() == 9 * AE.patch_latent
+
+
+def test_previous_action_is_the_one_hot_of_the_action_that_led_to_the_frame() -> None:
+    enc = StepEncoder(_encoder(), changed_flag=True, previous_action=4)
+    d = AE.embedding_dim
+    assert enc.latent_dim == d + 5
+    frames, actions = _frames(), np.array([3, 0, 2, 1])
+    z = enc.encode_episode(frames, actions)
+    assert z[0, d : d + 4].tolist() == [0.0] * 4  # no action before the first frame
+    assert z[1:, d : d + 4].argmax(1).tolist() == actions.tolist()
+    assert z[:, d : d + 4].sum(1).tolist() == [0.0, 1.0, 1.0, 1.0, 1.0]
+    assert z[:, -1].tolist() == [1.0, 0.0, 1.0, 0.0, 1.0]
+    first = enc.encode(frames[:2])
+    np.testing.assert_array_equal(enc.encode_next(frames[[1, 2]], first, actions[:2]), z[[1, 2]])
+    with pytest.raises(ValueError, match="needs the actions taken"):
+        enc.encode_next(frames[[1, 2]], first)
+    with pytest.raises(ValueError, match="needs 4 actions"):
+        enc.encode_episode(frames, actions[:2])
