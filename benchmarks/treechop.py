@@ -408,6 +408,8 @@ def _base_config(args: argparse.Namespace) -> TrainConfig:
         overrides["sac.gamma"] = 0.99  # and its discount, demo share and reward view
         overrides["demo_fraction"] = 0.5
         overrides["reward.view"] = [w.model_dump() for w in INVENTORY_REWARD_VIEW]
+        overrides["changed_flag"] = False  # and the frame-only input
+        overrides["previous_action"] = False
     if args.encoder:
         overrides["encoder"] = args.encoder
     if args.ae_steps is not None:

@@ -157,11 +157,14 @@ class TrainConfig(BaseModel):
     death (the env's ``info["died"]``; TreeChop: health 0) leads to. ``bootstrap``: like any
     termination, the target bootstraps through it. ``absorbing``: an absorbing state paying the
     batch's lowest reward forever (``mixing.through_terminal``), so dying never pays."""
-    changed_flag: bool = False
+    changed_flag: bool = True
     """Append one input dim, 1.0 where the step changed the frame's embedding (and at an
     episode's first step), for the agent and the reward model alike (``dip_core.step_encoder``):
-    a memoryless greedy policy otherwise repeats an action that changes nothing."""
-    previous_action: bool = False
+    a memoryless greedy policy otherwise repeats an action that changes nothing. With
+    ``previous_action`` (TreeChop, 20k steps, 3 seeds, held-out worlds; docs/design.md): DIP-RL
+    sampled 3.43 -> 3.68 logs, greedy 2.66 -> 3.58; the flag alone: 3.53, greedy 3.00. The
+    fixed-world table keeps both off."""
+    previous_action: bool = True
     """Append a one-hot of the action that led to each frame (zeros at an episode's first step)
     to the embedding the agent and the reward model read (``dip_core.step_encoder``)."""
     bc_steps: int = Field(5000, ge=1)
