@@ -135,24 +135,33 @@ def test_stored_rewards_are_the_current_reward_models(assets, tmp_path: Path) ->
     torch.testing.assert_close(stored.r, live, rtol=1e-4, atol=1e-4)
 
 
-def test_changed_flag_reaches_replay_demos_and_evaluation(assets, tmp_path: Path) -> None:
-    cfg = small_config(assets, changed_flag=True, eval_episodes=2, eval_train_episodes=0)
+def test_the_step_inputs_reach_replay_demos_and_evaluation(assets, tmp_path: Path) -> None:
+    cfg = small_config(assets, eval_episodes=2, eval_train_episodes=0)
+    assert cfg.changed_flag and cfg.previous_action  # the defaults
     trainer = Trainer(cfg, tmp_path / "run", progress=False)
     trainer.train()
-    dim = TINY_AE.latent_dim + 1
-    assert trainer.agent.emb_dim == dim and trainer.replay.emb.shape[-1] == dim
-    flags = trainer.replay.emb[..., -1][trainer.replay.valid].astype(np.float32)
+    d, n_act = TINY_AE.latent_dim, 6
+    assert trainer.agent.emb_dim == d + n_act + 1 and trainer.replay.emb.shape[-1] == d + n_act + 1
+    emb, valid = trainer.replay.emb, trainer.replay.valid
+    flags = emb[..., -1][valid].astype(np.float32)
     assert set(np.unique(flags).tolist()) == {0.0, 1.0}  # random play stands still at times
     # A step flagged unchanged has the embedding of the step before it.
-    env, slot = np.nonzero(trainer.replay.valid[:, 1:] & (trainer.replay.emb[:, 1:, -1] == 0))
+    env, slot = np.nonzero(valid[:, 1:] & valid[:, :-1] & (emb[:, 1:, -1] == 0))
     assert env.size > 0
-    now = trainer.replay.emb[env, slot + 1, :-1].astype(np.float32)
-    before = trainer.replay.emb[env, slot, :-1].astype(np.float32)
+    now = emb[env, slot + 1, :d].astype(np.float32)
+    before = emb[env, slot, :d].astype(np.float32)
     np.testing.assert_allclose(now, before, atol=2e-3)
+    # Within an episode, the previous-action one-hot is the action stored one slot earlier.
+    env, slot = np.nonzero(valid[:, 1:] & valid[:, :-1])
+    one_hot = emb[env, slot + 1, d : d + n_act].astype(np.float32)
+    starts = one_hot.sum(1) == 0  # a new episode began in this slot
+    assert (one_hot.sum(1)[~starts] == 1).all() and (~starts).mean() > 0.9
+    assert (one_hot[~starts].argmax(1) == trainer.replay.act[env, slot][~starts]).all()
     assert trainer.demos is not None
-    demo_flags = trainer.demos.emb[0, :, -1].astype(np.float32)
-    assert (demo_flags[trainer.demos.episode_starts] == 1.0).all()  # each demo's first frame
-    assert (demo_flags[trainer.demos.valid[0]] == 0.0).any()  # noisy demos stand still too
+    demo = trainer.demos.emb[0].astype(np.float32)
+    first = trainer.demos.episode_starts
+    assert (demo[first, -1] == 1.0).all() and (demo[first, d : d + n_act] == 0).all()
+    assert (demo[trainer.demos.valid[0], -1] == 0.0).any()  # noisy demos stand still too
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["eval_heldout_greedy"]["episodes"] == 2
 
