@@ -1,5 +1,5 @@
-"""Helpers shared by ``train_speed.py`` and ``treechop.py``: raw env speed, config overrides,
-a perf_counter phase profiler that wraps methods in place, and the last-line JSON."""
+"""Helpers shared by the benchmarks: raw env speed, config overrides, a perf_counter phase profiler
+that wraps methods in place, a grid of runs one after another or on Ray, and the last-line JSON."""
 
 from __future__ import annotations
 
@@ -125,3 +125,49 @@ class PhaseProfiler:
 def print_json_last(payload: dict[str, Any]) -> None:
     """The benchmark's figures as one JSON object: the very last stdout line."""
     print(json.dumps(payload, sort_keys=False), flush=True)
+
+
+def add_sweep_arguments(p) -> None:
+    """``--ray``, ``--ray-cpus`` and ``--cpus-per-run``: the benchmark's runs as Ray tasks."""
+    p.add_argument("--ray", action="store_true",
+                   help="run the grid's runs at once as Ray tasks (pip install -e '.[ray]'): on"
+                   " a local Ray instance, or the cluster at RAY_ADDRESS when that is set")  # fmt: skip
+    p.add_argument("--ray-cpus", type=int, default=None,
+                   help="cores of the local Ray instance (default: all; ignored with RAY_ADDRESS)")  # fmt: skip
+    p.add_argument("--cpus-per-run", type=float, default=1.0,
+                   help="Ray CPUs each run reserves (runs at once = cores / this)")  # fmt: skip
+
+
+def check_sweep_arguments(p, args) -> None:
+    """Refuse ``--ray`` before any work when Ray is not installed (the error names the fix)."""
+    if args.ray:
+        from dip_core.sweep import import_ray
+
+        try:
+            import_ray()
+        except ImportError as exc:
+            p.error(f"--ray: {exc}")
+
+
+def run_calls(calls: dict[str, Callable[[], Any]], args) -> tuple[dict[str, Any], dict[str, str]]:
+    """``calls``' results by name, and errors by name: one after another (the first error
+    stops the benchmark), or with ``--ray`` at once as Ray tasks (a failed run is reported
+    and the others go on). Prints how long the runs took."""
+    t = time.perf_counter()
+    if args.ray:
+        from dip_core.sweep import run_on_ray
+
+        sweep = run_on_ray(calls, num_cpus=args.ray_cpus, cpus_per_run=args.cpus_per_run)
+        results, errors = sweep.results, sweep.errors
+    else:
+        results, errors = {name: fn() for name, fn in calls.items()}, {}
+    args.runs_seconds = round(time.perf_counter() - t, 1)
+    how = "at once on Ray" if args.ray else "one after another"
+    print(f"{len(calls)} runs {how}: {args.runs_seconds:.0f} s, {len(errors)} failed", flush=True)
+    return results, errors
+
+
+def print_failures(errors: dict[str, str]) -> None:
+    """The failed runs, one line each: which run, and its error."""
+    for name, error in errors.items():
+        print(f"FAILED {name}: {' | '.join(error.splitlines())}")

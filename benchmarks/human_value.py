@@ -22,11 +22,14 @@ label counts by source. Then the question it answers: teacher minus auto-only, p
 budget, in final sampled eval mean and mean training logs, and the smallest budget tried that
 beats auto-only. Writes ``human_value.json`` and ``human_value.png`` (logs per training episode
 and Spearman vs env step) into ``--out``; the last stdout line is one JSON object with the figures.
+``--ray`` trains the runs at once as Ray tasks, as in ``treechop.py`` (a failed run is listed and
+the others finish).
 
     python benchmarks/human_value.py                                   # defaults: ~1 h on 2 cores
     python benchmarks/human_value.py --steps 2000 --seeds 1 --eval-episodes 2 --budget 20 \\
         --set dip.first_round_at=500 --set dip.reward_every=500 --set learning_starts=300
     python benchmarks/human_value.py --steps 40000 --seeds 3 --budget 50,200,800
+    python benchmarks/human_value.py --steps 40000 --seeds 3 --ray   # the runs at once, on Ray
 """
 
 from __future__ import annotations
@@ -35,18 +38,28 @@ import argparse
 import json
 import math
 import warnings
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _common import parse_set, print_json_last, with_overrides
-from treechop import learning_curve, run_one
+from _common import (
+    add_sweep_arguments,
+    check_sweep_arguments,
+    parse_set,
+    print_failures,
+    print_json_last,
+    run_calls,
+    with_overrides,
+)
+from treechop import learning_curve
 
 from dip_core.autoencoder import load_encoder
 from dip_core.cli.train import prepare
 from dip_core.config import TrainConfig
 from dip_core.runs import MetricsLog
 from dip_core.store import PreferenceStore
+from dip_core.sweep import run_one
 from dip_core.teacher import make_teacher
 
 SELECTIONS = ("uniform", "disagreement")
@@ -179,14 +192,16 @@ def compare(
     budgets: list[int],
     selections: tuple[str, ...] = SELECTIONS,
 ) -> dict[str, Any]:
-    """Teacher minus auto-only per selection and budget (mean over seeds of paired differences),
-    and the smallest budget tried whose sampled eval mean beats auto-only."""
+    """Teacher minus auto-only per selection and budget (mean over the seeds both finished of
+    paired differences), and the smallest budget tried whose sampled eval mean beats auto-only."""
+
+    auto = {a["seed"]: a for a in per_seed.get("dip-auto", [])}
 
     def diff(method: str, key: str) -> float | None:
         pairs = [
-            (t[key], a[key])
-            for t, a in zip(per_seed[method], per_seed["dip-auto"], strict=True)
-            if t[key] is not None and a[key] is not None
+            (t[key], auto[t["seed"]][key])
+            for t in per_seed.get(method, [])
+            if t["seed"] in auto and t[key] is not None and auto[t["seed"]][key] is not None
         ]
         return float(np.mean([t - a for t, a in pairs])) if pairs else None
 
@@ -198,7 +213,9 @@ def compare(
             d_eval, d_train = diff(m, "sampled_mean"), diff(m, "training_mean_logs")
             rows.append({
                 "budget": budget,
-                "teacher_labels": (results[m]["labels_by_source"] or {}).get("teacher", 0),
+                "teacher_labels": ((results.get(m) or {}).get("labels_by_source") or {}).get(
+                    "teacher", 0
+                ),
                 "d_eval_sampled": d_eval,
                 "d_train_mean_logs": d_train,
                 "beats_auto": d_eval is not None and d_eval > 0,
@@ -357,7 +374,9 @@ def _parse_args() -> argparse.Namespace:
     p.add_argument("--encoder", default=None, help="encoder folder (default: TrainConfig's)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
                    help="TrainConfig override for every run, e.g. --set dip.human_weight=4")  # fmt: skip
+    add_sweep_arguments(p)
     args = p.parse_args()
+    check_sweep_arguments(p, args)
     try:
         args.budgets = sorted({int(b) for b in args.budget.split(",") if b.strip()})
     except ValueError:
@@ -403,32 +422,53 @@ def main() -> None:
         configs.pop("sqil")
     _check_encoder(base)
     prepare(configs["dip-auto"])
+    if args.ray:
+        base.env.prepare()  # the worlds, once, rather than in every run at the same time
     args.out.mkdir(parents=True, exist_ok=True)
+    calls = {
+        f"{method}-s{seed}": partial(
+            run_one,
+            cfg.model_copy(update={"seed": seed}),
+            args.out / f"{method}-s{seed}",
+            fresh=args.fresh,
+            progress=not args.ray,
+        )  # fmt: skip
+        for method, cfg in configs.items()
+        for seed in range(args.seeds)
+    }
+    done, errors = run_calls(calls, args)
     grid = np.linspace(0, args.steps, 200)
     results: dict[str, dict[str, Any]] = {}
     per_seed: dict[str, list[dict[str, Any]]] = {}
     curves: dict[str, np.ndarray] = {}
     spearman: dict[str, list] = {}
+    metric = base.env.task().metric
     for method, cfg in configs.items():
+        seeds = [s for s in range(args.seeds) if f"{method}-s{s}" in done]
+        if not seeds:
+            continue
         rows = []
-        for seed in range(args.seeds):
+        for seed in seeds:
             run_dir = args.out / f"{method}-s{seed}"
-            summary = run_one(cfg.model_copy(update={"seed": seed}), run_dir, fresh=args.fresh)
+            summary = done[f"{method}-s{seed}"]
             rows.append(
                 summary
                 | reward_figures(run_dir)
                 | store_figures(run_dir)
-                | {"sampled_mean": (summary["eval_heldout_sampled"] or {}).get("mean_logs")}
+                | {
+                    "seed": seed,
+                    "sampled_mean": (summary["eval_heldout_sampled"] or {}).get("mean_logs"),
+                }
             )
         per_seed[method] = rows
         results[method] = aggregate(rows)
-        runs = [args.out / f"{method}-s{s}" for s in range(args.seeds)]
-        metric = base.env.task().metric
+        runs = [args.out / f"{method}-s{s}" for s in seeds]
         curves[method] = np.stack([learning_curve(r, grid, args.smooth, metric) for r in runs])
         if cfg.method == "dip":
             spearman[method] = [r["spearman_curve"] for r in rows]
     comparison = compare(results, per_seed, args.budgets, args.selections)
     print_table(results, comparison, args)
+    print_failures(errors)
     png = plot(curves, spearman, grid, args.out / "human_value.png", args)
     dip = configs["dip-auto"].dip
     payload = {
@@ -443,6 +483,9 @@ def main() -> None:
         "results": results,
         "comparison": comparison,
         "png": str(png),
+        "ray": args.ray,
+        "runs_seconds": args.runs_seconds,
+        "failed": errors,
     }
     full = payload | {
         "per_seed": {
@@ -456,6 +499,8 @@ def main() -> None:
     out_json.write_text(json.dumps(full, indent=2))
     print(f"\nwrote {png} and {out_json}")
     print_json_last(payload)
+    if errors:
+        raise SystemExit(1)
 
 
 if __name__ == "__main__":

@@ -20,10 +20,16 @@ is reused, an unfinished one resumes from its last checkpoint. Writes ``learning
 ``--out``. The last stdout line is one JSON object: per method ``heldout_sampled_mean_logs``,
 ``heldout_greedy_mean_logs``, ``train_sampled_mean_logs`` and their per-seed values.
 
+``--ray`` runs the grid's runs at once as Ray tasks (``pip install -e ".[ray]"``; a local Ray
+instance of ``--ray-cpus`` cores, or the cluster at ``RAY_ADDRESS``): the same run folders, so a
+restarted sweep reuses the finished runs; a run that fails is listed under the table and in the
+JSON's ``failed`` (run -> error) while the others finish, and the exit status is then 1.
+
     python benchmarks/treechop.py                        # defaults: 40k steps, 1 seed
     python benchmarks/treechop.py --steps 3000 --seeds 1 --eval-episodes 10   # smoke run
     python benchmarks/treechop.py --steps 100000 --seeds 3 --methods random,bc,sqil,dip,ppo
     python benchmarks/treechop.py --worlds fixed --steps 40000 --seeds 3   # the paper's setting
+    python benchmarks/treechop.py --methods sqil,dip --seeds 2 --steps 3000 --ray --ray-cpus 2
 """
 
 from __future__ import annotations
@@ -32,21 +38,32 @@ import argparse
 import json
 import shutil
 import warnings
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _common import parse_set, print_json_last, with_overrides
+from _common import (
+    add_sweep_arguments,
+    check_sweep_arguments,
+    parse_set,
+    print_failures,
+    print_json_last,
+    run_calls,
+    with_overrides,
+)
 
 from dip_core.cli.train import prepare
-from dip_core.config import INVENTORY_REWARD_VIEW, TrainConfig, load_config
+from dip_core.config import INVENTORY_REWARD_VIEW, TrainConfig
 from dip_core.envs import EnvConfig, env_data, parse_env_kwargs
 from dip_core.evaluate import EvalResult, eval_worlds, evaluate
 from dip_core.recording import rollout
 from dip_core.registration import TREECHOP_ID
 from dip_core.runs import MetricsLog
+from dip_core.sweep import run_one
 from dip_core.task import TaskSpec
-from dip_core.trainer import EVAL_KINDS, Trainer, eval_key, worlds_record
+from dip_core.trainer import EVAL_KINDS, eval_key, worlds_record
 
 METHODS = ("random", "expert", "bc", "sac", "sqil", "dip", "ppo")
 LABELS = {"random": "uniform random", "expert": "scripted expert", "bc": "BC",
@@ -213,32 +230,6 @@ def ppo_summary(cfg: TrainConfig, run_dir: Path, *, fresh: bool) -> dict[str, An
     return summary
 
 
-def _same_config(run_dir: Path, cfg: TrainConfig) -> bool:
-    try:
-        return load_config(run_dir) == cfg
-    except (FileNotFoundError, ValueError):
-        return False
-
-
-def run_one(cfg: TrainConfig, run_dir: Path, *, fresh: bool) -> dict[str, Any]:
-    """Train ``cfg`` in ``run_dir`` (reusing a finished run, resuming an unfinished one)."""
-    if fresh and run_dir.exists():
-        shutil.rmtree(run_dir)
-    has_run = (run_dir / "config.json").is_file()
-    if has_run and not _same_config(run_dir, cfg):
-        raise SystemExit(
-            f"{run_dir}: holds a run with another config; pass --fresh to replace it or choose"
-            " another --out"
-        )
-    summary = run_dir / "summary.json"
-    if has_run and summary.is_file():
-        print(f"reusing the finished run in {run_dir}", flush=True)
-    else:
-        print(f"training {cfg.method} (seed {cfg.seed}) in {run_dir}", flush=True)
-        Trainer(cfg, run_dir).train(resume=has_run)
-    return json.loads(summary.read_text())
-
-
 def learning_curve(run_dir: Path, grid: np.ndarray, smooth: int, metric: str) -> np.ndarray:
     """The metric per training episode, trailing mean over ``smooth`` episodes, on ``grid`` env
     steps (NaN until ``smooth`` episodes ended: the first episodes to end are the early
@@ -384,7 +375,9 @@ def _parse_args() -> argparse.Namespace:
                    help="AE steps if the encoder must be trained (default: AEConfig's)")  # fmt: skip
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
                    help="TrainConfig override for every method, e.g. --set num_envs=8")  # fmt: skip
+    add_sweep_arguments(p)
     args = p.parse_args()
+    check_sweep_arguments(p, args)
     args.methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = sorted(set(args.methods) - set(METHODS))
     if unknown:
@@ -418,36 +411,52 @@ def _base_config(args: argparse.Namespace) -> TrainConfig:
     return with_overrides(base, overrides | parse_set(args.set))
 
 
+def _calls(args: argparse.Namespace, base: TrainConfig) -> dict[str, Callable[[], dict]]:
+    """One call per method and seed (``<method>-s<seed>``), each returning that run's summary."""
+    calls: dict[str, Callable[[], dict]] = {}
+    for method in args.methods:
+        for seed in range(args.seeds):
+            name = f"{method}-s{seed}"
+            if method in ("random", "expert"):
+                cfg = with_overrides(base, {"seed": seed})
+                calls[name] = partial(random_summary if method == "random" else expert_summary, cfg)
+                continue
+            cfg = with_overrides(base, {"method": "sac" if method == "ppo" else method,
+                                        "seed": seed})  # fmt: skip
+            run_dir = args.out / name
+            if method == "ppo":
+                calls[name] = partial(ppo_summary, cfg, run_dir, fresh=args.fresh)
+            else:
+                calls[name] = partial(
+                    run_one, cfg, run_dir, fresh=args.fresh, progress=not args.ray
+                )
+    return calls
+
+
 def main() -> None:
     args = _parse_args()
     base = _base_config(args)
     task = base.env.task()
     m = task.metric
     prepare(base)
+    if args.ray:
+        base.env.prepare()  # the worlds, once, rather than in every run at the same time
     args.out.mkdir(parents=True, exist_ok=True)
     grid = np.linspace(0, args.steps, 200)
+    done, errors = run_calls(_calls(args, base), args)
     results: dict[str, dict[str, Any]] = {}
     curves: dict[str, np.ndarray] = {}
     for method in args.methods:
-        summaries = []
-        for seed in range(args.seeds):
-            if method in ("random", "expert"):
-                cfg = with_overrides(base, {"seed": seed})
-                summaries.append((random_summary if method == "random" else expert_summary)(cfg))
-                continue
-            cfg = with_overrides(base, {"method": "sac" if method == "ppo" else method,
-                                        "seed": seed})  # fmt: skip
-            run_dir = args.out / f"{method}-s{seed}"
-            if method == "ppo":
-                summaries.append(ppo_summary(cfg, run_dir, fresh=args.fresh))
-            else:
-                summaries.append(run_one(cfg, run_dir, fresh=args.fresh))
-        results[method] = aggregate(summaries, m)
+        seeds = [s for s in range(args.seeds) if f"{method}-s{s}" in done]
+        if not seeds:
+            continue
+        results[method] = aggregate([done[f"{method}-s{s}"] for s in seeds], m)
         if method not in NO_TRAINING:
-            runs = [args.out / f"{method}-s{s}" for s in range(args.seeds)]
+            runs = [args.out / f"{method}-s{s}" for s in seeds]
             curves[method] = np.stack([learning_curve(r, grid, args.smooth, m) for r in runs])
     setting = "procedural" if base.env.procedural else "fixed"
     print_table(results, args.steps, setting, task)
+    print_failures(errors)
     png = plot_curves(curves, grid, results, args.out / "learning_curves.png", args.smooth, task)
     payload = {
         "benchmark": "treechop" if args.env == TREECHOP_ID else args.env,
@@ -459,10 +468,15 @@ def main() -> None:
         "encoder": base.encoder,
         "results": {m: {k: v for k, v in f.items() if k != "per_seed"} for m, f in results.items()},
         "curves_png": str(png),
+        "ray": args.ray,
+        "runs_seconds": args.runs_seconds,
+        "failed": errors,
     }
     (args.out / "results.json").write_text(json.dumps(payload | {"full": results}, indent=2))
     print(f"\nwrote {png} and {args.out / 'results.json'}")
     print_json_last(payload)
+    if errors:
+        raise SystemExit(1)
 
 
 if __name__ == "__main__":
