@@ -78,7 +78,7 @@ def connect(num_cpus: int | None = None) -> str:
         return f"the Ray cluster at {address}"
     cpus = num_cpus or os.cpu_count() or 1
     ray.init(address="local", num_cpus=cpus, include_dashboard=False)  # never a running one
-    return f"a local Ray instance with {cpus} CPUs"
+    return f"a local Ray instance with {cpus} CPU{'s' if cpus != 1 else ''}"
 
 
 @dataclass(frozen=True)
