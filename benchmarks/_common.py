@@ -141,7 +141,7 @@ def add_sweep_arguments(p) -> None:
 def check_sweep_arguments(p, args) -> None:
     """Refuse ``--ray`` before any work when Ray is not installed (the error names the fix)."""
     if args.ray:
-        from dip_core.sweep import import_ray
+        from dip_core.ray_init import import_ray
 
         try:
             import_ray()

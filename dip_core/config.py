@@ -119,11 +119,13 @@ class TrainConfig(BaseModel):
     (README, "Benchmarks"), so the default stops at 20k."""
     num_envs: int = Field(8, ge=1)
     """Envs stepped together in this process (batched encoder and policy calls)."""
-    vector: Literal["sync", "async"] = "async"
+    vector: Literal["sync", "async", "ray"] = "async"
     """async: envs step in a worker process (``env_workers`` of them) while this process runs
-    SAC updates; sync: in this process (same results for the same seed)."""
+    SAC updates; ray: the same in Ray actors (``pip install -e ".[ray]"``); sync: in this
+    process (same results for the same seed in every mode)."""
     env_workers: int = Field(1, ge=1)
-    """async: worker processes the envs are split over (each steps its share in turn). One keeps
+    """async / ray: worker processes / actors the envs are split over (each steps its share in
+    turn). One keeps
     the envs on one core and the learner on the other of a 2-core machine; raise it with the
     number of cores."""
     env: EnvConfig = TreeChopConfig()

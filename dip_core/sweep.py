@@ -24,9 +24,8 @@ from pathlib import Path
 from typing import Any
 
 from dip_core.config import TrainConfig, load_config
+from dip_core.ray_init import connect, import_ray
 from dip_core.trainer import Trainer
-
-RAY_MISSING = 'sweeps on Ray need the optional ray package: pip install -e ".[ray]"'
 
 
 def _same_config(run_dir: Path, cfg: TrainConfig) -> bool:
@@ -57,28 +56,6 @@ def run_one(
         print(f"training {cfg.method} (seed {cfg.seed}) in {run_dir}", flush=True)
         Trainer(cfg, run_dir, progress=progress).train(resume=has_run)
     return json.loads(summary.read_text())
-
-
-def import_ray():
-    """The ``ray`` module, or an ImportError that names the fix."""
-    try:
-        import ray
-    except ImportError as exc:
-        raise ImportError(f"{RAY_MISSING} ({exc})") from exc
-    return ray
-
-
-def connect(num_cpus: int | None = None) -> str:
-    """``ray.init``: the cluster at ``RAY_ADDRESS`` when it is set (its own cores), else a local
-    instance with ``num_cpus`` cores (default: all of this machine's). Returns which."""
-    ray = import_ray()
-    address = os.environ.get("RAY_ADDRESS")
-    if address:
-        ray.init(address=address)
-        return f"the Ray cluster at {address}"
-    cpus = num_cpus or os.cpu_count() or 1
-    ray.init(address="local", num_cpus=cpus, include_dashboard=False)  # never a running one
-    return f"a local Ray instance with {cpus} CPU{'s' if cpus != 1 else ''}"
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,11 @@
-"""A batch of envs (any task's env config) for the trainer, stepped in this process or in worker processes.
+"""A batch of envs (any task's env config) for the trainer, stepped in this process, in worker
+processes or in Ray actors.
 
 ``step_async`` / ``step_wait`` let the trainer run its SAC updates while the envs step
 (``mode="async"``). ``mode="sync"`` steps them in this process when ``step_wait`` is called (used
-by tests that patch the env); both give the same results for the same seed.
+by tests that patch the env); ``mode="ray"`` steps them in Ray actors (``dip_core.vector_ray``,
+``pip install -e ".[ray]"``) as async does in worker processes. All give the same results for the
+same seed.
 
 In async mode the envs are split into ``workers`` contiguous chunks, one worker process each,
 and a worker steps its chunk one env after the other. The default is one worker for all envs:
@@ -28,7 +31,10 @@ import numpy as np
 
 from dip_core.envs import EnvConfig
 
-VectorMode = Literal["sync", "async"]
+VectorMode = Literal["sync", "async", "ray"]
+
+STEP_FIELDS = ("terminated", "truncated", "task_reward", "died")
+"""The per-env arrays of a step besides the frames (``final_obs`` is a list)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,10 +178,7 @@ class _WorkerPool:
 
     def step_wait(self) -> tuple[np.ndarray, dict[str, Any]]:
         parts = [self._receive(i) for i in range(len(self.chunks))]
-        rest = {
-            k: np.concatenate([p[k] for p in parts])
-            for k in ("terminated", "truncated", "task_reward", "died")
-        }
+        rest = {k: np.concatenate([p[k] for p in parts]) for k in STEP_FIELDS}
         rest["final_obs"] = [f for p in parts for f in p["final_obs"]]
         return np.concatenate(self.frames), rest
 
@@ -199,8 +202,20 @@ class _WorkerPool:
         self.procs, self.conns, self.shms = [], [], []
 
 
+def _pool(cfg: EnvConfig, num_envs: int, mode: VectorMode, workers: int):
+    """The envs' workers: processes (async), Ray actors (ray), none (sync)."""
+    if mode == "async":
+        return _WorkerPool(cfg, num_envs, workers)
+    if mode == "ray":
+        from dip_core.vector_ray import RayPool  # imports Ray: only for this mode
+
+        return RayPool(cfg, num_envs, workers)
+    return None
+
+
 class EnvBatch:
-    """``num_envs`` envs with same-step autoreset (``workers`` processes in async mode)."""
+    """``num_envs`` envs with same-step autoreset (``workers`` processes in async mode, ``workers``
+    Ray actors in ray mode)."""
 
     def __init__(
         self,
@@ -214,7 +229,7 @@ class EnvBatch:
             raise ValueError(f"need num_envs >= 1 and workers >= 1, got {num_envs=}, {workers=}")
         self.num_envs = num_envs
         self.mode = mode
-        self._pool = _WorkerPool(cfg, num_envs, workers) if mode == "async" else None
+        self._pool = _pool(cfg, num_envs, mode, workers)
         self._local = _Envs(cfg, num_envs) if mode == "sync" else None
         self._pending: np.ndarray | None = None
 

@@ -1,7 +1,8 @@
-"""Sweeps on Ray: a grid of tiny runs as tasks on a real local Ray instance (2 CPUs), a restart
-that reuses the finished runs, a failing cell reported while the others finish, and the
+"""Ray, on a real local instance (2 CPUs) for the module. Sweeps: a grid of tiny runs as tasks, a
+restart that reuses the finished runs, a failing cell reported while the others finish, and the
 benchmark's ``--ray`` table and last-line JSON through a driver that joins the instance at
-``RAY_ADDRESS``."""
+``RAY_ADDRESS``. Envs in Ray actors (``vector="ray"``): the same steps and the same run as in
+this process (``sync``), an env's error reported."""
 
 from __future__ import annotations
 
@@ -12,11 +13,16 @@ import sys
 from functools import partial
 from pathlib import Path
 
+import numpy as np
 import pytest
-from test_trainer import assets, small_config  # noqa: F401  (assets: the module's fixture)
+from test_trainer import _losses, assets, small_config  # noqa: F401  (assets: the module's fixture)
 
 from dip_core.config import TrainConfig
-from dip_core.sweep import RAY_MISSING, import_ray, run_on_ray, run_one
+from dip_core.envs.treechop.env import ACTION_NAMES, TreeChopConfig
+from dip_core.ray_init import RAY_MISSING, import_ray
+from dip_core.sweep import run_on_ray, run_one
+from dip_core.trainer import Trainer
+from dip_core.vector import EnvBatch
 
 ROOT = Path(__file__).resolve().parents[1]
 METHODS = ("sqil", "dip")
@@ -163,3 +169,71 @@ def test_benchmark_on_the_cluster_at_ray_address(ray_local, first_sweep, assets,
     assert "the Ray cluster at" in proc.stdout
     assert json.loads((out / "sqil-s0" / "summary.json").read_text())["steps"] == 300
     assert (out / "results.json").is_file()
+
+
+def _trace(mode: str, workers: int, actions: np.ndarray) -> list[np.ndarray]:
+    envs = EnvBatch(TreeChopConfig(max_steps=15), 4, mode, workers=workers)  # resets in 40 steps
+    try:
+        trace = [envs.reset(seed=11)]
+        for a in actions:
+            envs.step_async(a)
+            s = envs.step_wait()
+            trace += [s.next_obs, s.obs, s.terminated, s.truncated, s.task_reward, s.died]
+    finally:
+        envs.close()
+    return trace
+
+
+def test_ray_env_actors_match_in_process_stepping(ray_local) -> None:
+    actions = np.random.default_rng(0).integers(0, len(ACTION_NAMES), (40, 4))
+    sync = _trace("sync", 1, actions)
+    ended = np.stack(sync[3::6]) | np.stack(sync[4::6])
+    assert ended.sum() >= 8  # resets happened, in every env
+    ray = _trace("ray", 3, actions)  # chunks of 2, 1 and 1 envs
+    assert all(np.array_equal(x, y) for x, y in zip(sync, ray, strict=True))
+
+
+def test_ray_env_actor_error_is_reported(ray_local) -> None:
+    envs = EnvBatch(TreeChopConfig(), 2, "ray", workers=2)
+    try:
+        envs.reset(seed=0)
+        envs.step_async(np.array([0, 99]))  # 99 is no action: the second actor's env raises
+        with pytest.raises(RuntimeError, match=r"env actor 1 failed:(.|\n)*not in Discrete"):
+            envs.step_wait()
+    finally:
+        envs.close()
+    assert ray_local.is_initialized()  # a pool that found Ray running leaves it running
+
+
+def test_a_run_with_ray_envs_matches_sync(ray_local, assets, tmp_path) -> None:  # noqa: F811
+    """Same config and seed: the same losses, episodes and reward fits with the envs in Ray
+    actors as in this process."""
+    cfg = _config(assets, "dip", 0)
+    for mode in ("sync", "ray"):
+        Trainer(cfg.model_copy(update={"vector": mode}), tmp_path / mode, progress=False).train()
+    sync, ray = _losses(tmp_path / "sync"), _losses(tmp_path / "ray")
+    assert any("losses/qf" in r for r in sync) and any("reward/train_acc" in r for r in sync)
+    assert sync == ray
+
+
+def test_ray_envs_start_and_stop_ray_when_none_runs() -> None:
+    """Outside a sweep (``dip-rl train --set vector=ray``) the pool starts a local instance and
+    stops it on close."""
+    code = (
+        "import numpy as np, ray\n"
+        "from dip_core.envs.treechop.env import TreeChopConfig\n"
+        "from dip_core.vector import EnvBatch\n"
+        "envs = EnvBatch(TreeChopConfig(), 2, 'ray')\n"
+        "obs = envs.reset(seed=0)\n"
+        "envs.step_async(np.array([0, 1]))\n"
+        "step = envs.step_wait()\n"
+        "envs.close()\n"
+        "print(obs.shape, step.obs.shape, ray.is_initialized())\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
+        timeout=300,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().splitlines()[-1] == "(2, 64, 64, 3) (2, 64, 64, 3) False"
