@@ -244,7 +244,11 @@ class LabelSession:
                 for label, choice in CHOICE_BUTTONS:
                     # the two real answers stand out; equal and skip are secondary
                     secondary = choice in ("equal", "skip")
-                    button = gui.add_button(label, color="gray" if secondary else None)
+                    # Disabled until the guard has passed (``tick`` enables them), so the
+                    # browser drops a double click's second click however slow the server is.
+                    button = gui.add_button(
+                        label, color="gray" if secondary else None, disabled=True
+                    )
                     button.on_click(self._answer_callback(token, choice))
                     made.append(button)
                 if self._shown.query.auto_choice is not None:
@@ -432,6 +436,10 @@ class LabelSession:
         try:
             elapsed, self._last_tick = now - self._last_tick, now
             shown = self._shown
+            if shown is not None and now - shown.shown_monotonic >= ANSWER_GUARD_S:
+                for handle in self._per_query:
+                    if handle.disabled:
+                        handle.disabled = False
             if shown is None or not self._playing or self._closed:
                 return
             before = int(self._position)

@@ -364,18 +364,27 @@ def _session(server: LabelerServer):
     return next(iter(server._sessions.values()))
 
 
+_DOUBLE_CLICK = """([label, gap]) => new Promise((done) => {
+  const find = () => [...document.querySelectorAll("button")]
+    .find((b) => b.textContent.trim() === label);
+  find().click();
+  setTimeout(() => { find().click(); done(); }, gap);
+})"""
+"""Click the button named ``label``, and again ``gap`` ms later, as a person's double click."""
+
+
 @pytest.mark.parametrize("gap_ms", [60, 140])  # double clicks at human speed
 def test_double_click_records_one_label(browser, mixed, gap_ms) -> None:
     page = _open(browser, mixed.url)
-    session = _session(mixed)
+    _session(mixed)  # the tab is connected
     pair_id, token = _current(page)
     page.wait_for_timeout(1000 * ANSWER_GUARD_S + 50)
-    _button(page, "Left better").click()
-    page.wait_for_timeout(gap_ms)  # the next pair may be on screen by now
-    _button(page, "Left better").click()
-    _wait_for(  # the second click reached the server: dropped, or (wrongly) an answer
-        lambda: session.dropped_clicks >= 1 or len(_human_labels(mixed.store_path)) >= 2
-    )
+    # Both clicks from inside the page, gap_ms apart by the browser's clock (a driver's own
+    # round trips would stretch the gap on a busy machine). The second lands on the old pair's
+    # button (dropped by the server) or on the new pair's, still disabled (dropped by the
+    # browser); past the guard nothing more may arrive.
+    page.evaluate(_DOUBLE_CLICK, ["Left better", gap_ms])
+    page.wait_for_timeout(1000 * ANSWER_GUARD_S + 500)
     labels = _human_labels(mixed.store_path)
     assert [row[1] for row in labels] == [pair_id]
     assert _current(page)[1] == token + 1, "the second click did not answer the new pair"
