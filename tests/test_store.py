@@ -1,4 +1,6 @@
-"""Preference store tests: labels, undo, queue, leases, clips, bad files, crash, concurrency."""
+"""Preference store tests: labels, undo, queue, leases, clips, bad files, crash, concurrency.
+
+Tests that take ``store`` or ``new_store`` run twice: on SQLite and on PostgreSQL (conftest)."""
 
 from __future__ import annotations
 
@@ -49,8 +51,8 @@ def rng() -> np.random.Generator:
 
 
 @pytest.fixture
-def store(tmp_path: Path):
-    with PreferenceStore.open(tmp_path / "run.db") as st:
+def store(new_store):
+    with PreferenceStore.open(new_store()) as st:
         yield st
 
 
@@ -173,7 +175,7 @@ def test_effective_label_precedence_human_over_teacher_over_auto(store, rng):
     assert store.undo_last("oracle") is None
 
 
-def test_history_is_append_only_with_supersedes_and_undo(store, rng):
+def test_history_is_append_only_with_supersedes_and_undo(store, rng, raw):
     (pid,) = store.add_auto_pairs([seg(rng, "demo")], [seg(rng)])
     auto_id = store.history(pid)[0].id
     first = label(store, pid, "right")
@@ -187,8 +189,7 @@ def test_history_is_append_only_with_supersedes_and_undo(store, rng):
     assert hist[3].undoes == second and hist[3].choice is None
     assert effective(store, pid) == ("right", "human")
     # undo rows are appended, nothing is updated or deleted
-    rows = sqlite3.connect(store.path).execute("SELECT count(*) FROM labels").fetchone()[0]
-    assert rows == 4
+    assert raw(store.path, "SELECT count(*) FROM labels") == [(4,)]
 
 
 def test_submit_label_rejects_unknown_values_and_writes_nothing(store, rng):
@@ -389,9 +390,9 @@ def test_query_carries_segments_clips_and_position(store, rng):
 # ----------------------------------------------------------------------------- clips, stats
 
 
-def test_clip_cap_evicts_oldest_but_keeps_labelled_and_leased(tmp_path, rng):
+def test_clip_cap_evicts_oldest_but_keeps_labelled_and_leased(new_store, rng):
     one = len(zlib.compress(seg(rng, clip=True).clip.tobytes(), 3))  # random frames: ~constant
-    path = tmp_path / "c.db"
+    path = new_store("c")
     with PreferenceStore.open(path, clip_cap_bytes=int(6.5 * one)) as st:
         ids = st.add_segments([seg(rng, clip=True) for _ in range(4)])
         labelled = st.add_pairs([(ids[0], ids[1])], "query")[0]
@@ -559,8 +560,8 @@ def _child_env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
 
 
-def test_acknowledged_labels_survive_sigkill(tmp_path):
-    path = tmp_path / "crash.db"
+def test_acknowledged_labels_survive_sigkill(tmp_path, new_store):
+    path = new_store("crash")
     script = tmp_path / "child.py"
     script.write_text(_CRASH_CHILD)
     child = subprocess.Popen(
@@ -589,9 +590,10 @@ def test_acknowledged_labels_survive_sigkill(tmp_path):
             hist = {h.id: h for h in st.history(pair_id)}
             assert hist[label_id].labeler == "crash" and hist[label_id].choice == "right"
         assert st.stats().pairs >= last_pair
-    conn = sqlite3.connect(path)
-    assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
-    conn.close()
+    if isinstance(path, Path):
+        conn = sqlite3.connect(path)
+        assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        conn.close()
 
 
 _WRITER = """
@@ -637,8 +639,8 @@ print(json.dumps(events))
 """
 
 
-def test_writer_and_two_labelers_share_one_store(tmp_path):
-    path = tmp_path / "shared.db"
+def test_writer_and_two_labelers_share_one_store(tmp_path, new_store):
+    path = new_store("shared")
     PreferenceStore.open(path).close()
     for name, text in (("writer.py", _WRITER), ("labeler.py", _LABELER)):
         (tmp_path / name).write_text(text)
@@ -662,7 +664,7 @@ def test_writer_and_two_labelers_share_one_store(tmp_path):
     _check_shared_store(path, out)
 
 
-def _check_shared_store(path: Path, out: dict) -> None:
+def _check_shared_store(path: Path | str, out: dict, labelers=("ann", "ben")) -> None:
     with PreferenceStore.open(path) as st:
         assert st.integrity_check() == "ok"
         known = {p.id: p for p in st.pairs()}
@@ -670,7 +672,7 @@ def _check_shared_store(path: Path, out: dict) -> None:
     assert set(out["writer"]["pairs"]) <= set(known)
     rows = {h.id: h for hist in histories.values() for h in hist if h.source == "human"}
     acked, undos, spans = {}, 0, {}
-    for who in ("ann", "ben"):
+    for who in labelers:
         for ev in out[who]:
             if "label" in ev:
                 assert ev["label"] not in acked, "a label id was acknowledged twice"
@@ -698,10 +700,8 @@ def _check_shared_store(path: Path, out: dict) -> None:
         assert len(live_people) <= 1, f"pair {pair_id} answered by {live_people}"
 
 
-def test_invites_admit_their_person_until_replaced_or_revoked(tmp_path) -> None:
-    import sqlite3
-
-    path = tmp_path / "run.db"
+def test_invites_admit_their_person_until_replaced_or_revoked(new_store, raw) -> None:
+    path = new_store()
     with PreferenceStore.open(path) as store:
         token = store.invite("carol")
         assert store.invitee(token) == "carol"
@@ -716,8 +716,8 @@ def test_invites_admit_their_person_until_replaced_or_revoked(tmp_path) -> None:
         assert not records["carol"].active and records["dave"].active
         with pytest.raises(StoreError, match="name"):
             store.invite("auto")
-    raw = sqlite3.connect(path).execute("SELECT * FROM invites").fetchall()
-    assert raw and not any(t in repr(raw) for t in (token, other, again))  # digests only
+    rows = raw(path, "SELECT * FROM invites")
+    assert rows and not any(t in repr(rows) for t in (token, other, again))  # digests only
 
 
 def test_a_schema_1_store_gains_invites_when_opened(tmp_path) -> None:

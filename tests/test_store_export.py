@@ -1,4 +1,6 @@
-"""Tests of store export/import: round trip (jsonl, parquet), layout, bad exports, the CLI."""
+"""Tests of store export/import: round trip (jsonl, parquet), layout, bad exports, the CLI.
+
+Tests that take ``store_path`` or ``new_store`` run on SQLite and on PostgreSQL (conftest)."""
 
 from __future__ import annotations
 
@@ -41,11 +43,9 @@ def _label(store: PreferenceStore, pair_id: int, choice: str, who: str = "alice"
     )
 
 
-@pytest.fixture
-def store_path(tmp_path: Path) -> Path:
+def fill_store(path: Path | str) -> None:
     """A store with every kind of pair and label: overrides, equal, skip-only, undo, teacher."""
     rng = np.random.default_rng(3)
-    path = tmp_path / "run.db"
     with PreferenceStore.open(path) as st:
         auto = st.add_auto_pairs(
             [_seg(rng, "demo", True) for _ in range(4)],
@@ -63,10 +63,17 @@ def store_path(tmp_path: Path) -> Path:
         _label(st, q_skip, "skip", "bob")
         _label(st, added, "left", "oracle")
         assert st.next_query("carol") is not None  # a lease: not part of an export
+
+
+@pytest.fixture
+def store_path(new_store) -> Path | str:
+    """:func:`fill_store` on this test's backend."""
+    path = new_store()
+    fill_store(path)
     return path
 
 
-def _snapshot(path: Path) -> dict:
+def _snapshot(path: Path | str) -> dict:
     with PreferenceStore.open(path) as st:
         segs = {i: st.segment(i, with_clip=True) for i in st.segment_ids()}
         return {
@@ -116,7 +123,7 @@ def _read_pairs(out: Path, fmt: str) -> list[dict]:
 
 
 @pytest.mark.parametrize("fmt", ["jsonl", "parquet"])
-def test_export_import_round_trip(store_path, tmp_path, fmt):
+def test_export_import_round_trip(store_path, new_store, tmp_path, fmt):
     out = tmp_path / f"export_{fmt}"
     summary = export_store(store_path, out, fmt=fmt)
     assert (summary.pairs, summary.segments, summary.clips) == (7, 14, 6)
@@ -156,7 +163,7 @@ def test_export_import_round_trip(store_path, tmp_path, fmt):
     card = (out / "README.md").read_text()
     assert "pairs: 7" in card and "chosen" in card and "allow_pickle=False" in card
     assert json.loads((out / "info.json").read_text())["pairs_file"] == f"pairs.{fmt}"
-    new = tmp_path / "imported.db"
+    new = new_store("imported")
     back = import_export(out, new)
     assert (back.pairs, back.segments, back.clips) == (7, 14, 6)
     _assert_same_store(_snapshot(store_path), _snapshot(new))
@@ -210,20 +217,28 @@ def _edit_row(out: Path, number: int, edit) -> None:
         (lambda r: r.update(kind="query"), r"field 'auto_label': a 'query' pair has no auto"),
     ],
 )
-def test_import_rejects_bad_rows_and_writes_nothing(store_path, tmp_path, edit, match):
+def test_import_rejects_bad_rows_and_writes_nothing(
+    store_path, new_store, tmp_path, raw, edit, match
+):
     out = tmp_path / "export"
     export_store(store_path, out)
     _edit_row(out, 2, edit)
-    new = tmp_path / "new.db"
+    new = new_store("new")
     with pytest.raises(StoreError, match=match) as info:
         import_export(out, new)
     assert "pairs.jsonl" in str(info.value) and (
         "export" in str(info.value) or "Fix" in str(info.value)
     )
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["export", "run.db"]
+    if isinstance(new, Path):
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["export", "run.db"]
+    else:  # the new database is left as empty as it was
+        tables = "SELECT table_name FROM information_schema.tables WHERE table_schema = 'public'"
+        assert raw(new, tables) == []
 
 
-def test_import_rejects_bad_arrays_and_existing_store(store_path, tmp_path):
+def test_import_rejects_bad_arrays_and_existing_store(tmp_path):
+    store_path = tmp_path / "run.db"
+    fill_store(store_path)
     out = tmp_path / "export"
     export_store(store_path, out)
     before = store_path.read_bytes()
@@ -245,10 +260,10 @@ def test_import_rejects_bad_arrays_and_existing_store(store_path, tmp_path):
     assert not (tmp_path / "new.db").exists()
 
 
-def test_cli_export_and_import_print_the_summary(store_path, tmp_path, capsys):
+def test_cli_export_and_import_print_the_summary(store_path, new_store, tmp_path, capsys):
     parser = argparse.ArgumentParser()
     store_cli.register(parser.add_subparsers(dest="command", required=True))
-    out, new = tmp_path / "export", tmp_path / "new.db"
+    out, new = tmp_path / "export", new_store("new")
     for argv in (
         ["export", str(store_path), "--format", "parquet", str(out)],
         ["import", str(out), str(new)],

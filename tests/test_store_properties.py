@@ -3,18 +3,23 @@
 A history is a list of operations on a few pairs: people and a teacher label (left, right,
 equal, skip) and undo their newest label. The store must give every pair the effective label a
 plain Python model of the rule gives, and export -> import -> export must reproduce the export.
+Both run on SQLite and on PostgreSQL, and export -> import also moves stores between the two.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import re
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+import pytest
+from conftest import STORE_BACKENDS, new_database
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -51,7 +56,28 @@ def _segment(rng: np.random.Generator, source: str) -> SegmentIn:
     )  # fmt: skip
 
 
-def _build(path: Path, ops: list[tuple[str, int, str]], sides: list[str]) -> tuple[list, list]:
+@contextlib.contextmanager
+def _locations(backends: tuple[str, ...], cluster) -> Iterator[list[Path | str]]:
+    """One new store location per backend (a file in a temporary folder, or a new database)."""
+    made: list[str] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        out: list[Path | str] = []
+        for i, backend in enumerate(backends):
+            if backend == "sqlite":
+                out.append(Path(tmp) / f"store{i}.sqlite")
+            else:
+                out.append(new_database(cluster, f"prop{i}"))
+                made.append(out[-1].rsplit("/", 1)[1])
+        try:
+            yield out
+        finally:
+            for database in made:
+                cluster.drop_database(database)
+
+
+def _build(
+    path: Path | str, ops: list[tuple[str, int, str]], sides: list[str]
+) -> tuple[list, list]:
     """Apply ``ops`` to a new store; return its pair ids and the model's label rows."""
     rng = np.random.default_rng(0)
     rows: list[Row] = []
@@ -92,11 +118,11 @@ def _expected(rows: list[Row], pair: int) -> tuple[str, str] | None:
     return best.choice, best.source
 
 
+@pytest.mark.parametrize("backend", STORE_BACKENDS)
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(ops=histories, sides=st.lists(st.sampled_from(["left", "right"]), min_size=2, max_size=2))
-def test_effective_label_follows_the_rule(ops, sides):
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "store.sqlite"
+def test_effective_label_follows_the_rule(pg_cluster, backend, ops, sides):
+    with _locations((backend,), pg_cluster) as (path,):
         pairs, rows = _build(path, ops, sides)
         with PreferenceStore.open(path, create=False) as store:
             data = store.preference_data()
@@ -134,20 +160,22 @@ def _export_files(folder: Path) -> dict[str, bytes]:
     return files
 
 
+@pytest.mark.parametrize(
+    "backends",
+    [("sqlite", "sqlite"), ("sqlite", "postgresql"), ("postgresql", "sqlite")],
+    ids=lambda b: "-to-".join(b),
+)
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(ops=histories, sides=st.lists(st.sampled_from(["left", "right"]), min_size=2, max_size=2))
-def test_export_import_export_is_identity(ops, sides):
-    with tempfile.TemporaryDirectory() as tmp:
+def test_export_import_export_is_identity(pg_cluster, backends, ops, sides):
+    with tempfile.TemporaryDirectory() as tmp, _locations(backends, pg_cluster) as (src, dst):
         tmp = Path(tmp)
-        _build(tmp / "a.sqlite", ops, sides)
-        export_store(tmp / "a.sqlite", tmp / "export_a")
-        import_export(tmp / "export_a", tmp / "b.sqlite")
-        export_store(tmp / "b.sqlite", tmp / "export_b")
+        _build(src, ops, sides)
+        export_store(src, tmp / "export_a")
+        import_export(tmp / "export_a", dst)
+        export_store(dst, tmp / "export_b")
         assert _export_files(tmp / "export_a") == _export_files(tmp / "export_b")
-        with (
-            PreferenceStore.open(tmp / "a.sqlite") as a,
-            PreferenceStore.open(tmp / "b.sqlite") as b,
-        ):
+        with PreferenceStore.open(src) as a, PreferenceStore.open(dst) as b:
             assert a.histories() == b.histories() and a.pairs() == b.pairs()
             da, db = a.preference_data(), b.preference_data()
             assert np.array_equal(da.pair_ids, db.pair_ids)

@@ -6,6 +6,18 @@ import argparse
 from pathlib import Path
 
 from dip_core.store.export import export_store, import_export
+from dip_core.store.pg import parse_location
+from dip_core.store.records import StoreError
+
+STORE_HELP = "a SQLite file or a postgresql://USER:PASSWORD@HOST:PORT/DATABASE URL"
+
+
+def store_location(text: str) -> Path | str:
+    """``--store`` and store arguments: a SQLite file path, or a ``postgresql://`` URL."""
+    try:
+        return parse_location(text)
+    except StoreError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -13,7 +25,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     exp = subparsers.add_parser(
         "export", help="write a preference store to a dataset folder (pairs, segments, clips)"
     )
-    exp.add_argument("store", type=Path, help="preference store file (.db)")
+    exp.add_argument("store", type=store_location, help=f"preference store: {STORE_HELP}")
     exp.add_argument("out", type=Path, help="new (or empty) export folder")
     exp.add_argument(
         "--format",
@@ -26,7 +38,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     imp = subparsers.add_parser("import", help="read an export folder into a new preference store")
     imp.add_argument("export_dir", type=Path, help="folder written by `dip-rl export`")
-    imp.add_argument("store", type=Path, help="new store file to create")
+    imp.add_argument(
+        "store",
+        type=store_location,
+        help="new store to create: a new SQLite file, or the URL of an empty PostgreSQL database",
+    )
     imp.set_defaults(func=_import)
 
 

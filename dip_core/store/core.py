@@ -1,4 +1,4 @@
-"""The preference store: segments, pairs and labels in one SQLite file per run.
+"""The preference store: segments, pairs and labels in one SQLite file or PostgreSQL database.
 
 The store is the only channel between the trainer (which adds auto-labelled demo-vs-agent pairs
 and agent-vs-agent queries, and reads effective labels) and the labelers (people in the web UI or
@@ -6,7 +6,8 @@ a simulated teacher, which lease pairs and answer them). Any number of processes
 file: writes are short ``BEGIN IMMEDIATE`` transactions in WAL mode, retried with exponential
 backoff inside the store, so "database is locked" never reaches a caller. Every write method
 returns only after its transaction committed (``synchronous=FULL``): an acknowledged label id
-survives a killed process.
+survives a killed process. :meth:`PreferenceStore.open` also takes a ``postgresql://`` URL, for
+labellers on many hosts: the same tables, rules and errors (see :mod:`dip_core.store.pg`).
 
 Tables (schema in :mod:`dip_core.store.schema`): ``segments`` (embeddings and actions as raw
 little-endian blobs with dtype/shape columns; never pickle), ``clips`` (zlib-compressed frames,
@@ -53,7 +54,6 @@ Export and import to a dataset folder (JSONL or Parquet) live in :mod:`dip_core.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import logging
 import sqlite3
@@ -66,16 +66,20 @@ from typing import Literal, TypeVar
 
 import numpy as np
 
+import dip_core.store.pg as store_pg
 import dip_core.store.schema as store_schema
 from dip_core.pairs import PreferenceData
 from dip_core.store.invites import StoreInvites
 from dip_core.store.meta import StoreMeta
+from dip_core.store.pg import PgConnection
 from dip_core.store.queue import LabelQueue
 from dip_core.store.reads import (
     LABEL_COLUMNS,
     SegmentArrays,
+    decode_array,
     effective_labels_sql,
     load_preference_data,
+    shape_text,
 )
 from dip_core.store.records import (
     PAIR_KINDS,
@@ -103,24 +107,9 @@ _SEGMENT_COLUMNS = (
 _PAIR_COLUMNS = "p.id, p.left_id, p.right_id, p.kind, p.demo_side, p.priority, p.created_at"
 _PROTECTED_CLIPS_SQL = """
 WITH keep AS (SELECT pair_id FROM labels WHERE source = 'human' UNION SELECT pair_id FROM leases)
-SELECT left_id FROM pairs WHERE id IN keep UNION SELECT right_id FROM pairs WHERE id IN keep
+SELECT left_id FROM pairs WHERE id IN (SELECT pair_id FROM keep)
+UNION SELECT right_id FROM pairs WHERE id IN (SELECT pair_id FROM keep)
 """
-
-
-def _shape_text(shape: tuple[int, ...]) -> str:
-    return ",".join(str(int(n)) for n in shape)
-
-
-def decode_array(blob: bytes, dtype: str, shape: str, *, where: str) -> np.ndarray:
-    """Decode a raw-bytes column (read-only array), checking its size against dtype and shape."""
-    dims = tuple(int(n) for n in shape.split(",")) if shape else ()
-    array = np.frombuffer(blob, dtype=np.dtype(dtype))
-    if array.size != int(np.prod(dims)):
-        raise StoreError(
-            f"{where}: blob holds {array.size} values but its shape column says {dims}; the "
-            "store is damaged, restore it from a backup or an export"
-        )
-    return array.reshape(dims)
 
 
 def _label_from_row(row: Sequence, undone: bool = False) -> LabelRecord:
@@ -128,16 +117,24 @@ def _label_from_row(row: Sequence, undone: bool = False) -> LabelRecord:
 
 
 class PreferenceStore(LabelQueue, StoreMeta, StoreInvites):
-    """Preference pairs and their label history in one SQLite file (see module docstring).
+    """Preference pairs and their label history in one SQLite file or PostgreSQL database (see
+    module docstring).
 
     Safe to share between threads (one lock per store object) and between processes (one store
     object each). Use as a context manager or call :meth:`close`.
     """
 
-    def __init__(self, conn: sqlite3.Connection, path: Path, clip_cap_bytes: int) -> None:
+    def __init__(
+        self,
+        conn: sqlite3.Connection | PgConnection,
+        path: Path | str,
+        clip_cap_bytes: int,
+        txns: store_schema.SqliteTransactions | PgConnection | None = None,
+    ) -> None:
         """Use :meth:`open`."""
         self._conn = conn
         self._path = path
+        self._txns = txns if txns is not None else store_schema.SqliteTransactions(conn, path)
         self._clip_cap = int(clip_cap_bytes)
         self._lock = threading.RLock()
         self._snapshot_depth = 0
@@ -153,22 +150,33 @@ class PreferenceStore(LabelQueue, StoreMeta, StoreInvites):
         clip_cap_bytes: int = DEFAULT_CLIP_CAP_BYTES,
         create: bool = True,
     ) -> PreferenceStore:
-        """Open the store at ``path``, migrating an older schema.
+        """Open the store at ``path`` (a SQLite file, or a ``postgresql://`` URL), migrating an
+        older schema.
 
         With ``create`` (for writers that start a store: training, import) a missing file becomes
         a new store; without it a missing file is refused. Raises :class:`StoreError` (leaving the
         file exactly as found) for an empty, corrupt, truncated or foreign file, or one written by
-        a newer dip-rl.
+        a newer dip-rl. A database given by URL must exist; with ``create`` an empty one (no
+        tables) becomes a new store, and one holding other tables is refused.
         """
         if clip_cap_bytes < 0:
             raise StoreError(f"clip_cap_bytes must be >= 0, got {clip_cap_bytes}")
-        path = Path(path)
+        if isinstance(path, str):
+            path = store_pg.parse_location(path)
+        if isinstance(path, str):
+            conn = store_pg.open_database(path, create=create)
+            return cls(conn, store_pg.display(path), clip_cap_bytes, conn)
         return cls(store_schema.open_database(path, create=create), path, clip_cap_bytes)
 
     @property
-    def path(self) -> Path:
-        """The store file."""
+    def path(self) -> Path | str:
+        """The store file (a :class:`~pathlib.Path`), or its PostgreSQL URL without password."""
         return self._path
+
+    @property
+    def backend(self) -> str:
+        """``"sqlite"`` or ``"postgresql"``."""
+        return "postgresql" if isinstance(self._conn, PgConnection) else "sqlite"
 
     def close(self) -> None:
         """Close the connection (idempotent)."""
@@ -204,36 +212,38 @@ class PreferenceStore(LabelQueue, StoreMeta, StoreInvites):
         with self._lock:
             if self._snapshot_depth:
                 raise StoreError("cannot write inside PreferenceStore.snapshot()")
-            return store_schema.run_with_retry(self._db(), "BEGIN IMMEDIATE", txn, self._path)
+            self._db()
+            return self._txns.write(txn)
 
     def _read(self, fn: Callable[[], T]) -> T:
         with self._lock:
             if self._snapshot_depth:
                 return fn()
-            return store_schema.run_with_retry(self._db(), "BEGIN", fn, self._path)
+            self._db()
+            return self._txns.read(fn)
 
     @contextlib.contextmanager
     def snapshot(self) -> Iterator[PreferenceStore]:
         """Make the reads inside the block see one consistent state (no writes allowed)."""
         with self._lock:
-            self._db().execute("BEGIN")
-            self._db().execute("SELECT count(*) FROM meta").fetchone()  # start the read now
+            self._db()
+            self._txns.begin_snapshot()
             self._snapshot_depth += 1
             try:
                 yield self
             finally:
                 self._snapshot_depth -= 1
-                self._conn.execute("COMMIT")
+                self._txns.end_snapshot()
 
     def _next_id(self, table: str) -> int:
         """One past the largest id the table has ever held: ids removed by :meth:`rewind` are
         never handed out again."""
         row = self._conn.execute(
-            f"SELECT max(coalesce((SELECT max(id) FROM {table}), 0),"
-            " coalesce((SELECT CAST(value AS INTEGER) FROM meta WHERE key = ?), 0)) + 1",
+            f"SELECT coalesce((SELECT max(id) FROM {table}), 0),"
+            " coalesce((SELECT CAST(value AS INTEGER) FROM meta WHERE key = ?), 0)",
             (f"high_water:{table}",),
         ).fetchone()
-        return int(row[0])
+        return max(int(row[0]), int(row[1])) + 1
 
     # ----------------------------------------------------------------- segments
 
@@ -251,9 +261,9 @@ class PreferenceStore(LabelQueue, StoreMeta, StoreInvites):
     def _insert_segment_rows(self, rows: Sequence[tuple[int, SegmentIn]], now: float) -> None:
         seg_rows = [
             (
-                *(seg_id, s.source, s.episode, s.start, s.length),
+                *(seg_id, s.source, s.episode, int(s.start), s.length),
                 *(s.embeddings.astype("<f4", copy=False).tobytes(), "<f4"),
-                _shape_text(s.embeddings.shape),
+                shape_text(s.embeddings.shape),
                 *(s.actions.astype("<i8", copy=False).tobytes(), "<i8", str(s.length)),
                 *(s.task_return, now),
             )
@@ -266,7 +276,7 @@ class PreferenceStore(LabelQueue, StoreMeta, StoreInvites):
             seg_rows,
         )
         clip_rows = [
-            (seg_id, "zlib", "|u1", _shape_text(s.clip.shape), data, len(data))
+            (seg_id, "zlib", "|u1", shape_text(s.clip.shape), data, len(data))
             for seg_id, s in rows
             if s.clip is not None
             for data in [zlib.compress(s.clip.tobytes(), CLIP_ZLIB_LEVEL)]
@@ -281,7 +291,7 @@ class PreferenceStore(LabelQueue, StoreMeta, StoreInvites):
 
     def _enforce_clip_cap(self) -> int:
         """Evict clips oldest first until under the cap, sparing protected ones."""
-        total = self._conn.execute("SELECT coalesce(sum(nbytes), 0) FROM clips").fetchone()[0]
+        total = int(self._conn.execute("SELECT coalesce(sum(nbytes), 0) FROM clips").fetchone()[0])
         if total <= self._clip_cap:
             return 0
         protected = {row[0] for row in self._conn.execute(_PROTECTED_CLIPS_SQL)}
@@ -474,12 +484,10 @@ class PreferenceStore(LabelQueue, StoreMeta, StoreInvites):
         rows = [(float(p), int(i)) for i, p in zip(pair_ids, priorities, strict=True)]
 
         def txn() -> None:
-            before = self._conn.total_changes
-            self._conn.executemany("UPDATE pairs SET priority = ? WHERE id = ?", rows)
-            if self._conn.total_changes - before != len(rows):
-                known = self._pair_ids_known([i for _, i in rows])
-                missing = sorted({i for _, i in rows} - known)
+            missing = sorted({i for _, i in rows} - self._pair_ids_known([i for _, i in rows]))
+            if missing:
                 raise StoreError(f"set_priorities: no pairs with ids {missing[:10]}")
+            self._conn.executemany("UPDATE pairs SET priority = ? WHERE id = ?", rows)
 
         self._write(txn)
 
@@ -558,30 +566,3 @@ class PreferenceStore(LabelQueue, StoreMeta, StoreInvites):
                 self._conn, self._path, human_weight, pair_ids, self._arrays
             )
         )
-
-    def restore(
-        self,
-        segments: Sequence[tuple[int, SegmentIn]],
-        pairs: Sequence[PairRecord],
-        labels: Sequence[LabelRecord],
-    ) -> None:
-        """Fill an empty store with records keeping their ids (used by ``import_export``)."""
-
-        def txn() -> None:
-            if self._conn.execute("SELECT count(*) FROM segments").fetchone()[0]:
-                raise StoreError(f"{self._path}: restore needs an empty store")
-            self._insert_segment_rows(segments, time.time())
-            self._conn.executemany(
-                "INSERT INTO pairs (id, left_id, right_id, kind, demo_side, priority, created_at)"
-                " VALUES (?, ?, ?, ?, ?, ?, ?)",
-                [
-                    (p.id, p.left_id, p.right_id, p.kind, p.demo_side, p.priority, p.created_at)
-                    for p in pairs
-                ],
-            )
-            self._conn.executemany(
-                f"INSERT INTO labels ({LABEL_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                [dataclasses.astuple(label)[:10] for label in sorted(labels, key=lambda r: r.id)],
-            )
-
-        self._write(txn)

@@ -22,7 +22,10 @@ left/right order). Then ``label_source``, ``labeler``, ``label_id``, ``shown_at`
 choice, source, labeler, shown_at, answered_at, supersedes, undoes, undone).
 
 Import validates every row (pydantic) and array before it creates the new store, and writes the
-store under a temporary name that is renamed into place only once complete.
+store under a temporary name that is renamed into place only once complete. The store on either
+side may be a SQLite file or a ``postgresql://`` URL, so export then import moves a store between
+backends; import into PostgreSQL needs an empty database (no tables), and drops what it made if
+it fails.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ import numpy as np
 import pydantic
 
 from dip_core.store import DEFAULT_CLIP_CAP_BYTES, PreferenceStore
+from dip_core.store import pg as store_pg
 from dip_core.store.records import (
     LabelRecord,
     PairRecord,
@@ -73,8 +77,8 @@ CLIP_FILE = "clips/segment_{segment_id:08d}.npy"
 class ExportSummary:
     """Summary numbers of an export or import."""
 
-    path: Path
-    """The export folder (export) or the new store (import)."""
+    path: Path | str
+    """The export folder (export) or the new store (import: a file, or a URL)."""
     segments: int
     """Number of segments."""
     pairs: int
@@ -91,7 +95,7 @@ class ExportSummary:
     """Pairs that ``agreement`` is computed on."""
 
     @classmethod
-    def of(cls, path: Path, stats: StoreStats) -> ExportSummary:
+    def of(cls, path: Path | str, stats: StoreStats) -> ExportSummary:
         return cls(
             path=path,
             segments=stats.segments,
@@ -126,8 +130,13 @@ def export_store(
     out = Path(out_dir)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise StoreError(f"{out}: export folder exists and is not empty; choose a new folder")
-    if not Path(store_path).exists():
+    if isinstance(store_path, str):
+        store_path = store_pg.parse_location(store_path)
+    if isinstance(store_path, Path) and not store_path.exists():
         raise StoreError(f"{store_path}: no such store file")
+    source = (
+        store_pg.display(store_path) if isinstance(store_path, str) else str(store_path.resolve())
+    )
     with PreferenceStore.open(store_path, create=False) as store, store.snapshot():
         pairs = store.pairs()
         histories = store.histories()
@@ -145,7 +154,7 @@ def export_store(
         pairs_file=PAIRS_FILE.format(fmt=fmt),
         segments_file=SEGMENTS_FILE.format(fmt=fmt),
         exported_at=time.time(),
-        source_store=str(Path(store_path).resolve()),
+        source_store=source,
         counts={"pairs": stats.pairs, "segments": stats.segments, "clips": stats.clips},
         task=task,
     )
@@ -277,10 +286,19 @@ def import_export(
     Everything is validated before the store is created; on any error nothing is written.
     ``clip_cap_bytes`` defaults to the store's default cap, raised to fit every exported clip.
     """
-    src, dest = Path(export_dir), Path(new_store_path)
-    if dest.exists():
+    src = Path(export_dir)
+    dest = store_pg.parse_location(new_store_path) if isinstance(new_store_path, str) else None
+    if isinstance(dest, str):
+        if not store_pg.database_is_empty(dest):
+            raise StoreError(
+                f"{store_pg.display(dest)}: the database already holds tables; import only "
+                "creates new stores: create an empty database (createdb NAME) and import into it"
+            )
+    else:
+        dest = Path(new_store_path)
+    if isinstance(dest, Path) and dest.exists():
         raise StoreError(f"{dest}: already exists; import only creates new stores, pick a new path")
-    if not dest.parent.is_dir():
+    if isinstance(dest, Path) and not dest.parent.is_dir():
         raise StoreError(f"{dest}: folder {dest.parent} does not exist; create it first")
     if not (src / INFO_FILE).is_file():
         raise StoreError(f"{src / INFO_FILE}: missing; {src} is not a dip-rl export folder")
@@ -294,6 +312,8 @@ def import_export(
     if clip_cap_bytes is None:  # raw bytes bound the compressed size: nothing is evicted
         raw = sum(s.clip.nbytes for _, s in segments if s.clip is not None)
         clip_cap_bytes = max(DEFAULT_CLIP_CAP_BYTES, raw)
+    if isinstance(dest, str):
+        return _import_into_database(dest, segments, pairs, labels, info, clip_cap_bytes)
     tmp = dest.with_name(f".{dest.name}.importing-{os.getpid()}")
     try:
         with PreferenceStore.open(tmp, clip_cap_bytes=clip_cap_bytes) as store:
@@ -306,6 +326,27 @@ def import_export(
         for leftover in (tmp, Path(f"{tmp}-wal"), Path(f"{tmp}-shm")):
             leftover.unlink(missing_ok=True)
     return summary
+
+
+def _import_into_database(
+    url: str,
+    segments: list[tuple[int, SegmentIn]],
+    pairs: list[PairRecord],
+    labels: list[LabelRecord],
+    info: ExportInfo,
+    clip_cap_bytes: int,
+) -> ExportSummary:
+    """Restore validated records into the empty database ``url``; on failure drop the tables
+    this made, leaving the database empty as found."""
+    try:
+        with PreferenceStore.open(url, clip_cap_bytes=clip_cap_bytes) as store:
+            store.restore(segments, pairs, labels)
+            if info.task is not None:
+                store.set_task(info.task)
+            return ExportSummary.of(store_pg.display(url), store.stats())
+    except BaseException:
+        store_pg.drop_store(url)
+        raise
 
 
 def _read_info(path: Path) -> ExportInfo:

@@ -1,19 +1,30 @@
-"""Resume marks, the task record and summaries of the preference store.
+"""Resume marks, restore (import), the task record and summaries of the preference store.
 
 :class:`StoreMeta` is a mixin of :class:`dip_core.store.PreferenceStore`, like
 :class:`~dip_core.store.queue.LabelQueue`: it relies on the store's connection, its
-``_read``/``_write`` transaction helpers and ``_next_id``.
+``_read``/``_write`` transaction helpers, ``_next_id`` and ``_insert_segment_rows``.
 """
 
 from __future__ import annotations
 
-from dip_core.store.reads import load_person_counts, load_stats
-from dip_core.store.records import PersonCounts, StoreError, StoreStats
+import dataclasses
+import time
+from collections.abc import Sequence
+
+from dip_core.store.reads import LABEL_COLUMNS, load_person_counts, load_stats
+from dip_core.store.records import (
+    LabelRecord,
+    PairRecord,
+    PersonCounts,
+    SegmentIn,
+    StoreError,
+    StoreStats,
+)
 from dip_core.task import TASK_META_KEY, TaskSpec
 
 
 class StoreMeta:
-    """Resume, task-record and summary methods of :class:`~dip_core.store.PreferenceStore`."""
+    """Resume, restore, task-record and summary methods of :class:`~dip_core.store.PreferenceStore`."""
 
     # ----------------------------------------------------------------- resume
 
@@ -109,7 +120,7 @@ class StoreMeta:
                 " AND NOT EXISTS (SELECT 1 FROM leases AS le WHERE le.pair_id = p.id)"
             )
             at = (marks["pairs"],)
-            removed = conn.execute(f"SELECT count(*) FROM ({untouched})", at).fetchone()[0]
+            removed = conn.execute(f"SELECT count(*) FROM ({untouched}) AS u", at).fetchone()[0]
             conn.execute(f"DELETE FROM labels WHERE pair_id IN ({untouched})", at)
             conn.execute(f"DELETE FROM pairs WHERE id IN ({untouched})", at)
             orphans = (
@@ -123,6 +134,33 @@ class StoreMeta:
 
         return self._write(txn)
 
+    def restore(
+        self,
+        segments: Sequence[tuple[int, SegmentIn]],
+        pairs: Sequence[PairRecord],
+        labels: Sequence[LabelRecord],
+    ) -> None:
+        """Fill an empty store with records keeping their ids (used by ``import_export``)."""
+
+        def txn() -> None:
+            if self._conn.execute("SELECT count(*) FROM segments").fetchone()[0]:
+                raise StoreError(f"{self._path}: restore needs an empty store")
+            self._insert_segment_rows(segments, time.time())
+            self._conn.executemany(
+                "INSERT INTO pairs (id, left_id, right_id, kind, demo_side, priority, created_at)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?)",
+                [
+                    (p.id, p.left_id, p.right_id, p.kind, p.demo_side, p.priority, p.created_at)
+                    for p in pairs
+                ],
+            )
+            self._conn.executemany(
+                f"INSERT INTO labels ({LABEL_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                [dataclasses.astuple(label)[:10] for label in sorted(labels, key=lambda r: r.id)],
+            )
+
+        self._write(txn)
+
     # ----------------------------------------------------------------- summaries
 
     def stats(self) -> StoreStats:
@@ -134,13 +172,6 @@ class StoreMeta:
         return self._read(lambda: load_person_counts(self._conn, labeler_id))
 
     def integrity_check(self) -> str:
-        """``"ok"``, or the problems reported by sqlite's integrity and foreign-key checks."""
-
-        def check() -> str:
-            problems = [r[0] for r in self._conn.execute("PRAGMA integrity_check")]
-            problems = [p for p in problems if p != "ok"]
-            for table, rowid, parent, _ in self._conn.execute("PRAGMA foreign_key_check"):
-                problems.append(f"{table} row {rowid} refers to a missing {parent} row")
-            return "; ".join(problems) or "ok"
-
-        return self._read(check)
+        """``"ok"``, or the problems reported by sqlite's integrity and foreign-key checks (on
+        PostgreSQL: missing store tables or unvalidated foreign keys)."""
+        return self._read(lambda: "; ".join(self._txns.integrity_problems()) or "ok")

@@ -241,18 +241,19 @@ class LabelQueue:
         def txn() -> int:
             self._check_lease(int(pair_id), labeler_id, require_lease, where)
             supersedes = None if choice == "skip" else self._effective_id(int(pair_id))
-            cursor = self._conn.execute(
-                "INSERT INTO labels (pair_id, kind, choice, source, labeler, shown_at,"
-                " answered_at, supersedes) VALUES (?, 'label', ?, ?, ?, ?, ?, ?)",
+            label_id = self._next_id("labels")
+            self._conn.execute(
+                "INSERT INTO labels (id, pair_id, kind, choice, source, labeler, shown_at,"
+                " answered_at, supersedes) VALUES (?, ?, 'label', ?, ?, ?, ?, ?, ?)",
                 (
-                    *(int(pair_id), choice, source, labeler_id, float(shown_at)),
+                    *(label_id, int(pair_id), choice, source, labeler_id, float(shown_at)),
                     *(time.time() if answered_at is None else float(answered_at), supersedes),
                 ),
             )
             self._conn.execute(
                 "DELETE FROM leases WHERE pair_id = ? AND labeler = ?", (int(pair_id), labeler_id)
             )
-            return int(cursor.lastrowid)
+            return label_id
 
         return self._write(txn)
 
@@ -298,10 +299,11 @@ class LabelQueue:
             ).fetchone()
             if row is None:
                 return None
-            cursor = self._conn.execute(
-                "INSERT INTO labels (pair_id, kind, source, labeler, answered_at, undoes)"
-                " VALUES (?, 'undo', ?, ?, ?, ?)",
-                (row[1], row[2], labeler_id, now, row[0]),
+            undo_id = self._next_id("labels")
+            self._conn.execute(
+                "INSERT INTO labels (id, pair_id, kind, source, labeler, answered_at, undoes)"
+                " VALUES (?, ?, 'undo', ?, ?, ?, ?)",
+                (undo_id, row[1], row[2], labeler_id, now, row[0]),
             )
             self._conn.execute("DELETE FROM leases WHERE labeler = ?", (labeler_id,))
             if not self._answered_by_another(row[1], labeler_id):
@@ -310,6 +312,6 @@ class LabelQueue:
                     " VALUES (?, ?, ?, ?)",
                     (row[1], labeler_id, now, now + lease_seconds),
                 )
-            return int(cursor.lastrowid)
+            return undo_id
 
         return self._write(txn)

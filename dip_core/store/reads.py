@@ -48,11 +48,27 @@ WITH human AS (
     SELECT pair_id, choice FROM (
         SELECT pair_id, choice, ROW_NUMBER() OVER (PARTITION BY pair_id ORDER BY id DESC) AS rank
         FROM live_labels WHERE source = 'human' AND choice != 'skip'
-    ) WHERE rank = 1
+    ) AS ranked WHERE rank = 1
 )
-SELECT count(*), coalesce(sum(human.choice = auto.choice), 0)
+SELECT count(*), coalesce(sum(CASE WHEN human.choice = auto.choice THEN 1 ELSE 0 END), 0)
 FROM human JOIN live_labels AS auto ON auto.pair_id = human.pair_id AND auto.source = 'auto'
 """
+
+
+def shape_text(shape: tuple[int, ...]) -> str:
+    return ",".join(str(int(n)) for n in shape)
+
+
+def decode_array(blob: bytes, dtype: str, shape: str, *, where: str) -> np.ndarray:
+    """Decode a raw-bytes column (read-only array), checking its size against dtype and shape."""
+    dims = tuple(int(n) for n in shape.split(",")) if shape else ()
+    array = np.frombuffer(blob, dtype=np.dtype(dtype))
+    if array.size != int(np.prod(dims)):
+        raise StoreError(
+            f"{where}: blob holds {array.size} values but its shape column says {dims}; the "
+            "store is damaged, restore it from a backup or an export"
+        )
+    return array.reshape(dims)
 
 
 def effective_labels_sql(condition: str = "") -> str:
@@ -64,7 +80,7 @@ def effective_labels_sql(condition: str = "") -> str:
     return (
         f"SELECT {LABEL_COLUMNS} FROM (SELECT {LABEL_COLUMNS}, ROW_NUMBER() OVER (PARTITION BY"
         f" pair_id ORDER BY {PRECEDENCE}) AS rank FROM live_labels WHERE choice != 'skip'"
-        f" {condition}) WHERE rank = 1"
+        f" {condition}) AS ranked WHERE rank = 1"
     )
 
 
@@ -162,7 +178,7 @@ def load_stats(conn: sqlite3.Connection) -> StoreStats:
     def by(sql: str) -> dict[str, int]:
         return dict(conn.execute(sql).fetchall())
 
-    effective = by(f"SELECT source, count(*) FROM ({effective_labels_sql()}) GROUP BY source")
+    effective = by(f"SELECT source, count(*) FROM ({effective_labels_sql()}) AS e GROUP BY source")
     n_pairs = int(one("SELECT count(*) FROM pairs"))
     agree_n, agree_yes = conn.execute(_AGREEMENT_SQL).fetchone()
     last = one("SELECT (SELECT value FROM meta WHERE key = 'last_update')")
@@ -176,7 +192,7 @@ def load_stats(conn: sqlite3.Connection) -> StoreStats:
         undos=int(one("SELECT count(*) FROM labels WHERE kind = 'undo'")),
         effective_by_source=effective,
         unlabelled_pairs=n_pairs - sum(effective.values()),
-        agreement=(agree_yes / agree_n) if agree_n else None,
+        agreement=(int(agree_yes) / agree_n) if agree_n else None,
         agreement_pairs=int(agree_n),
         clips=int(one("SELECT count(*) FROM clips")),
         clip_bytes=int(one("SELECT coalesce(sum(nbytes), 0) FROM clips")),
@@ -185,7 +201,7 @@ def load_stats(conn: sqlite3.Connection) -> StoreStats:
 
 
 _PERSON_SQL = """
-SELECT count(*), sum(choice = 'skip'), avg(answered_at - shown_at)
+SELECT count(*), sum(CASE WHEN choice = 'skip' THEN 1 ELSE 0 END), avg(answered_at - shown_at)
 FROM live_labels
 WHERE labeler = ? AND source = 'human' AND shown_at IS NOT NULL
 """

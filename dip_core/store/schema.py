@@ -308,3 +308,35 @@ def _migrate(conn: sqlite3.Connection, path: Path) -> None:
             "INSERT OR REPLACE INTO meta (key, value) VALUES ('schema_migrated_at', ?)",
             (repr(time.time()),),
         )
+
+
+class SqliteTransactions:
+    """The store's write, read and snapshot transactions on a SQLite connection (the
+    PostgreSQL counterpart is :class:`dip_core.store.pg.PgConnection`)."""
+
+    def __init__(self, conn: sqlite3.Connection, path: Path) -> None:
+        self._conn = conn
+        self._path = path
+
+    def write(self, fn: Callable[[], T]) -> T:
+        """Run ``fn`` in one ``BEGIN IMMEDIATE`` transaction; return after the commit."""
+        return run_with_retry(self._conn, "BEGIN IMMEDIATE", fn, self._path)
+
+    def read(self, fn: Callable[[], T]) -> T:
+        """Run ``fn`` in one read transaction."""
+        return run_with_retry(self._conn, "BEGIN", fn, self._path)
+
+    def begin_snapshot(self) -> None:
+        self._conn.execute("BEGIN")
+        self._conn.execute("SELECT count(*) FROM meta").fetchone()  # start the read now
+
+    def end_snapshot(self) -> None:
+        self._conn.execute("COMMIT")
+
+    def integrity_problems(self) -> list[str]:
+        """What sqlite's integrity and foreign-key checks report."""
+        problems = [r[0] for r in self._conn.execute("PRAGMA integrity_check")]
+        problems = [p for p in problems if p != "ok"]
+        for table, rowid, parent, _ in self._conn.execute("PRAGMA foreign_key_check"):
+            problems.append(f"{table} row {rowid} refers to a missing {parent} row")
+        return problems

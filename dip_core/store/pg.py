@@ -1,0 +1,427 @@
+"""The PostgreSQL backend of the preference store: SQL dialect, connection, schema and migrations.
+
+The store's SQL is written once, for SQLite; :func:`translate` turns each statement into
+PostgreSQL (cached per statement text):
+
+- ``?`` placeholders become ``%s`` and ``:name`` ones ``%(name)s``;
+- ``INSERT OR REPLACE INTO t (k, a, b) VALUES (...)`` becomes an upsert on the first column
+  (``ON CONFLICT (k) DO UPDATE SET a = EXCLUDED.a, b = EXCLUDED.b``): every table the store
+  upserts into (``meta``, ``invites``) has its key first;
+- ``INSERT OR IGNORE`` becomes ``ON CONFLICT DO NOTHING``;
+- a JSON list of ids, ``SELECT value FROM json_each(?)``, is read with
+  ``json_array_elements_text``; ``CAST(... AS INTEGER)`` becomes ``BIGINT``.
+
+Transactions: SQLite serialises writers with ``BEGIN IMMEDIATE``; here every write transaction
+takes one transaction-scoped advisory lock per database (``pg_advisory_xact_lock``) first, so
+writers still run one at a time and the store's read-then-write steps (next ids that are never
+reused, a label's ``supersedes``, the queue's rule of who may lease a pair) behave exactly as on
+SQLite. Write transactions are a few milliseconds; reads take no lock (``REPEATABLE READ READ
+ONLY``, one snapshot per read). A commit returns after the server committed it
+(``synchronous_commit`` on), so an acknowledged label survives a killed client.
+
+The schema version and the store's mark live in ``meta`` (``schema_version``,
+``application_id``), the counterparts of SQLite's ``PRAGMA user_version`` and
+``application_id``; ``MIGRATIONS[v]`` here mirrors :data:`dip_core.store.schema.MIGRATIONS`.
+
+psycopg (3) is imported only when a ``postgresql://`` URL is opened: ``pip install
+'dip-rl[postgresql]'``.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import re
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar
+from urllib.parse import urlsplit
+
+from dip_core.store.records import StoreError
+from dip_core.store.schema import APPLICATION_ID, RETRY_DEADLINE_S
+
+logger = logging.getLogger(__name__)
+T = TypeVar("T")
+
+URL_SCHEMES = ("postgresql", "postgres")
+INSTALL_HINT = "pip install 'dip-rl[postgresql]'"
+
+_SCHEMA_V1 = """
+CREATE TABLE meta (
+    key   TEXT PRIMARY KEY,
+    value TEXT NOT NULL
+);
+CREATE TABLE segments (
+    id          BIGINT PRIMARY KEY,
+    source      TEXT   NOT NULL CHECK (source IN ('demo', 'agent')),
+    episode     TEXT   NOT NULL,
+    start       BIGINT NOT NULL,
+    length      BIGINT NOT NULL CHECK (length > 0),
+    emb         BYTEA  NOT NULL,
+    emb_dtype   TEXT   NOT NULL,
+    emb_shape   TEXT   NOT NULL,
+    act         BYTEA  NOT NULL,
+    act_dtype   TEXT   NOT NULL,
+    act_shape   TEXT   NOT NULL,
+    task_return DOUBLE PRECISION,
+    created_at  DOUBLE PRECISION NOT NULL
+);
+ALTER TABLE segments ALTER COLUMN emb SET STORAGE EXTERNAL;
+ALTER TABLE segments ALTER COLUMN act SET STORAGE EXTERNAL;
+CREATE TABLE clips (
+    segment_id BIGINT PRIMARY KEY REFERENCES segments(id),
+    codec      TEXT   NOT NULL CHECK (codec IN ('zlib')),
+    dtype      TEXT   NOT NULL,
+    shape      TEXT   NOT NULL,
+    data       BYTEA  NOT NULL,
+    nbytes     BIGINT NOT NULL
+);
+ALTER TABLE clips ALTER COLUMN data SET STORAGE EXTERNAL;
+CREATE TABLE pairs (
+    id         BIGINT PRIMARY KEY,
+    left_id    BIGINT NOT NULL REFERENCES segments(id),
+    right_id   BIGINT NOT NULL REFERENCES segments(id),
+    kind       TEXT   NOT NULL CHECK (kind IN ('auto', 'query', 'added')),
+    demo_side  TEXT   CHECK (demo_side IN ('left', 'right')),
+    priority   DOUBLE PRECISION NOT NULL DEFAULT 0.0,
+    created_at DOUBLE PRECISION NOT NULL
+);
+CREATE INDEX pairs_by_priority ON pairs (priority DESC, id);
+CREATE INDEX pairs_by_left ON pairs (left_id);
+CREATE INDEX pairs_by_right ON pairs (right_id);
+CREATE TABLE labels (
+    id          BIGINT PRIMARY KEY,
+    pair_id     BIGINT NOT NULL REFERENCES pairs(id),
+    kind        TEXT   NOT NULL CHECK (kind IN ('label', 'undo')),
+    choice      TEXT   CHECK (choice IN ('left', 'right', 'equal', 'skip')),
+    source      TEXT   NOT NULL CHECK (source IN ('auto', 'human', 'teacher')),
+    labeler     TEXT   NOT NULL,
+    shown_at    DOUBLE PRECISION,
+    answered_at DOUBLE PRECISION NOT NULL,
+    supersedes  BIGINT REFERENCES labels(id),
+    undoes      BIGINT REFERENCES labels(id),
+    CHECK ((kind = 'label' AND choice IS NOT NULL AND undoes IS NULL)
+        OR (kind = 'undo' AND choice IS NULL AND undoes IS NOT NULL))
+);
+CREATE INDEX labels_by_pair ON labels (pair_id, source);
+CREATE INDEX labels_by_labeler ON labels (labeler, id);
+CREATE UNIQUE INDEX labels_by_undoes ON labels (undoes) WHERE undoes IS NOT NULL;
+CREATE TABLE leases (
+    pair_id    BIGINT PRIMARY KEY REFERENCES pairs(id),
+    labeler    TEXT   NOT NULL UNIQUE,
+    leased_at  DOUBLE PRECISION NOT NULL,
+    expires_at DOUBLE PRECISION NOT NULL
+);
+CREATE VIEW live_labels AS
+    SELECT l.* FROM labels AS l
+    WHERE l.kind = 'label'
+      AND NOT EXISTS (SELECT 1 FROM labels AS u WHERE u.undoes = l.id);
+CREATE VIEW effective_labels AS
+    SELECT * FROM (
+        SELECT live_labels.*, ROW_NUMBER() OVER (
+            PARTITION BY pair_id
+            ORDER BY CASE source WHEN 'human' THEN 0 WHEN 'teacher' THEN 1 ELSE 2 END, id DESC
+        ) AS rank
+        FROM live_labels WHERE choice != 'skip'
+    ) AS ranked WHERE rank = 1;
+"""
+
+
+def _migrate_to_v1(conn: PgConnection) -> None:
+    for statement in _SCHEMA_V1.split(";\n"):
+        if statement.strip():
+            conn.execute(statement)
+
+
+def _migrate_to_v2(conn: PgConnection) -> None:
+    conn.execute(
+        "CREATE TABLE invites ("
+        " name         TEXT PRIMARY KEY,"
+        " token_sha256 TEXT NOT NULL UNIQUE,"
+        " created_at   DOUBLE PRECISION NOT NULL,"
+        " revoked_at   DOUBLE PRECISION)"
+    )
+
+
+MIGRATIONS: dict[int, Callable[[PgConnection], None]] = {1: _migrate_to_v1, 2: _migrate_to_v2}
+"""PostgreSQL's ``MIGRATIONS[v]``: the same versions as SQLite's, in PostgreSQL's types."""
+STORE_TABLES = ("meta", "segments", "clips", "pairs", "labels", "leases", "invites")
+
+
+def schema_version() -> int:
+    """The schema version this code writes."""
+    return max(MIGRATIONS)
+
+
+# ----------------------------------------------------------------------------- locations
+
+
+def is_url(location: object) -> bool:
+    """Whether ``location`` names a PostgreSQL database (``postgresql://...``)."""
+    return isinstance(location, str) and location.split("://", 1)[0] in URL_SCHEMES
+
+
+def parse_location(text: str) -> str | Path:
+    """A ``--store`` value: a ``postgresql://`` URL (kept as text) or a SQLite file path."""
+    if "://" in text and not is_url(text):
+        raise StoreError(
+            f"{text}: --store takes a SQLite file path or a postgresql:// URL "
+            "(postgresql://USER:PASSWORD@HOST:PORT/DATABASE), not a "
+            f"{text.split('://', 1)[0]!r} URL"
+        )
+    return text if is_url(text) else Path(text)
+
+
+def display(url: str) -> str:
+    """The URL without its password, for messages."""
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    netloc = parts.netloc.replace(f":{parts.password}@", ":***@", 1)
+    return parts._replace(netloc=netloc).geturl()
+
+
+def database_name(url: str) -> str:
+    """The database a URL names."""
+    return urlsplit(url).path.lstrip("/") or "(default)"
+
+
+# ----------------------------------------------------------------------------- dialect
+
+_UPSERT = re.compile(r"INSERT OR REPLACE INTO (\w+) \(([^)]*)\) VALUES \(([^)]*)\)")
+_NAMED = re.compile(r"(?<![:\w]):([A-Za-z_]\w*)")
+
+
+def _upsert(match: re.Match) -> str:
+    table, cols, values = match.groups()
+    names = [c.strip() for c in cols.split(",")]
+    sets = ", ".join(f"{c} = EXCLUDED.{c}" for c in names[1:])
+    return (
+        f"INSERT INTO {table} ({cols}) VALUES ({values})"
+        f" ON CONFLICT ({names[0]}) DO UPDATE SET {sets}"
+    )
+
+
+@functools.lru_cache(maxsize=512)
+def translate(sql: str) -> str:
+    """The PostgreSQL form of one of the store's SQLite statements (see module docstring)."""
+    out = sql.replace(
+        "SELECT value FROM json_each(?)",
+        "SELECT CAST(value AS BIGINT) FROM json_array_elements_text(CAST(? AS json)) AS value",
+    )
+    out = out.replace("AS INTEGER)", "AS BIGINT)")
+    out = _UPSERT.sub(_upsert, out)
+    if "INSERT OR IGNORE INTO" in out:
+        out = out.replace("INSERT OR IGNORE INTO", "INSERT INTO") + " ON CONFLICT DO NOTHING"
+    out = out.replace("%", "%%").replace("?", "%s")
+    return _NAMED.sub(r"%(\1)s", out)
+
+
+def _psycopg():
+    try:
+        import psycopg
+    except ImportError as exc:
+        raise StoreError(
+            f"a postgresql:// store needs psycopg 3, which is not installed: {INSTALL_HINT}"
+        ) from exc
+    return psycopg
+
+
+class PgConnection:
+    """A psycopg connection speaking the store's SQLite-flavoured SQL (via :func:`translate`),
+    with the store's write, read and snapshot transactions."""
+
+    def __init__(self, raw: Any, where: str) -> None:
+        self._raw = raw
+        self._where = where
+        self._errors = _psycopg().errors
+
+    def execute(self, sql: str, params: Any = None):
+        cursor = self._raw.cursor()
+        cursor.execute(translate(sql), params if params else None)
+        return cursor
+
+    def executemany(self, sql: str, rows: Any):
+        cursor = self._raw.cursor()
+        rows = list(rows)
+        if rows:
+            cursor.executemany(translate(sql), rows)
+        return cursor
+
+    def close(self) -> None:
+        self._raw.close()
+
+    def _transaction(self, begin: str, fn: Callable[[], T], lock: bool) -> T:
+        try:
+            self._raw.execute(begin)
+            try:
+                if lock:
+                    self._raw.execute("SELECT pg_advisory_xact_lock(%s)", (APPLICATION_ID,))
+                result = fn()
+                self._raw.execute("COMMIT")
+                return result
+            except BaseException:
+                if not self._raw.closed:
+                    self._raw.execute("ROLLBACK")
+                raise
+        except self._errors.LockNotAvailable as exc:
+            raise StoreError(
+                f"{self._where}: the store stayed locked for {RETRY_DEADLINE_S:.0f} s; another "
+                "process holds a write transaction open. Stop it, or retry later."
+            ) from exc
+        except _psycopg().OperationalError as exc:
+            raise StoreError(
+                f"{self._where}: lost the connection to the PostgreSQL server ({_first_line(exc)});"
+                " check that the server runs and is reachable, then open the store again"
+            ) from exc
+
+    def write(self, fn: Callable[[], T]) -> T:
+        """Run ``fn`` in one write transaction (writers run one at a time); return after the
+        commit."""
+        return self._transaction("BEGIN", fn, lock=True)
+
+    def read(self, fn: Callable[[], T]) -> T:
+        """Run ``fn`` in one read-only snapshot."""
+        return self._transaction("BEGIN ISOLATION LEVEL REPEATABLE READ READ ONLY", fn, False)
+
+    def begin_snapshot(self) -> None:
+        self._raw.execute("BEGIN ISOLATION LEVEL REPEATABLE READ READ ONLY")
+        self._raw.execute("SELECT count(*) FROM meta").fetchone()  # take the snapshot now
+
+    def end_snapshot(self) -> None:
+        self._raw.execute("COMMIT")
+
+    def integrity_problems(self) -> list[str]:
+        """Missing store tables and foreign keys PostgreSQL has not validated (the server
+        itself keeps pages and constraints sound)."""
+        have = set(_tables(self._raw))
+        problems = [f"table {t!r} is missing" for t in STORE_TABLES if t not in have]
+        rows = self._raw.execute(
+            "SELECT conname FROM pg_constraint WHERE contype = 'f' AND NOT convalidated"
+            " AND connamespace = current_schema()::regnamespace"
+        ).fetchall()
+        problems.extend(f"foreign key {r[0]!r} is not validated" for r in rows)
+        return problems
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+
+
+def _tables(raw: Any) -> list[str]:
+    rows = raw.execute(
+        "SELECT table_name FROM information_schema.tables WHERE table_schema = current_schema()"
+        " ORDER BY table_name"
+    ).fetchall()
+    return [r[0] for r in rows]
+
+
+def _inspect(raw: Any, where: str) -> int:
+    """The store's schema version in this database (0: no tables at all)."""
+    tables = _tables(raw)
+    if not tables:
+        return 0
+    marks: dict[str, str] = {}
+    if "meta" in tables:
+        rows = raw.execute(
+            "SELECT key, value FROM meta WHERE key IN ('application_id', 'schema_version')"
+        ).fetchall()
+        marks = dict(rows)
+    if marks.get("application_id") != str(APPLICATION_ID):
+        raise StoreError(
+            f"{where}: the database holds other tables ({', '.join(tables[:5])}), not a dip-rl "
+            "preference store; use an empty database (createdb NAME) or another URL"
+        )
+    version = int(marks.get("schema_version", "0"))
+    if version > schema_version():
+        raise StoreError(
+            f"{where}: schema version {version} was written by a newer dip-rl (this one reads up "
+            f"to {schema_version()}); upgrade dip-rl to open it. The database was left unchanged."
+        )
+    return version
+
+
+def connect(url: str) -> Any:
+    """A psycopg connection (autocommit: the store issues its own BEGIN/COMMIT)."""
+    psycopg = _psycopg()
+    where = display(url)
+    try:
+        raw = psycopg.connect(url, autocommit=True, connect_timeout=10)
+    except psycopg.ProgrammingError as exc:
+        raise StoreError(
+            f"{where}: not a valid PostgreSQL URL ({_first_line(exc)}); write it as "
+            "postgresql://USER:PASSWORD@HOST:PORT/DATABASE"
+        ) from exc
+    except psycopg.OperationalError as exc:
+        text = _first_line(exc)
+        if "does not exist" in text and "database" in text:
+            raise StoreError(
+                f"{where}: database {database_name(url)!r} does not exist; create it first "
+                f"(createdb {database_name(url)}, or CREATE DATABASE in psql)"
+            ) from exc
+        raise StoreError(
+            f"{where}: cannot connect to the PostgreSQL server ({text}); check the host, port, "
+            "user and password in the URL, and that the server runs"
+        ) from exc
+    raw.execute(f"SET lock_timeout = '{int(RETRY_DEADLINE_S)}s'")
+    return raw
+
+
+def open_database(url: str, *, create: bool = True) -> PgConnection:
+    """Open (creating or migrating as needed) the store in the database ``url`` names.
+
+    A new store is made only in a database with no tables and only with ``create``; a database
+    holding other tables, or a store from a newer dip-rl, is refused and left unchanged.
+    """
+    where = display(url)
+    raw = connect(url)
+    conn = PgConnection(raw, where)
+    try:
+        version = _inspect(raw, where)
+        if version == 0 and not create:
+            raise StoreError(
+                f"{where}: no preference store in this database; a training run creates one "
+                "(dip-rl train --store URL), or load an export into it (dip-rl import DIR URL)"
+            )
+        if version < schema_version():
+            conn.write(lambda: _migrate(conn, raw, where))
+    except BaseException:
+        raw.close()
+        raise
+    return conn
+
+
+def _migrate(conn: PgConnection, raw: Any, where: str) -> None:
+    version = _inspect(raw, where)  # inside the write lock: another process may have migrated
+    target = schema_version()
+    for step in range(version + 1, target + 1):
+        if version > 0:
+            logger.info("%s: migrating preference store to schema %d", where, step)
+        MIGRATIONS[step](conn)
+    if version < target:
+        for key, value in (
+            ("application_id", str(APPLICATION_ID)),
+            ("schema_version", str(target)),
+            ("schema_migrated_at", repr(time.time())),
+        ):
+            conn.execute("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", (key, value))
+
+
+def drop_store(url: str) -> None:
+    """Drop the store's tables from the database (what a failed import made, nothing else)."""
+    raw = connect(url)
+    try:
+        raw.execute("DROP VIEW IF EXISTS effective_labels, live_labels")
+        raw.execute(f"DROP TABLE IF EXISTS {', '.join(STORE_TABLES)} CASCADE")
+    finally:
+        raw.close()
+
+
+def database_is_empty(url: str) -> bool:
+    """Whether the database holds no tables (where ``dip-rl import`` may create a store)."""
+    raw = connect(url)
+    try:
+        return not _tables(raw)
+    finally:
+        raw.close()

@@ -1,0 +1,272 @@
+"""What only the PostgreSQL store has: URLs, databases that are missing, foreign or newer,
+migrations in PostgreSQL's types, the SQL dialect, and many labeller processes at once.
+
+The rules every backend shares are tested on both in test_store.py, test_store_export.py and
+test_store_properties.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import psycopg
+import pytest
+from conftest import new_database, raw_sql
+from test_store import _CRASH_CHILD, _LABELER, _WRITER, _check_shared_store, _child_env, seg
+
+import dip_core.store.pg as store_pg
+import dip_core.store.schema as store_schema
+from dip_core.cli.store import store_location
+from dip_core.store import PreferenceStore, StoreError
+from dip_core.store.export import export_store, import_export
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def db(pg_cluster):
+    """A new empty database's URL, dropped after the test."""
+    url = new_database(pg_cluster, "pg")
+    yield url
+    pg_cluster.drop_database(url.rsplit("/", 1)[1])
+
+
+def _tables(url: str) -> list[tuple]:
+    return raw_sql(
+        url,
+        "SELECT table_name FROM information_schema.tables WHERE table_schema = 'public'"
+        " ORDER BY table_name",
+    )
+
+
+def test_both_backends_write_the_same_schema_versions():
+    assert sorted(store_pg.MIGRATIONS) == sorted(store_schema.MIGRATIONS)
+    assert store_pg.schema_version() == store_schema.schema_version()
+
+
+@pytest.mark.parametrize(
+    ("sql", "want"),
+    [
+        ("SELECT id FROM t WHERE a = ? AND b = ?", "SELECT id FROM t WHERE a = %s AND b = %s"),
+        ("SELECT 1 WHERE x = :me AND y != :me", "SELECT 1 WHERE x = %(me)s AND y != %(me)s"),
+        (
+            "INSERT OR REPLACE INTO meta (key, value) VALUES ('last_update', ?)",
+            "INSERT INTO meta (key, value) VALUES ('last_update', %s)"
+            " ON CONFLICT (key) DO UPDATE SET value = EXCLUDED.value",
+        ),
+        (
+            "INSERT OR IGNORE INTO leases (pair_id, labeler) VALUES (?, ?)",
+            "INSERT INTO leases (pair_id, labeler) VALUES (%s, %s) ON CONFLICT DO NOTHING",
+        ),
+        (
+            "SELECT id FROM pairs WHERE id IN (SELECT value FROM json_each(?))",
+            "SELECT id FROM pairs WHERE id IN (SELECT CAST(value AS BIGINT) FROM"
+            " json_array_elements_text(CAST(%s AS json)) AS value)",
+        ),
+        ("SELECT CAST(value AS INTEGER) FROM meta", "SELECT CAST(value AS BIGINT) FROM meta"),
+    ],
+)
+def test_the_dialect_translates_the_stores_sql(sql, want):
+    assert store_pg.translate(sql) == want
+
+
+def test_store_arguments_take_paths_and_postgresql_urls_only():
+    assert store_location("runs/a/store.sqlite") == Path("runs/a/store.sqlite")
+    url = "postgresql://ann:secret@db.example:5432/prefs"
+    assert store_location(url) == url
+    assert store_pg.display(url) == "postgresql://ann:***@db.example:5432/prefs"
+    with pytest.raises(argparse.ArgumentTypeError, match="a SQLite file path or a postgresql://"):
+        store_location("mysql://db.example/prefs")
+    with pytest.raises(StoreError, match="not a 'sqlite' URL"):
+        PreferenceStore.open("sqlite://x.db")
+
+
+def test_a_new_database_becomes_a_store_and_refuses_what_it_should(db, pg_cluster, rng):
+    with pytest.raises(StoreError, match="no preference store in this database; a training run"):
+        PreferenceStore.open(db, create=False)
+    assert _tables(db) == []  # refused and left empty
+    with PreferenceStore.open(db) as st:
+        assert st.backend == "postgresql" and st.path == db
+        st.add_auto_pairs([seg(rng, "demo")], [seg(rng)])
+    with PreferenceStore.open(db, create=False) as st:
+        assert st.stats().pairs == 1 and st.integrity_check() == "ok"
+    missing = pg_cluster.url("no_such_db")
+    with pytest.raises(StoreError, match=r"database 'no_such_db' does not exist; create it first"):
+        PreferenceStore.open(missing)
+    closed = f"postgresql://postgres@127.0.0.1:{pg_cluster.port + 1}/x"
+    with pytest.raises(StoreError, match="cannot connect to the PostgreSQL server"):
+        PreferenceStore.open(closed)
+
+
+def test_a_foreign_database_and_a_newer_schema_are_refused_unchanged(db):
+    with psycopg.connect(db, autocommit=True) as conn:
+        conn.execute("CREATE TABLE orders (id INT)")
+    with pytest.raises(StoreError, match=r"holds other tables \(orders\), not a dip-rl"):
+        PreferenceStore.open(db)
+    assert _tables(db) == [("orders",)]
+    with psycopg.connect(db, autocommit=True) as conn:
+        conn.execute("DROP TABLE orders")
+    PreferenceStore.open(db).close()
+    with psycopg.connect(db, autocommit=True) as conn:
+        conn.execute("UPDATE meta SET value = '99' WHERE key = 'schema_version'")
+    with pytest.raises(StoreError, match="schema version 99 was written by a newer dip-rl"):
+        PreferenceStore.open(db)
+    assert raw_sql(db, "SELECT value FROM meta WHERE key = 'schema_version'") == [("99",)]
+
+
+def test_a_schema_1_database_is_migrated_and_a_failed_migration_changes_nothing(
+    db, rng, monkeypatch
+):
+    raw = store_pg.connect(db)
+    conn = store_pg.PgConnection(raw, db)
+    store_pg.MIGRATIONS[1](conn)
+    for key, value in (("application_id", store_schema.APPLICATION_ID), ("schema_version", 1)):
+        conn.execute("INSERT INTO meta (key, value) VALUES (?, ?)", (key, str(value)))
+    raw.close()
+    now = store_pg.schema_version()
+
+    def broken(conn) -> None:
+        conn.execute("ALTER TABLE pairs ADD COLUMN other TEXT")
+        raise RuntimeError("migration bug")
+
+    monkeypatch.setitem(store_pg.MIGRATIONS, now + 1, broken)
+    with pytest.raises(RuntimeError, match="migration bug"):
+        PreferenceStore.open(db)  # 1 -> 2 -> broken 3, in one transaction: nothing stays
+    assert ("invites",) not in _tables(db)
+    assert raw_sql(db, "SELECT value FROM meta WHERE key = 'schema_version'") == [("1",)]
+    monkeypatch.setitem(
+        store_pg.MIGRATIONS, now + 1, lambda c: c.execute("ALTER TABLE pairs ADD COLUMN note TEXT")
+    )
+    with PreferenceStore.open(db) as st:
+        assert st.invitee(st.invite("carol")) == "carol"
+    assert raw_sql(db, "SELECT value FROM meta WHERE key = 'schema_version'") == [(str(now + 1),)]
+    columns = "SELECT column_name FROM information_schema.columns WHERE table_name = 'pairs'"
+    assert ("note",) in raw_sql(db, columns)
+
+
+def test_without_psycopg_a_url_names_the_fix(db, monkeypatch):
+    monkeypatch.setitem(sys.modules, "psycopg", None)  # what an install without it sees
+    with pytest.raises(StoreError, match=r"needs psycopg 3.*pip install 'dip-rl\[postgresql\]'"):
+        PreferenceStore.open(db)
+
+
+def test_importing_dip_core_needs_no_psycopg():
+    code = (
+        "import sys; sys.modules['psycopg'] = None\n"
+        "import dip_core.store, dip_core.store.export, dip_core.cli.store, labeler.server\n"
+        "print('ok')"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=_child_env()
+    )
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr
+
+
+def test_sqlite_to_postgresql_and_back_exports_identically(tmp_path, db, pg_cluster):
+    from test_store_export import fill_store
+
+    sqlite_path = tmp_path / "run.db"
+    fill_store(sqlite_path)
+    export_store(sqlite_path, tmp_path / "a")
+    import_export(tmp_path / "a", db)
+    export_store(db, tmp_path / "b")
+    back = tmp_path / "back.db"
+    import_export(tmp_path / "b", back)
+    export_store(back, tmp_path / "c")
+    for name in ("pairs.jsonl", "segments/segments.jsonl", "segments/embeddings.npy"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+        assert (tmp_path / "b" / name).read_bytes() == (tmp_path / "c" / name).read_bytes()
+    clips = sorted(p.name for p in (tmp_path / "a" / "clips").iterdir())
+    assert clips and clips == sorted(p.name for p in (tmp_path / "b" / "clips").iterdir())
+    info = json.loads((tmp_path / "b" / "info.json").read_text())
+    assert info["source_store"] == db
+    with pytest.raises(StoreError, match="already holds tables; import only creates new stores"):
+        import_export(tmp_path / "a", db)
+
+
+# ----------------------------------------------------------------------------- processes
+
+
+def _run_many(tmp_path: Path, url: str, labelers: list[str], seconds: float) -> dict:
+    for name, text in (("writer.py", _WRITER), ("labeler.py", _LABELER)):
+        (tmp_path / name).write_text(text)
+    roles = [("writer", "writer.py")] + [(who, "labeler.py") for who in labelers]
+    procs = {
+        who: subprocess.Popen(
+            [sys.executable, str(tmp_path / script), url, str(seconds), who],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=_child_env(),
+        )
+        for who, script in roles
+    }
+    out = {}
+    for who, proc in procs.items():
+        stdout, stderr = proc.communicate(timeout=120 + seconds)
+        assert proc.returncode == 0, f"{who} failed: {stderr}"
+        out[who] = json.loads(stdout)
+    return out
+
+
+def test_a_writer_and_four_labellers_lose_and_double_nothing(tmp_path, db):
+    PreferenceStore.open(db).close()
+    labelers = ["ann", "ben", "cat", "dan"]
+    out = _run_many(tmp_path, db, labelers, seconds=4.0)
+    _check_shared_store(db, out, labelers)
+    assert all(any("label" in ev for ev in out[who]) for who in labelers)
+
+
+def test_a_labeller_killed_mid_answer_loses_no_acknowledged_label(tmp_path, db):
+    """SIGKILL while other labellers keep answering: every id the killed one printed is there."""
+    (tmp_path / "child.py").write_text(_CRASH_CHILD)
+    (tmp_path / "labeler.py").write_text(_LABELER)
+    PreferenceStore.open(db).close()
+    child = subprocess.Popen(
+        [sys.executable, str(tmp_path / "child.py"), db],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=_child_env(),
+    )
+    other = subprocess.Popen(
+        [sys.executable, str(tmp_path / "labeler.py"), db, "3", "eve"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=_child_env(),
+    )
+    acked: list[list[str]] = []
+    deadline = time.monotonic() + 120
+    while sum(a[0] == "L" for a in acked) < 40 and time.monotonic() < deadline:
+        line = child.stdout.readline()
+        if not line:
+            break
+        acked.append(line.split())
+    os.kill(child.pid, signal.SIGKILL)
+    rest, _ = child.communicate(timeout=10)
+    acked += [line.split() for line in rest.splitlines() if line.strip()]
+    stdout, stderr = other.communicate(timeout=60)
+    assert child.returncode == -signal.SIGKILL and other.returncode == 0, stderr
+    labels = {int(a[1]): int(a[2]) for a in acked if a[0] == "L"}
+    assert len(labels) >= 40
+    with PreferenceStore.open(db) as st:
+        assert st.integrity_check() == "ok"
+        for label_id, pair_id in labels.items():
+            hist = {h.id: h for h in st.history(pair_id)}
+            assert hist[label_id].labeler == "crash" and hist[label_id].choice == "right"
+        eve = [ev for ev in json.loads(stdout) if "label" in ev]
+        rows = {h.id: h for hist in st.histories().values() for h in hist}
+        assert all(rows[ev["label"]].labeler == "eve" for ev in eve)
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(0)
