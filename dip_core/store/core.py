@@ -419,8 +419,11 @@ class PreferenceStore(LabelQueue, StoreMeta, StoreInvites):
             first_label = self._next_id("labels")
             self._conn.executemany(
                 "INSERT INTO labels (id, pair_id, kind, choice, source, labeler, answered_at)"
-                " VALUES (?, ?, 'label', ?, 'auto', 'auto', ?)",
-                [(first_label + i, pid, choices[i], now) for i, pid in enumerate(ids)],
+                " VALUES (?, ?, ?, ?, ?, ?, ?)",
+                [
+                    (first_label + i, pid, "label", choices[i], "auto", "auto", now)
+                    for i, pid in enumerate(ids)
+                ],
             )
         return ids
 

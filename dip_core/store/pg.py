@@ -69,6 +69,7 @@ CREATE TABLE segments (
 );
 ALTER TABLE segments ALTER COLUMN emb SET STORAGE EXTERNAL;
 ALTER TABLE segments ALTER COLUMN act SET STORAGE EXTERNAL;
+ALTER TABLE segments SET (toast_tuple_target = 8160);
 CREATE TABLE clips (
     segment_id BIGINT PRIMARY KEY REFERENCES segments(id),
     codec      TEXT   NOT NULL CHECK (codec IN ('zlib')),
@@ -189,6 +190,9 @@ def database_name(url: str) -> str:
 
 # ----------------------------------------------------------------------------- dialect
 
+_PLAIN_INSERT = re.compile(r"INSERT INTO (\w+) \(([\w, ]+)\) VALUES \(\?(?:, \?)*\)")
+COPY_MIN_ROWS = 20
+"""Bulk inserts of at least this many rows go through COPY."""
 _UPSERT = re.compile(r"INSERT OR REPLACE INTO (\w+) \(([^)]*)\) VALUES \(([^)]*)\)")
 _NAMED = re.compile(r"(?<![:\w]):([A-Za-z_]\w*)")
 
@@ -236,21 +240,46 @@ class PgConnection:
         self._raw = raw
         self._where = where
         self._errors = _psycopg().errors
+        self._types: dict[str, dict[str, str]] = {}
 
     def execute(self, sql: str, params: Any = None):
         cursor = self._raw.cursor()
-        cursor.execute(translate(sql), params if params else None)
+        if params:
+            cursor.execute(translate(sql), params)
+        else:  # sent as is: no placeholders, and a literal % stays one
+            cursor.execute(translate(sql).replace("%%", "%"))
         return cursor
 
     def executemany(self, sql: str, rows: Any):
+        """``executemany``; a plain ``INSERT INTO t (cols) VALUES (?, ...)`` of many rows is
+        sent with ``COPY`` instead (binary: the same rows and constraints, several times faster)."""
         cursor = self._raw.cursor()
         rows = list(rows)
-        if rows:
+        plain = _PLAIN_INSERT.fullmatch(sql)
+        if plain is not None and len(rows) >= COPY_MIN_ROWS:
+            table, columns = plain[1], [c.strip() for c in plain[2].split(",")]
+            types = self._column_types(table)
+            with cursor.copy(f"COPY {table} ({plain[2]}) FROM STDIN (FORMAT BINARY)") as copy:
+                copy.set_types([types[c] for c in columns])
+                for row in rows:
+                    copy.write_row(row)
+        elif rows:
             cursor.executemany(translate(sql), rows)
         return cursor
 
     def close(self) -> None:
         self._raw.close()
+
+    def _column_types(self, table: str) -> dict[str, str]:
+        """Column name -> PostgreSQL type name of one of the store's tables (read once)."""
+        if table not in self._types:
+            rows = self._raw.execute(
+                "SELECT column_name, udt_name FROM information_schema.columns"
+                " WHERE table_schema = current_schema() AND table_name = %s",
+                (table,),
+            ).fetchall()
+            self._types[table] = dict(rows)
+        return self._types[table]
 
     def _transaction(self, begin: str, fn: Callable[[], T], lock: bool) -> T:
         try:
