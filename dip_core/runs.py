@@ -6,7 +6,9 @@ Layout::
     <run>/metrics.jsonl        one JSON object per line, namespaced keys (episode/, losses/, ...)
     <run>/tensorboard/         the same scalars as TensorBoard event files (only when the
                                optional ``tensorboard`` package is installed)
-    <run>/store.sqlite         the preference store (DIP-RL)
+    <run>/store.sqlite         the preference store (DIP-RL), unless the run was given a
+                               PostgreSQL store (``--store postgresql://...``), whose URL
+    <run>/store.url            (without its password) is kept here for --resume
     <run>/checkpoints/latest.json   -> the newest complete checkpoint folder
     <run>/checkpoints/step_<N>/     agent.pt, reward.pt, replay.npz, state.json
     <run>/summary.json         final figures, written at the end
@@ -31,6 +33,8 @@ from dip_core.demos import write_atomic
 
 if TYPE_CHECKING:
     from tensorboard.summary.writer.event_file_writer import EventFileWriter
+
+    from dip_core.store import PreferenceStore
 
 logger = logging.getLogger(__name__)
 
@@ -208,8 +212,10 @@ def _tb_scalar(value: Any) -> float | None:
 class RunDir:
     """Paths of one run folder."""
 
-    def __init__(self, root: str | Path) -> None:
+    def __init__(self, root: str | Path, *, store: str | Path | None = None) -> None:
         self.root = Path(root)
+        self._store = store
+        """The store the run was given (``--store``), if any."""
 
     @property
     def metrics(self) -> Path:
@@ -218,6 +224,31 @@ class RunDir:
     @property
     def store(self) -> Path:
         return self.root / "store.sqlite"
+
+    @property
+    def store_url(self) -> Path:
+        """Where a run on a PostgreSQL store keeps its URL (without the password)."""
+        return self.root / "store.url"
+
+    def store_location(self) -> Path | str:
+        """The run's store: the one it was given, else the URL in ``store.url`` if the run has
+        one, else ``store.sqlite``."""
+        if self._store is not None:
+            return self._store
+        if self.store_url.is_file():
+            return self.store_url.read_text().strip()
+        return self.store
+
+    def open_store(self, *, clip_cap_bytes: int) -> PreferenceStore:
+        """Open (creating) the run's store; a PostgreSQL store's URL (without its password) is
+        kept in ``store.url`` for a resume."""
+        from dip_core.store import PreferenceStore
+
+        store = PreferenceStore.open(self.store_location(), clip_cap_bytes=clip_cap_bytes)
+        if store.backend == "postgresql":
+            self.root.mkdir(parents=True, exist_ok=True)
+            self.store_url.write_text(f"{store.path}\n")
+        return store
 
     @property
     def checkpoints(self) -> Path:

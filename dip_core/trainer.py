@@ -45,7 +45,7 @@ from dip_core.reward_model import RewardModel
 from dip_core.runs import MetricsLog, RunDir
 from dip_core.sac import DiscreteSAC
 from dip_core.step_encoder import run_encoder
-from dip_core.store import PreferenceStore, Segment
+from dip_core.store import Segment
 from dip_core.task import TaskSpec
 from dip_core.teacher import SimulatedTeacher
 from dip_core.vector import BatchStep, EnvBatch
@@ -149,9 +149,9 @@ def round_offset(rounds_done: int, every: int, growth: float) -> int:
 class Trainer:
     """One run of one method. ``Trainer(cfg, run_dir).train()``; ``resume=True`` continues."""
 
-    def __init__(self, cfg: TrainConfig, run_dir: str | Path, *, progress: bool = True) -> None:
+    def __init__(self, cfg: TrainConfig, run_dir: str | Path, *, progress=True, store=None) -> None:
         self.cfg = cfg
-        self.run = RunDir(run_dir)
+        self.run = RunDir(run_dir, store=store)  # store: a postgresql:// URL, or the run's file
         self.progress = progress
         torch.set_num_threads(cfg.threads)
         self.rng = np.random.default_rng(cfg.seed)
@@ -218,9 +218,7 @@ class Trainer:
         return DemoBuffer.from_episodes(embs, acts, terminated=term, env_rewards=rewards), frames
 
     def _open_store(self) -> None:
-        self.store = PreferenceStore.open(
-            self.run.store, clip_cap_bytes=int(self.cfg.dip.clip_cap_mb * 2**20)
-        )
+        self.store = self.run.open_store(clip_cap_bytes=int(self.cfg.dip.clip_cap_mb * 2**20))
         self.store.set_task(self.task)  # what the labeler shows: action names, the question
         self.reward_model = RewardModel(
             self.encoder.latent_dim,

@@ -138,7 +138,10 @@ def _pct(v: float | None) -> str:
 
 
 def report_text(
-    store_path: Path, people: list[PersonReport], shared: tuple[int, float | None], rounds
+    store_path: Path | str,
+    people: list[PersonReport],
+    shared: tuple[int, float | None],
+    rounds,
 ) -> str:
     lines = [f"{store_path}: {len(people)} people", ""]
     lines.append(
@@ -203,7 +206,7 @@ def write_png(path: Path, people: list[PersonReport], rounds: list[dict[str, Any
     return path
 
 
-def run_report(store_path: Path, metrics: Path | None = None, png: Path | None = None) -> str:
+def run_report(store_path: Path | str, metrics: Path | None = None, png: Path | None = None) -> str:
     """The report's text (and PNG); refuses a missing store or metrics file by name."""
     if metrics is not None and not metrics.is_file():
         raise FileNotFoundError(f"{metrics}: no metrics file here; pass the run's metrics.jsonl")
@@ -211,7 +214,8 @@ def run_report(store_path: Path, metrics: Path | None = None, png: Path | None =
         views = ViewLog(views_path(store_path)).read()
         people = person_reports(store, views)
         shared = agreement_between_people(store)
+        shown = store.path  # a URL without its password
     rounds = reward_rounds(metrics) if metrics is not None else []
     if png is not None:
         write_png(png, people, rounds)
-    return report_text(store_path, people, shared, rounds)
+    return report_text(shown, people, shared, rounds)

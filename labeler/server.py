@@ -46,6 +46,7 @@ import numpy as np
 import viser
 
 from dip_core.store import PreferenceStore
+from dip_core.store.pg import display, is_url
 from dip_core.task import TaskSpec
 from labeler.context import SessionContext
 from labeler.gate import InviteGate, is_loopback
@@ -63,7 +64,8 @@ class LabelerServer:
     """The labeler web UI on a preference store (see the module docstring).
 
     Args:
-        store_path: the run's preference store file (created if missing).
+        store_path: the run's preference store file (created if missing), or a
+            ``postgresql://`` URL.
         host: interface to bind; ``127.0.0.1`` (this machine only) by default.
         port: TCP port; 0 picks a free one.
         metrics_path: the run's metrics JSONL (optional): reward-model accuracy on human labels,
@@ -93,7 +95,9 @@ class LabelerServer:
     ) -> None:
         self.task = task
         self.invites = not is_loopback(host) if invites is None else bool(invites)
-        self.store_path = Path(store_path)
+        self.store_path = store_path if is_url(store_path) else Path(store_path)
+        self.store_shown = display(store_path) if is_url(store_path) else str(store_path)
+        """The store as messages name it (a URL without its password)."""
         self.create = create
         """Start a new store if none exists (a training run's own labeler); else refuse."""
         self.host = host
@@ -153,11 +157,11 @@ class LabelerServer:
         self._thread.start()
         if self.invites:
             active = sum(r.active for r in store.invites())
-            print(f"labeler: invite-only at {self.url} (store {self.store_path}); {active} active"
+            print(f"labeler: invite-only at {self.url} (store {self.store_shown}); {active} active"
                   " invite(s): give each person their link (dip-rl invite NAME --store"
-                  f" {self.store_path} --url {self.url})", flush=True)  # fmt: skip
+                  f" {self.store_shown} --url {self.url})", flush=True)  # fmt: skip
         else:
-            print(f"labeler: open {self.url} (store {self.store_path})", flush=True)
+            print(f"labeler: open {self.url} (store {self.store_shown})", flush=True)
         return self.url
 
     def stop(self) -> None:

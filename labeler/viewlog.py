@@ -4,7 +4,8 @@ The labeler randomises, per shown query, whether the pair is displayed as stored
 person's taste for one screen side cannot line up with the demo side. The store's labels are always
 in the store's own left/right terms; this log records, per committed label, how the pair was
 displayed. One JSON object per line (see :class:`ViewRecord` for the fields); the file is
-``<store file>.views.jsonl``.
+``<store file>.views.jsonl``. For a PostgreSQL store it is ``<database>.views.jsonl`` in the folder
+the labeler runs in: each labeler host keeps the log of the pairs it showed.
 """
 
 from __future__ import annotations
@@ -15,11 +16,15 @@ import threading
 from pathlib import Path
 from typing import Literal
 
+from dip_core.store.pg import database_name, is_url
+
 Side = Literal["left", "right"]
 
 
 def views_path(store_path: str | Path) -> Path:
-    """The view log belonging to a store file."""
+    """The view log belonging to a store file (or a PostgreSQL store's URL)."""
+    if is_url(store_path):
+        return Path(f"{database_name(str(store_path))}.views.jsonl")
     store_path = Path(store_path)
     return store_path.with_name(store_path.name + ".views.jsonl")
 

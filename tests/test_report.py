@@ -32,9 +32,12 @@ def _answer(store, log, pair, who: str, demo_shown: str, pressed: str) -> None:
 
 
 @pytest.fixture
-def store_path(tmp_path):
+def store_path(new_store, tmp_path, monkeypatch):
+    """A store on SQLite or PostgreSQL (whose view log sits in the folder the labeler and the
+    report run in: here ``tmp_path``)."""
+    monkeypatch.chdir(tmp_path)
     rng = np.random.default_rng(0)
-    path = tmp_path / "store.sqlite"
+    path = new_store("store")
     with PreferenceStore.open(path) as store:
         ids = store.add_auto_pairs([_seg(rng, "demo") for _ in range(8)],
                                    [_seg(rng, "agent") for _ in range(8)])  # fmt: skip
@@ -71,8 +74,9 @@ def test_report_shows_position_bias_agreement_and_rounds(store_path, tmp_path):
 
 def test_cli_report_and_bad_paths(store_path, tmp_path):
     cmd = [sys.executable, "-m", "dip_core.cli", "report", str(store_path)]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert done.returncode == 0, done.stderr
+    assert "***" not in done.stdout and done.stdout.startswith(f"{store_path}: 3 people")
     assert "3 people" in done.stdout and "alice" in done.stdout
     missing = subprocess.run(
         [sys.executable, "-m", "dip_core.cli", "report", str(tmp_path / "none.sqlite")],

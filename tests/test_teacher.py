@@ -195,8 +195,9 @@ def add_queries(store: PreferenceStore, returns: list[tuple[float, float]]) -> l
 
 
 @pytest.fixture
-def store(tmp_path: Path):
-    with PreferenceStore.open(tmp_path / "run.db") as st:
+def store(new_store):
+    """A new store, on SQLite and on PostgreSQL (conftest)."""
+    with PreferenceStore.open(new_store()) as st:
         yield st
 
 

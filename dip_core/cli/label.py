@@ -8,6 +8,8 @@ import threading
 import time
 from pathlib import Path
 
+from dip_core.cli.store import STORE_HELP, store_location
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``label`` command."""
@@ -19,7 +21,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "labeler session. The store may be written by a training run at the same time."
         ),
     )
-    parser.add_argument("--store", type=Path, required=True, help="preference store file")
+    parser.add_argument(
+        "--store", type=store_location, required=True, help=f"preference store: {STORE_HELP}"
+    )
     parser.add_argument(
         "--host",
         default="127.0.0.1",
@@ -46,7 +50,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     invite.add_argument("name", nargs="?", help="the person (a labeler name) to invite")
-    invite.add_argument("--store", type=Path, required=True, help="preference store file")
+    invite.add_argument(
+        "--store", type=store_location, required=True, help=f"preference store: {STORE_HELP}"
+    )
     invite.add_argument("--url", default="http://HOST:8080",
                         help="the labeler's address as people reach it (for the printed link)")  # fmt: skip
     invite.add_argument("--revoke", metavar="NAME", help="revoke NAME's invite (labels stay)")
@@ -62,7 +68,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "people; with --metrics the reward model's accuracy on people per round."
         ),
     )
-    report.add_argument("store", type=Path, help="preference store file")
+    report.add_argument("store", type=store_location, help=f"preference store: {STORE_HELP}")
     report.add_argument("--metrics", type=Path, default=None, help="the run's metrics.jsonl")
     report.add_argument("--png", type=Path, default=None, help="also write a plot (matplotlib)")
     report.set_defaults(func=_report)

@@ -16,6 +16,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from dip_core import paths
+from dip_core.cli.store import STORE_HELP, store_location
 from dip_core.config import TrainConfig, load_config
 from dip_core.envs import add_env_arguments, env_data, parse_env_kwargs
 from dip_core.methods import METHODS
@@ -53,6 +54,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="PRESET",
         help="simulated teacher answering agent-vs-agent queries (oracle, noisy, stoch, equal,"
         " skip); tune with --set teacher.budget=200 --set teacher.selection=disagreement",
+    )
+    train.add_argument(
+        "--store",
+        type=store_location,
+        default=None,
+        help=f"preference store: {STORE_HELP} (default <run-dir>/store.sqlite; a resumed run"
+        " keeps its own)",
     )
     train.add_argument("--labeler", action="store_true", help="serve the labeler web UI too")
     train.add_argument("--host", default="127.0.0.1",
@@ -157,14 +165,14 @@ def _train(args: argparse.Namespace) -> int:
         learners = [m.name for m in METHODS.values() if m.learns_reward]
         raise ValueError(f"--labeler needs a method that learns from preferences: {learners}")
     prepare(cfg)
-    trainer = Trainer(cfg, run_dir, progress=not args.quiet)
+    trainer = Trainer(cfg, run_dir, progress=not args.quiet, store=args.store)
     server = None
     if args.labeler:
         from labeler.server import LabelerServer
 
         Path(run_dir).mkdir(parents=True, exist_ok=True)
         server = LabelerServer(
-            Path(run_dir) / "store.sqlite",
+            trainer.run.store_location(),
             args.host,
             args.port,
             Path(run_dir) / "metrics.jsonl",
