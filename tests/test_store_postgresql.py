@@ -218,11 +218,15 @@ def _run_many(tmp_path: Path, url: str, labelers: list[str], seconds: float) -> 
 
 
 def test_a_writer_and_four_labellers_lose_and_double_nothing(tmp_path, db):
+    """A few seconds here; ``DIP_RL_TEAM_SECONDS=60`` runs the issue's full minute by hand."""
     PreferenceStore.open(db).close()
     labelers = ["ann", "ben", "cat", "dan"]
-    out = _run_many(tmp_path, db, labelers, seconds=4.0)
+    seconds = float(os.environ.get("DIP_RL_TEAM_SECONDS", "4"))
+    out = _run_many(tmp_path, db, labelers, seconds=seconds)
     _check_shared_store(db, out, labelers)
     assert all(any("label" in ev for ev in out[who]) for who in labelers)
+    counts = {who: sum("label" in ev for ev in out[who]) for who in labelers}
+    print(f"\n{seconds:g} s, 4 labellers: {counts} labels, {len(out['writer']['pairs'])} pairs")
 
 
 def test_a_labeller_killed_mid_answer_loses_no_acknowledged_label(tmp_path, db):

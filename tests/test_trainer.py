@@ -489,3 +489,27 @@ def test_train_serves_the_labeler_from_the_training_process(assets, tmp_path: Pa
         bad.returncode == 2
         and "--labeler needs a method that learns from preferences" in bad.stderr
     )
+
+
+def test_a_run_on_a_postgresql_store_trains_into_it(assets, tmp_path: Path, pg_cluster) -> None:
+    """`dip-rl train --store postgresql://...`: the pairs go to the database, and the run keeps
+    the URL (without a password) for --resume."""
+    from conftest import new_database
+
+    url = new_database(pg_cluster, "train")
+    cfg = small_config(assets)
+    (tmp_path / "cfg.json").write_text(json.dumps({"config": cfg.model_dump(mode="json")}))
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    run = tmp_path / "run"
+    done = subprocess.run(
+        _cli("--config", str(tmp_path / "cfg.json"), "--run-dir", str(run), "--store", url),
+        env=env, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert not (run / "store.sqlite").exists()
+    assert (run / "store.url").read_text().strip() == url
+    assert f"dip-rl label --store {url}" in done.stdout
+    with PreferenceStore.open(url, create=False) as store:
+        assert store.stats().pairs_by_kind.get("auto", 0) >= 2 * cfg.dip.pairs_per_round
+        assert store.task() is not None
+    pg_cluster.drop_database(url.rsplit("/", 1)[1])

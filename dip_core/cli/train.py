@@ -195,6 +195,8 @@ def _threshold(task) -> str:
 
 
 def format_summary(s: dict, cfg: TrainConfig) -> str:
+    from dip_core.runs import RunDir
+
     task = cfg.env.task()
     m = task.metric
 
@@ -210,6 +212,7 @@ def format_summary(s: dict, cfg: TrainConfig) -> str:
 
     held = cfg.env.heldout_seeds
     run = Path(s["run_dir"])
+    store = RunDir(run).store_location()  # a URL (store.url) or <run>/store.sqlite
     lines = [
         f"\n{cfg.method} run finished in {s['seconds']:.0f} s ({cfg.total_steps} env steps"
         f" of {task.env_id})",
@@ -220,12 +223,16 @@ def format_summary(s: dict, cfg: TrainConfig) -> str:
         f"{held.stop - 1}; sampled is the policy's way of acting)",
         f"  training worlds   : {row('train')}",
         f"  outputs           : {run}/ (config.json, metrics.jsonl, summary.json, checkpoints/"
-        + (", store.sqlite" if cfg.algo.learns_reward else "")
+        + (
+            (", store.url" if isinstance(store, str) else ", store.sqlite")
+            if cfg.algo.learns_reward
+            else ""
+        )
         + ")",
     ]
     if cfg.algo.learns_reward:
-        lines.append(f"  label it          : dip-rl label --store {run}/store.sqlite")
-        lines.append(f"  export prefs      : dip-rl export {run}/store.sqlite --format jsonl OUT")
+        lines.append(f"  label it          : dip-rl label --store {store}")
+        lines.append(f"  export prefs      : dip-rl export {store} --format jsonl OUT")
     return "\n".join(lines)
 
 
