@@ -192,6 +192,35 @@ def test_sqlite_to_postgresql_and_back_exports_identically(tmp_path, db, pg_clus
         import_export(tmp_path / "a", db)
 
 
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "dip_core.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=_child_env(),
+    )
+
+
+def test_invite_and_label_commands_take_a_url(db):
+    done = _cli("label", "--store", db)  # an empty database: label never creates a store
+    assert done.returncode == 2 and "no preference store in this database" in done.stderr
+    assert _tables(db) == []
+    PreferenceStore.open(db).close()
+    done = _cli("invite", "carol", "--store", db, "--url", "http://labhost:8080")
+    assert done.returncode == 0, done.stderr
+    token = done.stdout.split("?invite=")[1].strip()
+    with PreferenceStore.open(db) as st:
+        assert st.invitee(token) == "carol"
+    listed = _cli("invite", "--list", "--store", db)
+    assert listed.returncode == 0 and "carol" in listed.stdout and "active" in listed.stdout
+    done = _cli("invite", "--revoke", "nobody", "--store", db.replace("postgres@", "postgres:pw@"))
+    assert done.returncode == 2 and "'nobody' has no active invite" in done.stderr
+    assert "pw@" not in done.stderr and ":***@" in done.stderr  # no password in messages
+    bad = _cli("label", "--store", "mysql://labhost/prefs")
+    assert bad.returncode == 2 and "a SQLite file path or a postgresql:// URL" in bad.stderr
+
+
 # ----------------------------------------------------------------------------- processes
 
 

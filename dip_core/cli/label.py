@@ -99,7 +99,7 @@ def _invite(args: argparse.Namespace) -> int:
             return 0
         if args.revoke is not None:
             if not store.revoke(args.revoke):
-                raise ValueError(f"{args.store}: {args.revoke!r} has no active invite")
+                raise ValueError(f"{store.path}: {args.revoke!r} has no active invite")
             print(f"revoked {args.revoke}'s invite; their open tabs close within seconds")
             return 0
         name = check_name(args.name)
