@@ -555,3 +555,34 @@ def test_an_invite_link_is_the_only_way_in_and_revoking_it_ends_the_session(
         context.close()
     finally:
         server.stop()
+
+
+def test_a_labeler_on_a_postgresql_store_serves_the_trainers_pairs(
+    browser, pg_cluster, tmp_path, monkeypatch
+) -> None:
+    """The labeler on a postgresql:// store: a pair another process adds reaches the idle tab,
+    and the answer is committed to the database and logged in ``<database>.views.jsonl``."""
+    from conftest import new_database
+
+    monkeypatch.chdir(tmp_path)  # a PostgreSQL store's view log is kept where the labeler runs
+    url = new_database(pg_cluster, "browser")
+    PreferenceStore.open(url).close()
+    server = LabelerServer(url, port=0, seed=0, poll_seconds=0.5)
+    server.start()
+    try:
+        page = _open(browser, server.url, name="alice")
+        page.get_by_text("Nothing to label right now").wait_for(timeout=READY_TIMEOUT_MS)
+        demos, agents = record_segments(1, 1, seed=2)
+        with PreferenceStore.open(url) as trainer_store:  # the trainer, on another connection
+            (pair_id,) = trainer_store.add_auto_pairs(demos, agents)
+        _button(page, "Left better").wait_for(timeout=READY_TIMEOUT_MS)
+        assert _current(page)[0] == pair_id
+        assert _answer(page, "Left better") is None  # nothing else to label
+        with PreferenceStore.open(url) as store:
+            (label,) = [h for h in store.history(pair_id) if h.source == "human"]
+        (view,) = ViewLog(views_path(url)).read()
+        assert (label.labeler, label.kind, view.label_id) == ("alice", "label", label.id)
+        assert label.choice == ("right" if view.flipped else "left")
+        assert views_path(url) == Path(f"{url.rsplit('/', 1)[1]}.views.jsonl")
+    finally:
+        server.stop()
