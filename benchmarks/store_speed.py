@@ -1,24 +1,37 @@
-"""Preference-store speed: auto-pair inserts, human-label commit latency, effective-label reads.
+"""Preference-store speed on SQLite and PostgreSQL: auto-pair inserts, human-label commit
+latency, effective-label reads.
 
-    python benchmarks/store_speed.py                      # defaults finish in well under a minute
+    python benchmarks/store_speed.py                      # defaults finish in about a minute
     python benchmarks/store_speed.py --pairs 200000 --labels 2000 --with-writer
+    python benchmarks/store_speed.py --pg-url postgresql://USER:PASSWORD@HOST/EMPTY_DATABASE
 
-Prints a table, then (last stdout line) one JSON object with the figures. Targets: auto-pair
-inserts >= 5,000 pairs/s (20x50 float32 embeddings per segment), label commit p95 <= 20 ms.
+Each backend runs the same steps on a new store. Without ``--pg-url`` the PostgreSQL figures come
+from a throwaway local cluster this script starts (default settings: fsync on; needs the server
+binaries, see dip_core.store.pgcluster); with it, the database must be empty. Prints a table of
+both backends side by side, then (last stdout line) one JSON object: the run's settings and
+``backends.sqlite.*`` / ``backends.postgresql.*`` with the same keys. Targets on either backend:
+auto-pair inserts >= 5,000 pairs/s (20x50 float32 embeddings per segment), label commit p95 <=
+20 ms.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from dip_core.store import PreferenceStore, SegmentIn
+from dip_core.store.pg import database_is_empty, display, drop_store
+from dip_core.store.pgcluster import start_cluster
+
+BACKENDS = ("sqlite", "postgresql")
 
 
 def make_segments(rng: np.random.Generator, n: int, source: str, length: int, dim: int):
@@ -88,6 +101,54 @@ def bench_reads(store: PreferenceStore) -> dict[str, float]:
     return {"preference_data_pairs": len(data), "preference_data_s": t1 - t0, "stats_s": t2 - t1}
 
 
+@contextlib.contextmanager
+def store_location(backend: str, args: argparse.Namespace) -> Iterator[str]:
+    """A new store's location on ``backend``, removed afterwards."""
+    if backend == "sqlite":
+        with tempfile.TemporaryDirectory(dir=args.dir) as tmp:
+            yield str(Path(tmp) / "bench.db")
+    elif args.pg_url is not None:
+        try:
+            yield args.pg_url
+        finally:
+            drop_store(args.pg_url)
+    else:
+        with start_cluster(durable=True) as cluster:
+            yield cluster.create_database("bench")
+
+
+def store_mb(location: str) -> float:
+    """The store file's size, or the PostgreSQL database's (data files, not the WAL)."""
+    if "://" not in location:
+        return Path(location).stat().st_size / 2**20
+    import psycopg
+
+    with psycopg.connect(location) as conn:
+        row = conn.execute("SELECT pg_database_size(current_database())").fetchone()
+    return int(row[0]) / 2**20
+
+
+def run_backend(backend: str, args: argparse.Namespace) -> dict[str, float]:
+    """Inserts, then labels (with a writer process if asked), then reads, on a new store."""
+    with store_location(backend, args) as location, PreferenceStore.open(location) as store:
+        figures: dict[str, float] = {"store": display(location) if "://" in location else "file"}
+        figures |= bench_inserts(store, args)
+        stop, writer = mp.get_context("spawn").Event(), None
+        if args.with_writer:
+            writer = mp.get_context("spawn").Process(
+                target=_writer, args=(location, stop, args.seg_len, args.dim)
+            )
+            writer.start()
+            time.sleep(1.0)
+        figures |= bench_labels(store, args)
+        if writer is not None:
+            stop.set()
+            writer.join()
+        figures |= bench_reads(store)
+        figures["store_mb"] = store_mb(location)
+    return figures
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--pairs", type=int, default=20_000, help="auto pairs to insert")
@@ -100,33 +161,36 @@ def main() -> None:
         action="store_true",
         help="time labels while another process inserts auto pairs",
     )
-    parser.add_argument("--dir", type=Path, default=None, help="folder for the store file")
+    parser.add_argument("--dir", type=Path, default=None, help="folder for the SQLite file")
+    parser.add_argument(
+        "--pg-url",
+        default=None,
+        help="an empty PostgreSQL database to measure (default: a throwaway local cluster)",
+    )
+    parser.add_argument(
+        "--backends", default=",".join(BACKENDS), help="comma-separated, default both"
+    )
     args = parser.parse_args()
-
-    with tempfile.TemporaryDirectory(dir=args.dir) as tmp:
-        path = Path(tmp) / "bench.db"
-        with PreferenceStore.open(path) as store:
-            figures: dict[str, float] = {"pairs_arg": args.pairs, "batch": args.batch}
-            figures |= bench_inserts(store, args)
-            stop, writer = mp.get_context("spawn").Event(), None
-            if args.with_writer:
-                writer = mp.get_context("spawn").Process(
-                    target=_writer, args=(str(path), stop, args.seg_len, args.dim)
-                )
-                writer.start()
-                time.sleep(1.0)
-            figures |= bench_labels(store, args)
-            if writer is not None:
-                stop.set()
-                writer.join()
-            figures |= bench_reads(store)
-            figures["store_mb"] = path.stat().st_size / 2**20
-    figures["with_writer"] = bool(args.with_writer)
-    for key, value in figures.items():
-        print(
-            f"{key:28s} {value:12.3f}" if isinstance(value, float) else f"{key:28s} {value!s:>12}"
+    backends = [b for b in args.backends.split(",") if b]
+    if not backends or any(b not in BACKENDS for b in backends):
+        parser.error(f"--backends takes some of {BACKENDS}, got {args.backends!r}")
+    if args.pg_url is not None and "postgresql" in backends and not database_is_empty(args.pg_url):
+        parser.error(  # its tables are dropped at the end
+            f"--pg-url {display(args.pg_url)}: the database is not empty; give the benchmark an"
+            " empty one (createdb NAME): it drops the store's tables afterwards"
         )
-    print(json.dumps(figures))
+
+    results = {backend: run_backend(backend, args) for backend in backends}
+    print(f"{'':28s}" + "".join(f"{b:>14s}" for b in backends))
+    for key in results[backends[0]]:
+        cells = []
+        for b in backends:
+            value = results[b][key]
+            cells.append(f"{value:14.3f}" if isinstance(value, float) else f"{value!s:>14}")
+        print(f"{key:28s}" + "".join(cells))
+    settings = {"pairs_arg": args.pairs, "batch": args.batch, "labels": args.labels}
+    settings |= {"seg_len": args.seg_len, "dim": args.dim, "with_writer": bool(args.with_writer)}
+    print(json.dumps(settings | {"backends": results}))
 
 
 if __name__ == "__main__":

@@ -89,6 +89,7 @@ CREATE TABLE pairs (
     created_at DOUBLE PRECISION NOT NULL
 );
 CREATE INDEX pairs_by_priority ON pairs (priority DESC, id);
+CREATE INDEX pairs_by_kind ON pairs (kind, priority DESC, id);
 CREATE INDEX pairs_by_left ON pairs (left_id);
 CREATE INDEX pairs_by_right ON pairs (right_id);
 CREATE TABLE labels (
