@@ -1,9 +1,12 @@
-"""The preference store: one SQLite file per run, the seam between the trainer and the labelers.
+"""The preference store: one SQLite file per run (or a PostgreSQL database for labellers on many
+hosts), the seam between the trainer and the labelers.
 
 ``core`` (:class:`PreferenceStore`: segments, pairs, clips, transactions), ``queue`` (who may be
-given a pair, leases, labels, undo), ``meta`` (resume marks, the task record, summaries), ``invites`` (remote labellers' links),
-``reads`` (the effective-label SQL and array reads), ``records`` (the records it hands out),
-``rows`` and ``export`` (export/import folders), ``schema`` (tables and migrations). See
+given a pair, leases, labels, undo), ``meta`` (resume marks, restore, the task record,
+summaries), ``invites`` (remote labellers' links), ``reads`` (the effective-label SQL and array
+reads), ``records`` (the records it hands out), ``rows`` and ``export`` (export/import folders),
+``schema`` (SQLite tables and migrations), ``pg`` (the PostgreSQL dialect, connection, schema and
+migrations), ``pgcluster`` (a throwaway local PostgreSQL server for tests and benchmarks). See
 :mod:`dip_core.store.core` for the rules.
 """
 
