@@ -152,6 +152,18 @@ def test_a_schema_1_database_is_migrated_and_a_failed_migration_changes_nothing(
     assert ("note",) in raw_sql(db, columns)
 
 
+def test_without_the_server_binaries_the_cluster_says_how_to_install_them(tmp_path, monkeypatch):
+    from dip_core.store import pgcluster
+
+    monkeypatch.setattr(pgcluster, "BIN_GLOB", str(tmp_path / "none" / "*" / "bin"))
+    monkeypatch.setenv("DIP_RL_PG_BIN", str(tmp_path))
+    monkeypatch.setenv("PATH", str(tmp_path))
+    with pytest.raises(pgcluster.ClusterError, match=r"initdb, pg_ctl\) not found") as info:
+        pgcluster.start_cluster()
+    assert "bash .ci/install_postgresql.sh" in str(info.value)
+    assert not list(tmp_path.iterdir())  # nothing made
+
+
 def test_without_psycopg_a_url_names_the_fix(db, monkeypatch):
     monkeypatch.setitem(sys.modules, "psycopg", None)  # what an install without it sees
     with pytest.raises(StoreError, match=r"needs psycopg 3.*pip install 'dip-rl\[postgresql\]'"):
