@@ -289,4 +289,8 @@ def load_config(run_dir: str | Path) -> TrainConfig:
         raise FileNotFoundError(f"{path}: not a run folder (no {CONFIG_NAME})")
     fix = "restore the file or start a new run"
     payload, _ = read_versioned(path, (CONFIG_SCHEMA_VERSION,), fix=fix)
-    return validate(TrainConfig, payload.get("config"), path, where="config")
+    data = payload.get("config")
+    if isinstance(data, dict):
+        # Runs saved before the step inputs existed read frames only (their nets' input size).
+        data = {"changed_flag": False, "previous_action": False} | data
+    return validate(TrainConfig, data, path, where="config")

@@ -82,3 +82,19 @@ def test_previous_action_is_the_one_hot_of_the_action_that_led_to_the_frame() ->
         enc.encode_next(frames[[1, 2]], first)
     with pytest.raises(ValueError, match="needs 4 actions"):
         enc.encode_episode(frames, actions[:2])
+
+
+def test_a_run_saved_before_the_step_inputs_reads_frames_only(tmp_path) -> None:
+    import json
+
+    from dip_core.config import TrainConfig, load_config, save_config
+
+    save_config(TrainConfig(), tmp_path)
+    assert load_config(tmp_path).changed_flag and load_config(tmp_path).previous_action
+    path = tmp_path / "config.json"
+    saved = json.loads(path.read_text())
+    for key in ("changed_flag", "previous_action"):
+        del saved["config"][key]  # as a run folder written before these fields existed
+    path.write_text(json.dumps(saved))
+    old = load_config(tmp_path)
+    assert not old.changed_flag and not old.previous_action
