@@ -24,9 +24,11 @@ def rollout(
     seed: int,
     rng: np.random.Generator,
     world_seed: int | None = None,
+    max_steps: int | None = None,
 ) -> Episode:
     """Play one episode (in world ``world_seed``, else the env's draw); ``policy`` is an expert
-    (``act(info) -> int``), ``None`` acts uniformly at random."""
+    (``act(info) -> int``), ``None`` acts uniformly at random. With ``max_steps``, the episode
+    is cut (truncated) after that many steps."""
     obs, info = env.reset(seed=seed, options={"world_seed": world_seed})
     frames, actions, rewards = [obs], [], []
     n_actions = int(env.action_space.n)
@@ -36,6 +38,8 @@ def rollout(
         frames.append(obs)
         actions.append(action)
         rewards.append(info["task_reward"])
+        if max_steps is not None and len(actions) >= max_steps:
+            truncated = True
         if terminated or truncated:
             break
     return Episode(

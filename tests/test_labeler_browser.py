@@ -122,6 +122,14 @@ def _set_name(page, name: str) -> None:
     _button(page, "Use this name").click()
 
 
+def _rename(page, name: str) -> None:
+    """Give a new name while a pair is shown; wait until the page shows the pair leased under it
+    (renaming re-leases the pair and redraws it with a new token)."""
+    _, token = _current(page)
+    _set_name(page, name)
+    page.wait_for_function(_LATER_QUERY_JS, arg=token, timeout=READY_TIMEOUT_MS)
+
+
 def _name_field(page):
     row = page.locator(".mantine-Flex-root", has=page.locator("label", has_text="Labeler name"))
     return row.locator("input").first
@@ -145,8 +153,17 @@ def _answer(page, name: str) -> tuple[int, int] | None:
     _, token = _current(page)
     page.wait_for_timeout(1000 * ANSWER_GUARD_S + 50)  # a new pair takes no answer before this
     _button(page, name).click()
-    page.locator(f'[data-token="{token + 1}"]').or_(empty).first.wait_for(timeout=READY_TIMEOUT_MS)
+    # Any later query, or the empty state (checked in the page: a render may follow another
+    # faster than a locator polls).
+    page.wait_for_function(_LATER_QUERY_JS, arg=token, timeout=READY_TIMEOUT_MS)
     return None if empty.count() else _current(page)
+
+
+_LATER_QUERY_JS = """(token) => {
+  const head = document.querySelector('[data-token]');
+  if (head && Number(head.getAttribute('data-token')) > token) return true;
+  return document.body.innerText.includes('Nothing to label right now');
+}"""
 
 
 def _human_labels(store_path: Path) -> list[tuple]:
@@ -196,11 +213,8 @@ def test_page_shows_two_clips_and_records_named_label(browser, mixed) -> None:
     # draws no 3-D scene), so it does not cover the status panel.
     _wait_for(lambda: page.get_by_text("Software WebGL rendering detected").count() == 0)
 
-    _, token = _current(page)
-    _set_name(page, "alice")
-    # renaming re-leases the pair under the new name and redraws it with a new token: wait for
-    # that redraw on the page, or the answer below would read it as "the next pair"
-    page.locator(f'[data-token="{token + 1}"]').first.wait_for(timeout=READY_TIMEOUT_MS)
+    # wait for the redraw under the new name, or the answer below would read it as "the next pair"
+    _rename(page, "alice")
     _wait_for(lambda: _leases(mixed.store_path).get("alice") == pair_id)
     assert _current(page)[0] == pair_id
     before = time.time()
@@ -439,6 +453,11 @@ def test_a_person_never_gets_a_pair_without_clips(browser, clipless) -> None:
     assert sorted(seen) == sorted(with_clips) and len(with_clips) == 3
 
 
+PAIRS_UNDONE = 4
+"""Pairs answered, undone and answered again per run: were the sides drawn afresh after an undo,
+all of them keeping their sides in both runs would have chance 1/2**8."""
+
+
 @pytest.mark.parametrize("side_seed", [1, 2])
 def test_undo_brings_a_pair_back_with_the_same_sides(browser, template, tmp_path, side_seed):
     path = tmp_path / "prefs.sqlite"
@@ -452,10 +471,9 @@ def test_undo_brings_a_pair_back_with_the_same_sides(browser, template, tmp_path
 
 
 def _undo_keeps_sides(browser, mixed: LabelerServer) -> None:
-    page = _open(browser, mixed.url)
-    _set_name(page, "dana")
+    page = _open(browser, mixed.url, name="dana")
     _wait_for(lambda: "dana" in _leases(mixed.store_path))
-    for _ in range(6):  # with fresh coins, six pairs keeping their sides has chance 1/64
+    for _ in range(PAIRS_UNDONE):
         pair_id, _ = _current(page)
         _answer(page, "Left better")
         assert _answer(page, "Undo last answer")[0] == pair_id
@@ -464,7 +482,7 @@ def _undo_keeps_sides(browser, mixed: LabelerServer) -> None:
     by_pair: dict[int, list] = {}
     for view in views:
         by_pair.setdefault(view.pair_id, []).append(view)
-    assert len(by_pair) == 6 and all(len(v) == 2 for v in by_pair.values())
+    assert len(by_pair) == PAIRS_UNDONE and all(len(v) == 2 for v in by_pair.values())
     for first, second in by_pair.values():
         assert first.flipped == second.flipped, "the clips stayed where they were"
         assert first.choice == second.choice, "the same button gives the same answer"
@@ -472,7 +490,7 @@ def _undo_keeps_sides(browser, mixed: LabelerServer) -> None:
 
 def test_counts_leave_out_undone_answers_and_rates_show_counts(browser, mixed) -> None:
     page = _open(browser, mixed.url)
-    _set_name(page, "erin")
+    _rename(page, "erin")
     _wait_for(lambda: "erin" in _leases(mixed.store_path))
     _answer(page, "Left better")
     _answer(page, "Right better")

@@ -173,7 +173,8 @@ def heldout_world_frames(env_cfg: EnvConfig, worlds: int = 12, steps: int = 80) 
         rng = np.random.default_rng([i, 31])
         experts = [cfg.make_expert(env, noise=0.3, rng=rng)] if has_expert else []
         for policy in (*experts, None):
-            frames.append(rollout(env, policy, seed=i, rng=rng, world_seed=world).frames[:steps])
+            episode = rollout(env, policy, seed=i, rng=rng, world_seed=world, max_steps=steps - 1)
+            frames.append(episode.frames)
     env.close()
     return np.concatenate(frames)
 
