@@ -9,12 +9,14 @@ from __future__ import annotations
 import html
 import json
 
+UNDO_BUTTON = "Undo last answer"
+"""The undo button's label; a tab shows it only once the person is identified."""
 SHORTCUTS: tuple[tuple[tuple[str, ...], str], ...] = (
     (("ArrowLeft", "1", "l"), "Left better"),
     (("ArrowRight", "2", "r"), "Right better"),
     (("3", "e"), "Equal"),
     (("4", "s"), "Skip"),
-    (("u", "Backspace"), "Undo last answer"),
+    (("u", "Backspace"), UNDO_BUTTON),
     ((" ",), "PLAY_PAUSE"),
 )
 """Keys -> the button they press (``PLAY_PAUSE``: the Pause/Play button)."""
@@ -36,14 +38,15 @@ TOKEN_PATTERN = r"[A-Za-z0-9_-]{16,200}"
 
 _FROM_LINK = (
     # An invite link: take the token out of the address bar, type it into the empty invite
-    # field and press the button; press again while the page still asks who is labelling
-    # (the first press can beat the field's value).
+    # field and press the button; press again until the page shows a labelling session (its
+    # Undo button; the first press can beat the field's value, and on a slow machine the
+    # "who is labelling" line may not be drawn yet when the first press is made).
     "var n=null;try{n=new URLSearchParams(location.search).get('invite');"
     "if(n){history.replaceState(null,'',location.pathname);}}catch(_){}"
     "if(n&&PATTERN.test(n)){var k=0,last=0,iv=setInterval(function(){"
-    "if(++k>150){clearInterval(iv);return;}"
+    "if(++k>600){clearInterval(iv);return;}"
     "var f=dipName(),b=dipBtn(BUTTON),who=document.querySelector('.dip-who');"
-    "if(!f||!b)return;if(last&&!who){clearInterval(iv);return;}"
+    "if(!f||!b)return;if(last&&!who&&dipBtn(UNDO)){clearInterval(iv);return;}"
     "var now=Date.now();if(last&&now-last<1500)return;"
     "if(f.value!==n){"
     "Object.getOwnPropertyDescriptor(HTMLInputElement.prototype,'value').set.call(f,n);"
@@ -88,7 +91,9 @@ def page_script_html(invites: bool = False) -> str:
         "var b=dipBtn(want);if(b){e.preventDefault();b.click();}});"
         "}"
         + (
-            _FROM_LINK.replace("PATTERN", pattern).replace("BUTTON", json.dumps(INVITE_BUTTON))
+            _FROM_LINK.replace("PATTERN", pattern)
+            .replace("BUTTON", json.dumps(INVITE_BUTTON))
+            .replace("UNDO", json.dumps(UNDO_BUTTON))
             if invites
             else ""
         )  # fmt: skip

@@ -39,6 +39,7 @@ from labeler.page_script import (
     NAME_FIELD,
     NAME_STORAGE_KEY,
     SHORTCUT_HELP,
+    UNDO_BUTTON,
     page_script_html,
 )
 from labeler.status import researcher_markdown, status_markdown
@@ -255,7 +256,7 @@ class LabelSession:
                     reveal = gui.add_button("Show auto label", color="gray")
                     reveal.on_click(self._guarded(token, self._reveal_auto))
                     made.append(reveal)
-            undo = gui.add_button("Undo last answer", color="gray")
+            undo = gui.add_button(UNDO_BUTTON, color="gray")
             undo.on_click(self._guarded(token, self._undo))
             made.append(undo)
         return made

@@ -94,3 +94,27 @@ def raw_sql(location: Path | str, sql: str) -> list[tuple]:
 def raw() -> Callable[[Path | str, str], list[tuple]]:
     """:func:`raw_sql` for tests."""
     return raw_sql
+
+
+# ----------------------------------------------------------------------------- scheduling
+# scripts/test.sh runs the suite on two workers (pytest-xdist, --dist loadscope: a module's tests
+# share one worker, so a module fixture such as a Ray instance or a trained encoder is made
+# once; --no-loadscope-reorder: modules go to the workers in collection order). The longest
+# modules go first, so neither worker is left with a long one at the end (measured on two
+# workers: trainer ~540 s, browser ~480 s, sweep ~115 s, MiniGrid ~100 s, the rest ~420 s).
+LONGEST_MODULES = (
+    "test_trainer.py",
+    "test_labeler_browser.py",
+    "test_sweep.py",
+    "test_minigrid_pipeline.py",
+    "test_autoencoder.py",
+    "test_ae_cli.py",
+)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    def rank(item: pytest.Item) -> int:
+        name = item.path.name
+        return LONGEST_MODULES.index(name) if name in LONGEST_MODULES else len(LONGEST_MODULES)
+
+    items.sort(key=rank)  # stable: tests keep their order within a module

@@ -43,6 +43,15 @@ def browser() -> Iterator[object]:
         browser.close()
 
 
+@pytest.fixture(autouse=True)
+def close_pages(browser) -> Iterator[None]:
+    """Close every page a test opened: a page left open keeps drawing and keeps reconnecting
+    to its stopped server, and a module's worth of them took a core from the other tests."""
+    yield
+    for context in list(browser.contexts):
+        context.close()
+
+
 TREECHOP_TASK = TreeChopConfig().task()
 
 
