@@ -44,7 +44,7 @@ _CLICK_JS = """async ([name, timeoutMs]) => {
   const shown = () => {
     const h = document.querySelector(`[data-token="${token + 1}"]`);
     if (!h) return false;
-    const clip = document.querySelector(`.dip-pair[data-pair-id="${h.dataset.pairId}"] img`);
+    const clip = document.querySelector(`.dip-pair[data-pair-id="${h.dataset.pairId}"] .dip-sprite`);
     return clip !== null;
   };
   return await new Promise((resolve, reject) => {
@@ -70,7 +70,7 @@ def build_store(path: Path, n_pairs: int, seed: int) -> None:
 
 _READY_JS = """(() => {
   const ready = () => [...document.querySelectorAll('button')].some(
-      b => b.textContent.trim() === 'Left better') && document.querySelector('.dip-pair img');
+      b => b.textContent.trim() === 'Left better') && document.querySelector('.dip-pair .dip-sprite');
   const watch = new MutationObserver(() => {
     if (window.__dipReadyMs === undefined && ready()) {
       window.__dipReadyMs = performance.now();
@@ -100,7 +100,7 @@ def measure(url: str, clicks: int, loads: int) -> tuple[list[float], list[float]
             page = context.new_page()
             page.goto(url)
             page.get_by_role("button", name="Left better", exact=True).wait_for(timeout=60_000)
-            page.locator(".dip-pair img").first.wait_for(timeout=60_000)
+            page.locator(".dip-pair .dip-sprite").first.wait_for(timeout=60_000)
             page.wait_for_function("window.__dipReadyMs !== undefined", timeout=60_000)
             load_ms.append(float(page.evaluate("window.__dipReadyMs")))
             if len(load_ms) < loads:

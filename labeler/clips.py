@@ -111,6 +111,21 @@ class PairFrames:
         out[:, size + GAP_PX :] = self.right[t]
         return out
 
+    def sprite_uri(self) -> str:
+        """``data:image/png`` URI of every step's :meth:`composed` picture stacked top to bottom
+        (step ``t`` in rows ``t*S`` to ``(t+1)*S``): the page plays it without a message per
+        step (:mod:`labeler.player`). Made once per pair."""
+        with self._lock:
+            uri = self._uris.get(-1)
+        if uri is None:
+            sheet = np.concatenate([self.composed(t) for t in range(len(self))])
+            buf = io.BytesIO()
+            Image.fromarray(sheet).save(buf, format="PNG", compress_level=1)
+            uri = "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+            with self._lock:
+                self._uris[-1] = uri
+        return uri
+
     def png_uri(self, index: int) -> str:
         """``data:image/png`` URI of :meth:`composed` (cached per step)."""
         t = self.clamp(index)

@@ -42,6 +42,7 @@ from labeler.page_script import (
     UNDO_BUTTON,
     page_script_html,
 )
+from labeler.player import clip_html
 from labeler.status import researcher_markdown, status_markdown
 from labeler.viewlog import ViewRecord
 
@@ -50,6 +51,8 @@ logger = logging.getLogger(__name__)
 SPEEDS: dict[str, float] = {"1x": 1.0, "0.5x": 0.5, "0.25x": 0.25}
 BASE_FPS = 10.0
 """Playback rate at speed 1x (the env's ``render_fps``)."""
+SLIDER_EVERY_S = 1.0
+"""While a clip plays (in the page), the frame slider follows it this often."""
 CHOICE_BUTTONS: tuple[tuple[str, str], ...] = (
     ("Left better", "left"),
     ("Right better", "right"),
@@ -125,6 +128,7 @@ class LabelSession:
         self._playing = True
         self._position = 0.0
         self._last_tick = time.monotonic()
+        self._slider_at = 0.0
         self._closed = False
         self._last_feedback = ""
         self.dropped_clicks = 0
@@ -168,6 +172,7 @@ class LabelSession:
             self.gui_speed = gui.add_dropdown("Speed", tuple(SPEEDS), initial_value="1x")
         self.gui_play.on_click(self._on_play)
         self.gui_frame.on_update(self._on_seek)
+        self.gui_speed.on_update(self._on_speed)
         self._build_status_panel()
 
     def _build_status_panel(self) -> None:
@@ -231,7 +236,7 @@ class LabelSession:
             self._render_header()
             if self._shown is not None:
                 self.gui_frame.max = max(len(self._shown.frames), 2)
-                self._render_frame(0)
+                self._render_clip()
             else:
                 self.gui_clip.content = ""
 
@@ -411,24 +416,18 @@ class LabelSession:
             f'<br><span style="font-size:0.9em">{auto}</span></div>'
         )
 
-    def _render_frame(self, index: int) -> None:
+    def _render_clip(self) -> None:
+        """Draw the shown pair at the current step, playing or held (:mod:`labeler.player`)."""
         shown = self._shown
         if shown is None:
             return
-        frames = shown.frames
-        t = frames.clamp(index)
-        left, right = (html.escape(a or "-") for a in frames.actions(t))
-        self.gui_clip.content = (
-            f'<div class="dip-pair" data-pair-id="{shown.query.pair_id}" data-frame="{t}">'
-            f'<img src="{frames.png_uri(t)}" alt="pair {shown.query.pair_id}, step {t + 1}"'
-            ' style="width:100%;image-rendering:pixelated;display:block">'
-            '<div style="display:flex;font-family:monospace;font-size:1.05em">'
-            f'<div style="flex:1;text-align:center">left: <b class="act-left">{left}</b></div>'
-            f'<div style="flex:1;text-align:center">right: <b class="act-right">{right}</b>'
-            f'</div></div><div style="text-align:center;font-size:0.8em;color:#666">'
-            f"step {t + 1} / {len(frames)}</div></div>"
-        )
-        self.gui_frame.value = t + 1
+        fps = BASE_FPS * SPEEDS.get(self.gui_speed.value, 1.0)
+        self.gui_clip.content = clip_html(
+            shown.frames, pair_id=shown.query.pair_id, position=self._position,
+            playing=self._playing, fps=fps,
+        )  # fmt: skip
+        self._slider_at = time.monotonic()
+        self.gui_frame.value = shown.frames.clamp(int(self._position)) + 1
 
     def tick(self, now: float) -> None:
         """Advance playback (called by the server's player thread)."""
@@ -443,11 +442,11 @@ class LabelSession:
                         handle.disabled = False
             if shown is None or not self._playing or self._closed:
                 return
-            before = int(self._position)
             speed = SPEEDS.get(self.gui_speed.value, 1.0)
             self._position = (self._position + elapsed * BASE_FPS * speed) % len(shown.frames)
-            if int(self._position) != before:
-                self._render_frame(int(self._position))
+            if now - self._slider_at >= SLIDER_EVERY_S:  # the page plays the clip itself
+                self._slider_at = now
+                self.gui_frame.value = int(self._position) + 1
         finally:
             self._lock.release()
 
@@ -458,6 +457,11 @@ class LabelSession:
             self._playing = not self._playing
             self.gui_play.label = "Pause" if self._playing else "Play"
             self._last_tick = time.monotonic()
+            self._render_clip()
+
+    def _on_speed(self, _event: object) -> None:
+        with self._lock:
+            self._render_clip()
 
     def _on_seek(self, event: viser.GuiEvent) -> None:
         if event.client is None:
@@ -468,7 +472,7 @@ class LabelSession:
             self._playing = False
             self.gui_play.label = "Play"
             self._position = float(self.gui_frame.value - 1)
-            self._render_frame(int(self._position))
+            self._render_clip()
 
     def _on_rename(self, _event: object) -> None:
         with self._lock:

@@ -101,11 +101,21 @@ def auto_only(template, tmp_path) -> Iterator[LabelerServer]:
     server.stop()
 
 
+_STEP_SHOWN_JS = """() => {
+  const img = document.querySelector('.dip-pair img.dip-sprite');
+  const frame = img.parentElement.getBoundingClientRect().height;
+  const y = new DOMMatrix(getComputedStyle(img).transform).m42;
+  const names = document.querySelector('.act-left');
+  const line = names.parentElement.getBoundingClientRect().height;
+  const ny = new DOMMatrix(getComputedStyle(names).transform).m42;
+  return [Math.round(-y / frame), Math.round(-ny / line),
+          getComputedStyle(img).animationDuration];
+}"""
+"""(step the picture shows, step the action names show, the animation's period)."""
+
 _CLIP_JS = """() => {
-  const imgs = [...document.querySelectorAll('.dip-pair img')];
-  const e = imgs.find(i => i.getBoundingClientRect().width > 0);
-  return e ? [e.src.slice(0, 30), e.naturalWidth, e.naturalHeight,
-              e.getBoundingClientRect().width] : [imgs.length, 0, 0, 0];
+  const e = document.querySelector('.dip-pair img.dip-sprite');
+  return [e.src.slice(0, 30), e.naturalWidth, e.naturalHeight, e.getBoundingClientRect().width];
 }"""
 
 
@@ -207,15 +217,18 @@ def _wait_for(predicate, timeout: float = 30.0) -> None:
 def test_page_shows_two_clips_and_records_named_label(browser, mixed) -> None:
     page = _open(browser, mixed.url)
     pair_id, _ = _current(page)
-    page.locator(".dip-pair img").first.wait_for(timeout=READY_TIMEOUT_MS)
-    src, width, height, shown_width = page.evaluate(_CLIP_JS)  # one read: frames change at 10/s
-    assert src.startswith("data:image/png;base64,")
-    assert (width, height) == (132, 64), "both 64x64 clips side by side in one picture"
+    page.locator(".dip-pair .dip-sprite").first.wait_for(timeout=READY_TIMEOUT_MS)
+    src, width, height, shown_width = page.evaluate(_CLIP_JS)
+    steps = page.locator(".dip-step > div").count()
+    assert src.startswith("data:image/png;base64,") and steps > 1
+    assert (width, height) == (132, 64 * steps), "both 64x64 clips side by side, every step"
     assert shown_width > 400, "scaled up on the page"
     # Action names and the question come from the store's task record (no env code).
-    assert page.locator(".act-left").inner_text() in set(TREECHOP_TASK.action_names)
+    names = set(TREECHOP_TASK.action_names) | {"-"}
+    for side in ("left", "right"):
+        shown = page.locator(f".act-{side} b").all_inner_texts()
+        assert len(shown) == steps and set(shown) <= names, shown
     assert page.get_by_text("which clip is closer to chopping trees well?").count() == 1
-    assert page.locator(".act-right").inner_text() != ""
     assert "agent vs agent" in page.locator("[data-token]").inner_text(), "query pairs first"
     assert page.get_by_role("button", name="Show auto label").count() == 0
     # Headless Chromium renders WebGL in software: Viser's notice about it is closed (the page
@@ -457,7 +470,7 @@ def test_a_person_never_gets_a_pair_without_clips(browser, clipless) -> None:
     seen, shown = [], _current(page)
     while shown is not None:
         seen.append(shown[0])
-        page.locator(".dip-pair img").first.wait_for(timeout=READY_TIMEOUT_MS)
+        page.locator(".dip-pair .dip-sprite").first.wait_for(timeout=READY_TIMEOUT_MS)
         shown = _answer(page, "Equal")
     assert sorted(seen) == sorted(with_clips) and len(with_clips) == 3
 
@@ -622,3 +635,36 @@ def test_a_labeler_on_a_postgresql_store_serves_the_trainers_pairs(
         assert views_path(url) == Path(f"{url.rsplit('/', 1)[1]}.views.jsonl")
     finally:
         server.stop()
+
+
+def test_play_pause_slider_and_speed(browser, mixed) -> None:
+    """The page plays the clip itself; pause holds a step, the slider seeks, speed slows it."""
+    page = _open(browser, mixed.url)
+    page.locator(".dip-pair .dip-sprite").first.wait_for(timeout=READY_TIMEOUT_MS)
+    seen = set()
+    for _ in range(12):  # 10 steps a second: a few reads 70 ms apart see different steps
+        picture, names, period = page.evaluate(_STEP_SHOWN_JS)
+        assert picture == names, "the action names move with the picture"
+        seen.add(picture)
+        page.wait_for_timeout(70)
+    assert len(seen) >= 3, seen
+    _button(page, "Pause").click()
+    page.locator('.dip-pair[data-playing="0"]').wait_for(timeout=READY_TIMEOUT_MS)
+    held = page.evaluate(_STEP_SHOWN_JS)
+    page.wait_for_timeout(400)
+    assert page.evaluate(_STEP_SHOWN_JS) == held, "paused: the same step stays"
+    frame = int(page.locator(".dip-pair").get_attribute("data-frame"))
+    assert held[0] == frame
+    slider = page.get_by_role("slider").first
+    assert slider.get_attribute("aria-valuenow") == str(frame + 1), "the slider shows it too"
+    slider.focus()
+    target = 1 if frame > 0 else 2
+    page.keyboard.press("ArrowLeft" if frame > 0 else "ArrowRight")
+    page.locator(f'.dip-pair[data-frame="{target - 1}"]').wait_for(timeout=READY_TIMEOUT_MS)
+    assert page.evaluate(_STEP_SHOWN_JS)[:2] == [target - 1, target - 1], "the slider seeks"
+    period_1x = float(page.evaluate(_STEP_SHOWN_JS)[2].rstrip("s"))
+    page.get_by_role("textbox", name="Speed").or_(page.locator("input[value='1x']")).first.click()
+    page.get_by_role("option", name="0.25x").click()
+    _wait_for(lambda: float(page.evaluate(_STEP_SHOWN_JS)[2].rstrip("s")) > 3.9 * period_1x)
+    _button(page, "Play").click()
+    page.locator('.dip-pair[data-playing="1"]').wait_for(timeout=READY_TIMEOUT_MS)

@@ -1,0 +1,79 @@
+"""The clip player's HTML: the browser plays a pair's steps itself, with no message per step.
+
+A pair is drawn once as one picture of all its steps stacked (:meth:`PairFrames.sprite_uri`)
+in a window one step high. A CSS animation of ``steps(T)`` slides the picture up one step at a
+time, and the action names and the step counter under the clips move with the same
+timing, so they cannot drift from the picture. Pausing, seeking and a new speed redraw the HTML
+once: paused, the animation is held at the step shown (``animation-play-state: paused`` with a
+negative delay). Measured with one headless Chromium tab on a 2-core machine: while a clip
+played, Chromium used ~33% of a core when the server sent a new picture and slider position 10
+times a second, ~18% this way (~28% moving ``background-position`` instead); paused, ~4%.
+
+Example:
+    >>> import numpy as np
+    >>> from labeler.clips import PairFrames
+    >>> clip = np.zeros((4, 64, 64, 3), np.uint8)
+    >>> pair = PairFrames.build(clip, clip, [0, 1, 2, 1], [1, 1, 1, 0], ("stay", "go", "jump"))
+    >>> html = clip_html(pair, pair_id=7, position=2, playing=False, fps=10.0)
+    >>> 'data-frame="2"' in html and "paused" in html
+    True
+"""
+
+from __future__ import annotations
+
+import html
+
+from labeler.clips import PairFrames
+
+KEYFRAMES = "@keyframes dip-play{from{transform:translateY(0)}to{transform:translateY(-100%)}}"
+LINE_EM = 1.4
+"""Height of one line of the action names and of the step counter."""
+
+
+def _animation(frames: int, position: float, playing: bool, fps: float) -> str:
+    """The CSS ``animation`` that shows step ``position`` now and plays on at ``fps`` (or holds
+    it): a negative delay starts the cycle part-way; ``steps(T)`` moves by whole steps."""
+    if frames < 2:
+        return ""
+    period = frames / fps
+    # mid-step when held, so rounding never shows the neighbouring step
+    at = (int(position) + 0.5) if not playing else position
+    delay = -(at % frames) / fps
+    state = "running" if playing else "paused"
+    return f"animation:dip-play {period:.4f}s steps({frames}) {delay:.4f}s infinite {state}"
+
+
+def _strip(lines: list[str], animation: str, css_class: str, style: str = "") -> str:
+    """A window one line high onto ``lines``, stepping with ``animation``."""
+    inner = "".join(f'<div style="height:{LINE_EM}em">{line}</div>' for line in lines)
+    return (
+        f'<div style="height:{LINE_EM}em;line-height:{LINE_EM}em;overflow:hidden;{style}">'
+        f'<div class="{css_class}" style="{animation}">{inner}</div></div>'
+    )
+
+
+def clip_html(pair: PairFrames, *, pair_id: int, position: float, playing: bool, fps: float) -> str:
+    """The two clips, the action names under each and the step counter, at step ``position``,
+    playing at ``fps`` steps a second or held there."""
+    n = len(pair)
+    t = pair.clamp(int(position))
+    anim = _animation(n, position, playing, fps)
+    left = [f"left: <b>{html.escape(a or '-')}</b>" for a in pair.left_actions]
+    right = [f"right: <b>{html.escape(a or '-')}</b>" for a in pair.right_actions]
+    steps = [f"step {i + 1} / {n}" for i in range(n)]
+    height, width = pair.composed(0).shape[:2]
+    return (
+        f"<style>{KEYFRAMES}</style>"
+        f'<div class="dip-pair" data-pair-id="{pair_id}" data-frame="{t}"'
+        f' data-playing="{int(playing)}">'
+        f'<div style="position:relative;width:100%;aspect-ratio:{width}/{height};overflow:hidden">'
+        f'<img src="{pair.sprite_uri()}" alt="pair {pair_id}, {n} steps" class="dip-sprite"'
+        f' style="position:absolute;left:0;top:0;width:100%;image-rendering:pixelated;{anim}">'
+        "</div>"
+        '<div style="display:flex;font-family:monospace;font-size:1.05em;text-align:center">'
+        + _strip(left, anim, "act-left", "flex:1")
+        + _strip(right, anim, "act-right", "flex:1")
+        + "</div>"
+        + _strip(steps, anim, "dip-step", "text-align:center;font-size:0.8em;color:#666")
+        + "</div>"
+    )
