@@ -641,13 +641,15 @@ def test_play_pause_slider_and_speed(browser, mixed) -> None:
     """The page plays the clip itself; pause holds a step, the slider seeks, speed slows it."""
     page = _open(browser, mixed.url)
     page.locator(".dip-pair .dip-sprite").first.wait_for(timeout=READY_TIMEOUT_MS)
-    seen = set()
-    for _ in range(12):  # 10 steps a second: a few reads 70 ms apart see different steps
-        picture, names, period = page.evaluate(_STEP_SHOWN_JS)
-        assert picture == names, "the action names move with the picture"
-        seen.add(picture)
-        page.wait_for_timeout(70)
-    assert len(seen) >= 3, seen
+    # 10 steps a second: reads 70 ms apart (in the page, so a slow test machine cannot space
+    # them a whole cycle apart) see different steps, the names always on the picture's step
+    reads = page.evaluate(
+        f"async () => {{ const out = []; for (let i = 0; i < 12; i++) {{"
+        f" out.push(({_STEP_SHOWN_JS})()); await new Promise(r => setTimeout(r, 70)); }}"
+        " return out; }"
+    )
+    assert all(picture == names for picture, names, _ in reads), reads
+    assert len({picture for picture, _, _ in reads}) >= 3, reads
     _button(page, "Pause").click()
     page.locator('.dip-pair[data-playing="0"]').wait_for(timeout=READY_TIMEOUT_MS)
     held = page.evaluate(_STEP_SHOWN_JS)
