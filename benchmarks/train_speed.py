@@ -16,7 +16,7 @@ memory per million transitions.
 With ``--labeler`` the defaults run once more with the labeler served from the trainer's process
 (as ``dip-rl train --labeler`` does) and one headless Chromium tab open on it: JSON key
 ``labeler_slowdown`` is 1 - (steps/s with the tab) / (steps/s without), target <= 0.05, and
-``labeler_seconds`` says where the labeler's time went (playback ticks, PNG frames, status
+``labeler_seconds`` says where the labeler's time went (playback ticks, clip pictures, status
 refreshes, queue polls); the tab answers the pair on screen every 4 s, as a person would. The last stdout line is one JSON object with the figures.
 
     python benchmarks/train_speed.py                        # defaults: ~2-4 minutes on 2 cores
@@ -123,7 +123,7 @@ class _Window:
 
 LABELER_PARTS = [
     ("playback ticks", "labeler.session", "LabelSession", "tick"),
-    ("PNG frames", "labeler.clips", "PairFrames", "png_uri"),
+    ("clip pictures", "labeler.clips", "PairFrames", "sprite_uri"),
     ("status refresh", "labeler.session", "LabelSession", "refresh_status"),
     ("queue poll", "labeler.session", "LabelSession", "poll"),
 ]

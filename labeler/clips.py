@@ -1,10 +1,9 @@
 """A displayed pair's two clips, composed into one side-by-side picture per time step.
 
-Both clips go into ONE small PNG per step (left clip, a gap, right clip), so the two sides can never
-drift apart: the player shows step ``t`` of both or of neither. The PNG keeps the clips' native
-resolution (64x64 each, ~3 KB) and the page scales it up with ``image-rendering: pixelated``, so a
-step costs about a millisecond to encode and little to send. Action names are HTML text under
-each clip, updated in the same message as the picture. Segments of different lengths are padded by
+Both clips go into ONE picture per step (left clip, a gap, right clip), so the two sides can never
+drift apart: the player shows step ``t`` of both or of neither. The page gets every step at once,
+stacked in one PNG (:meth:`PairFrames.sprite_uri`, played by :mod:`labeler.player`) at the clips'
+native resolution (64x64 each), and scales it up with ``image-rendering: pixelated``. Segments of different lengths are padded by
 holding their last frame (no action is shown past a segment's end).
 
 Example:
@@ -115,26 +114,23 @@ class PairFrames:
         """``data:image/png`` URI of every step's :meth:`composed` picture stacked top to bottom
         (step ``t`` in rows ``t*S`` to ``(t+1)*S``): the page plays it without a message per
         step (:mod:`labeler.player`). Made once per pair."""
-        with self._lock:
-            uri = self._uris.get(-1)
-        if uri is None:
-            sheet = np.concatenate([self.composed(t) for t in range(len(self))])
-            buf = io.BytesIO()
-            Image.fromarray(sheet).save(buf, format="PNG", compress_level=1)
-            uri = "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
-            with self._lock:
-                self._uris[-1] = uri
-        return uri
+        return self._cached_uri(
+            -1, lambda: np.concatenate([self.composed(t) for t in range(len(self))])
+        )
 
     def png_uri(self, index: int) -> str:
         """``data:image/png`` URI of :meth:`composed` (cached per step)."""
         t = self.clamp(index)
+        return self._cached_uri(t, lambda: self.composed(t))
+
+    def _cached_uri(self, key: int, picture) -> str:
+        """The PNG data URI of ``picture()``, made once per ``key`` (a step, or -1: all)."""
         with self._lock:
-            uri = self._uris.get(t)
+            uri = self._uris.get(key)
         if uri is None:
             buf = io.BytesIO()
-            Image.fromarray(self.composed(t)).save(buf, format="PNG", compress_level=1)
+            Image.fromarray(picture()).save(buf, format="PNG", compress_level=1)
             uri = "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
             with self._lock:
-                self._uris[t] = uri
+                self._uris[key] = uri
         return uri
