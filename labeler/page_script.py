@@ -11,6 +11,14 @@ import json
 
 UNDO_BUTTON = "Undo last answer"
 """The undo button's label; a tab shows it only once the person is identified."""
+ANSWERS: tuple[tuple[str, str], ...] = (
+    ("Left better", "left"),
+    ("Right better", "right"),
+    ("Equal", "equal"),
+    ("Skip", "skip"),
+)
+"""Answer button labels and the choice each stands for (as shown: before mapping mirrored
+sides back)."""
 SHORTCUTS: tuple[tuple[tuple[str, ...], str], ...] = (
     (("ArrowLeft", "1", "l"), "Left better"),
     (("ArrowRight", "2", "r"), "Right better"),
@@ -71,10 +79,18 @@ def page_script_html(invites: bool = False) -> str:
     3. Viser's "software WebGL rendering" notice is closed: the page draws no 3-D scene.
     4. While the server cannot be reached, a banner says so and names the last answer the
        server confirmed (every confirmed answer is in the store; none waits in the page).
+    5. Answer buttons under the clips (:func:`labeler.player.answer_row_html`, class
+       ``dip-proxy``) press the server's answer buttons of the same label, which are hidden
+       while such a proxy is on the page; each proxy is disabled exactly while its server button
+       is (the answer guard), kept in step by a ``MutationObserver`` before the page is drawn.
+    6. The strip of empty 3-D viewport that Viser always keeps between the panels is drawn as
+       a grey gutter: its canvas is taken out of the page, which also stops the browser from
+       drawing it again with every step of a playing clip (one headless tab: 17% of a core
+       while a clip played, 2% without the canvas).
     """
     keys = {key: label for keys, label in SHORTCUTS for key in keys}
     find_button = (
-        "function dipBtn(w){return [].slice.call(document.querySelectorAll('button'))"
+        "function dipBtn(w){return [].slice.call(document.querySelectorAll('button:not(.dip-proxy)'))"
         ".find(function(x){var s=x.textContent.trim();"
         "return w==='PLAY_PAUSE'?(s==='Pause'||s==='Play'):s===w;});}"
         "function dipName(){var l=[].slice.call(document.querySelectorAll('label'))"
@@ -103,6 +119,19 @@ def page_script_html(invites: bool = False) -> str:
         "[].slice.call(document.querySelectorAll('.mantine-Notification-root'))"
         ".forEach(function(x){if(/WebGL/.test(x.textContent)){"
         "var c=x.querySelector('button');if(c){c.click();}else{x.style.display='none';}}});},100);"
+        # Proxies under the clips stand in for the server's answer buttons (item 5). A changed
+        # value is written only when it differs: the observer sees its own writes.
+         + "window.dipPress=function(w){var b=dipBtn(w);if(b&&!b.disabled)b.click();};"
+        "if(!window.__dipProxy){window.__dipProxy=1;var dipSync=function(){"
+        "[].slice.call(document.querySelectorAll('button.dip-proxy')).forEach(function(p){"
+        "var r=dipBtn(p.getAttribute('data-press')),off=!r||r.disabled;"
+        "if(p.disabled!==off)p.disabled=off;"
+        "if(r&&r.parentElement.style.display!=='none')r.parentElement.style.display='none';});"
+        "var c=document.querySelector('canvas[data-engine]'),w=c&&c.parentElement.parentElement;"
+        "if(w&&w.style.display!=='none'){w.style.display='none';"
+        "w.parentElement.style.background='#f1f3f5';}};"
+        "new MutationObserver(dipSync).observe(document.body,{subtree:true,childList:true,"
+        "attributes:true,attributeFilter:['disabled']});dipSync();}"
         # While the server cannot be reached (Viser's header says "Connecting..."), say so
         # above everything, and what was saved: the last answer the server acknowledged.
         "if(!window.__dipOutage){window.__dipOutage=1;setInterval(function(){"

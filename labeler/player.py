@@ -5,7 +5,8 @@ in a window one step high. A CSS animation of ``steps(T)`` slides the picture up
 time, and the action names and the step counter under the clips move with the same
 timing, so they cannot drift from the picture. Pausing, seeking and a new speed redraw the HTML
 once: paused, the animation is held at the step shown (``animation-play-state: paused`` with a
-negative delay). Measured with one headless Chromium tab on a 2-core machine: while a clip
+negative delay). Under each clip is its answer button (:func:`answer_row_html`); the block is as
+wide as the panel allows, but never so tall that the answers leave a laptop's screen. Measured with one headless Chromium tab on a 2-core machine: while a clip
 played, Chromium used ~33% of a core when the server sent a new picture and slider position 10
 times a second, ~18% this way (~28% moving ``background-position`` instead); paused, ~4%.
 
@@ -23,11 +24,46 @@ from __future__ import annotations
 
 import html
 
-from labeler.clips import PairFrames
+from labeler.clips import GAP_PX, PairFrames
+from labeler.page_script import ANSWERS
 
 KEYFRAMES = "@keyframes dip-play{from{transform:translateY(0)}to{transform:translateY(-100%)}}"
 LINE_EM = 1.4
 """Height of one line of the action names and of the step counter."""
+CHROME_PX = 430
+"""Height of the page around the clips (header, names, answers): the clips are made no taller
+than the window minus this."""
+ANSWER_CSS = (
+    ".dip-proxy{font:600 14px/1 sans-serif;border-radius:4px;cursor:pointer;padding:0 14px}"
+    ".dip-main{flex:1;height:40px;background:#228be6;color:#fff;border:0}"
+    ".dip-main:hover:not(:disabled){background:#1c7ed6}"
+    ".dip-minor{height:30px;background:#fff;color:#495057;border:1px solid #ced4da;"
+    "font-weight:500;min-width:90px}"
+    ".dip-minor:hover:not(:disabled){background:#f1f3f5}"
+    ".dip-proxy:disabled{opacity:.45;cursor:default}"
+)
+
+
+def answer_row_html(gap_percent: float) -> str:
+    """The answer buttons laid out for the clips: *Left better* under the left clip, *Right
+    better* under the right one, *Equal* and *Skip* smaller between them underneath. Each
+    presses the server's button of the same label (:func:`labeler.page_script.page_script_html`,
+    item 5), so the server's rules for a click (the query token, the answer guard) hold."""
+
+    def button(label: str, kind: str) -> str:
+        js = html.escape(f"dipPress({label!r})")
+        return (
+            f'<button type="button" class="dip-proxy {kind}" data-press="{label}"'
+            f' onclick="{js}" disabled>{label}</button>'
+        )
+
+    (left, _), (right, _), (equal, _), (skip, _) = ANSWERS
+    return (
+        f'<div class="dip-answers" style="display:flex;gap:{gap_percent:.2f}%;margin-top:6px">'
+        f"{button(left, 'dip-main')}{button(right, 'dip-main')}</div>"
+        '<div style="display:flex;justify-content:center;gap:10px;margin-top:8px">'
+        f"{button(equal, 'dip-minor')}{button(skip, 'dip-minor')}</div>"
+    )
 
 
 def _animation(frames: int, position: float, playing: bool, fps: float) -> str:
@@ -52,9 +88,17 @@ def _strip(lines: list[str], animation: str, css_class: str, style: str = "") ->
     )
 
 
-def clip_html(pair: PairFrames, *, pair_id: int, position: float, playing: bool, fps: float) -> str:
+def clip_html(
+    pair: PairFrames,
+    *,
+    pair_id: int,
+    position: float,
+    playing: bool,
+    fps: float,
+    answers: bool = True,
+) -> str:
     """The two clips, the action names under each and the step counter, at step ``position``,
-    playing at ``fps`` steps a second or held there."""
+    playing at ``fps`` steps a second or held there; with ``answers``, the answer buttons."""
     n = len(pair)
     t = pair.clamp(int(position))
     anim = _animation(n, position, playing, fps)
@@ -62,10 +106,11 @@ def clip_html(pair: PairFrames, *, pair_id: int, position: float, playing: bool,
     right = [f"right: <b>{html.escape(a or '-')}</b>" for a in pair.right_actions]
     steps = [f"step {i + 1} / {n}" for i in range(n)]
     height, width = pair.composed(0).shape[:2]
+    block = f"max-width:max(320px,calc((100vh - {CHROME_PX}px) * {width} / {height}));margin:0 auto"
     return (
-        f"<style>{KEYFRAMES}</style>"
+        f"<style>{KEYFRAMES}{ANSWER_CSS if answers else ''}</style>"
         f'<div class="dip-pair" data-pair-id="{pair_id}" data-frame="{t}"'
-        f' data-playing="{int(playing)}">'
+        f' data-playing="{int(playing)}" style="{block}">'
         f'<div style="position:relative;width:100%;aspect-ratio:{width}/{height};overflow:hidden">'
         f'<img src="{pair.sprite_uri()}" alt="pair {pair_id}, {n} steps" class="dip-sprite"'
         f' style="position:absolute;left:0;top:0;width:100%;image-rendering:pixelated;{anim}">'
@@ -75,5 +120,6 @@ def clip_html(pair: PairFrames, *, pair_id: int, position: float, playing: bool,
         + _strip(right, anim, "act-right", "flex:1")
         + "</div>"
         + _strip(steps, anim, "dip-step", "text-align:center;font-size:0.8em;color:#666")
+        + (answer_row_html(100 * GAP_PX / width) if answers else "")
         + "</div>"
     )

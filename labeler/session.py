@@ -32,6 +32,7 @@ from labeler.clips import PairFrames
 from labeler.context import SessionContext
 from labeler.names import check_name
 from labeler.page_script import (
+    ANSWERS,
     INVITE_BUTTON,
     INVITE_FIELD,
     INVITE_STORAGE_KEY,
@@ -53,22 +54,15 @@ BASE_FPS = 10.0
 """Playback rate at speed 1x (the env's ``render_fps``)."""
 SLIDER_EVERY_S = 1.0
 """While a clip plays (in the page), the frame slider follows it this often."""
-CHOICE_BUTTONS: tuple[tuple[str, str], ...] = (
-    ("Left better", "left"),
-    ("Right better", "right"),
-    ("Equal", "equal"),
-    ("Skip", "skip"),
-)
 RECALL_TIMEOUT_S = 5.0
 """How long a new tab's session waits for the browser to say whom it remembers."""
 ANSWER_GUARD_S = 0.3
 """A new pair takes no answer in its first 0.3 s: the second click of a double click (~100-200 ms
 apart at human speed) must not answer a pair the person has not seen."""
-MAIN_WIDTH_PX = 800
-"""Width of the left panel (clips and answers); the clips scale with it. With the status panel
-it fills a 1280-px window, so no empty 3-D viewport shows between them on a laptop screen."""
-STATUS_WIDTH_PX = 440
-"""Width of the status panel docked on the right."""
+MAIN_WIDTH_PX, STATUS_WIDTH_PX = 2200, 1000
+"""Widths asked for the left panel (clips and answers) and the status panel on the right: more
+than any screen, so Viser shares the window between them in this ratio (at 1280 px: ~800 and
+~360) and keeps only its minimum strip of 3-D viewport, which the page draws as a gutter."""
 PHASE_HEADLINES = {
     "last_round_done": "This run has had its last reward round: your answers are stored for the "
     "next run or an export, but this run will not train on them.",
@@ -167,7 +161,7 @@ class LabelSession:
         self.gui_clip = gui.add_html("")
         self.gui_answers = gui.add_folder("Your answer")
         with gui.add_folder("Playback"):
-            self.gui_play = gui.add_button("Pause")
+            self.gui_play = gui.add_button("Pause", color="gray")
             self.gui_frame = gui.add_slider("Frame", min=1, max=2, step=1, initial_value=1)
             self.gui_speed = gui.add_dropdown("Speed", tuple(SPEEDS), initial_value="1x")
         self.gui_play.on_click(self._on_play)
@@ -247,11 +241,12 @@ class LabelSession:
             if not self.identified:
                 return made
             if self._shown is not None:
-                for label, choice in CHOICE_BUTTONS:
+                for label, choice in ANSWERS:
                     # the two real answers stand out; equal and skip are secondary
                     secondary = choice in ("equal", "skip")
                     # Disabled until the guard has passed (``tick`` enables them), so the
                     # browser drops a double click's second click however slow the server is.
+                    # The page hides them behind the buttons under the clips, which press them.
                     button = gui.add_button(
                         label, color="gray" if secondary else None, disabled=True
                     )

@@ -36,10 +36,10 @@ def _fake_metrics(path: Path) -> None:
     path.write_text("".join(json.dumps(x) + "\n" for x in lines))
 
 
-def _label_and_shoot(url: str, out: Path) -> None:
+def _label_and_shoot(url: str, out: Path, viewport: dict[str, int]) -> None:
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
-        page = browser.new_page(viewport={"width": 1280, "height": 900})
+        page = browser.new_page(viewport=viewport)
         page.goto(url)
         row = page.locator(".mantine-Flex-root", has=page.locator("label", has_text="Labeler name"))
         row.locator("input").first.fill("alice")
@@ -78,8 +78,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Render the labeler screenshot.")
     parser.add_argument("out", nargs="?", type=Path, default=Path("docs/labeler.png"))
     parser.add_argument("--run", type=Path, default=None, help="a training run folder to show")
+    parser.add_argument("--size", default="1280x900", help="browser window, WIDTHxHEIGHT")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     out = args.out
+    width, height = (int(x) for x in args.size.lower().split("x"))
+    viewport = {"width": width, "height": height}
     with tempfile.TemporaryDirectory() as tmp:
         if args.run is not None:
             store_path, metrics = _copy_run(args.run, Path(tmp))
@@ -91,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
             _fake_metrics(metrics)
         server = LabelerServer(store_path, port=0, metrics_path=metrics, seed=1, poll_seconds=1)
         try:
-            _label_and_shoot(server.start(), out)
+            _label_and_shoot(server.start(), out, viewport)
         finally:
             server.stop()
     print(f"wrote {out}")

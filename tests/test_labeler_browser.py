@@ -538,6 +538,89 @@ def test_the_page_says_when_the_run_will_not_use_answers(browser, clipless) -> N
     assert "stored for the next run or an export" in page.locator("body").inner_text()
 
 
+_LAYOUT_JS = """() => {
+  const box = (e) => { const r = e.getBoundingClientRect();
+    return {left: r.left, right: r.right, top: r.top, bottom: r.bottom, width: r.width,
+            height: r.height}; };
+  const shown = (e) => e.getClientRects().length > 0;
+  const buttons = [...document.querySelectorAll('button')];
+  const proxy = (w) => buttons.find((b) => b.classList.contains('dip-proxy') &&
+                                         b.textContent.trim() === w);
+  const real = (w) => buttons.filter((b) => !b.classList.contains('dip-proxy') &&
+                                           b.textContent.trim() === w);
+  const names = ['Left better', 'Right better', 'Equal', 'Skip'];
+  const canvas = document.querySelector('canvas[data-engine]');
+  const status = [...document.querySelectorAll('*')].find((e) => e.children.length === 0 &&
+    e.textContent.trim() === 'Status');
+  return {
+    clip: box(document.querySelector('.dip-pair img.dip-sprite').parentElement),
+    proxies: Object.fromEntries(names.map((w) => [w, box(proxy(w))])),
+    realShown: names.filter((w) => real(w).some(shown)),
+    realCount: names.map((w) => real(w).length),
+    canvasHidden: canvas === null || canvas.getClientRects().length === 0,
+    statusLeft: status ? box(status).left : null,
+    window: [innerWidth, innerHeight],
+  };
+}"""
+"""Where the clips, the answer buttons under them and the panels are on the page."""
+
+
+@pytest.mark.parametrize("size", [(1280, 800), (1920, 1080)])
+def test_answer_buttons_sit_under_their_clips(browser, mixed, size) -> None:
+    page = browser.new_page(viewport={"width": size[0], "height": size[1]})
+    page.goto(mixed.url)
+    _name_field(page).wait_for(timeout=READY_TIMEOUT_MS)
+    _set_name(page, "tester")
+    page.locator(".dip-pair .dip-sprite").first.wait_for(timeout=READY_TIMEOUT_MS)
+    _wait_for(lambda: page.evaluate(_LAYOUT_JS)["realShown"] == [])
+    at = page.evaluate(_LAYOUT_JS)
+    clip, proxies = at["clip"], at["proxies"]
+    middle = (clip["left"] + clip["right"]) / 2
+    left, right = proxies["Left better"], proxies["Right better"]
+    assert clip["left"] - 1 <= left["left"] and left["right"] < middle < right["left"]
+    assert right["right"] <= clip["right"] + 1, "each answer under its own clip"
+    assert left["top"] > clip["bottom"] and right["top"] == left["top"]
+    for minor in ("Equal", "Skip"):
+        box = proxies[minor]
+        assert box["top"] > left["bottom"] and box["height"] < left["height"], "secondary"
+        assert box["width"] < left["width"] / 2
+    # the answers fit the window; the clips use the width the window has
+    assert proxies["Skip"]["bottom"] <= size[1], at
+    assert clip["width"] > 0.5 * size[0] or clip["height"] > 0.45 * size[1], at
+    # the server's own answer buttons (which the ones above press) are hidden, not gone
+    assert at["realCount"] == [1, 1, 1, 1]
+    # no empty white viewport between the panels: Viser's minimum strip is a grey gutter
+    assert at["canvasHidden"] and at["statusLeft"] - clip["right"] < 200, at
+
+    # the buttons under the clips answer, through the server's buttons and their guard
+    # (and a new pair's buttons are disabled in its first moments, then enabled)
+    pair_id, token = _current(page)
+    page.evaluate(_WATCH_NEXT_PAIR_JS, pair_id)
+    page.wait_for_timeout(1000 * ANSWER_GUARD_S + 50)
+    _button(page, "Right better").click()
+    page.wait_for_function(_LATER_QUERY_JS, arg=token, timeout=READY_TIMEOUT_MS)
+    (view,) = ViewLog(views_path(mixed.store_path)).read()
+    assert (view.pair_id, view.choice_shown) == (pair_id, "right")
+    page.wait_for_function("() => window.__dipFirstSeen !== null", timeout=READY_TIMEOUT_MS)
+    assert page.evaluate("window.__dipFirstSeen") == [True] * 4
+    _wait_for(lambda: page.evaluate(f"({_PROXIES_DISABLED_JS})()") == [False] * 4)
+
+
+_PROXIES_DISABLED_JS = """(root) => ['Left better', 'Right better', 'Equal', 'Skip'].map((w) =>
+  [...(root || document).querySelectorAll('button.dip-proxy')]
+    .find((b) => b.textContent.trim() === w).disabled)"""
+_WATCH_NEXT_PAIR_JS = (
+    """(pairId) => { window.__dipFirstSeen = null; const iv = setInterval(() => {
+  const pair = document.querySelector('.dip-pair');
+  if (pair && Number(pair.getAttribute('data-pair-id')) !== pairId &&
+      pair.querySelectorAll('button.dip-proxy').length === 4) {
+    window.__dipFirstSeen = ("""
+    + _PROXIES_DISABLED_JS
+    + """)(pair); clearInterval(iv); } }, 5); }"""
+)
+"""Record whether the answer buttons were disabled when the next pair first showed."""
+
+
 def test_keyboard_shortcuts_answer_undo_and_pause(browser, mixed) -> None:
     page = _open(browser, mixed.url)
     assert "Keys: ← or 1 left" in page.locator(".dip-keys").inner_text()
