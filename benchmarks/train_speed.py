@@ -23,6 +23,7 @@ refreshes, queue polls); the tab answers the pair on screen every 4 s, as a pers
     python benchmarks/train_speed.py --update-every 8 --num-envs 8   # also measure a variant
     python benchmarks/train_speed.py --set reward.max_iters=200 --set sac.hidden=128
     python benchmarks/train_speed.py --labeler --micro-repeats 0     # the cost of an open tab
+    python benchmarks/train_speed.py --labeler --labeler-tab none    # ... of the server alone
 """
 
 from __future__ import annotations
@@ -151,10 +152,15 @@ def _browser_cpu_seconds() -> float:
 
 
 class _LabelerTab:
-    """The labeler served in this process on the run's store, with one headless tab open."""
+    """The labeler served in this process on the run's store, with one headless tab open.
 
-    def __init__(self, run_dir: Path) -> None:
+    ``tab``: ``playing`` (clips play, as a person sees them), ``paused`` (the tab pauses playback
+    once; it still answers) or ``none`` (the server alone, no browser: e.g. a labeller on
+    another machine)."""
+
+    def __init__(self, run_dir: Path, tab: str = "playing") -> None:
         self.run_dir = run_dir
+        self.tab = tab
         self.seconds: dict[str, float] = {name: 0.0 for name, *_ in LABELER_PARTS}
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -184,6 +190,9 @@ class _LabelerTab:
                 page.goto(url)
                 give_name(page, "bench")
                 page.get_by_role("button", name="Undo last answer").wait_for(timeout=60_000)
+                if self.tab == "paused":
+                    page.get_by_role("button", name="Pause", exact=True).click()
+                    page.get_by_role("button", name="Play", exact=True).wait_for(timeout=60_000)
                 self._ready.set()
                 answer = page.get_by_role("button", name="Left better", exact=True)
                 while not self._stop.wait(ANSWER_EVERY_S):  # a person answering now and then
@@ -213,7 +222,10 @@ class _LabelerTab:
         )  # fmt: skip
         url = self.server.start()
         self._thread = threading.Thread(target=self._browse, args=(url,), daemon=True)
-        self._thread.start()
+        if self.tab == "none":
+            self._ready.set()
+        else:
+            self._thread.start()
         self._ready.wait(timeout=120)
         if self._error is not None:
             raise RuntimeError(f"headless tab failed: {self._error}") from self._error
@@ -223,19 +235,22 @@ class _LabelerTab:
     def __exit__(self, *exc_info: object) -> None:
         self.browser_cpu += _browser_cpu_seconds()
         self._stop.set()
-        self._thread.join(timeout=30)
+        if self._thread.is_alive():
+            self._thread.join(timeout=30)
         self.server.stop()
         for owner, attr, original in self._patched:
             setattr(owner, attr, original)
 
 
-def measure_loop(cfg: TrainConfig, run_dir: Path, *, labeler: bool = False) -> dict[str, Any]:
+def measure_loop(
+    cfg: TrainConfig, run_dir: Path, *, labeler: bool = False, tab: str = "playing"
+) -> dict[str, Any]:
     """Train ``cfg`` in ``run_dir`` with the phase profiler on; the steady-state figures.
 
     ``labeler``: with the labeler served on the run's store and a headless tab open on it."""
     prof = PhaseProfiler()
     window = _Window(prof)
-    tab = _LabelerTab(run_dir) if labeler else contextlib.nullcontext()
+    tab = _LabelerTab(run_dir, tab) if labeler else contextlib.nullcontext()
     cpu0 = os.times()
     with prof.patched(PHASES), window.hooks(), tab:
         trainer = trainer_mod.Trainer(cfg, run_dir, progress=False)
@@ -406,7 +421,9 @@ def print_summary(rows: list[tuple[str, TrainConfig, dict[str, Any]]], raw: floa
           " time / loop time")  # fmt: skip
 
 
-def _labeler_figures(rows: list[tuple[str, TrainConfig, dict[str, Any]]]) -> dict[str, Any]:
+def _labeler_figures(
+    rows: list[tuple[str, TrainConfig, dict[str, Any]]], tab_mode: str
+) -> dict[str, Any]:
     """``labeler_slowdown`` and ``labeler_seconds`` (printed too); empty without ``--labeler``."""
     by_name = {name: r for name, _, r in rows}
     if "labeler" not in by_name:
@@ -414,7 +431,9 @@ def _labeler_figures(rows: list[tuple[str, TrainConfig, dict[str, Any]]]) -> dic
     plain, tab = by_name["default"], by_name["labeler"]
     slowdown = 1.0 - tab["steps_per_s"] / plain["steps_per_s"]
     whole = 1.0 - tab["whole_loop_steps_per_s"] / plain["whole_loop_steps_per_s"]
-    print(f"\nlabeler with one open tab: {plain['steps_per_s']:.0f} -> {tab['steps_per_s']:.0f}"
+    what = {"playing": "one open tab playing clips", "paused": "one open tab, playback paused",
+            "none": "the server alone (no tab)"}[tab_mode]  # fmt: skip
+    print(f"\nlabeler with {what}: {plain['steps_per_s']:.0f} -> {tab['steps_per_s']:.0f}"
           f" steps/s in the steady state (slowdown {slowdown:.1%}, target <= 5%); whole loop"
           f" {whole:.1%}")  # fmt: skip
     print(f"  the tab answered {tab['labeler_answers']} pairs (one every {ANSWER_EVERY_S:.0f} s"
@@ -427,6 +446,7 @@ def _labeler_figures(rows: list[tuple[str, TrainConfig, dict[str, Any]]]) -> dic
     for name, sec in tab["labeler_seconds"].items():
         print(f"  {name:<16} {sec:6.2f} s in the labeler's threads over the whole run")
     return {
+        "labeler_tab": tab_mode,
         "labeler_slowdown": round(slowdown, 4),
         "labeler_whole_loop_slowdown": round(whole, 4),
         "labeler_seconds": {k: round(v, 3) for k, v in tab["labeler_seconds"].items()},
@@ -451,8 +471,14 @@ def _parse_args() -> argparse.Namespace:
                    help="AE steps if the encoder must be trained (default: AEConfig's)")  # fmt: skip
     p.add_argument("--micro-repeats", type=int, default=30, help="0: skip the isolated costs")
     p.add_argument("--out", type=Path, default=None, help="keep the run folders here")
-    p.add_argument("--labeler", action="store_true",
-                   help="also run the defaults with the labeler and one headless tab open")  # fmt: skip
+    p.add_argument(
+        "--labeler",
+        action="store_true",
+        help="also run the defaults with the labeler and one headless tab open",
+    )
+    p.add_argument("--labeler-tab", choices=("playing", "paused", "none"), default="playing",
+                   help="with --labeler: the tab plays clips (default), pauses them, or there is"
+                   " no tab (the labeler server alone)")  # fmt: skip
     g = p.add_argument_group("variant: measured next to the defaults when any is given")
     g.add_argument("--update-every", type=int, default=None)
     g.add_argument("--num-envs", type=int, default=None)
@@ -497,7 +523,13 @@ def main() -> None:
         root = args.out or Path(tmp)
         for name, cfg in configs:
             run_dir = root / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
-            rows.append((name, cfg, measure_loop(cfg, run_dir, labeler=name == "labeler")))
+            rows.append(
+                (
+                    name,
+                    cfg,
+                    measure_loop(cfg, run_dir, labeler=name == "labeler", tab=args.labeler_tab),
+                )
+            )
     raw_after = raw_env_steps_per_s(base.env, args.env_steps, args.seed + 1)
     raw = (raw_before + raw_after) / 2
     print(f"raw TreeChopEnv, random actions: {raw_before:.0f} steps/s before, {raw_after:.0f}"
@@ -518,7 +550,7 @@ def main() -> None:
     results = [_result_json(name, cfg, r, raw) for name, cfg, r in rows]
     if variant:
         results[1]["overrides"] = variant
-    labeler = _labeler_figures(rows)
+    labeler = _labeler_figures(rows, args.labeler_tab)
     print_json_last(
         labeler
         | {
