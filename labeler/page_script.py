@@ -84,9 +84,7 @@ def page_script_html(invites: bool = False) -> str:
        while such a proxy is on the page; each proxy is disabled exactly while its server button
        is (the answer guard), kept in step by a ``MutationObserver`` before the page is drawn.
     6. The strip of empty 3-D viewport that Viser always keeps between the panels is drawn as
-       a grey gutter: its canvas is taken out of the page, which also stops the browser from
-       drawing it again with every step of a playing clip (one headless tab: 17% of a core
-       while a clip played, 2% without the canvas).
+       a grey gutter, its canvas taken out of the page.
     """
     keys = {key: label for keys, label in SHORTCUTS for key in keys}
     find_button = (
