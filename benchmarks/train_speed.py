@@ -24,6 +24,7 @@ refreshes, queue polls); the tab answers the pair on screen every 4 s, as a pers
     python benchmarks/train_speed.py --set reward.max_iters=200 --set sac.hidden=128
     python benchmarks/train_speed.py --labeler --micro-repeats 0     # the cost of an open tab
     python benchmarks/train_speed.py --labeler --labeler-tab none    # ... of the server alone
+    python benchmarks/train_speed.py --labeler --repeats 3 --micro-repeats 0   # median of 3 pairs
 """
 
 from __future__ import annotations
@@ -425,34 +426,41 @@ def _labeler_figures(
     rows: list[tuple[str, TrainConfig, dict[str, Any]]], tab_mode: str
 ) -> dict[str, Any]:
     """``labeler_slowdown`` and ``labeler_seconds`` (printed too); empty without ``--labeler``."""
-    by_name = {name: r for name, _, r in rows}
-    if "labeler" not in by_name:
+    plains = [r for name, _, r in rows if name == "default"]
+    tabs = [r for name, _, r in rows if name == "labeler"]
+    if not tabs:
         return {}
-    plain, tab = by_name["default"], by_name["labeler"]
-    slowdown = 1.0 - tab["steps_per_s"] / plain["steps_per_s"]
-    whole = 1.0 - tab["whole_loop_steps_per_s"] / plain["whole_loop_steps_per_s"]
+    pairs = list(zip(plains, tabs, strict=True))  # run back to back, in this order
+    slowdowns = [1.0 - t["steps_per_s"] / p["steps_per_s"] for p, t in pairs]
+    wholes = [1.0 - t["whole_loop_steps_per_s"] / p["whole_loop_steps_per_s"] for p, t in pairs]
+    slowdown, whole = float(np.median(slowdowns)), float(np.median(wholes))
     what = {"playing": "one open tab playing clips", "paused": "one open tab, playback paused",
             "none": "the server alone (no tab)"}[tab_mode]  # fmt: skip
-    print(f"\nlabeler with {what}: {plain['steps_per_s']:.0f} -> {tab['steps_per_s']:.0f}"
-          f" steps/s in the steady state (slowdown {slowdown:.1%}, target <= 5%); whole loop"
+    each = ", ".join(f"{p['steps_per_s']:.0f} -> {t['steps_per_s']:.0f}" for p, t in pairs)
+    print(f"\nlabeler with {what}: steps/s in the steady state {each} (median slowdown"
+          f" {slowdown:.1%} over {len(pairs)} pair(s) of runs, target <= 5%); whole loop"
           f" {whole:.1%}")  # fmt: skip
-    print(f"  the tab answered {tab['labeler_answers']} pairs (one every {ANSWER_EVERY_S:.0f} s"
-          " when one was shown)")  # fmt: skip
-    extra_cpu = tab["process_cpu_s"] - plain["process_cpu_s"]
-    print(f"  CPU over the run: Chromium {tab['browser_cpu_s']:.1f} s; the trainer's process"
-          f" {tab['process_cpu_s']:.1f} s vs {plain['process_cpu_s']:.1f} s without the tab"
-          f" ({extra_cpu:+.1f} s); runs of {tab['run_seconds']:.0f} s and"
-          f" {plain['run_seconds']:.0f} s on {os.cpu_count()} cores")  # fmt: skip
-    for name, sec in tab["labeler_seconds"].items():
-        print(f"  {name:<16} {sec:6.2f} s in the labeler's threads over the whole run")
+    answers = sum(t["labeler_answers"] for t in tabs)
+    print(f"  the tab answered {answers} pairs (one every {ANSWER_EVERY_S:.0f} s when one was"
+          " shown)")  # fmt: skip
+    browser = sum(t["browser_cpu_s"] for t in tabs)
+    extra_cpu = sum(t["process_cpu_s"] - p["process_cpu_s"] for p, t in pairs)
+    run_s = sum(t["run_seconds"] for t in tabs)
+    print(f"  CPU over the runs with the labeler ({run_s:.0f} s on {os.cpu_count()} cores):"
+          f" Chromium {browser:.1f} s; the trainer's process {extra_cpu:+.1f} s against the"
+          " runs without it")  # fmt: skip
+    seconds = {k: sum(t["labeler_seconds"][k] for t in tabs) for k in tabs[0]["labeler_seconds"]}
+    for name, sec in seconds.items():
+        print(f"  {name:<16} {sec:6.2f} s in the labeler's threads over the runs")
     return {
         "labeler_tab": tab_mode,
         "labeler_slowdown": round(slowdown, 4),
+        "labeler_slowdowns": [round(x, 4) for x in slowdowns],
         "labeler_whole_loop_slowdown": round(whole, 4),
-        "labeler_seconds": {k: round(v, 3) for k, v in tab["labeler_seconds"].items()},
-        "labeler_answers": tab["labeler_answers"],
-        "labeler_browser_cpu_s": round(tab["browser_cpu_s"], 2),
-        "labeler_process_extra_cpu_s": round(tab["process_cpu_s"] - plain["process_cpu_s"], 2),
+        "labeler_seconds": {k: round(v, 3) for k, v in seconds.items()},
+        "labeler_answers": answers,
+        "labeler_browser_cpu_s": round(browser, 2),
+        "labeler_process_extra_cpu_s": round(extra_cpu, 2),
     }
 
 
@@ -476,6 +484,9 @@ def _parse_args() -> argparse.Namespace:
         action="store_true",
         help="also run the defaults with the labeler and one headless tab open",
     )
+    p.add_argument("--repeats", type=int, default=1,
+                   help="run the settings this many times, interleaved; the labeler's slowdown is"
+                   " the median over back-to-back pairs")  # fmt: skip
     p.add_argument("--labeler-tab", choices=("playing", "paused", "none"), default="playing",
                    help="with --labeler: the tab plays clips (default), pauses them, or there is"
                    " no tab (the labeler server alone)")  # fmt: skip
@@ -516,6 +527,7 @@ def main() -> None:
     )
     if args.labeler:
         configs.append(("labeler", base))
+    configs = configs * args.repeats  # interleaved: default, [variant], [labeler], default, ...
     prepare(base)
     raw_before = raw_env_steps_per_s(base.env, args.env_steps, args.seed)
     rows = []
@@ -548,8 +560,9 @@ def main() -> None:
     if micro:
         print_micro(micro)
     results = [_result_json(name, cfg, r, raw) for name, cfg, r in rows]
-    if variant:
-        results[1]["overrides"] = variant
+    for result in results:
+        if result["setting"] == "variant":
+            result["overrides"] = variant
     labeler = _labeler_figures(rows, args.labeler_tab)
     print_json_last(
         labeler
