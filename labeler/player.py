@@ -106,7 +106,9 @@ def clip_html(
     right = [f"right: <b>{html.escape(a or '-')}</b>" for a in pair.right_actions]
     steps = [f"step {i + 1} / {n}" for i in range(n)]
     height, width = pair.composed(0).shape[:2]
-    block = f"max-width:max(320px,calc((100vh - {CHROME_PX}px) * {width} / {height}));margin:0 auto"
+    # side padding keeps the clips and buttons clear of the panel's scrollbar
+    fit = f"max-width:max(320px,calc((100vh - {CHROME_PX}px) * {width} / {height} + 16px))"
+    block = f"{fit};margin:0 auto;padding:0 8px;box-sizing:border-box"
     return (
         f"<style>{KEYFRAMES}{ANSWER_CSS if answers else ''}</style>"
         f'<div class="dip-pair" data-pair-id="{pair_id}" data-frame="{t}"'

@@ -56,6 +56,7 @@ def _label_and_shoot(url: str, out: Path, viewport: dict[str, int]) -> None:
         time.sleep(2.5)  # status refresh and a few frames of playback
         for close in page.locator(".mantine-Notification-closeButton").all():
             close.click()  # the "software WebGL" notice of a GPU-less browser
+        page.mouse.move(1, 1)  # no button drawn hovered
         time.sleep(0.5)
         out.parent.mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(out))
