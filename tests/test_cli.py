@@ -49,3 +49,20 @@ def test_a_misspelt_command_lists_them_all(capsys) -> None:
         build_parser(["trian"]).parse_args(["trian"])
     err = capsys.readouterr().err
     assert "invalid choice: 'trian'" in err and "pretrain-ae" in err and "report" in err
+
+
+@pytest.mark.parametrize(
+    ("worlds", "said"), [(100, "(100 worlds never"), (20, "(20 of 100 worlds")]
+)
+def test_the_summary_says_how_many_held_out_worlds_were_played(worlds: int, said: str) -> None:
+    from dip_core.cli.train import format_summary
+    from dip_core.config import TrainConfig
+
+    ev = {"mean_logs": 3.5, "success": 0.8, "episodes": worlds, "worlds": worlds}
+    summary = {
+        "seconds": 60.0, "run_dir": "runs/x", "training_episodes": 10,
+        "training_mean_logs": 2.0, "training_max_logs": 4.0,
+        "eval_heldout_sampled": ev, "eval_heldout_greedy": ev,
+    }  # fmt: skip
+    text = format_summary(summary, TrainConfig(eval_episodes=worlds))
+    assert said in text and "seeds 1000000-1000099" in text

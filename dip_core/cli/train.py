@@ -194,6 +194,12 @@ def _threshold(task) -> str:
     return f"{t:g}" if t != int(t) else str(int(t))
 
 
+def _played(s: dict, held: range) -> str:
+    """How many of the held-out worlds the evaluation played: "100 worlds", "20 of 100 worlds"."""
+    played = (s.get("eval_heldout_sampled") or {}).get("worlds", len(held))
+    return f"{len(held)} worlds" if played >= len(held) else f"{played} of {len(held)} worlds"
+
+
 def format_summary(s: dict, cfg: TrainConfig) -> str:
     from dip_core.runs import RunDir
 
@@ -219,7 +225,7 @@ def format_summary(s: dict, cfg: TrainConfig) -> str:
         f"  training episodes : {s['training_episodes']}, mean {m}"
         f" {s[f'training_mean_{m}']:.2f}, max {s[f'training_max_{m}']:g}",
         f"  held-out worlds   : {row('heldout')}",
-        f"                      ({len(held)} worlds never trained on, seeds {held.start}-"
+        f"                      ({_played(s, held)} never trained on, seeds {held.start}-"
         f"{held.stop - 1}; sampled is the policy's way of acting)",
         f"  training worlds   : {row('train')}",
         f"  outputs           : {run}/ (config.json, metrics.jsonl, summary.json, checkpoints/"
