@@ -10,7 +10,10 @@ Builds a store of real TreeChop clips (64x64, 20-step segments), serves it with
 * click: measured inside the page (``performance.now()``), from a button's ``click()`` to the
   moment the next pair's header and clip are in the DOM (a MutationObserver watches for the next
   query token), so Playwright's own round trips are not counted. The label is committed to the
-  store before the next pair is sent.
+  store before the next pair is sent;
+* Viser's floor: the same load timing for a bare Viser server whose page shows one line of text
+  (no labeler), in the same run: what any Viser app's page costs on this machine before the
+  labeler's own work (JSON key ``viser_bare_load_p50_ms``).
 
 Usage::
 
@@ -113,6 +116,46 @@ def measure(url: str, clicks: int, loads: int) -> tuple[list[float], list[float]
     return load_ms, click_ms
 
 
+_BARE_TEXT = "bare-viser-page"
+_BARE_READY_JS = f"""(() => {{
+  const watch = new MutationObserver(() => {{
+    if (window.__dipReadyMs === undefined && document.body &&
+        document.body.innerText.includes('{_BARE_TEXT}')) {{
+      window.__dipReadyMs = performance.now();
+      watch.disconnect();
+    }}
+  }});
+  watch.observe(document, {{childList: true, subtree: true}});
+}})();"""
+
+
+def measure_bare_viser(loads: int) -> list[float]:
+    """Navigation start to the first text of a Viser server that shows one line, per load (the
+    first, uncached load is not counted, as for the labeler)."""
+    import viser
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    server.on_client_connect(lambda client: client.gui.add_markdown(_BARE_TEXT))
+    url = f"http://127.0.0.1:{server.get_port()}"
+    out: list[float] = []
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+            context = browser.new_context(viewport={"width": 1280, "height": 900})
+            context.add_init_script(_BARE_READY_JS)
+            for i in range(loads + 1):
+                page = context.new_page()
+                page.goto(url)
+                page.wait_for_function("window.__dipReadyMs !== undefined", timeout=60_000)
+                if i:
+                    out.append(float(page.evaluate("window.__dipReadyMs")))
+                page.close()
+            browser.close()
+    finally:
+        server.stop()
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clicks", type=int, default=200, help="answers to time")
@@ -128,6 +171,7 @@ def main(argv: list[str] | None = None) -> int:
             load_ms, click_ms = measure(url, args.clicks, args.loads)
         finally:
             server.stop()
+    bare = np.asarray(measure_bare_viser(args.loads))
     click = np.asarray(click_ms)
     load = np.asarray(load_ms)
     result = {
@@ -139,6 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         "loads": len(load_ms),
         "load_to_ready_p50_ms": round(float(np.percentile(load, 50)), 1),
         "load_to_ready_max_ms": round(float(load.max()), 1),
+        "viser_bare_load_p50_ms": round(float(np.percentile(bare, 50)), 1),
         "target_p50_ms": TARGET_P50_MS,
         "meets_target": bool(np.percentile(click, 50) <= TARGET_P50_MS),
     }
@@ -150,6 +195,10 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"{'page load -> ready':<28}{len(load):>5}"
         f"{np.percentile(load, 50):>10.1f}{np.percentile(load, 95):>10.1f}{load.max():>10.1f}"
+    )
+    print(
+        f"{'bare Viser page load':<28}{len(bare):>5}"
+        f"{np.percentile(bare, 50):>10.1f}{np.percentile(bare, 95):>10.1f}{bare.max():>10.1f}"
     )
     print(json.dumps(result))
     return 0
