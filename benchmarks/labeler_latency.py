@@ -71,19 +71,26 @@ def build_store(path: Path, n_pairs: int, seed: int) -> None:
             store.add_auto_pairs(demos[:k], agents[start % 12 : start % 12 + k])
 
 
-_READY_JS = """(() => {
-  const ready = () => [...document.querySelectorAll('button')].some(
-      b => b.textContent.trim() === 'Left better') && document.querySelector('.dip-pair .dip-sprite');
-  const watch = new MutationObserver(() => {
-    if (window.__dipReadyMs === undefined && ready()) {
+def _ready_js(condition: str) -> str:
+    """An init script that records in ``window.__dipReadyMs`` when ``condition`` (a JS
+    expression) first holds (milliseconds since the navigation started)."""
+    return f"""(() => {{
+  const ready = () => {condition};
+  const watch = new MutationObserver(() => {{
+    if (window.__dipReadyMs === undefined && ready()) {{
       window.__dipReadyMs = performance.now();
       watch.disconnect();
-    }
-  });
-  watch.observe(document, {childList: true, subtree: true, attributes: true});
-})();"""
-"""Records in ``window.__dipReadyMs`` when the page first shows a pair with its answers
-(milliseconds since the navigation started)."""
+    }}
+  }});
+  watch.observe(document, {{childList: true, subtree: true, attributes: true}});
+}})();"""
+
+
+_READY_JS = _ready_js(
+    "[...document.querySelectorAll('button')].some(b => b.textContent.trim() === 'Left better')"
+    " && document.querySelector('.dip-pair .dip-sprite')"
+)
+"""The page first shows a pair with its answers."""
 
 
 def measure(url: str, clicks: int, loads: int) -> tuple[list[float], list[float]]:
@@ -117,16 +124,9 @@ def measure(url: str, clicks: int, loads: int) -> tuple[list[float], list[float]
 
 
 _BARE_TEXT = "bare-viser-page"
-_BARE_READY_JS = f"""(() => {{
-  const watch = new MutationObserver(() => {{
-    if (window.__dipReadyMs === undefined && document.body &&
-        document.body.innerText.includes('{_BARE_TEXT}')) {{
-      window.__dipReadyMs = performance.now();
-      watch.disconnect();
-    }}
-  }});
-  watch.observe(document, {{childList: true, subtree: true}});
-}})();"""
+_BARE_READY_JS = _ready_js(
+    f"document.body !== null && document.body.innerText.includes('{_BARE_TEXT}')"
+)
 
 
 def measure_bare_viser(loads: int) -> list[float]:

@@ -535,13 +535,8 @@ def main() -> None:
         root = args.out or Path(tmp)
         for name, cfg in configs:
             run_dir = root / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
-            rows.append(
-                (
-                    name,
-                    cfg,
-                    measure_loop(cfg, run_dir, labeler=name == "labeler", tab=args.labeler_tab),
-                )
-            )
+            r = measure_loop(cfg, run_dir, labeler=name == "labeler", tab=args.labeler_tab)
+            rows.append((name, cfg, r))
     raw_after = raw_env_steps_per_s(base.env, args.env_steps, args.seed + 1)
     raw = (raw_before + raw_after) / 2
     print(f"raw TreeChopEnv, random actions: {raw_before:.0f} steps/s before, {raw_after:.0f}"

@@ -101,11 +101,17 @@ class PairFrames:
         t = self.clamp(index)
         return self.left_actions[t], self.right_actions[t]
 
+    @property
+    def picture_size(self) -> tuple[int, int]:
+        """(height, width) of one step's :meth:`composed` picture: (S, 2S + GAP_PX)."""
+        size = int(self.left.shape[1])
+        return size, 2 * size + GAP_PX
+
     def composed(self, index: int) -> np.ndarray:
         """Step ``index`` of both clips side by side, shape (S, 2S + GAP_PX, 3), uint8."""
         t = self.clamp(index)
         size = self.left.shape[1]
-        out = np.full((size, 2 * size + GAP_PX, 3), BACKGROUND, np.uint8)
+        out = np.full((*self.picture_size, 3), BACKGROUND, np.uint8)
         out[:, :size] = self.left[t]
         out[:, size + GAP_PX :] = self.right[t]
         return out

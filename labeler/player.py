@@ -105,7 +105,7 @@ def clip_html(
     left = [f"left: <b>{html.escape(a or '-')}</b>" for a in pair.left_actions]
     right = [f"right: <b>{html.escape(a or '-')}</b>" for a in pair.right_actions]
     steps = [f"step {i + 1} / {n}" for i in range(n)]
-    height, width = pair.composed(0).shape[:2]
+    height, width = pair.picture_size
     # side padding keeps the clips and buttons clear of the panel's scrollbar
     fit = f"max-width:max(320px,calc((100vh - {CHROME_PX}px) * {width} / {height} + 16px))"
     block = f"{fit};margin:0 auto;padding:0 8px;box-sizing:border-box"
