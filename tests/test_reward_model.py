@@ -148,6 +148,19 @@ def test_reward_view_reads_only_the_patches_in_its_windows() -> None:
     with pytest.raises(ValueError, match="0 <= start < stop"):
         PatchWindow(rows=(3, 3), cols=(0, 1))
 
+    # A fit cuts its pairs' embeddings to the view once (numpy); the same dims as ``view``
+    from dip_core.reward_model import _Tensors
+
+    rng = np.random.default_rng(0)
+    emb = rng.standard_normal((5, L, ae.embedding_dim), dtype=np.float32)
+    act = rng.integers(0, A, (5, L))
+    pairs = PreferencePairs(emb, act, emb[::-1].copy(), act, np.ones(5, np.float32),
+                            np.ones(5, np.float32))  # fmt: skip
+    rows = np.array([3, 0])
+    cut = _Tensors.of(pairs, rows, model)
+    assert torch.equal(cut.left_emb, model.view(torch.from_numpy(emb))[rows])
+    assert torch.equal(cut.right_emb, model.view(torch.from_numpy(emb[::-1].copy()))[rows])
+
 
 def test_a_fixed_holdout_is_never_trained_on_and_early_stopping_fires() -> None:
     data = demo_vs_random(200, np.random.default_rng(3))
