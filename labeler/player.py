@@ -27,6 +27,16 @@ import html
 from labeler.clips import GAP_PX, PairFrames
 from labeler.page_script import ANSWERS
 
+SPEEDS: dict[str, float] = {"1x": 1.0, "0.5x": 0.5, "0.25x": 0.25}
+BASE_FPS = 10.0
+"""Playback rate at speed 1x (the env's ``render_fps``)."""
+SLIDER_EVERY_S = 1.0
+"""While a clip plays (in the page), the frame slider follows it this often."""
+AUTO_PAUSE_LOOPS = 6
+"""A pair's clips play this many times through, then hold at their first step until the person
+presses Play: a tab left open between bursts of labelling costs the machine ~4% of a core in
+Chromium instead of ~15% (measured headless, software-drawn). The next pair plays again."""
+
 KEYFRAMES = "@keyframes dip-play{from{transform:translateY(0)}to{transform:translateY(-100%)}}"
 LINE_EM = 1.4
 """Height of one line of the action names and of the step counter."""

@@ -43,17 +43,12 @@ from labeler.page_script import (
     UNDO_BUTTON,
     page_script_html,
 )
-from labeler.player import clip_html
+from labeler.player import AUTO_PAUSE_LOOPS, BASE_FPS, SLIDER_EVERY_S, SPEEDS, clip_html
 from labeler.status import researcher_markdown, status_markdown
 from labeler.viewlog import ViewRecord
 
 logger = logging.getLogger(__name__)
 
-SPEEDS: dict[str, float] = {"1x": 1.0, "0.5x": 0.5, "0.25x": 0.25}
-BASE_FPS = 10.0
-"""Playback rate at speed 1x (the env's ``render_fps``)."""
-SLIDER_EVERY_S = 1.0
-"""While a clip plays (in the page), the frame slider follows it this often."""
 RECALL_TIMEOUT_S = 5.0
 """How long a new tab's session waits for the browser to say whom it remembers."""
 ANSWER_GUARD_S = 0.3
@@ -120,7 +115,8 @@ class LabelSession:
         self._shown: Shown | None = None
         self._per_query: list = []
         self._playing = True
-        self._position = 0.0
+        self._position = self._played = 0.0
+        self._auto_paused = False
         self._last_tick = time.monotonic()
         self._slider_at = 0.0
         self._closed = False
@@ -222,7 +218,10 @@ class LabelSession:
                 () if task is None else task.action_names,
             )  # fmt: skip
             self._shown = Shown(query, token, flipped, frames, time.time())
-            self._position = 0.0
+            self._position = self._played = 0.0
+            if self._auto_paused:  # only the person's own pause holds for the next pair
+                self._playing, self._auto_paused = True, False
+                self.gui_play.label = "Pause"
         with self.client.atomic():
             for handle in self._per_query:
                 handle.remove()
@@ -437,9 +436,14 @@ class LabelSession:
                         handle.disabled = False
             if shown is None or not self._playing or self._closed:
                 return
-            speed = SPEEDS.get(self.gui_speed.value, 1.0)
-            self._position = (self._position + elapsed * BASE_FPS * speed) % len(shown.frames)
-            if now - self._slider_at >= SLIDER_EVERY_S:  # the page plays the clip itself
+            steps = elapsed * BASE_FPS * SPEEDS.get(self.gui_speed.value, 1.0)
+            self._position = (self._position + steps) % len(shown.frames)
+            self._played += steps
+            if self._played >= AUTO_PAUSE_LOOPS * len(shown.frames):  # rewound, held
+                self._playing, self._auto_paused, self._position = False, True, 0.0
+                self.gui_play.label = "Play"
+                self._render_clip()
+            elif now - self._slider_at >= SLIDER_EVERY_S:  # the page plays the clip itself
                 self._slider_at = now
                 self.gui_frame.value = int(self._position) + 1
         finally:
@@ -449,7 +453,7 @@ class LabelSession:
 
     def _on_play(self, _event: object) -> None:
         with self._lock:
-            self._playing = not self._playing
+            self._playing, self._auto_paused, self._played = not self._playing, False, 0.0
             self.gui_play.label = "Pause" if self._playing else "Play"
             self._last_tick = time.monotonic()
             self._render_clip()
@@ -464,7 +468,7 @@ class LabelSession:
         with self._lock:
             if self._shown is None:
                 return
-            self._playing = False
+            self._playing = self._auto_paused = False
             self.gui_play.label = "Play"
             self._position = float(self.gui_frame.value - 1)
             self._render_clip()

@@ -753,3 +753,32 @@ def test_play_pause_slider_and_speed(browser, mixed) -> None:
     _wait_for(lambda: float(page.evaluate(_STEP_SHOWN_JS)[2].rstrip("s")) > 3.9 * period_1x)
     _button(page, "Play").click()
     page.locator('.dip-pair[data-playing="1"]').wait_for(timeout=READY_TIMEOUT_MS)
+
+
+def test_clips_hold_after_playing_through_and_the_next_pair_plays(browser, template, tmp_path,
+                                                                   monkeypatch) -> None:  # fmt: skip
+    """After ``AUTO_PAUSE_LOOPS`` times through, a pair's clips hold at their first step (the
+    button says Play); Play starts them again, and the next pair plays by itself."""
+    monkeypatch.setattr("labeler.session.AUTO_PAUSE_LOOPS", 2)
+    server = _serve(template["mixed"], tmp_path)
+    try:
+        page = _open(browser, server.url)
+        first = _current(page)
+        page.locator('.dip-pair[data-playing="1"]').wait_for(timeout=READY_TIMEOUT_MS)
+        started = time.monotonic()
+        page.locator('.dip-pair[data-playing="0"]').wait_for(timeout=READY_TIMEOUT_MS)
+        steps = len(page.locator(".dip-step > div").all())
+        assert time.monotonic() - started >= 0.8 * 2 * steps / 10.0  # two loops at 10 steps/s
+        assert page.locator(".dip-pair").get_attribute("data-frame") == "0"
+        _button(page, "Play").wait_for(timeout=READY_TIMEOUT_MS)
+        held = page.evaluate(_STEP_SHOWN_JS)
+        page.wait_for_timeout(300)
+        assert page.evaluate(_STEP_SHOWN_JS) == held and held[0] == 0, "held at the first step"
+        _button(page, "Play").click()
+        page.locator('.dip-pair[data-playing="1"]').wait_for(timeout=READY_TIMEOUT_MS)
+        page.locator('.dip-pair[data-playing="0"]').wait_for(timeout=READY_TIMEOUT_MS)
+        assert _answer(page, "Left better") not in (None, first)
+        page.locator('.dip-pair[data-playing="1"]').wait_for(timeout=READY_TIMEOUT_MS)
+        _button(page, "Pause").wait_for(timeout=READY_TIMEOUT_MS)
+    finally:
+        server.stop()
