@@ -24,6 +24,7 @@ refreshes, queue polls); the tab answers the pair on screen every 4 s, as a pers
     python benchmarks/train_speed.py --set reward.max_iters=200 --set sac.hidden=128
     python benchmarks/train_speed.py --labeler --micro-repeats 0     # the cost of an open tab
     python benchmarks/train_speed.py --labeler --labeler-tab none    # ... of the server alone
+    python benchmarks/train_speed.py --labeler --labeler-tab idle    # ... of a tab left open
     python benchmarks/train_speed.py --labeler --repeats 3 --micro-repeats 0   # median of 3 pairs
 """
 
@@ -155,9 +156,10 @@ def _browser_cpu_seconds() -> float:
 class _LabelerTab:
     """The labeler served in this process on the run's store, with one headless tab open.
 
-    ``tab``: ``playing`` (clips play, as a person sees them), ``paused`` (the tab pauses playback
-    once; it still answers) or ``none`` (the server alone, no browser: e.g. a labeller on
-    another machine)."""
+    ``tab``: ``playing`` (clips play, as a person sees them; it answers every few seconds),
+    ``paused`` (the tab pauses playback once; it still answers), ``idle`` (the tab stays open
+    and answers nothing, a person away: the pair's clips hold after their loops) or ``none``
+    (the server alone, no browser: e.g. a labeller on another machine)."""
 
     def __init__(self, run_dir: Path, tab: str = "playing") -> None:
         self.run_dir = run_dir
@@ -197,7 +199,7 @@ class _LabelerTab:
                 self._ready.set()
                 answer = page.get_by_role("button", name="Left better", exact=True)
                 while not self._stop.wait(ANSWER_EVERY_S):  # a person answering now and then
-                    if answer.count():
+                    if self.tab != "idle" and answer.count():
                         answer.click(timeout=5_000)
                         self.answers += 1
                 browser.close()
@@ -435,7 +437,8 @@ def _labeler_figures(
     wholes = [1.0 - t["whole_loop_steps_per_s"] / p["whole_loop_steps_per_s"] for p, t in pairs]
     slowdown, whole = float(np.median(slowdowns)), float(np.median(wholes))
     what = {"playing": "one open tab playing clips", "paused": "one open tab, playback paused",
-            "none": "the server alone (no tab)"}[tab_mode]  # fmt: skip
+            "idle": "one open tab nobody answers in", "none": "the server alone (no tab)"
+            }[tab_mode]  # fmt: skip
     each = ", ".join(f"{p['steps_per_s']:.0f} -> {t['steps_per_s']:.0f}" for p, t in pairs)
     print(f"\nlabeler with {what}: steps/s in the steady state {each} (median slowdown"
           f" {slowdown:.1%} over {len(pairs)} pair(s) of runs, target <= 5%); whole loop"
@@ -487,9 +490,10 @@ def _parse_args() -> argparse.Namespace:
     p.add_argument("--repeats", type=int, default=1,
                    help="run the settings this many times, interleaved; the labeler's slowdown is"
                    " the median over back-to-back pairs")  # fmt: skip
-    p.add_argument("--labeler-tab", choices=("playing", "paused", "none"), default="playing",
-                   help="with --labeler: the tab plays clips (default), pauses them, or there is"
-                   " no tab (the labeler server alone)")  # fmt: skip
+    p.add_argument("--labeler-tab", choices=("playing", "paused", "idle", "none"),
+                   default="playing", help="with --labeler: the tab plays clips and answers"
+                   " (default), pauses them, stays open unanswered, or there is no tab (the"
+                   " labeler server alone)")  # fmt: skip
     g = p.add_argument_group("variant: measured next to the defaults when any is given")
     g.add_argument("--update-every", type=int, default=None)
     g.add_argument("--num-envs", type=int, default=None)
