@@ -185,12 +185,19 @@ class RewardModel(nn.Module):
         (k, *batch), and member ``i`` scores its own rows. ``viewed``: ``z`` already went
         through :meth:`view`.
         """
+        return self.raw_of_inputs(self.inputs(z, a, viewed=viewed), per_member=per_member)
+
+    def inputs(self, z: torch.Tensor, a: torch.Tensor, *, viewed: bool = False) -> torch.Tensor:
+        """The network's input rows (*batch, in): the viewed embedding, then the one-hot
+        action (``cfg.actions``)."""
         if not viewed:
             z = self.view(z)
-        if self.cfg.actions:
-            x = torch.cat([z, F.one_hot(a.long(), self.n_actions).to(z.dtype)], dim=-1)
-        else:
-            x = z
+        if not self.cfg.actions:
+            return z
+        return torch.cat([z, F.one_hot(a.long(), self.n_actions).to(z.dtype)], dim=-1)
+
+    def raw_of_inputs(self, x: torch.Tensor, *, per_member: bool = False) -> torch.Tensor:
+        """:meth:`raw_members` of input rows ``x`` built by :meth:`inputs`."""
         k = self.cfg.ensemble_size
         if per_member:
             return self.net(x.reshape(k, -1, x.shape[-1])).reshape(k, *x.shape[1:-1])
@@ -245,48 +252,46 @@ def _bt_terms(model: RewardModel, data: _Tensors, idx: torch.Tensor) -> tuple[to
     Returns ``(diff (k, B), sq (k, B))``.
     """
     per_member = idx.dim() == 2
-    kw = {"per_member": per_member, "viewed": True}
-    r_left = model.raw_members(data.left_emb[idx], data.left_act[idx], **kw)
-    r_right = model.raw_members(data.right_emb[idx], data.right_act[idx], **kw)
+    r_left = model.raw_of_inputs(data.left[idx], per_member=per_member)
+    r_right = model.raw_of_inputs(data.right[idx], per_member=per_member)
     sq = (r_left**2).sum(-1) + (r_right**2).sum(-1)
     return r_left.sum(-1) - r_right.sum(-1), sq
 
 
 @dataclasses.dataclass(frozen=True)
 class _Tensors:
-    left_emb: torch.Tensor
-    left_act: torch.Tensor
-    right_emb: torch.Tensor
-    right_act: torch.Tensor
+    left: torch.Tensor
+    """Left segments' network inputs (N, L, in): :meth:`RewardModel.inputs`."""
+    right: torch.Tensor
     target: torch.Tensor
     weight: torch.Tensor
 
     @classmethod
     def of(cls, data: PreferencePairs, rows: np.ndarray, model: RewardModel) -> _Tensors:
-        """Rows ``rows`` of ``data``; embeddings cut to the dims ``model`` reads, once per fit
-        (not per minibatch: the gather of full embeddings was a quarter of the fit's time)."""
+        """Rows ``rows`` of ``data`` as the network's inputs, built once per fit (not per
+        minibatch: the gather of full embeddings was a quarter of the fit's time, and the
+        one-hot actions and their concatenation ~7% of each step)."""
 
         index = torch.as_tensor(rows, dtype=torch.int64)
 
         def t(x: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
             return torch.as_tensor(np.asarray(x)[rows], dtype=dtype)
 
-        def emb(x: np.ndarray) -> torch.Tensor:
+        def inputs(emb: np.ndarray, act: np.ndarray) -> torch.Tensor:
             # the model's dims first, then the rows: no copy of whole embeddings (at 10k pairs
             # that was ~0.5 GB of fresh memory per fit). numpy's take gathers the last axis
             # ~8x faster than torch's index_select (0.05 s against 0.39 s at 10k pairs).
-            x = np.asarray(x, np.float32)
+            x = np.asarray(emb, np.float32)
             if model.input_index is not None:
                 x = np.take(x, model.input_index.numpy(), axis=-1)
             elif not x.flags.writeable:
                 x = x.copy()
-            return torch.from_numpy(x).index_select(0, index)
+            z = torch.from_numpy(x).index_select(0, index)
+            return model.inputs(z, t(act, torch.int64), viewed=True)
 
         return cls(
-            left_emb=emb(data.left_emb),
-            left_act=t(data.left_act, torch.int64),
-            right_emb=emb(data.right_emb),
-            right_act=t(data.right_act, torch.int64),
+            left=inputs(data.left_emb, data.left_act),
+            right=inputs(data.right_emb, data.right_act),
             target=t(data.target, torch.float32),
             weight=t(data.weight, torch.float32),
         )
@@ -298,20 +303,18 @@ class _Tensors:
 @torch.no_grad()
 def _evaluate(model: RewardModel, data: _Tensors) -> tuple[float, float]:
     """(weighted BT loss, accuracy on non-tie pairs) of the ensemble mean."""
-    n, length = data.left_act.shape
-    z = torch.cat([data.left_emb, data.right_emb]).flatten(0, -2)
-    a = torch.cat([data.left_act, data.right_act]).reshape(-1)
-    returns = _chunked_raw(model, z, a).reshape(2, n, length).sum(-1)
+    n, length = data.left.shape[:2]
+    x = torch.cat([data.left, data.right]).flatten(0, -2)
+    returns = _chunked_raw(model, x).reshape(2, n, length).sum(-1)
     return _scores(returns[0] - returns[1], data)
 
 
 @torch.no_grad()
-def _chunked_raw(model: RewardModel, z: torch.Tensor, a: torch.Tensor, chunk: int = 8192):
-    """Raw ensemble-mean rewards (B,) of viewed transitions, ``chunk`` rows at a time: hidden
-    activations of a whole 10k-pair store would take ~0.3 GB per layer, and fresh memory is
-    slow to fault in."""
-    parts = [model.raw_members(z[i : i + chunk], a[i : i + chunk], viewed=True).mean(0)
-             for i in range(0, len(a), chunk)]  # fmt: skip
+def _chunked_raw(model: RewardModel, x: torch.Tensor, chunk: int = 8192):
+    """Raw ensemble-mean rewards (B,) of input rows ``x`` (B, in), ``chunk`` rows at a time:
+    hidden activations of a whole 10k-pair store would take ~0.3 GB per layer, and fresh memory
+    is slow to fault in."""
+    parts = [model.raw_of_inputs(x[i : i + chunk]).mean(0) for i in range(0, len(x), chunk)]
     return torch.cat(parts) if parts else torch.zeros(0)
 
 
@@ -397,9 +400,7 @@ def train_reward(
 
 def _report(model, train: _Tensors, hold: _Tensors, it: int, stopped: bool, secs: float):
     # One pass over the training transitions for both the normaliser and the training scores.
-    z = torch.cat([train.left_emb, train.right_emb]).flatten(0, -2)  # viewed dims
-    a = torch.cat([train.left_act, train.right_act]).reshape(-1)
-    raw = _chunked_raw(model, z, a)
+    raw = _chunked_raw(model, torch.cat([train.left, train.right]).flatten(0, -2))
     mean, std = model._set_normaliser(raw) if model.cfg.normalise else (0.0, 1.0)
     returns = raw.reshape(2, len(train), -1).sum(-1)  # (left / right, pairs)
     train_loss, train_acc = _scores(returns[0] - returns[1], train)

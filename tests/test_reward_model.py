@@ -148,7 +148,7 @@ def test_reward_view_reads_only_the_patches_in_its_windows() -> None:
     with pytest.raises(ValueError, match="0 <= start < stop"):
         PatchWindow(rows=(3, 3), cols=(0, 1))
 
-    # A fit cuts its pairs' embeddings to the view once (numpy); the same dims as ``view``
+    # A fit builds its pairs' inputs once: the view's dims (cut with numpy), then the actions
     from dip_core.reward_model import _Tensors
 
     rng = np.random.default_rng(0)
@@ -158,8 +158,11 @@ def test_reward_view_reads_only_the_patches_in_its_windows() -> None:
                             np.ones(5, np.float32))  # fmt: skip
     rows = np.array([3, 0])
     cut = _Tensors.of(pairs, rows, model)
-    assert torch.equal(cut.left_emb, model.view(torch.from_numpy(emb))[rows])
-    assert torch.equal(cut.right_emb, model.view(torch.from_numpy(emb[::-1].copy()))[rows])
+    for got, side in ((cut.left, emb), (cut.right, emb[::-1].copy())):
+        want = model.inputs(torch.from_numpy(side[rows]), torch.from_numpy(act[rows]))
+        assert torch.equal(got, want)
+        assert torch.equal(got[..., : model.input_index.numel()],
+                           model.view(torch.from_numpy(side))[rows])  # fmt: skip
 
 
 def test_a_fixed_holdout_is_never_trained_on_and_early_stopping_fires() -> None:
