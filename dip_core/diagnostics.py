@@ -42,7 +42,7 @@ import numpy as np
 
 from dip_core.metric_keys import diagnostic_key
 from dip_core.pairs import PreferenceData
-from dip_core.store import PreferenceStore
+from dip_core.store import PairRecord, PreferenceStore
 
 SegmentReturns = Callable[[np.ndarray, np.ndarray], object]
 """Learned return per segment: ``(emb (n, L, D) float32, act (n, L) int64) -> (n,)`` array or CPU
@@ -187,13 +187,19 @@ def origin_groups(source: str, episode: str, start: int, length: int) -> list[st
 
 
 def holdout_by_origin(
-    store: PreferenceStore, pair_ids: Sequence[int], fraction: float = 0.1, *, salt: int = 0
+    store: PreferenceStore,
+    pair_ids: Sequence[int],
+    fraction: float = 0.1,
+    *,
+    salt: int = 0,
+    pairs: Sequence[PairRecord] | None = None,
 ) -> np.ndarray:
     """Bool mask over ``pair_ids``: ``True`` where a segment of the pair comes from a held-out
-    demo episode or replay range (a fixed hash of its name: the same in every round)."""
+    demo episode or replay range (a fixed hash of its name: the same in every round).
+    ``pairs``: the pairs' records, when the caller has read them already."""
     if not 0 <= fraction <= 1:
         raise ValueError(f"holdout_by_origin: fraction must be in [0, 1], got {fraction}")
-    pairs = store.pairs([int(i) for i in pair_ids])
+    pairs = _records(store, pair_ids, pairs)
     origins = store.segment_origins([s for p in pairs for s in (p.left_id, p.right_id)])
     held_seg = {
         seg_id: any(_group_held(g, fraction, salt) for g in origin_groups(*origin))
@@ -207,18 +213,20 @@ def holdout_agent_segments(
     store: PreferenceStore,
     holdout_pair_ids: Sequence[int],
     train_pair_ids: Sequence[int] = (),
+    *,
+    pairs: Sequence[PairRecord] | None = None,
 ) -> HeldOutSegments:
     """Agent segments of the held-out pairs that no training pair uses, with their task return.
 
     Segments without a ``task_return`` are left out. EVALUATION ONLY: reads task rewards.
+    ``pairs``: records of (at least) all those pairs, when the caller has read them already.
     """
-    pairs = store.pairs([int(i) for i in holdout_pair_ids])
-    trained = {
-        s for p in store.pairs([int(i) for i in train_pair_ids]) for s in (p.left_id, p.right_id)
-    }
-    seg_ids = sorted({s for p in pairs for s in (p.left_id, p.right_id)} - trained)
-    segs = [store.segment(s) for s in seg_ids]
-    segs = [s for s in segs if s.source == "agent" and s.task_return is not None]
+    held = _records(store, holdout_pair_ids, pairs)
+    trained = {s for p in _records(store, train_pair_ids, pairs) for s in (p.left_id, p.right_id)}
+    seg_ids = sorted({s for p in held for s in (p.left_id, p.right_id)} - trained)
+    origins = store.segment_origins(seg_ids)  # no arrays read for the demo segments
+    segs = store.segments([s for s in seg_ids if origins[s][0] == "agent"])
+    segs = [s for s in segs if s.task_return is not None]
     if not segs:
         return HeldOutSegments(
             np.zeros((0, 0, 0), np.float32), np.zeros((0, 0), np.int64), np.zeros(0)
@@ -228,6 +236,16 @@ def holdout_agent_segments(
         actions=np.stack([s.actions for s in segs]),
         task_return=np.array([s.task_return for s in segs], dtype=np.float64),
     )
+
+
+def _records(
+    store: PreferenceStore, pair_ids: Sequence[int], pairs: Sequence[PairRecord] | None
+) -> list[PairRecord]:
+    """The records of ``pair_ids``, in that order: from ``pairs`` when given, else the store."""
+    if pairs is None:
+        return store.pairs([int(i) for i in pair_ids])
+    by_id = {p.id: p for p in pairs}
+    return [by_id[int(i)] for i in pair_ids]
 
 
 def _as_rows(holdout: np.ndarray, n: int) -> np.ndarray:

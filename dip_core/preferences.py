@@ -252,9 +252,10 @@ class PreferenceRounds:
         review = self._add_review_pairs()
         self._add_queries()
         data = self.store.preference_data(human_weight=d.human_weight)
-        held = holdout_by_origin(self.store, data.pair_ids, DIAGNOSTIC_HOLDOUT)
+        records = self.store.pairs(data.pair_ids)  # read once for the round's helpers
+        held = holdout_by_origin(self.store, data.pair_ids, DIAGNOSTIC_HOLDOUT, pairs=records)
         stopping = np.zeros_like(held)
-        stopping[~held] = self._stopping_holdout(data.pair_ids[~held])
+        stopping[~held] = self._stopping_holdout(data.pair_ids[~held], records)
         # Scored before the refit, on pairs the model has not trained on yet.
         agent_preferred = self._agent_preferred(bulk)
         threads = torch.get_num_threads()
@@ -285,16 +286,16 @@ class PreferenceRounds:
         }
         metrics |= catch_up | self._drift(demo_segs, agent_segs)
         metrics |= self._human_accuracy(data)
-        metrics |= self._diagnostics(data, held)
+        metrics |= self._diagnostics(data, held, records)
         self._set_review_priorities(review)
         self._set_query_priorities()
         metrics["reward/seconds"] = time.perf_counter() - t0
         return metrics
 
-    def _stopping_holdout(self, pair_ids: np.ndarray) -> np.ndarray:
+    def _stopping_holdout(self, pair_ids: np.ndarray, records: list | None = None) -> np.ndarray:
         """The fit's early-stopping hold-out over ``pair_ids`` (``dip.stopping_holdout``)."""
         if self.cfg.dip.stopping_holdout == "episodes":
-            return holdout_by_origin(self.store, pair_ids, STOPPING_HOLDOUT, salt=1)
+            return holdout_by_origin(self.store, pair_ids, STOPPING_HOLDOUT, salt=1, pairs=records)
         return holdout_mask(pair_ids, STOPPING_HOLDOUT, salt=1)
 
     def _start_fit(self) -> dict[str, torch.Tensor] | None:
@@ -406,7 +407,8 @@ class PreferenceRounds:
     def _pair_returns(self, pair_ids: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per pair: learned return of the demo side, of the agent side, ensemble disagreement."""
         pairs = self.store.pairs(pair_ids)
-        segs = {s: self.store.segment(s) for p in pairs for s in (p.left_id, p.right_id)}
+        ids = sorted({s for p in pairs for s in (p.left_id, p.right_id)})
+        segs = dict(zip(ids, self.store.segments(ids), strict=True))
         demo = [p.left_id if p.demo_side == "left" else p.right_id for p in pairs]
         agent = [p.right_id if p.demo_side == "left" else p.left_id for p in pairs]
 
@@ -456,13 +458,14 @@ class PreferenceRounds:
         with torch.no_grad():
             return self.model.segment_returns(torch.from_numpy(emb), torch.from_numpy(act))
 
-    def _diagnostics(self, data: PreferenceData, held: np.ndarray) -> dict[str, float]:
-        """Held-out diagnostics (pairs never trained on; agent segments' true task return)."""
+    def _diagnostics(self, data: PreferenceData, held: np.ndarray, records) -> dict[str, float]:
+        """Held-out diagnostics (pairs never trained on; agent segments' true task return).
+        ``records``: the store's records of ``data``'s pairs, in order."""
         if not held.any():
             return {}
         held_ids, train_ids = data.pair_ids[held], data.pair_ids[~held]
-        segments = holdout_agent_segments(self.store, held_ids, train_ids)
-        sides = [p.demo_side for p in self.store.pairs([int(i) for i in data.pair_ids])]
+        segments = holdout_agent_segments(self.store, held_ids, train_ids, pairs=records)
+        sides = [p.demo_side for p in records]
         diag = reward_diagnostics(
             data, held, self._segment_returns, segments=segments, demo_side=sides
         )
@@ -474,8 +477,8 @@ class PreferenceRounds:
         pending = self.store.pairs(ids) if ids else []
         if not pending:
             return
-        left = [self.store.segment(p.left_id) for p in pending]
-        right = [self.store.segment(p.right_id) for p in pending]
+        left = self.store.segments([p.left_id for p in pending])
+        right = self.store.segments([p.right_id for p in pending])
 
         def stack(segs, field):
             return torch.from_numpy(np.stack([getattr(s, field) for s in segs]))

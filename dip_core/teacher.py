@@ -40,8 +40,8 @@ Active selection (PEBBLE, Lee et al. 2021)
     priority. The trainer feeds it after each reward refit::
 
         pending = answerable_pairs(store, teacher.labeler_id)
-        left = [store.segment(p.left_id) for p in pending]
-        right = [store.segment(p.right_id) for p in pending]
+        left = store.segments([p.left_id for p in pending])
+        right = store.segments([p.right_id for p in pending])
         score = model.disagreement(
             np.stack([s.embeddings for s in left]), np.stack([s.actions for s in left]),
             np.stack([s.embeddings for s in right]), np.stack([s.actions for s in right]),

@@ -91,6 +91,22 @@ def test_segment_round_trip_casts_dtypes(store, rng):
     assert store.segment(seg_id).clip is None
 
 
+def test_segments_read_many_in_the_order_asked(store, rng):
+    ids = store.add_segments([seg(rng, "demo"), seg(rng), seg(rng, "demo")])
+    asked = [ids[2], ids[0], ids[2]]
+    got = store.segments(asked)
+    assert [s.id for s in got] == asked
+    for s in got:
+        one = store.segment(s.id)
+        np.testing.assert_array_equal(s.embeddings, one.embeddings)
+        np.testing.assert_array_equal(s.actions, one.actions)
+        assert (s.source, s.episode, s.start, s.task_return) == (
+            one.source, one.episode, one.start, one.task_return)  # fmt: skip
+    assert store.segments([]) == []
+    with pytest.raises(StoreError, match=rf"no segments with ids \[{ids[2] + 7}\]"):
+        store.segments([ids[0], ids[2] + 7])
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [

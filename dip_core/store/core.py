@@ -319,16 +319,34 @@ class PreferenceStore(LabelQueue, StoreMeta, StoreInvites):
         """Read one segment (with its clip frames if ``with_clip`` and stored)."""
         return self._read(lambda: self._load_segment(seg_id, with_clip))
 
+    def segments(self, seg_ids: Sequence[int]) -> list[Segment]:
+        """Read segments by id, in the order given (one read; no clips)."""
+        ids = [int(i) for i in seg_ids]
+        sql = (
+            f"SELECT {_SEGMENT_COLUMNS} FROM segments WHERE id IN (SELECT value FROM json_each(?))"
+        )
+
+        def read() -> list[Segment]:
+            rows = {r[0]: r for r in self._conn.execute(sql, (json.dumps(sorted(set(ids))),))}
+            missing = sorted(set(ids) - rows.keys())
+            if missing:
+                raise StoreError(f"{self._path}: no segments with ids {missing[:10]}")
+            return [self._segment_of(rows[i], None) for i in ids]
+
+        return self._read(read)
+
     def _load_segment(self, seg_id: int, with_clip: bool) -> Segment:
         row = self._conn.execute(
             f"SELECT {_SEGMENT_COLUMNS} FROM segments WHERE id = ?", (int(seg_id),)
         ).fetchone()
         if row is None:
             raise StoreError(f"{self._path}: no segment with id {seg_id}")
-        where = f"{self._path}: segment {seg_id}"
+        return self._segment_of(row, self._load_clip(seg_id) if with_clip else None)
+
+    def _segment_of(self, row: Sequence, clip: np.ndarray | None) -> Segment:
+        where = f"{self._path}: segment {row[0]}"
         emb = decode_array(row[5], row[6], row[7], where=f"{where}, field 'emb'")
         act = decode_array(row[8], row[9], row[10], where=f"{where}, field 'act'")
-        clip = self._load_clip(seg_id) if with_clip else None
         return Segment(*row[:5], embeddings=emb, actions=act, task_return=row[11], clip=clip)
 
     def clip(self, seg_id: int) -> np.ndarray | None:
