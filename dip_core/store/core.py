@@ -261,10 +261,14 @@ class PreferenceStore(LabelQueue, StoreMeta, StoreInvites):
     def _insert_segment_rows(self, rows: Sequence[tuple[int, SegmentIn]], now: float) -> None:
         seg_rows = [
             (
-                *(seg_id, s.source, s.episode, int(s.start), s.length),
+                *(seg_id, s.source, s.episode, s.start, len(s.actions)),
                 *(s.embeddings.astype("<f4", copy=False).tobytes(), "<f4"),
                 shape_text(s.embeddings.shape),
-                *(s.actions.astype("<i8", copy=False).tobytes(), "<i8", str(s.length)),
+                *(
+                    s.actions.astype("<i8", copy=False).tobytes(),
+                    "<i8",
+                    shape_text(s.actions.shape),
+                ),
                 *(s.task_return, now),
             )
             for seg_id, s in rows

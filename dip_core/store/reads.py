@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import sqlite3
 from collections.abc import Sequence
@@ -55,7 +56,9 @@ FROM human JOIN live_labels AS auto ON auto.pair_id = human.pair_id AND auto.sou
 """
 
 
+@functools.lru_cache(maxsize=256)
 def shape_text(shape: tuple[int, ...]) -> str:
+    """``"20,50"`` for shape (20, 50) (cached: a store sees few shapes)."""
     return ",".join(str(int(n)) for n in shape)
 
 

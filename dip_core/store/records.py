@@ -53,6 +53,10 @@ def _as_array(value: object, dtype: np.dtype, kind: str, *, field: str, where: s
     return np.ascontiguousarray(array, dtype=dtype)
 
 
+_INTEGERS = (int, np.integer)
+_F32, _I64 = np.dtype(np.float32), np.dtype(np.int64)
+
+
 @dataclasses.dataclass(frozen=True)
 class SegmentIn:
     """A segment to add to the store (``L`` steps of one episode)."""
@@ -74,19 +78,27 @@ class SegmentIn:
     """Frames shown to people, shape (L, H, W, 3), uint8; kept in the bounded clip store."""
 
     def __post_init__(self) -> None:
-        where = f"segment (episode {self.episode!r}, start {self.start})"
-        check_choice(self.source, SEGMENT_SOURCES, what="source", where=where)
+        # The trainer builds hundreds of these a round: the message is only made on an error.
+        def where() -> str:
+            return f"segment (episode {self.episode!r}, start {self.start})"
+
+        if self.source not in SEGMENT_SOURCES:
+            check_choice(self.source, SEGMENT_SOURCES, what="source", where=where())
         if not isinstance(self.episode, str) or not self.episode:
-            raise StoreError(f"{where}: field 'episode' must be a non-empty str")
-        if isinstance(self.start, bool) or not isinstance(self.start, int | np.integer):
-            raise StoreError(f"{where}: field 'start' must be an int, got {self.start!r}")
-        emb = _as_array(self.embeddings, np.float32, "f", field="embeddings", where=where)
-        act = _as_array(self.actions, np.int64, "iu", field="actions", where=where)
+            raise StoreError(f"{where()}: field 'episode' must be a non-empty str")
+        if isinstance(self.start, bool) or not isinstance(self.start, _INTEGERS):
+            raise StoreError(f"{where()}: field 'start' must be an int, got {self.start!r}")
+        emb = self.embeddings
+        if not (isinstance(emb, np.ndarray) and emb.dtype == _F32 and emb.flags.c_contiguous):
+            emb = _as_array(emb, np.float32, "f", field="embeddings", where=where())
+        act = self.actions
+        if not (isinstance(act, np.ndarray) and act.dtype == _I64 and act.flags.c_contiguous):
+            act = _as_array(act, np.int64, "iu", field="actions", where=where())
         if emb.ndim != 2 or emb.shape[0] == 0:
-            raise StoreError(f"{where}: embeddings must have shape (L, D), got {emb.shape}")
+            raise StoreError(f"{where()}: embeddings must have shape (L, D), got {emb.shape}")
         if act.shape != (emb.shape[0],):
             raise StoreError(
-                f"{where}: actions must have shape ({emb.shape[0]},) to match the embeddings, "
+                f"{where()}: actions must have shape ({emb.shape[0]},) to match the embeddings, "
                 f"got {act.shape}"
             )
         object.__setattr__(self, "start", int(self.start))
@@ -98,7 +110,7 @@ class SegmentIn:
             clip = np.asarray(self.clip)
             if clip.dtype != np.uint8 or clip.ndim != 4 or clip.shape[::3] != (emb.shape[0], 3):
                 raise StoreError(
-                    f"{where}: clip must be uint8 of shape ({emb.shape[0]}, H, W, 3), got "
+                    f"{where()}: clip must be uint8 of shape ({emb.shape[0]}, H, W, 3), got "
                     f"{clip.dtype} {clip.shape}"
                 )
             object.__setattr__(self, "clip", np.ascontiguousarray(clip))
