@@ -9,21 +9,9 @@ reward ensemble one of ``k``, and the actor one of 1. Weights are initialised fr
 from __future__ import annotations
 
 import math
-import os
 
 import torch
 from torch import nn
-
-
-def configure_torch_threads(num_threads: int | None = None) -> int:
-    """Set torch's intra-op thread count (default: ``min(2, cpu_count)``) and return it.
-
-    Small MLPs and conv nets on a 2-core machine run fastest with 1-2 threads; more threads only
-    add contention with the env processes.
-    """
-    n = num_threads if num_threads is not None else min(2, os.cpu_count() or 1)
-    torch.set_num_threads(max(1, n))
-    return torch.get_num_threads()
 
 
 class EnsembleLinear(nn.Module):
