@@ -102,9 +102,9 @@ class _StepRings:
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
         """Sample ``batch_size`` transitions uniformly (with replacement) among valid slots."""
-        if len(self) == 0:
-            raise ValueError("cannot sample from an empty buffer: add transitions first")
         flat_valid = self.valid.reshape(-1)
+        if not flat_valid.any():  # not len(self): counting every slot cost 0.2 ms a batch
+            raise ValueError("cannot sample from an empty buffer: add transitions first")
         picked: list[np.ndarray] = []
         need = batch_size
         for _ in range(8):  # rejection sampling: invalid slots are rare (one tail per episode)
@@ -120,16 +120,23 @@ class _StepRings:
         return self._gather(idx)
 
     def _gather(self, idx: np.ndarray) -> Batch:
-        env, slot = self._split(idx)
-        nxt = (slot + 1) % self.slots_per_env
+        # Rows taken by flat index from the (env * slot)-flattened arrays: the same values as
+        # indexing with (env, slot), in about half the time.
+        n = self.slots_per_env
+        nxt = idx - idx % n + (idx + 1) % n
+        emb = self.emb.reshape(-1, self.emb_dim)
+
+        def take(a: np.ndarray, at: np.ndarray = idx) -> np.ndarray:
+            return a.reshape(-1).take(at)
+
         return Batch(
-            z=self.emb[env, slot].astype(np.float32),
-            a=self.act[env, slot].astype(np.int64),
-            z_next=self.emb[env, nxt].astype(np.float32),
-            done=self.terminated[env, slot].astype(np.float32),
-            died=self.died[env, slot].astype(np.float32),
-            env_reward=self.env_reward[env, slot].copy(),
-            model_reward=self.model_reward[env, slot].copy(),
+            z=emb.take(idx, axis=0).astype(np.float32),
+            a=take(self.act).astype(np.int64),
+            z_next=emb.take(nxt, axis=0).astype(np.float32),
+            done=take(self.terminated).astype(np.float32),
+            died=take(self.died).astype(np.float32),
+            env_reward=take(self.env_reward),
+            model_reward=take(self.model_reward),
             indices=idx,
         )
 

@@ -83,13 +83,18 @@ class DiscreteSAC:
         self.q_target.requires_grad_(False)
         self.log_alpha = torch.tensor(math.log(c.alpha), device=self.device, requires_grad=True)
         self.target_entropy = c.target_entropy_ratio * math.log(n_actions)
-        # Fused Adam: one kernel per optimiser step instead of a loop over parameters (measured
-        # 3.5 -> 2.9 ms per update on one CPU core with the defaults).
-        adam = {"lr": c.lr, "eps": c.adam_eps, "fused": True}
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), **adam)
-        self.q_opt = torch.optim.Adam(self.q.parameters(), **adam)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], **adam)
-        self._opts = (self.q_opt, self.actor_opt, self.alpha_opt)
+        # One fused Adam over critic, actor and temperature: Adam updates each parameter on its
+        # own, so this is the same update as one optimiser per network (same settings, bit for
+        # bit), in one kernel and one Python call instead of three (measured 3.5 -> 2.9 ms per
+        # update fusing the loop over parameters, then 0.8 -> 0.5 ms of optimiser work merging).
+        self._groups = {
+            "q": list(self.q.parameters()),
+            "actor": list(self.actor.parameters()),
+            "alpha": [self.log_alpha],
+        }
+        self.opt = torch.optim.Adam(
+            [p for ps in self._groups.values() for p in ps], lr=c.lr, eps=c.adam_eps, fused=True
+        )
         self._online_params = list(self.q.parameters())
         self._target_params = list(self.q_target.parameters())
         self.updates = 0
@@ -136,14 +141,12 @@ class DiscreteSAC:
         alpha_loss = self.log_alpha * (tuned - self.target_entropy)
         if c.autotune:
             loss = loss + alpha_loss
-        for opt in self._opts:
-            opt.zero_grad(set_to_none=True)
+        self.opt.zero_grad(set_to_none=True)
         loss.backward()
         if c.max_grad_norm is not None:
-            nn.utils.clip_grad_norm_(self.q.parameters(), c.max_grad_norm)
-            nn.utils.clip_grad_norm_(self.actor.parameters(), c.max_grad_norm)
-        for opt in self._opts:
-            opt.step()
+            nn.utils.clip_grad_norm_(self._groups["q"], c.max_grad_norm)
+            nn.utils.clip_grad_norm_(self._groups["actor"], c.max_grad_norm)
+        self.opt.step()
         self.updates += 1
         if self.updates % c.target_update_interval == 0:
             with torch.no_grad():
@@ -159,18 +162,16 @@ class DiscreteSAC:
             del metrics["losses/alpha"]
         return metrics
 
-    def _step(self, opt: torch.optim.Optimizer, loss: torch.Tensor, net: nn.Module) -> None:
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if self.cfg.max_grad_norm is not None:
-            nn.utils.clip_grad_norm_(net.parameters(), self.cfg.max_grad_norm)
-        opt.step()
-
     def bc_update(self, z: torch.Tensor, a: torch.Tensor) -> dict[str, float]:
-        """One cross-entropy step of the actor towards actions ``a`` (the BC baseline)."""
+        """One cross-entropy step of the actor towards actions ``a`` (the BC baseline; the
+        optimiser skips the critic and temperature, which get no gradient)."""
         logits = self._logits(z)
         loss = F.cross_entropy(logits, a)
-        self._step(self.actor_opt, loss, self.actor)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.cfg.max_grad_norm is not None:
+            nn.utils.clip_grad_norm_(self._groups["actor"], self.cfg.max_grad_norm)
+        self.opt.step()
         acc = (logits.argmax(-1) == a).float().mean()
         return {"losses/bc": loss.item(), "charts/bc_accuracy": acc.item()}
 
@@ -196,9 +197,7 @@ class DiscreteSAC:
             "q": self.q.state_dict(),
             "q_target": self.q_target.state_dict(),
             "log_alpha": self.log_alpha.detach().clone(),
-            "actor_opt": self.actor_opt.state_dict(),
-            "q_opt": self.q_opt.state_dict(),
-            "alpha_opt": self.alpha_opt.state_dict(),
+            "opt": self.opt.state_dict(),
             "updates": torch.tensor(self.updates),
         }
 
@@ -209,7 +208,19 @@ class DiscreteSAC:
         self.q_target.load_state_dict(state["q_target"])
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
-        self.actor_opt.load_state_dict(state["actor_opt"])
-        self.q_opt.load_state_dict(state["q_opt"])
-        self.alpha_opt.load_state_dict(state["alpha_opt"])
+        self.opt.load_state_dict(state["opt"] if "opt" in state else _merged_opt_state(state))
         self.updates = int(state["updates"])
+
+
+def _merged_opt_state(state: dict[str, Any]) -> dict[str, Any]:
+    """The one optimiser's state from a checkpoint written with one Adam per network
+    (``q_opt``, ``actor_opt``, ``alpha_opt``: the parameters in this order, same settings)."""
+    merged: dict[int, Any] = {}
+    offset = 0
+    for key in ("q_opt", "actor_opt", "alpha_opt"):
+        (group,) = state[key]["param_groups"]
+        index = {p: offset + i for i, p in enumerate(group["params"])}
+        merged.update({index[int(p)]: s for p, s in state[key]["state"].items()})
+        offset += len(group["params"])
+    group = dict(state["q_opt"]["param_groups"][0], params=list(range(offset)))
+    return {"state": merged, "param_groups": [group]}

@@ -92,6 +92,35 @@ def test_state_dict_round_trip(tmp_path) -> None:
     assert m1 == m2, "resumed agent must continue identically (optimiser state included)"
 
 
+def _per_network_opt_state(state: dict) -> dict:
+    """``state`` as checkpoints before one shared optimiser held it: one Adam per network
+    (``q_opt``, ``actor_opt``, ``alpha_opt``), each numbering its parameters from 0."""
+    old = {k: v for k, v in state.items() if k != "opt"}
+    group, at = state["opt"]["param_groups"][0], 0
+    for key, n in (("q_opt", 6), ("actor_opt", 6), ("alpha_opt", 1)):
+        old[key] = {
+            "state": {i - at: s for i, s in state["opt"]["state"].items() if at <= i < at + n},
+            "param_groups": [dict(group, params=list(range(n)))],
+        }
+        at += n
+    assert at == len(group["params"])
+    return old
+
+
+def test_checkpoint_with_one_optimiser_per_network_resumes_identically(tmp_path) -> None:
+    batch = _random_batch(6, 64)
+    a1 = DiscreteSAC(10, N_ACTIONS, SACConfig(hidden=16), seed=2)
+    for _ in range(4):
+        a1.update(batch)
+    torch.save(_per_network_opt_state(a1.state_dict()), tmp_path / "old.pt")
+    a2 = DiscreteSAC(10, N_ACTIONS, SACConfig(hidden=16), seed=8)
+    a2.load_state_dict(torch.load(tmp_path / "old.pt", weights_only=True))
+    for _ in range(3):
+        assert a1.update(batch) == a2.update(batch)
+    for x, y in zip(a1.state_dict()["q"].values(), a2.state_dict()["q"].values(), strict=True):
+        assert torch.equal(x, y)
+
+
 def _three_pass_update(agent: DiscreteSAC, batch) -> None:
     """The textbook order: critic step, then actor step on the pre-step Q, then temperature."""
     c = agent.cfg
