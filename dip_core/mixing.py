@@ -21,7 +21,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from dip_core.replay import Batch
+from dip_core.replay import Batch, as_float32
 
 
 class _Sampler(Protocol):
@@ -172,7 +172,7 @@ class _Buffer(Protocol):
 def rewards_of(model: _Rewarder, z: np.ndarray, a: np.ndarray) -> np.ndarray:
     """``model``'s rewards, float32 (N,), of embeddings ``z`` (N, D) as the replay stores them
     (rounded to float16, so a stored reward equals one computed from a sampled batch)."""
-    zt = torch.from_numpy(np.asarray(z, np.float16).astype(np.float32))
+    zt = torch.from_numpy(as_float32(np.asarray(z, np.float16)))
     at = torch.from_numpy(np.asarray(a, np.int64))
     with torch.no_grad():
         return model.reward(zt, at).numpy().astype(np.float32)

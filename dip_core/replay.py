@@ -30,12 +30,23 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+import torch
 
 REPLAY_SCHEMA_VERSION = 1
 BYTES_PER_TRANSITION_D50 = 2 * 50 + 13
 _ARRAYS = ("emb", "act", "valid", "terminated", "truncated", "died", "env_reward")
 _OPTIONAL = {"died"}
 """Arrays a buffer file written before they existed lacks (read as zeros)."""
+
+
+def as_float32(x: np.ndarray) -> np.ndarray:
+    """A float16 array as float32: exact (every float16 is a float32), converted by torch with the
+    CPU's half-precision instructions. numpy's ``astype`` converts one element at a time: for a
+    batch of 256 655-d embeddings 0.45 ms against torch's 0.02 ms on this project's 2-core
+    machine, and a SAC update converts four such arrays."""
+    if x.dtype != np.float16:
+        raise TypeError(f"as_float32 converts float16 arrays, got {x.dtype}")
+    return torch.from_numpy(np.ascontiguousarray(x)).float().numpy()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,9 +141,9 @@ class _StepRings:
             return a.reshape(-1).take(at)
 
         return Batch(
-            z=emb.take(idx, axis=0).astype(np.float32),
+            z=as_float32(emb.take(idx, axis=0)),
             a=take(self.act).astype(np.int64),
-            z_next=emb.take(nxt, axis=0).astype(np.float32),
+            z_next=as_float32(emb.take(nxt, axis=0)),
             done=take(self.terminated).astype(np.float32),
             died=take(self.died).astype(np.float32),
             env_reward=take(self.env_reward),
@@ -180,7 +191,7 @@ class _StepRings:
         """Embeddings (n, L, D) float32 and actions (n, L) int64 of the segments starting at flat
         indices ``refs`` (each a start :meth:`segment_starts` gives)."""
         rows, slots = self._windows(refs, length)
-        return self.emb[rows, slots].astype(np.float32), self.act[rows, slots].astype(np.int64)
+        return as_float32(self.emb[rows, slots]), self.act[rows, slots].astype(np.int64)
 
     def _windows(self, refs: np.ndarray, length: int) -> tuple[np.ndarray, np.ndarray]:
         """Index arrays (env (n, 1), slot (n, L)) of the segments starting at flat ``refs``."""

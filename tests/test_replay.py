@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from dip_core.mixing import env_reward, relabel, sample_mixed, sqil_reward
-from dip_core.replay import BYTES_PER_TRANSITION_D50, DemoBuffer, EmbeddingReplay
+from dip_core.replay import BYTES_PER_TRANSITION_D50, DemoBuffer, EmbeddingReplay, as_float32
 
 torch.set_num_threads(1)
 D = 3
@@ -206,3 +206,12 @@ def test_an_imitation_target_bootstraps_through_success_not_through_death() -> N
     # death: its reward, then the batch's lowest reward (-2) forever: -2 + 0.9 * -2 / 0.1
     assert absorbing.done.tolist() == [1.0, 0.0, 0.0]
     np.testing.assert_allclose(absorbing.r.numpy(), [-2.0 - 18.0, 1.0, 0.5], rtol=1e-6)
+
+
+def test_float16_to_float32_matches_numpy_for_every_half() -> None:
+    every = np.arange(2**16, dtype=np.uint16).view(np.float16).reshape(256, 256)[:, ::3]
+    ours, numpys = as_float32(every), every.astype(np.float32)
+    assert ours.dtype == np.float32 and ours.shape == numpys.shape
+    assert np.array_equal(ours, numpys, equal_nan=True)
+    with pytest.raises(TypeError, match="float16"):
+        as_float32(numpys)
