@@ -64,6 +64,7 @@ from dip_core.preferences import PreferenceRounds
 from dip_core.replay import EmbeddingReplay
 from dip_core.runs import MetricsLog
 from dip_core.sac import DiscreteSAC
+from dip_core.step_encoder import run_encoder
 
 TARGET_RATIO = 0.4
 ROUND_KEYS = ("round", "pairs", "iterations", "seconds", "fit_seconds")
@@ -318,10 +319,18 @@ def _median_ms(fn, repeats: int, budget_s: float = 2.0) -> float:
     return 1e3 * float(np.median(times))
 
 
+def agent_input_dim(cfg: TrainConfig, encoder: FrozenEncoder | None = None) -> int:
+    """Width of the embeddings the agent reads and the replay stores: the encoder's codes plus
+    the run's extra dims, as the trainer builds them (not ``cfg.ae.latent_dim``)."""
+    encoder = encoder or load_encoder(cfg.encoder)
+    return run_encoder(encoder, cfg, len(ACTION_NAMES)).latent_dim
+
+
 def micro_costs(cfg: TrainConfig, repeats: int) -> dict[str, dict[str, float]]:
     """Median ms of one SAC update (random batch) per hidden width and torch thread count, and of
     one encoder call per batch size (frames from a random-action episode)."""
-    d, n_act, b = cfg.ae.latent_dim, len(ACTION_NAMES), cfg.sac.batch_size
+    encoder = load_encoder(cfg.encoder)
+    d, n_act, b = agent_input_dim(cfg, encoder), len(ACTION_NAMES), cfg.sac.batch_size
     g = torch.Generator().manual_seed(0)
     batch = SimpleNamespace(
         z=torch.randn(b, d, generator=g), a=torch.randint(0, n_act, (b,), generator=g),
@@ -334,11 +343,10 @@ def micro_costs(cfg: TrainConfig, repeats: int) -> dict[str, dict[str, float]]:
         for hidden in (cfg.sac.hidden, cfg.sac.hidden // 2):
             sac_cfg = cfg.sac.model_copy(update={"hidden": hidden})
             agent = DiscreteSAC(d, n_act, sac_cfg, "cpu", seed=0)
-            sac[f"hidden={hidden},threads={n_threads}"] = _median_ms(
+            sac[f"d={d},hidden={hidden},threads={n_threads}"] = _median_ms(
                 lambda a=agent: a.update(batch), repeats
             )
     torch.set_num_threads(1)
-    encoder = load_encoder(cfg.encoder)
     frames = _random_frames(cfg, 64)
     enc = {f"batch={n}": _median_ms(lambda n=n: encoder.encode(frames[:n]), repeats) / n
            for n in (1, cfg.num_envs, 64)}  # fmt: skip
@@ -358,7 +366,7 @@ def _random_frames(cfg: TrainConfig, n: int) -> np.ndarray:
 def print_micro(m: dict[str, dict[str, float]]) -> None:
     print("\nisolated costs (median; the loop above runs torch with TrainConfig.threads):")
     for key, ms in m["sac_update_ms"].items():
-        print(f"  SAC update, {key:<22} {ms:>7.2f} ms")
+        print(f"  SAC update, {key:<28} {ms:>7.2f} ms")
     for key, ms in m["encoder_ms_per_frame"].items():
         print(f"  encoder per frame, {key:<15} {ms:>7.3f} ms")
 
@@ -548,7 +556,7 @@ def main() -> None:
     for name, _, r in rows:
         print_breakdown(name, r, raw)
     print_summary(rows, raw)
-    mem = replay_memory(base.ae.latent_dim, base.num_envs, rows[0][2]["mean_episode_length"])
+    mem = replay_memory(agent_input_dim(base), base.num_envs, rows[0][2]["mean_episode_length"])
     print(
         f"\nreplay memory: {mem['bytes_per_slot']:.0f} B/slot -> {mem['mb_per_million_slots']:.0f}"
         f" MB per million slots, {mem['mb_per_million_transitions']:.0f} MB per million"

@@ -16,7 +16,8 @@ Per slot: ``emb`` float16 (D,), ``act`` uint8, ``valid`` / ``terminated`` / ``tr
 float32 (the current reward model's reward of the transition, for DIP-RL; derived data, not
 saved: :func:`dip_core.mixing.refresh_rewards` rebuilds it). That is ``2 * D + 12`` bytes per
 slot, plus one tail slot per episode: with D = 50 about **113 bytes per transition, ~113 MB per
-million** (``BYTES_PER_TRANSITION_D50``). Frames are never stored.
+million** (``BYTES_PER_TRANSITION_D50``); with the default step inputs of TreeChop (D = 655:
+648 patch codes and 7 extra dims) ~1.3 GB per million. Frames are never stored.
 
 ``done`` in sampled batches is ``terminated`` only: the target bootstraps through truncation
 (time limits), not through termination.
