@@ -25,7 +25,9 @@ from dip_core.replay import Batch, as_float32
 
 
 class _Sampler(Protocol):
-    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch: ...
+    def sample_slots(self, batch_size: int, rng: np.random.Generator) -> np.ndarray: ...
+
+    def gather(self, idx: np.ndarray, *, half: bool = False) -> Batch: ...
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,9 +88,11 @@ def sample_mixed(
         if n > 0:
             if source is None:
                 raise ValueError(f"{n} rows requested from {name}, but no {name} buffer given")
-            parts.append(source.sample(n, rng))
+            parts.append(source.gather(source.sample_slots(n, rng), half=True))
+    # merged as stored (float16 embeddings), then widened once: one float32 copy, not two
     fields = [f.name for f in dataclasses.fields(Batch)]
     merged = Batch(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in fields})
+    merged = dataclasses.replace(merged, z=as_float32(merged.z), z_next=as_float32(merged.z_next))
     is_demo = np.concatenate([np.zeros(n_agent, bool), np.ones(n_demo, bool)])
     return MixedBatch(batch=merged, is_demo=is_demo)
 

@@ -114,6 +114,11 @@ class _StepRings:
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
         """Sample ``batch_size`` transitions uniformly (with replacement) among valid slots."""
+        return self.gather(self.sample_slots(batch_size, rng))
+
+    def sample_slots(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        """Flat indices, int64 (B,), of ``batch_size`` transitions drawn uniformly (with
+        replacement) among valid slots: what :meth:`sample` gathers."""
         flat_valid = self.valid.reshape(-1)
         if not flat_valid.any():  # not len(self): counting every slot cost 0.2 ms a batch
             raise ValueError("cannot sample from an empty buffer: add transitions first")
@@ -128,23 +133,25 @@ class _StepRings:
                 break
         if need > 0:  # sparse buffer: sample from the explicit index list
             picked.append(rng.choice(np.flatnonzero(flat_valid), size=need))
-        idx = np.concatenate(picked).astype(np.int64)
-        return self._gather(idx)
+        return np.concatenate(picked).astype(np.int64)
 
-    def _gather(self, idx: np.ndarray) -> Batch:
+    def gather(self, idx: np.ndarray, *, half: bool = False) -> Batch:
+        """The transitions at flat slots ``idx``. With ``half`` the embeddings stay float16, as
+        stored (:func:`dip_core.mixing.sample_mixed` merges two sources before converting)."""
         # Rows taken by flat index from the (env * slot)-flattened arrays: the same values as
         # indexing with (env, slot), in about half the time.
         n = self.slots_per_env
         nxt = idx - idx % n + (idx + 1) % n
         emb = self.emb.reshape(-1, self.emb_dim)
+        wide = (lambda x: x) if half else as_float32
 
-        def take(a: np.ndarray, at: np.ndarray = idx) -> np.ndarray:
-            return a.reshape(-1).take(at)
+        def take(a: np.ndarray) -> np.ndarray:
+            return a.reshape(-1).take(idx)
 
         return Batch(
-            z=as_float32(emb.take(idx, axis=0)),
+            z=wide(emb.take(idx, axis=0)),
             a=take(self.act).astype(np.int64),
-            z_next=as_float32(emb.take(nxt, axis=0)),
+            z_next=wide(emb.take(nxt, axis=0)),
             done=take(self.terminated).astype(np.float32),
             died=take(self.died).astype(np.float32),
             env_reward=take(self.env_reward),

@@ -198,7 +198,7 @@ def test_an_imitation_target_bootstraps_through_success_not_through_death() -> N
     idx = np.array([0, rb.slots_per_env, 2 * rb.slots_per_env])
     from dip_core.mixing import MixedBatch, model_reward
 
-    batch = relabel(MixedBatch(batch=rb._gather(idx), is_demo=np.zeros(3, bool)), model_reward)
+    batch = relabel(MixedBatch(batch=rb.gather(idx), is_demo=np.zeros(3, bool)), model_reward)
     assert batch.done.tolist() == [1.0, 1.0, 0.0] and batch.died.tolist() == [1.0, 0.0, 0.0]
     kept = through_terminal(batch, "bootstrap", 0.9)
     assert kept.done.tolist() == [0.0, 0.0, 0.0] and torch.equal(kept.r, batch.r)
