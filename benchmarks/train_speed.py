@@ -319,17 +319,17 @@ def _median_ms(fn, repeats: int, budget_s: float = 2.0) -> float:
     return 1e3 * float(np.median(times))
 
 
-def agent_input_dim(cfg: TrainConfig, encoder: FrozenEncoder | None = None) -> int:
+def agent_input_dim(cfg: TrainConfig, encoder: FrozenEncoder) -> int:
     """Width of the embeddings the agent reads and the replay stores: the encoder's codes plus
     the run's extra dims, as the trainer builds them (not ``cfg.ae.latent_dim``)."""
-    encoder = encoder or load_encoder(cfg.encoder)
     return run_encoder(encoder, cfg, len(ACTION_NAMES)).latent_dim
 
 
-def micro_costs(cfg: TrainConfig, repeats: int) -> dict[str, dict[str, float]]:
+def micro_costs(
+    cfg: TrainConfig, repeats: int, encoder: FrozenEncoder
+) -> dict[str, dict[str, float]]:
     """Median ms of one SAC update (random batch) per hidden width and torch thread count, and of
     one encoder call per batch size (frames from a random-action episode)."""
-    encoder = load_encoder(cfg.encoder)
     d, n_act, b = agent_input_dim(cfg, encoder), len(ACTION_NAMES), cfg.sac.batch_size
     g = torch.Generator().manual_seed(0)
     batch = SimpleNamespace(
@@ -556,14 +556,17 @@ def main() -> None:
     for name, _, r in rows:
         print_breakdown(name, r, raw)
     print_summary(rows, raw)
-    mem = replay_memory(agent_input_dim(base), base.num_envs, rows[0][2]["mean_episode_length"])
+    encoder = load_encoder(base.encoder)
+    mem = replay_memory(
+        agent_input_dim(base, encoder), base.num_envs, rows[0][2]["mean_episode_length"]
+    )
     print(
         f"\nreplay memory: {mem['bytes_per_slot']:.0f} B/slot -> {mem['mb_per_million_slots']:.0f}"
         f" MB per million slots, {mem['mb_per_million_transitions']:.0f} MB per million"
         f" transitions with one tail slot per episode (mean episode"
         f" {rows[0][2]['mean_episode_length']:.0f} steps)"
     )
-    micro = micro_costs(base, args.micro_repeats) if args.micro_repeats else {}
+    micro = micro_costs(base, args.micro_repeats, encoder) if args.micro_repeats else {}
     if micro:
         print_micro(micro)
     results = [_result_json(name, cfg, r, raw) for name, cfg, r in rows]

@@ -140,8 +140,8 @@ class _StepRings:
         stored (:func:`dip_core.mixing.sample_mixed` merges two sources before converting)."""
         # Rows taken by flat index from the (env * slot)-flattened arrays: the same values as
         # indexing with (env, slot), in about half the time.
-        n = self.slots_per_env
-        nxt = idx - idx % n + (idx + 1) % n
+        env, slot = self._split(idx)
+        nxt = env * self.slots_per_env + (slot + 1) % self.slots_per_env
         emb = self.emb.reshape(-1, self.emb_dim)
         wide = (lambda x: x) if half else as_float32
 

@@ -95,7 +95,6 @@ class DiscreteSAC:
         self.opt = torch.optim.Adam(
             [p for ps in self._groups.values() for p in ps], lr=c.lr, eps=c.adam_eps, fused=True
         )
-        self._online_params = list(self.q.parameters())
         self._target_params = list(self.q_target.parameters())
         self.updates = 0
 
@@ -150,7 +149,7 @@ class DiscreteSAC:
         self.updates += 1
         if self.updates % c.target_update_interval == 0:
             with torch.no_grad():
-                torch._foreach_lerp_(self._target_params, self._online_params, c.tau)
+                torch._foreach_lerp_(self._target_params, self._groups["q"], c.tau)
         values = torch.stack(
             [qf_loss, actor_loss, alpha_loss, self.log_alpha.exp(), entropy, q_taken.mean()]
         ).tolist()
