@@ -100,8 +100,11 @@ class DipConfig(BaseModel):
     last parameters). 0: the agent gets each round's fit as it is (the paper, PEBBLE)."""
     fit_threads: int = Field(1, ge=1)
     """Torch threads of the reward fit (the envs are idle meanwhile). 2 saved 0.3 s of a 1.3 s
-    fit on an idle 2-core machine, but with another process busy the fit took 9-10 s: OpenMP
-    threads wait on each other when one is pre-empted."""
+    fit on an idle 2-core machine, but with another process busy the fit took 9-17 s: OpenMP
+    threads spin waiting for one that was pre-empted. Started with ``GOMP_SPINCOUNT=3000`` in
+    the environment (torch's OpenMP reads it at import) the busy case took 2.1 s and the idle
+    one kept its gain, yet inside training runs 2 threads did not shorten the fits reliably
+    (docs/design.md), so 1 stays the default."""
 
 
 class TrainConfig(BaseModel):
