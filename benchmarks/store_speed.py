@@ -12,6 +12,8 @@ both backends side by side, then (last stdout line) one JSON object: the run's s
 ``backends.sqlite.*`` / ``backends.postgresql.*`` with the same keys. Targets on either backend:
 auto-pair inserts >= 5,000 pairs/s (20x50 float32 embeddings per segment), label commit p95 <=
 20 ms.
+``stats_s`` is one :meth:`PreferenceStore.stats` (what a labeller's status panel shows) and
+``change_token_ms`` the read a panel's refresh makes instead while the store has not changed.
 """
 
 from __future__ import annotations
@@ -98,7 +100,17 @@ def bench_reads(store: PreferenceStore) -> dict[str, float]:
     t1 = time.perf_counter()
     store.stats()
     t2 = time.perf_counter()
-    return {"preference_data_pairs": len(data), "preference_data_s": t1 - t0, "stats_s": t2 - t1}
+    tokens = []
+    for _ in range(20):  # what a labeller tab's status refresh pays while nothing changed
+        t = time.perf_counter()
+        store.change_token()
+        tokens.append(time.perf_counter() - t)
+    return {
+        "preference_data_pairs": len(data),
+        "preference_data_s": t1 - t0,
+        "stats_s": t2 - t1,
+        "change_token_ms": 1e3 * float(np.median(tokens)),
+    }
 
 
 @contextlib.contextmanager

@@ -5,16 +5,19 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+import time
 
 import numpy as np
 
-from dip_core.store import PreferenceStore
+from dip_core.store import PersonCounts, PreferenceStore, StoreStats
 from dip_core.task import TaskSpec
 from labeler.metrics import MetricsTail
 from labeler.viewlog import ViewLog
 
 GENERIC_QUESTION = "Which clip is closer to doing the task well?"
 """Asked when the store names no task (a store written before task records existed)."""
+FIGURES_MAX_AGE_S = 30.0
+"""Store figures are read again after this long even if the store's change stamp stayed."""
 
 
 @dataclasses.dataclass
@@ -33,6 +36,32 @@ class SessionContext:
     sides: dict[tuple[str, int], bool] = dataclasses.field(default_factory=dict)
     """(labeler, pair) -> whether the pair was shown mirrored to that person."""
     _task: TaskSpec | None = None
+    _figures: dict[object, tuple[str | None, float, object]] = dataclasses.field(
+        default_factory=dict
+    )
+    """Store figures of the status panels: key -> (change stamp, when read, value)."""
+    _figures_lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)
+
+    def stats(self) -> StoreStats:
+        """The store's :meth:`~dip_core.store.PreferenceStore.stats`, read again only once the
+        store changed (another process's writes included) and shared by every tab: each tab
+        refreshes its panel every poll, and at 20,000 pairs one read takes ~0.2 s."""
+        return self._cached("stats", self.store.stats)
+
+    def person_counts(self, labeler_id: str) -> PersonCounts:
+        """:meth:`~dip_core.store.PreferenceStore.person_counts`, cached as :meth:`stats` is."""
+        return self._cached(("person", labeler_id), lambda: self.store.person_counts(labeler_id))
+
+    def _cached(self, key: object, read):
+        token, now = self.store.change_token(), time.monotonic()
+        with self._figures_lock:
+            hit = self._figures.get(key)
+        if hit is not None and hit[0] == token and now - hit[1] < FIGURES_MAX_AGE_S:
+            return hit[2]
+        value = read()  # stamped with the token read before it: a write in between reads again
+        with self._figures_lock:
+            self._figures[key] = (token, now, value)
+        return value
 
     def task(self) -> TaskSpec | None:
         """The store's task record (action names, the question); ``None`` until a run or the

@@ -546,8 +546,8 @@ class LabelSession:
     def refresh_status(self) -> None:
         """Redraw the status panel from the store and the metrics file."""
         training = self.ctx.metrics.poll() if self.ctx.metrics is not None else None
-        person = self.ctx.store.person_counts(self.labeler_id)
-        stats = self.ctx.store.stats()
+        person = self.ctx.person_counts(self.labeler_id)
+        stats = self.ctx.stats()
         text = status_markdown(self.labeler_id, person, stats, training)
         research = researcher_markdown(stats, training)
         phase_note = "" if training is None else PHASE_HEADLINES.get(training.phase, "")

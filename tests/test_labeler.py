@@ -125,6 +125,34 @@ def test_labeler_counts_and_status_text(tmp_path) -> None:
     store.close()
 
 
+def test_status_figures_are_read_again_only_once_the_store_changed(new_store) -> None:
+    """Every tab refreshes its status panel each poll; the store's figures are shared and read
+    again only after a write, whichever connection made it (the trainer's, another labeller's)."""
+    import threading
+
+    from labeler.context import SessionContext
+
+    location = new_store("figures")
+    store, pair_id = _tiny_store(location)
+    ctx = SessionContext(
+        store=store,
+        views=None,
+        metrics=None,
+        rng=np.random.default_rng(0),
+        rng_lock=threading.Lock(),
+    )
+    first, counts = ctx.stats(), ctx.person_counts("alice")
+    assert ctx.stats() is first and ctx.person_counts("alice") is counts, "nothing changed"
+    with PreferenceStore.open(location) as other:  # another process's connection
+        other.next_query("alice")
+        other.submit_label(pair_id, "left", source="human", labeler_id="alice", shown_at=1.0)
+    after = ctx.stats()
+    assert after is not first and after.labels_by_source == {"auto": 1, "human": 1}
+    assert ctx.person_counts("alice").labels == 1 and ctx.person_counts("bob").labels == 0
+    assert ctx.stats() is after
+    store.close()
+
+
 def test_status_text_with_training(tmp_path) -> None:
     from labeler.metrics import TrainingStatus
 

@@ -167,6 +167,17 @@ class StoreMeta:
         """Counts, labels by source, human-vs-auto agreement and the last update time."""
         return self._read(lambda: load_stats(self._conn))
 
+    def change_token(self) -> str | None:
+        """The stamp every write transaction leaves (``None`` before the first write): while it
+        is the same, :meth:`stats` and :meth:`person_counts` are too. One row read, where
+        :meth:`stats` scans the store (~0.2 s at 20,000 pairs)."""
+        row = self._read(
+            lambda: self._conn.execute(
+                "SELECT value FROM meta WHERE key = 'last_update'"
+            ).fetchone()
+        )
+        return None if row is None else str(row[0])
+
     def person_counts(self, labeler_id: str) -> PersonCounts:
         """``labeler_id``'s live answers (and everyone's), for a labeller's status panel."""
         return self._read(lambda: load_person_counts(self._conn, labeler_id))
