@@ -8,6 +8,7 @@ Both run on SQLite and on PostgreSQL, and export -> import also moves stores bet
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import json
@@ -141,7 +142,11 @@ def test_effective_label_follows_the_rule(pg_cluster, backend, ops, sides):
                     r.id for r in rows if r.pair == pid and r.undone
                 }
             stats = store.stats()
-            assert stats.unlabelled_pairs == sum(_expected(rows, p) is None for p in pairs)
+            wants = [_expected(rows, p) for p in pairs]
+            assert stats.unlabelled_pairs == sum(w is None for w in wants)
+            assert stats.effective_by_source == dict(
+                collections.Counter(w[1] for w in wants if w is not None)
+            )
 
 
 def _export_files(folder: Path) -> dict[str, bytes]:
