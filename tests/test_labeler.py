@@ -6,12 +6,14 @@ import dataclasses
 import json
 import subprocess
 import sys
+import threading
 
 import numpy as np
 import pytest
 
 from dip_core.store import PersonCounts, PreferenceStore, SegmentIn
 from labeler.clips import GAP_PX, PLACEHOLDER, PairFrames, action_name
+from labeler.context import SessionContext
 from labeler.metrics import MetricsTail
 from labeler.names import check_name
 from labeler.status import researcher_markdown, status_markdown
@@ -128,10 +130,6 @@ def test_labeler_counts_and_status_text(tmp_path) -> None:
 def test_status_figures_are_read_again_only_once_the_store_changed(new_store) -> None:
     """Every tab refreshes its status panel each poll; the store's figures are shared and read
     again only after a write, whichever connection made it (the trainer's, another labeller's)."""
-    import threading
-
-    from labeler.context import SessionContext
-
     location = new_store("figures")
     store, pair_id = _tiny_store(location)
     ctx = SessionContext(

@@ -11,7 +11,12 @@ import dataclasses
 import time
 from collections.abc import Sequence
 
-from dip_core.store.reads import LABEL_COLUMNS, load_person_counts, load_stats
+from dip_core.store.reads import (
+    LABEL_COLUMNS,
+    load_last_update,
+    load_person_counts,
+    load_stats,
+)
 from dip_core.store.records import (
     LabelRecord,
     PairRecord,
@@ -171,12 +176,7 @@ class StoreMeta:
         """The stamp every write transaction leaves (``None`` before the first write): while it
         is the same, :meth:`stats` and :meth:`person_counts` are too. One row read, where
         :meth:`stats` scans the store (~0.2 s at 20,000 pairs)."""
-        row = self._read(
-            lambda: self._conn.execute(
-                "SELECT value FROM meta WHERE key = 'last_update'"
-            ).fetchone()
-        )
-        return None if row is None else str(row[0])
+        return self._read(lambda: load_last_update(self._conn))
 
     def person_counts(self, labeler_id: str) -> PersonCounts:
         """``labeler_id``'s live answers (and everyone's), for a labeller's status panel."""

@@ -194,7 +194,7 @@ def load_stats(conn: sqlite3.Connection) -> StoreStats:
     }
     n_pairs = int(one("SELECT count(*) FROM pairs"))
     agree_n, agree_yes = conn.execute(_AGREEMENT_SQL).fetchone()
-    last = one("SELECT (SELECT value FROM meta WHERE key = 'last_update')")
+    last = load_last_update(conn)
     return StoreStats(
         segments=int(one("SELECT count(*) FROM segments")),
         pairs=n_pairs,
@@ -211,6 +211,12 @@ def load_stats(conn: sqlite3.Connection) -> StoreStats:
         clip_bytes=int(one("SELECT coalesce(sum(nbytes), 0) FROM clips")),
         last_update=float(last) if last is not None else None,
     )
+
+
+def load_last_update(conn: sqlite3.Connection) -> str | None:
+    """The stamp every write transaction leaves in ``meta`` (``None`` before the first write)."""
+    row = conn.execute("SELECT value FROM meta WHERE key = 'last_update'").fetchone()
+    return None if row is None else str(row[0])
 
 
 _PERSON_SQL = """
