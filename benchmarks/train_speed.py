@@ -26,6 +26,13 @@ refreshes, queue polls); the tab answers the pair on screen every 4 s, as a pers
     python benchmarks/train_speed.py --labeler --labeler-tab none    # ... of the server alone
     python benchmarks/train_speed.py --labeler --labeler-tab idle    # ... of a tab left open
     python benchmarks/train_speed.py --labeler --repeats 3 --micro-repeats 0   # median of 3 pairs
+    python benchmarks/train_speed.py --labeler --browser-idle       # the browser only on idle CPU
+
+``--browser-idle`` runs every Chromium process under ``SCHED_IDLE`` (``chrt --idle``; ``nice``
+does not hold: Chromium resets its threads' nice values), so it runs only on CPU the trainer
+leaves idle: a stand-in for a labeller's browser on their own machine, which this benchmark
+cannot have. The labeler's server, its clips, status panels and the answers still run in the
+trainer's process as they do with a remote labeller.
 """
 
 from __future__ import annotations
@@ -154,6 +161,20 @@ def _browser_cpu_seconds() -> float:
     return total
 
 
+@contextlib.contextmanager
+def _chromium(idle: bool):
+    """The Chromium executable to launch; ``idle``: a wrapper that starts it under
+    ``SCHED_IDLE``, which every process and thread it starts inherits."""
+    if not idle:
+        yield CHROMIUM
+        return
+    with tempfile.TemporaryDirectory(prefix="chromium-idle-") as tmp:
+        wrapper = Path(tmp) / "chromium"
+        wrapper.write_text(f'#!/bin/sh\nexec chrt --idle 0 {CHROMIUM} "$@"\n')
+        wrapper.chmod(0o755)
+        yield str(wrapper)
+
+
 class _LabelerTab:
     """The labeler served in this process on the run's store, with one headless tab open.
 
@@ -162,9 +183,10 @@ class _LabelerTab:
     and answers nothing, a person away: the pair's clips hold after their loops) or ``none``
     (the server alone, no browser: e.g. a labeller on another machine)."""
 
-    def __init__(self, run_dir: Path, tab: str = "playing") -> None:
+    def __init__(self, run_dir: Path, tab: str = "playing", browser_idle: bool = False) -> None:
         self.run_dir = run_dir
         self.tab = tab
+        self.browser_idle = browser_idle
         self.seconds: dict[str, float] = {name: 0.0 for name, *_ in LABELER_PARTS}
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -188,8 +210,8 @@ class _LabelerTab:
         try:
             from playwright.sync_api import sync_playwright
 
-            with sync_playwright() as p:
-                browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+            with sync_playwright() as p, _chromium(self.browser_idle) as chromium:
+                browser = p.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS)
                 page = browser.new_page(viewport={"width": 1280, "height": 900})
                 page.goto(url)
                 give_name(page, "bench")
@@ -247,14 +269,20 @@ class _LabelerTab:
 
 
 def measure_loop(
-    cfg: TrainConfig, run_dir: Path, *, labeler: bool = False, tab: str = "playing"
+    cfg: TrainConfig,
+    run_dir: Path,
+    *,
+    labeler: bool = False,
+    tab: str = "playing",
+    browser_idle: bool = False,
 ) -> dict[str, Any]:
     """Train ``cfg`` in ``run_dir`` with the phase profiler on; the steady-state figures.
 
-    ``labeler``: with the labeler served on the run's store and a headless tab open on it."""
+    ``labeler``: with the labeler served on the run's store and a headless tab open on it (its
+    Chromium under ``SCHED_IDLE`` if ``browser_idle``)."""
     prof = PhaseProfiler()
     window = _Window(prof)
-    tab = _LabelerTab(run_dir, tab) if labeler else contextlib.nullcontext()
+    tab = _LabelerTab(run_dir, tab, browser_idle) if labeler else contextlib.nullcontext()
     cpu0 = os.times()
     with prof.patched(PHASES), window.hooks(), tab:
         trainer = trainer_mod.Trainer(cfg, run_dir, progress=False)
@@ -433,7 +461,7 @@ def print_summary(rows: list[tuple[str, TrainConfig, dict[str, Any]]], raw: floa
 
 
 def _labeler_figures(
-    rows: list[tuple[str, TrainConfig, dict[str, Any]]], tab_mode: str
+    rows: list[tuple[str, TrainConfig, dict[str, Any]]], tab_mode: str, browser_idle: bool
 ) -> dict[str, Any]:
     """``labeler_slowdown`` and ``labeler_seconds`` (printed too); empty without ``--labeler``."""
     plains = [r for name, _, r in rows if name == "default"]
@@ -447,6 +475,8 @@ def _labeler_figures(
     what = {"playing": "one open tab playing clips", "paused": "one open tab, playback paused",
             "idle": "one open tab nobody answers in", "none": "the server alone (no tab)"
             }[tab_mode]  # fmt: skip
+    if browser_idle and tab_mode != "none":
+        what += " (Chromium on idle CPU only)"
     each = ", ".join(f"{p['steps_per_s']:.0f} -> {t['steps_per_s']:.0f}" for p, t in pairs)
     print(f"\nlabeler with {what}: steps/s in the steady state {each} (median slowdown"
           f" {slowdown:.1%} over {len(pairs)} pair(s) of runs, target <= 5%); whole loop"
@@ -465,6 +495,7 @@ def _labeler_figures(
         print(f"  {name:<16} {sec:6.2f} s in the labeler's threads over the runs")
     return {
         "labeler_tab": tab_mode,
+        "labeler_browser_idle": browser_idle and tab_mode != "none",
         "labeler_slowdown": round(slowdown, 4),
         "labeler_slowdowns": [round(x, 4) for x in slowdowns],
         "labeler_whole_loop_slowdown": round(whole, 4),
@@ -502,6 +533,9 @@ def _parse_args() -> argparse.Namespace:
                    default="playing", help="with --labeler: the tab plays clips and answers"
                    " (default), pauses them, stays open unanswered, or there is no tab (the"
                    " labeler server alone)")  # fmt: skip
+    p.add_argument("--browser-idle", action="store_true",
+                   help="with --labeler: run the tab's Chromium under SCHED_IDLE, only on CPU the"
+                   " trainer leaves idle (a stand-in for a browser on another machine)")  # fmt: skip
     g = p.add_argument_group("variant: measured next to the defaults when any is given")
     g.add_argument("--update-every", type=int, default=None)
     g.add_argument("--num-envs", type=int, default=None)
@@ -547,7 +581,10 @@ def main() -> None:
         root = args.out or Path(tmp)
         for name, cfg in configs:
             run_dir = root / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
-            r = measure_loop(cfg, run_dir, labeler=name == "labeler", tab=args.labeler_tab)
+            r = measure_loop(
+                cfg, run_dir, labeler=name == "labeler", tab=args.labeler_tab,
+                browser_idle=args.browser_idle,
+            )  # fmt: skip
             rows.append((name, cfg, r))
     raw_after = raw_env_steps_per_s(base.env, args.env_steps, args.seed + 1)
     raw = (raw_before + raw_after) / 2
@@ -573,7 +610,7 @@ def main() -> None:
     for result in results:
         if result["setting"] == "variant":
             result["overrides"] = variant
-    labeler = _labeler_figures(rows, args.labeler_tab)
+    labeler = _labeler_figures(rows, args.labeler_tab, args.browser_idle)
     print_json_last(
         labeler
         | {
