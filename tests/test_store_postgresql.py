@@ -152,6 +152,59 @@ def test_a_schema_1_database_is_migrated_and_a_failed_migration_changes_nothing(
     assert ("note",) in raw_sql(db, columns)
 
 
+def _refused(url: str, sql: str, match: str) -> None:
+    """``sql`` fails with a foreign-key violation naming ``match``; nothing it did stays."""
+    with psycopg.connect(url) as conn, pytest.raises(psycopg.errors.ForeignKeyViolation) as err:
+        conn.execute(sql)
+    assert match in str(err.value)
+
+
+@pytest.mark.parametrize("start", ["new", "schema 2"])
+def test_pairs_and_labels_name_only_rows_that_exist_as_with_foreign_keys(db, rng, start):
+    """The per-statement checks that replaced the row-level foreign keys of pairs and labels
+    (schema 3) refuse what those keys refused, on a new store and on one migrated from 2."""
+    if start == "schema 2":
+        raw = store_pg.connect(db)
+        conn = store_pg.PgConnection(raw, db)
+        for step in (1, 2):
+            store_pg.MIGRATIONS[step](conn)
+        for key, value in (("application_id", store_schema.APPLICATION_ID), ("schema_version", 2)):
+            conn.execute("INSERT INTO meta (key, value) VALUES (?, ?)", (key, str(value)))
+        raw.close()
+    with PreferenceStore.open(db) as st:
+        (pair,) = st.add_auto_pairs([seg(rng, "demo")], [seg(rng)])
+        spare = st.add_segments([seg(rng)])[0]
+        left, right = st.pair(pair).left_id, st.pair(pair).right_id
+    fkeys = "SELECT conrelid::regclass::text, conname FROM pg_constraint WHERE contype = 'f'"
+    assert sorted(raw_sql(db, fkeys)) == [
+        ("clips", "clips_segment_id_fkey"), ("labels", "labels_supersedes_fkey"),
+        ("labels", "labels_undoes_fkey"), ("leases", "leases_pair_id_fkey"),
+    ]  # fmt: skip
+    insert = "INSERT INTO pairs (id, left_id, right_id, kind, created_at) VALUES"
+    _refused(db, f"{insert} (90, {left}, 999, 'query', 0)", '"pairs" names a row of "segments"')
+    _refused(db, f"{insert} (90, 998, {right}, 'query', 0)", '"pairs" names a row of "segments"')
+    _refused(db, f"UPDATE pairs SET right_id = 999 WHERE id = {pair}", "UPDATE on table")
+    _refused(db, f"DELETE FROM segments WHERE id = {left}", 'leaves rows of "pairs"')
+    _refused(db, f"UPDATE segments SET id = 997 WHERE id = {right}", 'leaves rows of "pairs"')
+    _refused(db, "TRUNCATE segments, clips", 'leaves rows of "pairs"')
+    label = "INSERT INTO labels (id, pair_id, kind, choice, source, labeler, answered_at) VALUES"
+    _refused(db, f"{label} (90, 999, 'label', 'left', 'human', 'x', 0)", '"labels" names a row')
+    _refused(db, f"DELETE FROM pairs WHERE id = {pair}", 'leaves rows of "labels"')
+    with psycopg.connect(db) as conn:  # what the keys allowed still goes through
+        conn.execute(f"UPDATE pairs SET priority = 2.5 WHERE id = {pair}")
+        conn.execute(
+            f"{insert} (90, {spare}, {left}, 'query', 0), (91, {right}, {spare}, 'query', 0)"
+        )
+        conn.execute(f"{label} (90, 90, 'label', 'left', 'human', 'x', 0)")
+        conn.execute("DELETE FROM pairs WHERE id = 91")
+        conn.execute(f"DELETE FROM segments WHERE id NOT IN ({left}, {right}, {spare})")
+    with PreferenceStore.open(db) as st:
+        assert [p.id for p in st.pairs()] == [pair, 90]
+        assert st.pair(pair).priority == 2.5
+        assert st.stats().pairs == 2
+        assert raw_sql(db, "SELECT value FROM meta WHERE key = 'schema_version'") == [("3",)]
+
+
 def test_without_the_server_binaries_the_cluster_says_how_to_install_them(tmp_path, monkeypatch):
     from dip_core.store import pgcluster
 

@@ -146,7 +146,95 @@ def _migrate_to_v2(conn: PgConnection) -> None:
     )
 
 
-MIGRATIONS: dict[int, Callable[[PgConnection], None]] = {1: _migrate_to_v1, 2: _migrate_to_v2}
+_NAMED_BY = {  # parent table -> (child table, column) pairs naming its ids: checked per statement
+    "segments": (("pairs", "left_id"), ("pairs", "right_id")),
+    "pairs": (("labels", "pair_id"),),
+}
+
+
+def _reference_checks() -> list[str]:
+    """Statement-level triggers that keep the references of ``_NAMED_BY`` as foreign keys do.
+
+    After each INSERT or UPDATE of a child table, every new row must name an existing parent;
+    after each DELETE, UPDATE or TRUNCATE of a parent, no child may name a parent id that is
+    gone. Errors carry the foreign-key SQLSTATE (23503). Each reference is its own ``EXISTS``
+    with a plain anti-join inside, so it is planned as index probes of the statement's rows (an
+    ``OR`` inside one query was planned as a hash of the whole parent table, read every time)."""
+
+    def fail(table: str, what: str) -> str:
+        return (
+            f" RAISE foreign_key_violation USING MESSAGE = format('%s on table \"{table}\" {what}',"
+            " TG_OP); END IF; RETURN NULL; END $$"
+        )
+
+    out = []
+    for parent, refs in _NAMED_BY.items():
+        for child in sorted({c for c, _ in refs}):
+            cols = [col for c, col in refs if c == child]
+            dangling = " OR ".join(
+                "EXISTS (SELECT 1 FROM dip_new AS n WHERE NOT EXISTS"
+                f" (SELECT 1 FROM {parent} AS p WHERE p.id = n.{col}))"
+                for col in cols
+            )
+            what = f'names a row of "{parent}" that does not exist ({", ".join(cols)})'
+            out.append(
+                f"CREATE FUNCTION dip_{child}_name_{parent}() RETURNS trigger LANGUAGE plpgsql"
+                f" AS $$ BEGIN IF {dangling} THEN" + fail(child, what)
+            )
+            out += [
+                f"CREATE TRIGGER {child}_name_{parent}_{event.lower()} AFTER {event} ON {child}"
+                f" REFERENCING NEW TABLE AS dip_new FOR EACH STATEMENT"
+                f" EXECUTE FUNCTION dip_{child}_name_{parent}()"
+                for event in ("INSERT", "UPDATE")
+            ]
+        still_named = " OR ".join(
+            f"EXISTS (SELECT 1 FROM dip_old AS o JOIN {child} AS c ON c.{col} = o.id"
+            f" WHERE NOT EXISTS (SELECT 1 FROM {parent} AS p WHERE p.id = o.id))"
+            for child, col in refs
+        )
+        children = ", ".join(sorted({f'"{c}"' for c, _ in refs}))
+        what = f"leaves rows of {children} naming a row that is gone"
+        out.append(
+            f"CREATE FUNCTION dip_{parent}_still_named() RETURNS trigger LANGUAGE plpgsql"
+            f" AS $$ BEGIN IF {still_named} THEN" + fail(parent, what)
+        )
+        out += [
+            f"CREATE TRIGGER {parent}_still_named_{event.lower()} AFTER {event} ON {parent}"
+            " REFERENCING OLD TABLE AS dip_old FOR EACH STATEMENT"
+            f" EXECUTE FUNCTION dip_{parent}_still_named()"
+            for event in ("DELETE", "UPDATE")
+        ]
+        any_child = " OR ".join(f"EXISTS (SELECT 1 FROM {c})" for c in sorted({c for c, _ in refs}))
+        out.append(
+            f"CREATE FUNCTION dip_{parent}_truncated() RETURNS trigger LANGUAGE plpgsql"
+            f" AS $$ BEGIN IF {any_child} THEN" + fail(parent, what)
+        )
+        out.append(
+            f"CREATE TRIGGER {parent}_truncated AFTER TRUNCATE ON {parent}"
+            f" FOR EACH STATEMENT EXECUTE FUNCTION dip_{parent}_truncated()"
+        )
+    return out
+
+
+def _migrate_to_v3(conn: PgConnection) -> None:
+    """The references of pairs to segments and of labels to pairs are checked once per
+    statement instead of once per row: their foreign keys become the triggers of
+    :func:`_reference_checks`. A row-level foreign key runs a query and locks the named row for
+    every pair and label inserted; an auto-pair insert of 20,000 pairs spent ~0.9 s of ~6 s on
+    them (``benchmarks/store_speed.py``). Every other reference keeps its foreign key. Unlike a
+    foreign key the checks take no row locks, so two writers could race a delete against an
+    insert; the store's writers hold its advisory lock and never delete a named row."""
+    for child, col in sorted({ref for refs in _NAMED_BY.values() for ref in refs}):
+        conn.execute(f"ALTER TABLE {child} DROP CONSTRAINT {child}_{col}_fkey")
+    for statement in _reference_checks():
+        conn.execute(statement)
+
+
+MIGRATIONS: dict[int, Callable[[PgConnection], None]] = {
+    1: _migrate_to_v1,
+    2: _migrate_to_v2,
+    3: _migrate_to_v3,
+}
 """PostgreSQL's ``MIGRATIONS[v]``: the same versions as SQLite's, in PostgreSQL's types."""
 STORE_TABLES = ("meta", "segments", "clips", "pairs", "labels", "leases", "invites")
 

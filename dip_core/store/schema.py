@@ -130,9 +130,16 @@ def _migrate_to_v2(conn: sqlite3.Connection) -> None:
     )
 
 
+def _migrate_to_v3(conn: sqlite3.Connection) -> None:
+    """Nothing changes in a SQLite file. Version 3 is the PostgreSQL store's: there the
+    references of pairs and labels are checked per statement instead of per row
+    (:mod:`dip_core.store.pg`); SQLite's foreign keys are cheap and stay."""
+
+
 MIGRATIONS: dict[int, Callable[[sqlite3.Connection], None]] = {
     1: _migrate_to_v1,
     2: _migrate_to_v2,
+    3: _migrate_to_v3,
 }
 """``MIGRATIONS[v]`` upgrades a store from schema ``v - 1`` to ``v``. Append, never edit."""
 
