@@ -152,24 +152,37 @@ _NAMED_BY = {  # parent table -> (child table, column) pairs naming its ids: che
 }
 
 
+def _statement_check(
+    name: str, table: str, test: str, what: str, events: tuple[str, ...], rows: str = ""
+) -> list[str]:
+    """A PL/pgSQL function that fails with the foreign-key SQLSTATE (23503) where ``test``
+    holds, and the triggers running it after each statement of ``events`` on ``table``
+    (``rows``: the transition table it reads, e.g. ``NEW TABLE AS dip_new``)."""
+    function = (
+        f"CREATE FUNCTION dip_{name}() RETURNS trigger LANGUAGE plpgsql AS $$ BEGIN IF {test}"
+        f' THEN RAISE foreign_key_violation USING MESSAGE = format(\'%s on table "{table}"'
+        f" {what}', TG_OP); END IF; RETURN NULL; END $$"
+    )
+    referencing = f" REFERENCING {rows}" if rows else ""
+    return [function] + [
+        f"CREATE TRIGGER {name}_{event.lower()} AFTER {event} ON {table}{referencing}"
+        f" FOR EACH STATEMENT EXECUTE FUNCTION dip_{name}()"
+        for event in events
+    ]
+
+
 def _reference_checks() -> list[str]:
     """Statement-level triggers that keep the references of ``_NAMED_BY`` as foreign keys do.
 
     After each INSERT or UPDATE of a child table, every new row must name an existing parent;
     after each DELETE, UPDATE or TRUNCATE of a parent, no child may name a parent id that is
-    gone. Errors carry the foreign-key SQLSTATE (23503). Each reference is its own ``EXISTS``
-    with a plain anti-join inside, so it is planned as index probes of the statement's rows (an
-    ``OR`` inside one query was planned as a hash of the whole parent table, read every time)."""
-
-    def fail(table: str, what: str) -> str:
-        return (
-            f" RAISE foreign_key_violation USING MESSAGE = format('%s on table \"{table}\" {what}',"
-            " TG_OP); END IF; RETURN NULL; END $$"
-        )
-
+    gone. Each reference is its own ``EXISTS`` with a plain anti-join inside, so it is planned
+    as index probes of the statement's rows (an ``OR`` inside one query was planned as a hash of
+    the whole parent table, read every time)."""
     out = []
     for parent, refs in _NAMED_BY.items():
-        for child in sorted({c for c, _ in refs}):
+        children = sorted({c for c, _ in refs})
+        for child in children:
             cols = [col for c, col in refs if c == child]
             dangling = " OR ".join(
                 "EXISTS (SELECT 1 FROM dip_new AS n WHERE NOT EXISTS"
@@ -177,42 +190,27 @@ def _reference_checks() -> list[str]:
                 for col in cols
             )
             what = f'names a row of "{parent}" that does not exist ({", ".join(cols)})'
-            out.append(
-                f"CREATE FUNCTION dip_{child}_name_{parent}() RETURNS trigger LANGUAGE plpgsql"
-                f" AS $$ BEGIN IF {dangling} THEN" + fail(child, what)
-            )
-            out += [
-                f"CREATE TRIGGER {child}_name_{parent}_{event.lower()} AFTER {event} ON {child}"
-                f" REFERENCING NEW TABLE AS dip_new FOR EACH STATEMENT"
-                f" EXECUTE FUNCTION dip_{child}_name_{parent}()"
-                for event in ("INSERT", "UPDATE")
-            ]
-        still_named = " OR ".join(
+            out += _statement_check(
+                f"{child}_name_{parent}", child, dangling, what, ("INSERT", "UPDATE"),
+                "NEW TABLE AS dip_new",
+            )  # fmt: skip
+        gone = " OR ".join(
             f"EXISTS (SELECT 1 FROM dip_old AS o JOIN {child} AS c ON c.{col} = o.id"
             f" WHERE NOT EXISTS (SELECT 1 FROM {parent} AS p WHERE p.id = o.id))"
             for child, col in refs
         )
-        children = ", ".join(sorted({f'"{c}"' for c, _ in refs}))
-        what = f"leaves rows of {children} naming a row that is gone"
-        out.append(
-            f"CREATE FUNCTION dip_{parent}_still_named() RETURNS trigger LANGUAGE plpgsql"
-            f" AS $$ BEGIN IF {still_named} THEN" + fail(parent, what)
+        named = ", ".join(f'"{c}"' for c in children)
+        what = f"leaves rows of {named} naming a row that is gone"
+        out += _statement_check(
+            f"{parent}_still_named",
+            parent,
+            gone,
+            what,
+            ("DELETE", "UPDATE"),
+            "OLD TABLE AS dip_old",
         )
-        out += [
-            f"CREATE TRIGGER {parent}_still_named_{event.lower()} AFTER {event} ON {parent}"
-            " REFERENCING OLD TABLE AS dip_old FOR EACH STATEMENT"
-            f" EXECUTE FUNCTION dip_{parent}_still_named()"
-            for event in ("DELETE", "UPDATE")
-        ]
-        any_child = " OR ".join(f"EXISTS (SELECT 1 FROM {c})" for c in sorted({c for c, _ in refs}))
-        out.append(
-            f"CREATE FUNCTION dip_{parent}_truncated() RETURNS trigger LANGUAGE plpgsql"
-            f" AS $$ BEGIN IF {any_child} THEN" + fail(parent, what)
-        )
-        out.append(
-            f"CREATE TRIGGER {parent}_truncated AFTER TRUNCATE ON {parent}"
-            f" FOR EACH STATEMENT EXECUTE FUNCTION dip_{parent}_truncated()"
-        )
+        emptied = " OR ".join(f"EXISTS (SELECT 1 FROM {c})" for c in children)
+        out += _statement_check(f"{parent}_cleared", parent, emptied, what, ("TRUNCATE",))
     return out
 
 
