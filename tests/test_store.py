@@ -270,6 +270,19 @@ def test_queue_serves_queries_first_then_auto_by_priority(store, rng):
     assert store.next_query("bob") is None  # every pair has a human label now
 
 
+def test_priorities_of_many_pairs_set_at_once_as_one_by_one(store, rng):
+    # enough pairs for PostgreSQL's one-statement update; a repeated id keeps its last value
+    auto = store.add_auto_pairs(
+        [seg(rng, "demo") for _ in range(30)], [seg(rng) for _ in range(30)]
+    )
+    values = [float(i) / 10 for i in range(25)]
+    store.set_priorities(auto[:25] + [auto[3]], values + [99.0])
+    expected = dict(zip(auto[:25], values, strict=True)) | {auto[3]: 99.0}
+    got = {p.id: p.priority for p in store.pairs(auto)}
+    assert got == expected | dict.fromkeys(auto[25:], 0.0)
+    assert store.next_query("alice").pair_id == auto[3]
+
+
 def test_skipped_pair_goes_to_the_next_labeler_not_back(store, rng):
     pid = query_pair(store, rng)
     q = store.next_query("alice")

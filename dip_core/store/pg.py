@@ -279,7 +279,8 @@ def database_name(url: str) -> str:
 
 _PLAIN_INSERT = re.compile(r"INSERT INTO (\w+) \(([\w, ]+)\) VALUES \(\?(?:, \?)*\)")
 COPY_MIN_ROWS = 20
-"""Bulk inserts of at least this many rows go through COPY."""
+"""Bulk inserts of at least this many rows go through COPY (and bulk updates, one statement)."""
+_PLAIN_UPDATE = re.compile(r"UPDATE (\w+) SET (\w+) = \? WHERE (\w+) = \?")
 _UPSERT = re.compile(r"INSERT OR REPLACE INTO (\w+) \(([^)]*)\) VALUES \(([^)]*)\)")
 _NAMED = re.compile(r"(?<![:\w]):([A-Za-z_]\w*)")
 
@@ -339,11 +340,16 @@ class PgConnection:
 
     def executemany(self, sql: str, rows: Any):
         """``executemany``; a plain ``INSERT INTO t (cols) VALUES (?, ...)`` of many rows is
-        sent with ``COPY`` instead (binary: the same rows and constraints, several times faster)."""
+        sent with ``COPY`` instead (binary: the same rows and constraints, several times faster),
+        and a plain ``UPDATE t SET col = ? WHERE key = ?`` as one ``UPDATE`` (see
+        :meth:`_update_many`)."""
         cursor = self._raw.cursor()
         rows = list(rows)
         plain = _PLAIN_INSERT.fullmatch(sql)
-        if plain is not None and len(rows) >= COPY_MIN_ROWS:
+        update = _PLAIN_UPDATE.fullmatch(sql)
+        if update is not None and len(rows) >= COPY_MIN_ROWS:
+            self._update_many(cursor, *update.groups(), rows)
+        elif plain is not None and len(rows) >= COPY_MIN_ROWS:
             table, columns = plain[1], [c.strip() for c in plain[2].split(",")]
             types = self._column_types(table)
             with cursor.copy(f"COPY {table} ({plain[2]}) FROM STDIN (FORMAT BINARY)") as copy:
@@ -353,6 +359,20 @@ class PgConnection:
         elif rows:
             cursor.executemany(translate(sql), rows)
         return cursor
+
+    def _update_many(self, cursor, table: str, column: str, key: str, rows: list) -> None:
+        """``UPDATE table SET column = value WHERE key = k`` for every ``(value, k)`` of ``rows``
+        in one statement: the rows travel as two arrays. One ``UPDATE`` per row cost ~0.1 ms
+        each, and each fires the table's statement-level triggers. Where a key repeats, its last
+        value wins, as it would row by row."""
+        last = dict((k, v) for v, k in rows)
+        types = self._column_types(table)
+        cursor.execute(
+            f"UPDATE {table} SET {column} = u.value"
+            f" FROM unnest(%s::{types[column]}[], %s::{types[key]}[]) AS u(value, key)"
+            f" WHERE {table}.{key} = u.key",
+            (list(last.values()), list(last)),
+        )
 
     def close(self) -> None:
         self._raw.close()
