@@ -66,3 +66,27 @@ def test_the_summary_says_how_many_held_out_worlds_were_played(worlds: int, said
     }  # fmt: skip
     text = format_summary(summary, TrainConfig(eval_episodes=worlds))
     assert said in text and "seeds 1000000-1000099" in text
+
+
+def _closed_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("store", ["url", "corrupt"])
+def test_train_refuses_a_store_it_cannot_open_before_preparing_anything(tmp_path, store) -> None:
+    # no demos, frames or encoder here: preparing them would record and train for minutes
+    if store == "url":
+        where, said = f"postgresql://nobody@127.0.0.1:{_closed_port()}/x", "cannot connect"
+    else:
+        (tmp_path / "bad.sqlite").write_text("not a store")
+        where, said = "bad.sqlite", "not a SQLite preference store"
+    code = f"from dip_core.cli import main\nprint(main(['train', '--store', {where!r}]))"
+    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=120)  # fmt: skip
+    assert done.stdout.strip() == "2", done.stdout + done.stderr
+    assert said in done.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == (["bad.sqlite"] if store != "url" else [])

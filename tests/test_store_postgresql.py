@@ -107,18 +107,22 @@ def test_a_new_database_becomes_a_store_and_refuses_what_it_should(db, pg_cluste
 
 
 def test_a_foreign_database_and_a_newer_schema_are_refused_unchanged(db):
+    store_pg.check_database(db)  # what `dip-rl train` asks before preparing: empty is fine
+    assert _tables(db) == []
     with psycopg.connect(db, autocommit=True) as conn:
         conn.execute("CREATE TABLE orders (id INT)")
-    with pytest.raises(StoreError, match=r"holds other tables \(orders\), not a dip-rl"):
-        PreferenceStore.open(db)
+    for refused in (PreferenceStore.open, store_pg.check_database):
+        with pytest.raises(StoreError, match=r"holds other tables \(orders\), not a dip-rl"):
+            refused(db)
     assert _tables(db) == [("orders",)]
     with psycopg.connect(db, autocommit=True) as conn:
         conn.execute("DROP TABLE orders")
     PreferenceStore.open(db).close()
     with psycopg.connect(db, autocommit=True) as conn:
         conn.execute("UPDATE meta SET value = '99' WHERE key = 'schema_version'")
-    with pytest.raises(StoreError, match="schema version 99 was written by a newer dip-rl"):
-        PreferenceStore.open(db)
+    for refused in (PreferenceStore.open, store_pg.check_database):
+        with pytest.raises(StoreError, match="schema version 99 was written by a newer dip-rl"):
+            refused(db)
     assert raw_sql(db, "SELECT value FROM meta WHERE key = 'schema_version'") == [("99",)]
 
 

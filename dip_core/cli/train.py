@@ -145,7 +145,21 @@ def prepare(cfg: TrainConfig) -> None:
     )
 
 
+def check_store(location: Path | str | None) -> None:
+    """Refuse a store the run could not open before anything slow runs (recording demos,
+    pre-training the encoder): a mistyped URL or a stopped server fails in a second, not after
+    minutes of preparation. A new SQLite file or an empty database is fine."""
+    from dip_core.store import PreferenceStore
+    from dip_core.store.pg import check_database, is_url
+
+    if is_url(location):
+        check_database(str(location))
+    elif location is not None and Path(location).exists():
+        PreferenceStore.open(location, create=False).close()
+
+
 def _train(args: argparse.Namespace) -> int:
+    from dip_core.runs import RunDir
     from dip_core.trainer import Trainer
 
     if args.resume is not None:
@@ -164,6 +178,8 @@ def _train(args: argparse.Namespace) -> int:
     if args.labeler and not cfg.algo.learns_reward:
         learners = [m.name for m in METHODS.values() if m.learns_reward]
         raise ValueError(f"--labeler needs a method that learns from preferences: {learners}")
+    if cfg.algo.learns_reward:
+        check_store(RunDir(run_dir, store=args.store).store_location())
     prepare(cfg)
     trainer = Trainer(cfg, run_dir, progress=not args.quiet, store=args.store)
     server = None

@@ -528,6 +528,17 @@ def open_database(url: str, *, create: bool = True) -> PgConnection:
     return conn
 
 
+def check_database(url: str) -> None:
+    """Raise :class:`StoreError` now if :func:`open_database` would refuse ``url`` (bad URL,
+    server unreachable, no such database, other tables, a newer schema). Writes nothing: an
+    empty database stays empty."""
+    raw = connect(url)
+    try:
+        _inspect(raw, display(url))
+    finally:
+        raw.close()
+
+
 def _migrate(conn: PgConnection, raw: Any, where: str) -> None:
     version = _inspect(raw, where)  # inside the write lock: another process may have migrated
     target = schema_version()
