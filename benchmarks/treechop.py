@@ -60,10 +60,10 @@ from dip_core.envs import EnvConfig, env_data, parse_env_kwargs
 from dip_core.evaluate import EvalResult, eval_worlds, evaluate
 from dip_core.recording import rollout
 from dip_core.registration import TREECHOP_ID
+from dip_core.results import EVAL_KINDS, eval_key, worlds_record
 from dip_core.runs import MetricsLog
 from dip_core.sweep import run_one
 from dip_core.task import TaskSpec
-from dip_core.trainer import EVAL_KINDS, eval_key, worlds_record
 
 METHODS = ("random", "expert", "bc", "sac", "sqil", "dip", "ppo")
 LABELS = {"random": "uniform random", "expert": "scripted expert", "bc": "BC",

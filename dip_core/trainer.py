@@ -16,10 +16,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import threading
 import time
 from collections import deque
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -30,7 +30,6 @@ from dip_core.autoencoder import load_encoder
 from dip_core.config import TrainConfig, save_config
 from dip_core.demos import DatasetError, check_demo_worlds, load_dataset, load_manifest
 from dip_core.devices import resolve as resolve_device
-from dip_core.envs import EnvConfig
 from dip_core.evaluate import EvalResult, evaluate
 from dip_core.mixing import (
     refresh_rewards,
@@ -41,16 +40,24 @@ from dip_core.mixing import (
 )
 from dip_core.preferences import PreferenceRounds
 from dip_core.replay import DemoBuffer, EmbeddingReplay
+from dip_core.results import EVAL_KINDS, TrainResult, eval_key, worlds_record
 from dip_core.reward_model import RewardModel
 from dip_core.runs import MetricsLog, RunDir
 from dip_core.sac import DiscreteSAC
 from dip_core.step_encoder import run_encoder
 from dip_core.store import Segment
-from dip_core.task import TaskSpec
 from dip_core.teacher import SimulatedTeacher
 from dip_core.vector import BatchStep, EnvBatch
 
 logger = logging.getLogger(__name__)
+
+
+class TrainingStopped(Exception):
+    """:meth:`Trainer.train` stopped on request before its last step, after a checkpoint."""
+
+    def __init__(self, run_dir: Path, step: int, total: int) -> None:
+        super().__init__(f"{run_dir}: stopped at step {step} of {total} (checkpoint written)")
+        self.run_dir, self.step, self.total = run_dir, step, total
 
 
 @dataclasses.dataclass
@@ -73,69 +80,6 @@ class _StepDone:
     z_final: np.ndarray
     """Embeddings of the observations the actions led to (final ones where episodes ended)."""
     step: BatchStep
-
-
-EVAL_KINDS = (("heldout", False), ("heldout", True), ("train", False), ("train", True))
-"""(split, greedy) of the final evaluations; the summary key is ``eval_<split>_<sampled|greedy>``."""
-
-
-def eval_key(split: str, greedy: bool) -> str:
-    return f"eval_{split}_{'greedy' if greedy else 'sampled'}"
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainResult:
-    """What a finished run learned, and where its outputs are."""
-
-    run_dir: Path
-    task: TaskSpec
-    episodes: int
-    mean_return: float
-    """Mean task metric per training episode."""
-    max_return: float
-    """Highest task metric of any training episode."""
-    evals: dict[str, EvalResult]
-    """Final evaluations by ``eval_key`` (empty when ``eval_episodes`` is 0)."""
-    worlds: dict[str, Any]
-    """The worlds trained on and evaluated on (setting, seed ranges)."""
-    seconds: float
-
-    def summary(self) -> dict[str, Any]:
-        """The run's ``summary.json``; figures are named after the task's metric
-        (``mean_logs`` on TreeChop, ``mean_return`` where the metric is the env's return)."""
-        m = self.task.metric
-        out: dict[str, Any] = {
-            "run_dir": str(self.run_dir),
-            "task": self.task.model_dump(mode="json"),
-            "training_episodes": self.episodes,
-            f"training_mean_{m}": self.mean_return,
-            f"training_max_{m}": self.max_return,
-            "worlds": self.worlds,
-        }
-        for split, greedy in EVAL_KINDS:
-            r = self.evals.get(eval_key(split, greedy))
-            out[eval_key(split, greedy)] = None if r is None else {
-                f"mean_{m}": r.mean_return,
-                f"max_{m}": r.max_return,
-                "success": r.success_rate(self.task.success_threshold),
-                "episodes": len(r.returns),
-                "worlds": len(set(r.world_seeds)),
-            }  # fmt: skip
-        out["seconds"] = round(self.seconds, 1)
-        return out
-
-
-def worlds_record(env: EnvConfig) -> dict[str, Any]:
-    """What a run's summary records of its worlds: setting, training and held-out seed ranges."""
-    train, held = env.train_seeds, env.heldout_seeds
-    task = env.task()
-    return {
-        "env_id": task.env_id,
-        "setting": "procedural" if env.procedural else "fixed",
-        "logs_target" if task.metric == "logs" else "success_threshold": task.success_threshold,
-        "train_seeds": [train.start, train.stop - 1],
-        "heldout_seeds": [held.start, held.stop - 1],
-    }
 
 
 def round_offset(rounds_done: int, every: int, growth: float) -> int:
@@ -185,6 +129,21 @@ class Trainer:
         self.attempt = 0
         """How many times this run was resumed (names this attempt's episodes)."""
         self._last_checkpoint = time.monotonic()
+        self._stop = threading.Event()
+
+    def request_stop(self) -> None:
+        """Ask a running :meth:`train` to stop early: it finishes the env step under way, writes
+        a checkpoint and raises :class:`TrainingStopped` (``--resume`` continues from there).
+        Safe from a signal handler or another thread."""
+        self._stop.set()
+
+    def _last_step(self) -> int:
+        return self.cfg.total_steps if self.cfg.algo.env_loop else self.cfg.bc_steps
+
+    @property
+    def steps_left(self) -> int:
+        """Env steps (BC: gradient steps) still to train; 0 once only the evaluation is left."""
+        return max(self._last_step() - self.step, 0)
 
     # ------------------------------------------------------------------ set-up
     def _load_demos(self) -> tuple[DemoBuffer, list[np.ndarray]]:
@@ -266,6 +225,8 @@ class Trainer:
             else:
                 self._loop()
             self._checkpoint()
+            if self._stop.is_set() and self.step < self._last_step():
+                raise TrainingStopped(self.run.root, self.step, self._last_step())
             result = self._finish(time.time() - t0)
         finally:
             self.metrics.close()
@@ -297,7 +258,7 @@ class Trainer:
         )  # fmt: skip
         self._next_round = self._next_round_step()
         done: _StepDone | None = None
-        while self.step < cfg.total_steps:
+        while self.step < cfg.total_steps and not self._stop.is_set():
             if done is not None and self._round_due():
                 # Store the step (and run the round it brings) before the envs get busy again.
                 self._record(done, traces, recent, ep_return, bar)
@@ -470,6 +431,9 @@ class Trainer:
         assert self.demos is not None
         cfg = self.cfg
         for it in tqdm(range(self.step, cfg.bc_steps), desc="bc", disable=not self.progress):
+            if self._stop.is_set():
+                self.step = it
+                return
             b = self.demos.sample(cfg.sac.batch_size, self.rng)
             z, a = torch.from_numpy(b.z).to(self.device), torch.from_numpy(b.a).to(self.device)
             m = self.agent.bc_update(z, a)

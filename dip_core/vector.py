@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import multiprocessing as mp
+import signal
 import traceback
 from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
@@ -98,7 +99,11 @@ class _Envs:
 
 
 def _worker(conn: Connection, cfg: EnvConfig, n: int, shm_name: str, shape: tuple) -> None:
-    """Serve ``reset`` / ``step`` / ``close`` for a chunk of ``n`` envs; frames go to ``shm``."""
+    """Serve ``reset`` / ``step`` / ``close`` for a chunk of ``n`` envs; frames go to ``shm``.
+
+    Ctrl-C in a terminal reaches every process of the group: the worker leaves it to the
+    trainer, which finishes its step and checkpoints before it closes the workers."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     shm = SharedMemory(name=shm_name)
     frames = np.ndarray(shape, np.uint8, buffer=shm.buf)
     envs = None
@@ -116,8 +121,6 @@ def _worker(conn: Connection, cfg: EnvConfig, n: int, shm_name: str, shape: tupl
                 obs, rest = envs.step(arg)
                 frames[:] = obs
                 conn.send(("ok", rest))
-    except KeyboardInterrupt:
-        pass
     except Exception:  # reported to the trainer, which raises it
         conn.send(("error", traceback.format_exc()))
     finally:

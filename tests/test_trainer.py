@@ -306,6 +306,52 @@ def test_resume_before_the_first_step_checkpoint_continues_from_a_timed_one(
     assert json.loads((run / "summary.json").read_text())["steps"] == cfg.total_steps
 
 
+def test_ctrl_c_stops_after_the_step_under_way_with_a_checkpoint(assets, tmp_path) -> None:
+    """Ctrl-C reaches the trainer and its env worker (one process group); the run stops with a
+    checkpoint at the step it was on, though none was due, and ``--resume`` goes on from it."""
+    cfg = small_config(assets, total_steps=2400, checkpoint_seconds=1e6, vector="async")
+    assert cfg.checkpoint_every > cfg.total_steps
+    (tmp_path / "cfg.json").write_text(json.dumps({"config": cfg.model_dump(mode="json")}))
+    run = tmp_path / "run"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen(
+        _cli("--config", str(tmp_path / "cfg.json"), "--run-dir", str(run)), env=env,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )  # fmt: skip
+    deadline = time.time() + 300
+    while (
+        proc.poll() is None
+        and time.time() < deadline
+        and not any(r["step"] >= 800 for r in MetricsLog.read(run / "metrics.jsonl"))
+    ):
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.communicate()[1]
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    at = json.loads((run / "checkpoints" / "latest.json").read_text())["step"]
+    assert 800 <= at < cfg.total_steps
+    assert f"stopped at step {at} of {cfg.total_steps}; the checkpoint there" in err
+    assert f"dip-rl train --resume {run}" in err and "Traceback" not in err
+    assert max(r["step"] for r in MetricsLog.read(run / "metrics.jsonl")) <= at
+    assert not (run / "summary.json").exists()
+    done = subprocess.run(
+        _cli("--resume", str(run)), env=env, capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr
+    assert f"from the checkpoint at step {at}; the 0 env steps" in done.stderr
+    assert json.loads((run / "summary.json").read_text())["steps"] == cfg.total_steps
+
+
+def test_resume_refuses_flags_that_would_change_the_run(tmp_path) -> None:
+    done = subprocess.run(
+        _cli("--resume", str(tmp_path), "--steps", "5", "--set", "seed=3"),
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 2
+    assert "continues that run with its own config.json, so --steps, --set cannot" in done.stderr
+
+
 def test_a_whole_run_is_reproducible_across_processes_and_vector_modes(assets, tmp_path) -> None:
     """Same config and seed: the same losses, episodes and reward fits, whether the envs step in
     this process (sync) or in a worker process (async, the default), and in a fresh process."""

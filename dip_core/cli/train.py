@@ -8,8 +8,13 @@ automatic DIP-RL run and prints what it learned and where its outputs are.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import signal
+import sys
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -158,12 +163,65 @@ def check_store(location: Path | str | None) -> None:
         PreferenceStore.open(location, create=False).close()
 
 
+_FIXED_ON_RESUME = {
+    "method": "--method", "steps": "--steps", "seed": "--seed", "num_envs": "--num-envs",
+    "run_dir": "--run-dir", "config": "--config", "set": "--set", "teacher": "--teacher",
+    "env": "--env", "env_kwargs": "--env-kwargs",
+}  # fmt: skip
+"""Flags that would change a run's config: a resumed run keeps its own ``config.json``."""
+
+
+def _refuse_changes_on_resume(args: argparse.Namespace) -> None:
+    given = [flag for key, flag in _FIXED_ON_RESUME.items() if getattr(args, key, None)]
+    if given:
+        raise ValueError(
+            f"--resume {args.resume} continues that run with its own config.json, so "
+            f"{', '.join(given)} cannot change it; drop {'them' if len(given) > 1 else 'it'}, "
+            "or start a new run (without --resume)"
+        )
+
+
+@contextlib.contextmanager
+def _stop_on_signals(trainer) -> Iterator[list[int]]:
+    """While the run trains, Ctrl-C (SIGINT) or SIGTERM asks it to stop at the end of the step
+    under way with a checkpoint, and a second Ctrl-C quits at once. Once the last step is
+    taken (the final evaluation) a signal acts as usual. Yields the list the caught signal's
+    number goes into."""
+    caught: list[int] = []
+    if threading.current_thread() is not threading.main_thread():  # handlers: main thread only
+        yield caught
+        return
+
+    def handle(signum: int, frame) -> None:
+        if trainer.steps_left == 0:
+            raise KeyboardInterrupt
+        caught.append(signum)
+        trainer.request_stop()
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        print(
+            f"\n{signal.Signals(signum).name}: stopping after this step with a checkpoint"
+            " (Ctrl-C again quits at once, losing what came after the last checkpoint)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    previous = {s: signal.signal(s, handle) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield caught
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
 def _train(args: argparse.Namespace) -> int:
     from dip_core.runs import RunDir
-    from dip_core.trainer import Trainer
+    from dip_core.trainer import Trainer, TrainingStopped
 
     if args.resume is not None:
+        _refuse_changes_on_resume(args)
         cfg = load_config(args.resume)
+        if args.device is not None:  # checkpoints load on either device
+            cfg = cfg.model_copy(update={"device": args.device})
         run_dir = args.resume
         summary = Path(run_dir) / "summary.json"
         if summary.is_file():  # finished: say so and change nothing
@@ -197,7 +255,15 @@ def _train(args: argparse.Namespace) -> int:
         )
         print(f"labeler: {server.start()}")
     try:
-        result = trainer.train(resume=args.resume is not None)
+        with _stop_on_signals(trainer) as caught:
+            result = trainer.train(resume=args.resume is not None)
+    except TrainingStopped as stop:
+        print(
+            f"stopped at step {stop.step} of {stop.total}; the checkpoint there keeps the run."
+            f" Continue it with: dip-rl train --resume {stop.run_dir}",
+            file=sys.stderr,
+        )
+        return 128 + (caught[0] if caught else signal.SIGINT)
     finally:
         if server is not None:
             server.stop()
