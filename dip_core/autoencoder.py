@@ -455,7 +455,11 @@ def load_config(directory: str | Path) -> AEConfig:
     schemas 1-2 only the conv architecture)."""
     path = Path(directory) / CONFIG_FILE
     if not path.is_file():
-        raise FileNotFoundError(f"autoencoder config {path} not found: run save_autoencoder")
+        raise FileNotFoundError(
+            f"{path}: no trained autoencoder here (no config.json); pre-train one with "
+            f"dip-rl pretrain-ae --out {Path(directory)}, or set the config's encoder to a "
+            "folder that holds one (a relative path is read from the working directory)"
+        )
     fix = "delete the folder and retrain (dip-rl pretrain-ae)"
     meta, version = read_versioned(path, (1, 2, AE_SCHEMA_VERSION), fix=fix)
     config = dict(meta.get("config", {}))

@@ -230,6 +230,30 @@ class RunDir:
         """Where a run on a PostgreSQL store keeps its URL (without the password)."""
         return self.root / "store.url"
 
+    @property
+    def encoder(self) -> Path:
+        """The run's own copy of the frozen encoder it trained with (config and weights)."""
+        return self.root / "encoder"
+
+    def encoder_of(self, configured: str | Path) -> Path:
+        """Where this run's encoder is: its own copy once the run has started (so a later
+        ``pretrain-ae``, a move of the run folder or another working directory cannot change
+        or lose it), else ``configured`` (the config's ``encoder``; runs made before the copy
+        existed)."""
+        if self.metrics.is_file() and (self.encoder / "config.json").is_file():
+            return self.encoder
+        return Path(configured)
+
+    def keep_encoder(self, source: str | Path) -> None:
+        """Copy the encoder in ``source`` into the run (``config.json`` last: a folder with
+        one holds a complete encoder). Tens of kB; the decoder is not needed."""
+        from dip_core.autoencoder import CONFIG_FILE, ENCODER_FILE
+
+        self.encoder.mkdir(parents=True, exist_ok=True)
+        (self.encoder / CONFIG_FILE).unlink(missing_ok=True)
+        shutil.copyfile(Path(source) / ENCODER_FILE, self.encoder / ENCODER_FILE)
+        write_atomic(self.encoder / CONFIG_FILE, (Path(source) / CONFIG_FILE).read_text())
+
     def store_location(self) -> Path | str:
         """The run's store: the one it was given, else the URL in ``store.url`` if the run has
         one, else ``store.sqlite``."""

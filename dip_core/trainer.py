@@ -104,7 +104,7 @@ class Trainer:
         self.task = cfg.env.task()
         self.device = resolve_device(cfg.device)
         logger.info("%s on %s: computing on %s", cfg.method, self.task.env_id, self.device)
-        frozen = load_encoder(cfg.encoder, device=self.device)
+        frozen = load_encoder(self.run.encoder_of(cfg.encoder), device=self.device)
         self.encoder = run_encoder(frozen, cfg, len(self.task.action_names))
         self.agent = DiscreteSAC(
             self.encoder.latent_dim, len(self.task.action_names), cfg.sac, self.device,
@@ -209,6 +209,7 @@ class Trainer:
                     " or choose another --run-dir"
                 )
             save_config(self.cfg, self.run.root)
+            self.run.keep_encoder(self.cfg.encoder)
         elif self.run.summary.exists():
             raise FileExistsError(
                 f"{self.run.root}: this run is finished (summary.json is written); nothing to "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -16,7 +17,8 @@ import pytest
 import torch
 
 from dip_core import metric_keys
-from dip_core.autoencoder import AEConfig, Autoencoder, save_autoencoder
+from dip_core.autoencoder import AEConfig, Autoencoder, load_encoder, save_autoencoder
+from dip_core.cli import main as cli_main
 from dip_core.config import DipConfig, TrainConfig, load_config
 from dip_core.envs.treechop.env import TreeChopConfig, TreeChopEnv
 from dip_core.recording import record_demos
@@ -189,7 +191,9 @@ def test_sac_baseline_does_read_task_reward(
 def test_dip_run_writes_store_metrics_and_checkpoint(assets, tmp_path: Path) -> None:
     from dip_core.store import PreferenceStore
 
-    cfg = small_config(assets, eval_episodes=3, eval_train_episodes=2)
+    source = tmp_path / "encoder"  # a copy the test may delete
+    shutil.copytree(assets["encoder"], source)
+    cfg = small_config(assets, eval_episodes=3, eval_train_episodes=2, encoder=str(source))
     result = Trainer(cfg, tmp_path / "run", progress=False).train()
     rows = MetricsLog.read(tmp_path / "run" / "metrics.jsonl")
     rounds = [r for r in rows if "reward/round" in r]
@@ -232,6 +236,16 @@ def test_dip_run_writes_store_metrics_and_checkpoint(assets, tmp_path: Path) -> 
     }
     with pytest.raises(FileExistsError, match="--resume"):
         Trainer(cfg, tmp_path / "run", progress=False).train()
+    # the run keeps its own encoder: a retrained or lost source changes nothing for it
+    kept = tmp_path / "run" / "encoder"
+    for name in ("config.json", "encoder.pt"):
+        assert (kept / name).read_bytes() == (source / name).read_bytes()
+    shutil.rmtree(source)
+    with pytest.raises(FileNotFoundError, match="no trained autoencoder here"):
+        load_encoder(source)
+    assert Trainer(cfg, tmp_path / "run", progress=False).encoder.latent_dim > 0
+    args = ["eval", str(tmp_path / "run"), "--episodes", "1", "--split", "heldout"]
+    assert cli_main(args) == 0
 
 
 def test_bc_imitates_demo_actions(assets, tmp_path: Path) -> None:

@@ -138,13 +138,16 @@ def load_config_file(path: Path) -> dict:
     return raw.get("config", raw)
 
 
-def prepare(cfg: TrainConfig) -> None:
-    """Record demos / diverse frames and pre-train the encoder where missing."""
+def prepare(cfg: TrainConfig, *, encoder: bool = True) -> None:
+    """Record demos / diverse frames and pre-train the encoder where missing (``encoder``:
+    False for a resumed run that keeps its own)."""
     from dip_core.cli.ae import ensure_encoder
     from dip_core.recording import record_demos
 
     if cfg.uses_demos and not (Path(cfg.demos) / "manifest.json").is_file():
         record_demos(cfg.demos, config=cfg.env)
+    if not encoder:
+        return
     ensure_encoder(
         cfg.encoder, cfg.demos, cfg.diverse, cfg.ae, cfg.seed, env_cfg=cfg.env, device=cfg.device
     )
@@ -236,9 +239,10 @@ def _train(args: argparse.Namespace) -> int:
     if args.labeler and not cfg.algo.learns_reward:
         learners = [m.name for m in METHODS.values() if m.learns_reward]
         raise ValueError(f"--labeler needs a method that learns from preferences: {learners}")
+    run = RunDir(run_dir, store=args.store)
     if cfg.algo.learns_reward:
-        check_store(RunDir(run_dir, store=args.store).store_location())
-    prepare(cfg)
+        check_store(run.store_location())
+    prepare(cfg, encoder=args.resume is None or run.encoder_of(cfg.encoder) != run.encoder)
     trainer = Trainer(cfg, run_dir, progress=not args.quiet, store=args.store)
     server = None
     if args.labeler:
@@ -310,7 +314,7 @@ def format_summary(s: dict, cfg: TrainConfig) -> str:
         f"                      ({_played(s, held)} never trained on, seeds {held.start}-"
         f"{held.stop - 1}; sampled is the policy's way of acting)",
         f"  training worlds   : {row('train')}",
-        f"  outputs           : {run}/ (config.json, metrics.jsonl, summary.json, checkpoints/"
+        f"  outputs           : {run}/ (config.json, metrics.jsonl, summary.json, checkpoints/, encoder/"
         + (
             (", store.url" if isinstance(store, str) else ", store.sqlite")
             if cfg.algo.learns_reward
@@ -336,12 +340,13 @@ def _eval(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.run)
     task = cfg.env.task()
-    ckpt = RunDir(args.run).latest_checkpoint()
+    run = RunDir(args.run)
+    ckpt = run.latest_checkpoint()
     if ckpt is None:
         raise FileNotFoundError(f"{args.run}: no checkpoint yet (checkpoints/latest.json)")
     device = resolve_device(args.device or cfg.device)
     n_actions = len(task.action_names)
-    encoder = run_encoder(load_encoder(cfg.encoder, device=device), cfg, n_actions)
+    encoder = run_encoder(load_encoder(run.encoder_of(cfg.encoder), device=device), cfg, n_actions)
     agent = DiscreteSAC(encoder.latent_dim, n_actions, cfg.sac, device, seed=cfg.seed)
     state = torch.load(ckpt / "agent.pt", map_location=device, weights_only=True)
     agent.load_state_dict(state)
