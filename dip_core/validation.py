@@ -63,6 +63,9 @@ def field_errors(
             )
             continue
         message = str(err["msg"]).removeprefix("Value error, ")
+        if not loc:  # a check of the whole config names its own fields; its input says nothing
+            lines.append(message)
+            continue
         lines.append(f"field {field!r} = {_value(err.get('input'))}: {message}")
     return lines
 

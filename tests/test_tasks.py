@@ -57,6 +57,8 @@ def test_envs_that_do_not_fit_are_refused_with_the_field_to_change() -> None:
         GymEnvConfig(id="Pendulum-v1").task()
     with pytest.raises(ValueError, match="env 'NoSuchEnv-v0'.*field 'env.id'"):
         GymEnvConfig(id="NoSuchEnv-v0").task()
+    with pytest.raises(ValueError, match="unexpected keyword argument 'nope'.*field 'env.kwargs'"):
+        GymEnvConfig(id=DOORKEY, kwargs={"nope": 1}).task()
     with pytest.raises(ValueError, match="overlap the held-out layouts"):
         GymEnvConfig(id=DOORKEY, train_seed_start=1_000_050)
     with pytest.raises(ValueError, match="action_names"):

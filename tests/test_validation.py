@@ -25,6 +25,8 @@ def _error(*argv: str) -> str:
         (["--set", "sac=3"], "field 'sac' = 3: a group of settings, not one value"),
         (["--set", "nonsense=1"], "field 'nonsense': unknown setting (allowed here: method, seed,"),
         (["--set", "sac.nonsense=1"], "field 'sac.nonsense': unknown setting (allowed here: lr,"),
+        # a check of the whole config names its field itself (no dump of the whole input)
+        (["--env", "NoSuchEnv-v0"], "env 'NoSuchEnv-v0': Environment `NoSuchEnv` doesn't exist"),
     ],
 )
 def test_each_bad_field_is_one_line(argv, expected):

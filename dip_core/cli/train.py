@@ -82,14 +82,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev = subparsers.add_parser("eval", help="roll a trained policy out, sampled and greedy")
     ev.add_argument("run", type=Path, help="a run folder")
     ev.add_argument(
-        "--episodes", type=int, default=None, help="per kind (default: 100 held-out, 20 train)"
-    )
+        "--episodes", type=_positive, default=None,
+        help="per kind (default: 100 held-out, 20 train)",
+    )  # fmt: skip
     ev.add_argument("--split", choices=("heldout", "train", "both"), default="both")
     ev.add_argument("--seed", type=int, default=12345)
     ev.add_argument(
         "--device", choices=("cpu", "cuda", "auto"), default=None, help="default: the run's"
     )
     ev.set_defaults(func=_eval)
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number >= 1")
+    return value
 
 
 def _apply_overrides(data: dict, items: list[str]) -> dict:

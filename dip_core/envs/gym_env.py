@@ -196,6 +196,11 @@ def _probe(env_id: str, kwargs_json: str, pixels: str) -> dict[str, Any]:
             f"env {env_id!r}: {exc}; check field 'env.id' (import the package that registers"
             " it, or write 'package:EnvId')"
         ) from exc
+    except TypeError as exc:  # the env's constructor refused a keyword argument
+        raise ValueError(
+            f"env {env_id!r}: {exc}; check field 'env.kwargs' (--env-kwargs): name only"
+            " arguments the env's constructor takes"
+        ) from exc
     try:
         space = env.action_space
         if not isinstance(space, gym.spaces.Discrete):
