@@ -82,6 +82,14 @@ class DemoManifest(BaseModel):
     action_names: tuple[str, ...]
     created: float
     episodes: tuple[EpisodeEntry, ...] = ()
+    planned: int | None = None
+    """Episodes the recording set out to make (None: imported, or recorded before this field).
+    Fewer listed means the recording was interrupted; ``dip-rl train`` records the rest."""
+
+    @property
+    def unfinished(self) -> bool:
+        """An interrupted recording: fewer episodes listed than planned."""
+        return self.planned is not None and len(self.episodes) < self.planned
 
     @property
     def total_steps(self) -> int:
@@ -171,6 +179,8 @@ class DemoWriter:
     Args:
         root: dataset folder (created). An existing dataset is appended to only if its env id,
             kind, settings and frame shape match; ``overwrite=True`` starts afresh instead.
+        planned: how many episodes the recording will make (kept in the manifest, so an
+            interrupted recording is known as one).
     """
 
     def __init__(
@@ -183,6 +193,7 @@ class DemoWriter:
         obs_shape: tuple[int, int, int],
         action_names: tuple[str, ...],
         overwrite: bool = False,
+        planned: int | None = None,
     ) -> None:
         self.root = Path(root)
         fresh = DemoManifest(
@@ -204,6 +215,8 @@ class DemoWriter:
                 for old in (self.root / "episodes").glob("*.npz"):
                     old.unlink()
             self.manifest = fresh
+        if planned is not None:
+            self.manifest = self.manifest.model_copy(update={"planned": planned})
         (self.root / "episodes").mkdir(parents=True, exist_ok=True)
         self._flush_manifest()
 

@@ -3,6 +3,7 @@ autoencoder, for any env config (``dip_core.envs``)."""
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any, Literal
 
@@ -10,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
-from dip_core.demos import DemoWriter, Episode, EpisodeEntry
+from dip_core.demos import MANIFEST_NAME, DemoWriter, Episode, EpisodeEntry, load_manifest
 from dip_core.envs import EnvConfig
 from dip_core.envs.treechop.env import TreeChopConfig
 
@@ -58,7 +59,28 @@ def distinct_worlds(cfg: EnvConfig, count: int, seed: int) -> list[int]:
     return [pool[int(order[i % len(pool)])] for i in range(count)]
 
 
-def _writer(out: Path, kind: Literal["task", "diverse"], cfg: EnvConfig, overwrite: bool):
+logger = logging.getLogger(__name__)
+
+
+def episodes_to_record(root: str | Path, default: int) -> int | None:
+    """How many episodes a dataset recorded into ``root`` should hold: ``default`` where there is
+    none, its planned count where a recording stopped early (recording again resumes it), None
+    where a dataset is complete or was imported (it is used as it is)."""
+    if not (Path(root) / MANIFEST_NAME).is_file():
+        return default
+    manifest = load_manifest(root)
+    if not manifest.unfinished:
+        return None
+    logger.info(
+        "%s: the recording stopped at %d of %d episodes; recording the rest",
+        root, len(manifest.episodes), manifest.planned,
+    )  # fmt: skip
+    return manifest.planned
+
+
+def _writer(
+    out: Path, kind: Literal["task", "diverse"], cfg: EnvConfig, overwrite: bool, planned: int
+) -> DemoWriter:
     return DemoWriter(
         out,
         kind=kind,
@@ -67,6 +89,7 @@ def _writer(out: Path, kind: Literal["task", "diverse"], cfg: EnvConfig, overwri
         obs_shape=cfg.obs_shape,
         action_names=cfg.task().action_names,
         overwrite=overwrite,
+        planned=planned,
     )
 
 
@@ -89,7 +112,7 @@ def record_demos(
     cfg = config or TreeChopConfig()
     env = cfg.make(expert=True)
     cfg.make_expert(env, noise=noise, rng=np.random.default_rng(0))  # no expert: fail here,
-    writer = _writer(Path(out), "task", cfg, overwrite)  # before a dataset folder exists
+    writer = _writer(Path(out), "task", cfg, overwrite, episodes)  # before a folder exists
     worlds = distinct_worlds(cfg, episodes, seed)
     entries: list[EpisodeEntry] = []
     bar = tqdm(total=episodes, initial=len(writer), desc="demos", unit="ep", disable=not progress)
@@ -127,7 +150,7 @@ def record_diverse(
     cfg = (config or TreeChopConfig()).diverse()
     if max_steps is not None and isinstance(cfg, TreeChopConfig):
         cfg = cfg.model_copy(update={"max_steps": max_steps})
-    writer = _writer(Path(out), "diverse", cfg, overwrite)
+    writer = _writer(Path(out), "diverse", cfg, overwrite, worlds)
     env = cfg.make(expert=True)
     has_expert = cfg.task().expert is not None
     world_seeds = distinct_worlds(cfg, worlds, seed)

@@ -476,8 +476,7 @@ class Trainer:
         logged = max((r.get("step", 0) for r in MetricsLog.read(self.run.metrics)), default=0)
         at = 0 if state is None else int(state["step"])
         logger.info(
-            "resume %s: continuing from %s; the %d env steps the killed run took after it are "
-            "run again",
+            "resume %s: continuing from %s; the %d env steps taken after it are run again",
             self.run.root,
             f"the checkpoint at step {at}" if state is not None else "step 0 (no checkpoint)",
             max(0, logged - at),

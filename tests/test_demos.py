@@ -56,8 +56,8 @@ def test_round_trip(demos: Path) -> None:
     np.testing.assert_array_equal(again.episode(0).actions, ds.episode(0).actions)
 
 
-def record_again(out: Path) -> Path:
-    record_demos(out, episodes=1, progress=False)
+def record_again(out: Path, episodes: int = 1) -> Path:
+    record_demos(out, episodes=episodes, progress=False)
     return out
 
 
@@ -70,6 +70,40 @@ def test_resume_appends_and_mismatch_refuses(tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match="env_config.world_seed"):
         record_demos(out, episodes=4, config=TreeChopConfig(world_seed=3), progress=False)
     assert _tree_digest(out) == before
+
+
+def test_an_interrupted_recording_is_known_and_finished_where_it_stopped(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import dip_core.recording as recording
+    from dip_core.cli.ae import ensure_frames
+
+    out, calls, real = tmp_path / "d", [], recording.rollout
+
+    def stops_at_the_second(*args, **kwargs):  # Ctrl-C while the second episode plays
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(recording, "rollout", stops_at_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        record_demos(out, episodes=3, progress=False)
+    monkeypatch.undo()
+    manifest = load_manifest(out)
+    assert len(manifest.episodes) == 1 and manifest.planned == 3 and manifest.unfinished
+    assert recording.episodes_to_record(out, 25) == 3  # the plan, not the caller's default
+    assert recording.episodes_to_record(tmp_path / "none", 25) == 25
+    # what dip-rl train and pretrain-ae do first: finish it (diverse frames: none yet, recorded)
+    ensure_frames(out, tmp_path / "diverse", worlds=1)
+    done = load_dataset(out)
+    assert len(done) == 3 and not done.manifest.unfinished
+    assert recording.episodes_to_record(out, 25) is None  # complete: used as it is
+    np.testing.assert_array_equal(
+        done.episode(2).actions,
+        load_dataset(record_again(tmp_path / "fresh", 3)).episode(2).actions,
+    )  # the same episodes as a recording that was never interrupted
+    assert len(load_dataset(tmp_path / "diverse")) == 1
 
 
 @pytest.mark.parametrize(

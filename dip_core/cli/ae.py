@@ -37,7 +37,7 @@ from dip_core.demos import load_dataset
 from dip_core.devices import resolve as resolve_device
 from dip_core.envs import EnvConfig, add_env_arguments, env_config, parse_env_kwargs
 from dip_core.envs.treechop.env import TreeChopConfig
-from dip_core.recording import record_demos, record_diverse, rollout
+from dip_core.recording import episodes_to_record, record_demos, record_diverse, rollout
 
 logger = logging.getLogger(__name__)
 DEFAULT_DEMOS = Path(paths.TREECHOP_DEMOS)
@@ -133,17 +133,19 @@ def ensure_frames(
     demo_episodes: int = 25,
     worlds: int = 40,
 ) -> None:
-    """Record the demos / diverse frames (recording defaults) where a folder has no dataset.
-    Demos need the task's scripted expert; without one the autoencoder trains on diverse frames
-    alone (bring demos for the methods that use them)."""
+    """Record the demos / diverse frames (recording defaults) where a folder has no dataset, and
+    finish a recording that was interrupted. Demos need the task's scripted expert; without one
+    the autoencoder trains on diverse frames alone (bring demos for the methods that use them)."""
     env_cfg = env_cfg or TreeChopConfig()
     has_expert = env_cfg.task().expert is not None
-    if not (demos_dir / "manifest.json").is_file() and has_expert:
-        logger.info("no demos at %s: recording %d", demos_dir, demo_episodes)
-        record_demos(demos_dir, episodes=demo_episodes, config=env_cfg)
-    if not (diverse_dir / "manifest.json").is_file():
-        logger.info("no diverse frames at %s: recording %d worlds", diverse_dir, worlds)
-        record_diverse(diverse_dir, worlds=worlds, config=env_cfg)
+    episodes = episodes_to_record(demos_dir, demo_episodes)
+    if episodes is not None and has_expert:
+        logger.info("demos at %s: recording up to %d", demos_dir, episodes)
+        record_demos(demos_dir, episodes=episodes, config=env_cfg)
+    worlds_left = episodes_to_record(diverse_dir, worlds)
+    if worlds_left is not None:
+        logger.info("diverse frames at %s: recording up to %d worlds", diverse_dir, worlds_left)
+        record_diverse(diverse_dir, worlds=worlds_left, config=env_cfg)
 
 
 def tree_pixel_error(model: Autoencoder, frames: np.ndarray) -> float | None:

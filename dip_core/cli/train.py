@@ -153,10 +153,10 @@ def prepare(cfg: TrainConfig, *, encoder: bool = True) -> None:
     """Record demos / diverse frames and pre-train the encoder where missing (``encoder``:
     False for a resumed run that keeps its own)."""
     from dip_core.cli.ae import ensure_encoder
-    from dip_core.recording import record_demos
+    from dip_core.recording import episodes_to_record, record_demos
 
-    if cfg.uses_demos and not (Path(cfg.demos) / "manifest.json").is_file():
-        record_demos(cfg.demos, config=cfg.env)
+    if cfg.uses_demos and (episodes := episodes_to_record(cfg.demos, 25)) is not None:
+        record_demos(cfg.demos, config=cfg.env, episodes=episodes)
     if not encoder:
         return
     ensure_encoder(
