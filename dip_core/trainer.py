@@ -47,7 +47,7 @@ from dip_core.sac import DiscreteSAC
 from dip_core.step_encoder import run_encoder
 from dip_core.store import Segment
 from dip_core.teacher import SimulatedTeacher
-from dip_core.vector import BatchStep, EnvBatch
+from dip_core.vector import BatchStep, EnvBatch, EnvWorkerDied
 
 logger = logging.getLogger(__name__)
 
@@ -272,9 +272,15 @@ class Trainer:
             # While the worker steps the envs: store the previous step, then the SAC updates.
             if done is not None:
                 self._record(done, traces, recent, ep_return, bar)
+                done = None
             prev = self.step
             self._maybe_update(prev, prev + n)
-            step = envs.step_wait()
+            try:
+                step = envs.step_wait()
+            except EnvWorkerDied:
+                if self._stop.is_set():  # the SIGTERM that stops the run reached the worker too:
+                    break  # every step so far is stored; the one under way is lost
+                raise
             z_final = self.encoder.encode_next(step.next_obs, z, actions)
             z_next = z_final.copy()
             ended = np.flatnonzero(step.ended)

@@ -38,6 +38,10 @@ STEP_FIELDS = ("terminated", "truncated", "task_reward", "died")
 """The per-env arrays of a step besides the frames (``final_obs`` is a list)."""
 
 
+class EnvWorkerDied(RuntimeError):
+    """An env worker process ended without being asked to (killed, or out of memory)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class BatchStep:
     """One step of every env, shapes (N, ...)."""
@@ -163,7 +167,7 @@ class _WorkerPool:
             status, payload = self.conns[i].recv()
         except EOFError:
             code = self.procs[i].exitcode
-            raise RuntimeError(f"env worker {i} died (exit code {code})") from None
+            raise EnvWorkerDied(f"env worker {i} died (exit code {code})") from None
         if status == "error":
             raise RuntimeError(f"env worker {i} failed:\n{payload}")
         return payload

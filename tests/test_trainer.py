@@ -320,9 +320,11 @@ def test_resume_before_the_first_step_checkpoint_continues_from_a_timed_one(
     assert json.loads((run / "summary.json").read_text())["steps"] == cfg.total_steps
 
 
-def test_ctrl_c_stops_after_the_step_under_way_with_a_checkpoint(assets, tmp_path) -> None:
-    """Ctrl-C reaches the trainer and its env worker (one process group); the run stops with a
-    checkpoint at the step it was on, though none was due, and ``--resume`` goes on from it."""
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_or_sigterm_stops_the_run_with_a_checkpoint(assets, tmp_path, sig) -> None:
+    """Ctrl-C (or a scheduler's SIGTERM) reaches the trainer and its env worker (one process
+    group); the run stops with a checkpoint at the step it was on, though none was due, and
+    ``--resume`` goes on from it. SIGTERM kills the worker: the step under way is lost."""
     cfg = small_config(assets, total_steps=2400, checkpoint_seconds=1e6, vector="async")
     assert cfg.checkpoint_every > cfg.total_steps
     (tmp_path / "cfg.json").write_text(json.dumps({"config": cfg.model_dump(mode="json")}))
@@ -340,9 +342,9 @@ def test_ctrl_c_stops_after_the_step_under_way_with_a_checkpoint(assets, tmp_pat
     ):
         time.sleep(0.05)
     assert proc.poll() is None, proc.communicate()[1]
-    os.killpg(proc.pid, signal.SIGINT)
+    os.killpg(proc.pid, sig)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err
+    assert proc.returncode == 128 + sig, err
     at = json.loads((run / "checkpoints" / "latest.json").read_text())["step"]
     assert 800 <= at < cfg.total_steps
     assert f"stopped at step {at} of {cfg.total_steps}; the checkpoint there" in err
