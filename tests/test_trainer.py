@@ -268,6 +268,15 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "dip_core.cli", "train", "--quiet", *args]
 
 
+def _cli_run(cfg: TrainConfig, tmp_path: Path) -> tuple[list[str], Path, dict[str, str]]:
+    """The command that trains ``cfg`` into ``tmp_path/run`` in a new process, the run folder,
+    and the environment to run it in."""
+    (tmp_path / "cfg.json").write_text(json.dumps({"config": cfg.model_dump(mode="json")}))
+    run = tmp_path / "run"
+    cmd = _cli("--config", str(tmp_path / "cfg.json"), "--run-dir", str(run))
+    return cmd, run, dict(os.environ, OMP_NUM_THREADS="1")
+
+
 @pytest.mark.parametrize("preset", sorted(PRESETS))
 def test_every_teacher_preset_labels_during_a_run(assets, tmp_path: Path, preset: str) -> None:
     """Each preset answers through the store while the run goes on (myopic needs step rewards)."""
@@ -295,11 +304,9 @@ def test_resume_before_the_first_step_checkpoint_continues_from_a_timed_one(
     """Step-based checkpoints come every 10,000 steps; a kill at step ~1,000 still loses little."""
     cfg = small_config(assets, total_steps=2400, checkpoint_seconds=0.5, vector="async")
     assert cfg.checkpoint_every > cfg.total_steps
-    (tmp_path / "cfg.json").write_text(json.dumps({"config": cfg.model_dump(mode="json")}))
-    run = tmp_path / "run"
-    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd, run, env = _cli_run(cfg, tmp_path)
     proc = subprocess.Popen(
-        _cli("--config", str(tmp_path / "cfg.json"), "--run-dir", str(run)),
+        cmd,
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     pointer = run / "checkpoints" / "latest.json"
@@ -327,11 +334,9 @@ def test_ctrl_c_or_sigterm_stops_the_run_with_a_checkpoint(assets, tmp_path, sig
     ``--resume`` goes on from it. SIGTERM kills the worker: the step under way is lost."""
     cfg = small_config(assets, total_steps=2400, checkpoint_seconds=1e6, vector="async")
     assert cfg.checkpoint_every > cfg.total_steps
-    (tmp_path / "cfg.json").write_text(json.dumps({"config": cfg.model_dump(mode="json")}))
-    run = tmp_path / "run"
-    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd, run, env = _cli_run(cfg, tmp_path)
     proc = subprocess.Popen(
-        _cli("--config", str(tmp_path / "cfg.json"), "--run-dir", str(run)), env=env,
+        cmd, env=env,
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
     )  # fmt: skip
     deadline = time.time() + 300
@@ -404,11 +409,9 @@ def test_resume_after_kill(assets, tmp_path: Path) -> None:
     cfg = small_config(
         assets, total_steps=2400, checkpoint_every=400, eval_episodes=1, vector="async"
     )
-    (tmp_path / "cfg.json").write_text(json.dumps({"config": cfg.model_dump(mode="json")}))
-    run = tmp_path / "run"
-    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd, run, env = _cli_run(cfg, tmp_path)
     proc = subprocess.Popen(
-        _cli("--config", str(tmp_path / "cfg.json"), "--run-dir", str(run)),
+        cmd,
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
