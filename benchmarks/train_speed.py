@@ -11,8 +11,9 @@ included) is measured before and after the loop; the ratio uses their mean.
 
 Target: loop >= 40% of raw env speed. JSON key ``whole_run_ratio_to_raw``: the whole run's env steps/s
 (random warm-up, every reward round and checkpoint; not the final evaluation) over raw env
-steps/s (#14 target >= 0.5; use ``--steps 20000`` for a default-length run). Also prints replay
-memory per million transitions.
+steps/s (target >= 0.5; use ``--steps 20000`` for a default-length run; with ``--repeats`` the
+median over the default runs, each listed in ``whole_run_ratios``). Also prints replay memory
+per million transitions.
 With ``--labeler`` the defaults run once more with the labeler served from the trainer's process
 (as ``dip-rl train --labeler`` does) and one headless Chromium tab open on it: JSON key
 ``labeler_slowdown`` is 1 - (steps/s with the tab) / (steps/s without), target <= 0.05, and
@@ -611,12 +612,15 @@ def main() -> None:
         if result["setting"] == "variant":
             result["overrides"] = variant
     labeler = _labeler_figures(rows, args.labeler_tab, args.browser_idle)
+    # With --repeats, the median over the default runs: the first run of a process is often slow.
+    whole = [r["whole_run_ratio_to_raw"] for r in results if r["setting"] == "default"]
     print_json_last(
         labeler
         | {
             "benchmark": "train_speed",
             "raw_env_steps_per_s": round(raw, 1),
-            "whole_run_ratio_to_raw": results[0]["whole_run_ratio_to_raw"],
+            "whole_run_ratio_to_raw": round(float(np.median(whole)), 3),
+            "whole_run_ratios": whole,
             "raw_env_before_after": [round(raw_before, 1), round(raw_after, 1)],
             "target_ratio": TARGET_RATIO,
             "runs": results,
