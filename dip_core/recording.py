@@ -15,7 +15,13 @@ from dip_core.demos import MANIFEST_NAME, DemoWriter, Episode, EpisodeEntry, loa
 from dip_core.envs import EnvConfig
 from dip_core.envs.treechop.env import TreeChopConfig
 
+logger = logging.getLogger(__name__)
+
 DiversePolicy = Literal["random", "noisy-expert"]
+DEMO_EPISODES = 25
+"""Demos recorded by default (the paper's 25 human demos)."""
+DIVERSE_WORLDS = 40
+"""Diverse-frame episodes recorded by default for the autoencoder, each in a new world."""
 
 
 def rollout(
@@ -59,9 +65,6 @@ def distinct_worlds(cfg: EnvConfig, count: int, seed: int) -> list[int]:
     return [pool[int(order[i % len(pool)])] for i in range(count)]
 
 
-logger = logging.getLogger(__name__)
-
-
 def episodes_to_record(root: str | Path, default: int) -> int | None:
     """How many episodes a dataset recorded into ``root`` should hold: ``default`` where there is
     none, its planned count where a recording stopped early (recording again resumes it), None
@@ -96,7 +99,7 @@ def _writer(
 def record_demos(
     out: str | Path,
     *,
-    episodes: int = 25,
+    episodes: int = DEMO_EPISODES,
     config: EnvConfig | None = None,
     noise: float = 0.1,
     seed: int = 0,
@@ -133,7 +136,7 @@ def record_demos(
 def record_diverse(
     out: str | Path,
     *,
-    worlds: int = 40,
+    worlds: int = DIVERSE_WORLDS,
     config: EnvConfig | None = None,
     max_steps: int | None = None,
     seed: int = 1000,

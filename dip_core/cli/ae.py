@@ -37,7 +37,14 @@ from dip_core.demos import load_dataset
 from dip_core.devices import resolve as resolve_device
 from dip_core.envs import EnvConfig, add_env_arguments, env_config, parse_env_kwargs
 from dip_core.envs.treechop.env import TreeChopConfig
-from dip_core.recording import episodes_to_record, record_demos, record_diverse, rollout
+from dip_core.recording import (
+    DEMO_EPISODES,
+    DIVERSE_WORLDS,
+    episodes_to_record,
+    record_demos,
+    record_diverse,
+    rollout,
+)
 
 logger = logging.getLogger(__name__)
 DEFAULT_DEMOS = Path(paths.TREECHOP_DEMOS)
@@ -130,8 +137,8 @@ def ensure_frames(
     diverse_dir: Path,
     *,
     env_cfg: EnvConfig | None = None,
-    demo_episodes: int = 25,
-    worlds: int = 40,
+    demo_episodes: int = DEMO_EPISODES,
+    worlds: int = DIVERSE_WORLDS,
 ) -> None:
     """Record the demos / diverse frames (recording defaults) where a folder has no dataset, and
     finish a recording that was interrupted. Demos need the task's scripted expert; without one
@@ -302,8 +309,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="auto")
-    p.add_argument("--demo-episodes", type=int, default=25, help="demos recorded if missing")
-    p.add_argument("--diverse-worlds", type=int, default=40, help="worlds recorded if missing")
+    p.add_argument(
+        "--demo-episodes", type=int, default=DEMO_EPISODES, help="demos recorded if missing"
+    )
+    p.add_argument(
+        "--diverse-worlds", type=int, default=DIVERSE_WORLDS, help="worlds recorded if missing"
+    )
     p.set_defaults(func=_pretrain_cmd)
 
 

@@ -14,7 +14,7 @@ from dip_core.demos import DemoDataset, load_dataset
 from dip_core.envs import add_env_arguments, env_config, parse_env_kwargs
 from dip_core.envs.treechop.crafter_import import import_crafter
 from dip_core.envs.treechop.env import TreeChopConfig
-from dip_core.recording import record_demos, record_diverse
+from dip_core.recording import DEMO_EPISODES, DIVERSE_WORLDS, record_demos, record_diverse
 from dip_core.registration import TREECHOP_ID
 
 DEFAULT_DEMOS = Path(paths.TREECHOP_DEMOS)
@@ -31,7 +31,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--out", type=Path, default=None,
         help=f"dataset folder (default {DEFAULT_DEMOS}; other envs: datasets/<env>/demos)",
     )  # fmt: skip
-    rec.add_argument("--episodes", type=int, default=25, help="number of demos (paper: 25)")
+    rec.add_argument(
+        "--episodes", type=int, default=DEMO_EPISODES, help="number of demos (paper: 25)"
+    )
     rec.add_argument("--noise", type=float, default=0.1, help="random-action rate of the expert")
     rec.add_argument(
         "--worlds",
@@ -55,7 +57,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--out", type=Path, default=None,
         help=f"dataset folder (default {DEFAULT_DIVERSE}; other envs: datasets/<env>/diverse)",
     )  # fmt: skip
-    div.add_argument("--worlds", type=int, default=40, help="episodes, each on a new world")
+    div.add_argument(
+        "--worlds", type=int, default=DIVERSE_WORLDS, help="episodes, each on a new world"
+    )
     div.add_argument("--max-steps", type=int, default=200)
     div.add_argument("--size", type=int, choices=(64, 128), default=64)
     div.add_argument("--seed", type=int, default=1000)

@@ -153,9 +153,9 @@ def prepare(cfg: TrainConfig, *, encoder: bool = True) -> None:
     """Record demos / diverse frames and pre-train the encoder where missing (``encoder``:
     False for a resumed run that keeps its own)."""
     from dip_core.cli.ae import ensure_encoder
-    from dip_core.recording import episodes_to_record, record_demos
+    from dip_core.recording import DEMO_EPISODES, episodes_to_record, record_demos
 
-    if cfg.uses_demos and (episodes := episodes_to_record(cfg.demos, 25)) is not None:
+    if cfg.uses_demos and (episodes := episodes_to_record(cfg.demos, DEMO_EPISODES)) is not None:
         record_demos(cfg.demos, config=cfg.env, episodes=episodes)
     if not encoder:
         return
