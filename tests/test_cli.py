@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from dip_core.cli import COMMAND_MODULES, build_parser
+from dip_core.store.pgcluster import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -68,19 +69,11 @@ def test_the_summary_says_how_many_held_out_worlds_were_played(worlds: int, said
     assert said in text and "seeds 1000000-1000099" in text
 
 
-def _closed_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.parametrize("store", ["url", "corrupt"])
 def test_train_refuses_a_store_it_cannot_open_before_preparing_anything(tmp_path, store) -> None:
     # no demos, frames or encoder here: preparing them would record and train for minutes
     if store == "url":
-        where, said = f"postgresql://nobody@127.0.0.1:{_closed_port()}/x", "cannot connect"
+        where, said = f"postgresql://nobody@127.0.0.1:{free_port()}/x", "cannot connect"
     else:
         (tmp_path / "bad.sqlite").write_text("not a store")
         where, said = "bad.sqlite", "not a SQLite preference store"

@@ -57,7 +57,8 @@ def find_bin_dir() -> Path:
     )
 
 
-def _free_port() -> int:
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on (just now)."""
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
@@ -147,7 +148,7 @@ def start_cluster(*, durable: bool = True) -> LocalCluster:
         if runuser is None:
             raise ClusterError("running as root needs runuser (util-linux) to start PostgreSQL")
         run_as = [runuser, "-u", SERVER_USER, "--"]
-    port = _free_port()
+    port = free_port()
     cluster = LocalCluster(root, port, bin_dir, run_as)
     data, log = root / "data", root / "server.log"
     settings = [f"-c {s}" for s in ("listen_addresses=127.0.0.1", "max_connections=200")]
