@@ -23,6 +23,7 @@ from dip_core.autoencoder import AEConfig
 from dip_core.demos import write_atomic
 from dip_core.devices import Device
 from dip_core.envs import EnvConfig
+from dip_core.envs.seeds import Split
 from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.methods import Method, method
 from dip_core.registration import TREECHOP_ID
@@ -185,6 +186,9 @@ class TrainConfig(BaseModel):
     plays held-out world ``i`` (100: each of the 100 held-out worlds once)."""
     eval_train_episodes: int = Field(20, ge=0)
     """Final evaluation on training worlds: episodes of each kind (sampled, greedy)."""
+    eval_validation_episodes: int = Field(0, ge=0)
+    """Final evaluation on validation worlds (episode ``i`` plays validation world ``i``): what
+    a sweep that tunes settings reads, so the held-out worlds are not tuned on."""
     threads: int = Field(1, ge=1)
     """Torch CPU threads."""
     device: Device = "auto"
@@ -256,9 +260,13 @@ class TrainConfig(BaseModel):
     def uses_demos(self) -> bool:
         return self.algo.uses_demos
 
-    def episodes_for(self, split: Literal["train", "heldout"]) -> int:
+    def episodes_for(self, split: Split) -> int:
         """Final-evaluation episodes of each kind on ``split``'s worlds."""
-        return self.eval_episodes if split == "heldout" else self.eval_train_episodes
+        return {
+            "heldout": self.eval_episodes,
+            "validation": self.eval_validation_episodes,
+            "train": self.eval_train_episodes,
+        }[split]
 
     @property
     def effective_demo_fraction(self) -> float:

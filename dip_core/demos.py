@@ -23,7 +23,7 @@ import os
 import shutil
 import time
 import zipfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -297,7 +297,9 @@ def check_env_config(path: Path, have: Mapping[str, Any], want: Mapping[str, Any
             )
 
 
-def check_demo_worlds(ds: DemoDataset, train_seeds: range, heldout_seeds: range) -> None:
+def check_demo_worlds(
+    ds: DemoDataset, train_seeds: Sequence[int], heldout_seeds: Sequence[int]
+) -> None:
     """Raise unless every episode was recorded in a training world (a demo in a held-out world
     would leak the evaluation set into training)."""
     mpath = ds.root / MANIFEST_NAME
@@ -306,7 +308,7 @@ def check_demo_worlds(ds: DemoDataset, train_seeds: range, heldout_seeds: range)
         if seed is not None and seed in train_seeds:
             continue
         where = "a held-out world" if seed in heldout_seeds else "outside the training worlds"
-        span = f"{train_seeds.start}-{train_seeds.stop - 1}"
+        span = f"{train_seeds[0]}-{train_seeds[-1]}"
         raise DatasetError(
             f"{mpath}: field 'episodes[{entry.index}].world_seed' is {seed!r}, {where}; the run"
             f" trains on worlds {span}: record demos for this run's worlds (dip-rl demos record)"

@@ -11,11 +11,11 @@ policies stuck at 2-3 logs while sampled ones finished, and evaluation reports b
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
 
 import numpy as np
 
 from dip_core.envs import EnvConfig
+from dip_core.envs.seeds import Split
 from dip_core.step_encoder import as_step_encoder
 
 
@@ -30,7 +30,7 @@ class EvalResult:
     greedy: bool
     world_seeds: tuple[int, ...] = ()
     """World of each episode."""
-    split: Literal["train", "heldout"] = "heldout"
+    split: Split = "heldout"
 
     @property
     def mean_return(self) -> float:
@@ -45,14 +45,12 @@ class EvalResult:
         return float(np.mean([x >= threshold for x in self.returns])) if self.returns else 0.0
 
 
-def eval_worlds(
-    env_config: EnvConfig, split: Literal["train", "heldout"], episodes: int, seed: int
-) -> list[int]:
-    """The world of each evaluation episode: held-out worlds in order (episode ``i`` plays world
-    ``i mod n``, so 100 episodes cover 100 held-out worlds once); training worlds drawn from the
-    pool (the fixed setting: its one world)."""
+def eval_worlds(env_config: EnvConfig, split: Split, episodes: int, seed: int) -> list[int]:
+    """The world of each evaluation episode: held-out (or validation) worlds in order (episode
+    ``i`` plays world ``i mod n``, so 100 episodes cover 100 held-out worlds once); training
+    worlds drawn from the pool (the fixed setting: its one world)."""
     pool = env_config.seeds(split)
-    if split == "heldout":
+    if split != "train":
         return [pool[i % len(pool)] for i in range(episodes)]
     picks = np.random.default_rng([seed, 11]).integers(len(pool), size=episodes)
     return [pool[int(j)] for j in picks]
@@ -66,7 +64,7 @@ def evaluate(
     episodes: int,
     greedy: bool,
     seed: int,
-    split: Literal["train", "heldout"] = "heldout",
+    split: Split = "heldout",
 ) -> EvalResult:
     """Roll out ``policy`` (``act(z, greedy=, rng=)``) on embeddings from ``encoder`` (a
     :class:`~dip_core.step_encoder.StepEncoder`, or any ``encode(frames)``).

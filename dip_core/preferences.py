@@ -265,8 +265,9 @@ class PreferenceRounds:
             served = self._start_fit()
             pairs = dataclasses.replace(data, target=targets)  # no copy of the arrays
             report = train_reward(
-                self.model, pairs, self.cfg.reward, self.rng, holdout=stopping, exclude=held
-            )
+                self.model, pairs, self.cfg.reward, self.rng, holdout=stopping, exclude=held,
+                auto=data.label_source == "auto",
+            )  # fmt: skip
             self._serve(served, data, ~held & ~stopping)
         finally:
             torch.set_num_threads(threads)

@@ -10,7 +10,10 @@ from dip_core.envs import EnvConfig
 from dip_core.evaluate import EvalResult
 from dip_core.task import TaskSpec
 
-EVAL_KINDS = (("heldout", False), ("heldout", True), ("train", False), ("train", True))
+EVAL_KINDS = (
+    ("heldout", False), ("heldout", True), ("validation", False), ("validation", True),
+    ("train", False), ("train", True),
+)  # fmt: skip
 """(split, greedy) of the final evaluations; the summary key is ``eval_<split>_<sampled|greedy>``."""
 
 
@@ -62,12 +65,14 @@ class TrainResult:
 
 def worlds_record(env: EnvConfig) -> dict[str, Any]:
     """What a run's summary records of its worlds: setting, training and held-out seed ranges."""
-    train, held = env.train_seeds, env.heldout_seeds
+    train, held, val = env.train_seeds, env.heldout_seeds, env.validation_seeds
     task = env.task()
     return {
         "env_id": task.env_id,
         "setting": "procedural" if env.procedural else "fixed",
         "logs_target" if task.metric == "logs" else "success_threshold": task.success_threshold,
-        "train_seeds": [train.start, train.stop - 1],
-        "heldout_seeds": [held.start, held.stop - 1],
+        "train_seeds": [train[0], train[-1]],
+        "validation_seeds": [val[0], val[-1]],
+        "heldout_seeds": [held[0], held[-1]],
+        "split_by": getattr(env, "split_by", "content"),
     }

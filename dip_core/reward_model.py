@@ -98,6 +98,15 @@ class RewardConfig(pydantic.BaseModel):
     BF16), several times faster per step; elsewhere it is emulated and slower."""
     normalise: bool = True
     """Standardise ``reward`` with the mean/std of the raw reward over the training transitions."""
+    pu_prior: float = pydantic.Field(0.0, ge=0, lt=1)
+    """Positive-unlabelled auto labels: the share of agent segments assumed as good as a demo
+    segment. 0: every auto pair says "demo better" (the paper). Above 0, the auto pairs' loss is
+    the non-negative PU estimate of the loss on truly worse agent segments (nnPU, Kiryo et al.
+    2017, for Bradley-Terry pairs): their mean loss minus ``pu_prior`` times the same loss on
+    pairs of two demo segments, floored at 0, plus ``pu_prior`` times a tie loss on those demo
+    pairs. Once the model separates demos from agent segments as well as a ``pu_prior`` share
+    of demo-like agent segments allows, auto pairs stop pushing, so an agent that acts like the
+    demos is not pushed apart from them on cues that have nothing to do with the task."""
     view: tuple[PatchWindow, ...] | None = None
     """Patches of a patch encoder's embedding the model sees (``None``: the whole embedding). A
     window around the agent keeps the reward on what the agent does: with the whole frame, a
@@ -249,13 +258,13 @@ def _bt_terms(model: RewardModel, data: _Tensors, idx: torch.Tensor) -> tuple[to
     """Per-member raw segment returns and summed squared rewards for pair indices ``idx``.
 
     ``idx`` is (B,) (all members see the same pairs) or (k, B) (one bootstrap per member).
-    Returns ``(diff (k, B), sq (k, B))``.
+    Returns ``(left returns (k, B), right returns (k, B), sq (k, B))``.
     """
     per_member = idx.dim() == 2
     r_left = model.raw_of_inputs(data.left[idx], per_member=per_member)
     r_right = model.raw_of_inputs(data.right[idx], per_member=per_member)
     sq = (r_left**2).sum(-1) + (r_right**2).sum(-1)
-    return r_left.sum(-1) - r_right.sum(-1), sq
+    return r_left.sum(-1), r_right.sum(-1), sq
 
 
 @dataclasses.dataclass(frozen=True)
@@ -344,13 +353,16 @@ def train_reward(
     holdout_fraction: float = 0.1,
     holdout: np.ndarray | None = None,
     exclude: np.ndarray | None = None,
+    auto: np.ndarray | None = None,
 ) -> RewardTrainReport:
     """Fit ``model`` to preference pairs ``data`` with Bradley-Terry, early-stopping on a holdout.
 
     The early-stopping holdout is ``holdout`` (a bool mask over the pairs) when given, else a
     random ``holdout_fraction``. A model refit every round must be given the same holdout each
     round (a fixed mask), or last round's training pairs land in it. Pairs where ``exclude`` (a
-    bool mask) is true are neither trained nor scored on. Keeps the parameters with
+    bool mask) is true are neither trained nor scored on. ``auto`` (a bool mask) marks the
+    demo-vs-agent auto pairs that ``cfg.pu_prior`` treats as positive-unlabelled (default: none,
+    every pair is an ordinary Bradley-Terry pair). Keeps the parameters with
     the best held-out loss; refits the normaliser on all transitions of the training pairs.
     ``model`` is updated in place.
     """
@@ -366,6 +378,8 @@ def train_reward(
     if train_rows.size == 0:
         raise ValueError("train_reward needs at least one training pair")
     train, hold = _Tensors.of(data, train_rows, model), _Tensors.of(data, hold_rows, model)
+    pu = cfg.pu_prior > 0 and auto is not None and bool(auto[train_rows].any())
+    is_auto = torch.as_tensor(auto[train_rows] if pu else np.zeros(len(train_rows), bool))
     # fused: one kernel per step, not a loop over the weights (0.4 ms against 1.8 ms a step)
     opt = torch.optim.AdamW(
         model.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True
@@ -378,10 +392,13 @@ def train_reward(
     for it in range(1, cfg.max_iters + 1):
         idx = torch.randint(0, n, (k, min(cfg.batch_size, n)), generator=gen)
         with torch.autocast("cpu", torch.bfloat16, enabled=cfg.precision == "bfloat16"):
-            diff, sq = _bt_terms(model, train, idx)
-        diff, sq = diff.float(), sq.float()
-        bce = F.binary_cross_entropy_with_logits(diff, train.target[idx], reduction="none")
+            ret_left, ret_right, sq = _bt_terms(model, train, idx)
+        ret_left, ret_right, sq = ret_left.float(), ret_right.float(), sq.float()
+        target = train.target[idx]
+        bce = F.binary_cross_entropy_with_logits(ret_left - ret_right, target, reduction="none")
         w = train.weight[idx]
+        if pu:
+            bce = _pu_loss(ret_left, ret_right, bce, target, is_auto[idx], cfg.pu_prior, gen)
         loss = (bce * w).sum(-1) / w.sum(-1).clamp_min(1e-8) + cfg.reward_l2 * sq.mean(-1)
         opt.zero_grad(set_to_none=True)
         loss.sum().backward()
@@ -399,6 +416,41 @@ def train_reward(
         model.net.load_state_dict(best[1])
     model.eval()
     return _report(model, train, hold, it, stopped, time.perf_counter() - t0)
+
+
+def _pu_loss(
+    ret_left: torch.Tensor,
+    ret_right: torch.Tensor,
+    bce: torch.Tensor,
+    target: torch.Tensor,
+    auto: torch.Tensor,
+    prior: float,
+    gen: torch.Generator,
+) -> torch.Tensor:
+    """Per-pair losses (k, B): ``bce`` with each auto pair's loss replaced by its share of the
+    non-negative PU estimate (the same value on every auto pair of a member's batch, so the
+    caller's weighted mean gives the estimate its auto pairs' weight).
+
+    Demo segments of the batch paired at random (``i`` with ``perm[i]``) stand in for agent
+    segments drawn from the demos' own distribution: with ``l(m) = softplus(-m)`` the loss of a
+    "demo better" pair of margin ``m``, the loss on truly worse agent segments is estimated as
+    ``mean_auto l(R_demo - R_agent) - prior * mean l(R_demo_i - R_demo_perm[i])``, floored at 0,
+    and the demo-like share trains as ties, ``prior * mean bce(R_demo_i - R_demo_perm[i], 0.5)``.
+    """
+    demo_left = target > 0.5
+    r_demo = torch.where(demo_left, ret_left, ret_right)
+    r_agent = torch.where(demo_left, ret_right, ret_left)
+    perm = torch.randperm(r_demo.shape[-1], generator=gen)
+    both = (auto & auto[..., perm]).float()  # demo pairs need two auto pairs' demo sides
+    a = auto.float()
+    n_auto, n_both = a.sum(-1).clamp_min(1.0), both.sum(-1).clamp_min(1.0)
+    unlabelled = (F.softplus(r_agent - r_demo) * a).sum(-1) / n_auto
+    m = r_demo - r_demo[..., perm]
+    as_negative = (F.softplus(-m) * both).sum(-1) / n_both
+    tie = (F.binary_cross_entropy_with_logits(m, torch.full_like(m, 0.5), reduction="none")
+           * both).sum(-1) / n_both  # fmt: skip
+    estimate = (unlabelled - prior * as_negative).clamp_min(0.0) + prior * tie  # (k,)
+    return torch.where(auto, estimate.unsqueeze(-1), bce)
 
 
 def _report(model, train: _Tensors, hold: _Tensors, it: int, stopped: bool, secs: float):

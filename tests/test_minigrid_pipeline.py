@@ -14,7 +14,7 @@ import pytest
 from dip_core.methods import METHODS
 from dip_core.store import PreferenceStore
 
-ENV = ["--env", "MiniGrid-DoorKey-5x5-v0", "--env-kwargs", '{"max_steps": 40}']
+ENV = ["--env", "MiniGrid-DoorKey-6x6-v0", "--env-kwargs", '{"max_steps": 40}']
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -56,16 +56,20 @@ def test_every_method_trains_and_evaluates_on_heldout_layouts(assets, name: str)
         "train", *ENV, "--method", name, "--steps", "500", "--run-dir", str(run), "--quiet",
         *[a for kv in args for a in ("--set", kv)],
     )  # fmt: skip
-    assert "of MiniGrid-DoorKey-5x5-v0" in out and "return" in out, out
+    assert "of MiniGrid-DoorKey-6x6-v0" in out and "return" in out, out
     summary = json.loads((run / "summary.json").read_text())
-    assert summary["task"]["env_id"] == "MiniGrid-DoorKey-5x5-v0"
+    assert summary["task"]["env_id"] == "MiniGrid-DoorKey-6x6-v0"
     saved = json.loads((run / "config.json").read_text())
     assert saved["task"] == summary["task"] and saved["config"]["env"]["kwargs"] == {
         "max_steps": 40
     }
     held = summary["eval_heldout_sampled"]
     assert held["episodes"] == 4 and held["worlds"] == 4 and 0.0 <= held["mean_return"] <= 1.0
-    assert summary["worlds"]["heldout_seeds"] == [1_000_000, 1_000_099]
+    worlds = summary["worlds"]
+    assert worlds["split_by"] == "content" and worlds["heldout_seeds"][0] == 1_000_000
+    assert worlds["heldout_seeds"][1] > 1_000_099, (
+        "DoorKey-6x6 repeats layouts: some were passed over"
+    )
     shown = cli("eval", str(run), "--episodes", "2", "--split", "heldout", "--device", "cpu")
     assert "mean return" in shown and "reach 0.1" in shown, shown
     if METHODS[name].learns_reward:
@@ -76,7 +80,7 @@ def test_every_method_trains_and_evaluates_on_heldout_layouts(assets, name: str)
         exported = assets["root"] / "export"
         cli("export", str(run / "store.sqlite"), str(exported))
         info = json.loads((exported / "info.json").read_text())
-        assert info["task"]["env_id"] == "MiniGrid-DoorKey-5x5-v0"
+        assert info["task"]["env_id"] == "MiniGrid-DoorKey-6x6-v0"
         cli("import", str(exported), str(assets["root"] / "copy.sqlite"))
         with PreferenceStore.open(assets["root"] / "copy.sqlite", create=False) as copy:
             assert copy.task() == task, "the task record survives export and import"

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -61,6 +62,8 @@ def test_envs_that_do_not_fit_are_refused_with_the_field_to_change() -> None:
         GymEnvConfig(id=DOORKEY, kwargs={"nope": 1}).task()
     with pytest.raises(ValueError, match="overlap the held-out layouts"):
         GymEnvConfig(id=DOORKEY, train_seed_start=1_000_050)
+    with pytest.raises(ValueError, match="overlap the validation layouts"):
+        GymEnvConfig(id=DOORKEY, train_seed_start=1_999_000)
     with pytest.raises(ValueError, match="action_names"):
         GymEnvConfig(id=DOORKEY, action_names=("a", "b")).task()
     with pytest.raises(ValueError, match="not valid JSON"):
@@ -70,7 +73,7 @@ def test_envs_that_do_not_fit_are_refused_with_the_field_to_change() -> None:
 
 
 def test_layouts_train_and_heldout_are_disjoint_and_reproducible() -> None:
-    cfg = GymEnvConfig(id=DOORKEY, train_layouts=5)
+    cfg = GymEnvConfig(id=DOORKEY, train_layouts=5, heldout_layouts=8, validation_layouts=8)
     env = cfg.make()
     seen = set()
     env.reset(seed=3)
@@ -84,6 +87,47 @@ def test_layouts_train_and_heldout_are_disjoint_and_reproducible() -> None:
     assert np.array_equal(a, b), "a named layout is the same frame in any env instance"
     frames = [cfg.make().reset(options={"world_seed": s})[0] for s in (10_000, 10_001)]
     assert not np.array_equal(*frames), "different seeds, different layouts"
+
+
+def _contents(cfg: GymEnvConfig, seeds) -> list[bytes]:
+    """Each seed's layout as MiniGrid's own state (grid, agent pose, mission)."""
+    env = gym.make(cfg.id, **cfg.kwargs)
+    out = []
+    for s in seeds:
+        env.reset(seed=int(s))
+        u = env.unwrapped
+        out.append(
+            u.grid.encode().tobytes() + bytes([*u.agent_pos, u.agent_dir]) + u.mission.encode()
+        )
+    return out
+
+
+def test_splits_are_disjoint_by_content_not_only_by_seed() -> None:
+    # DoorKey-6x6: 1,000 seeds give ~500 layouts; by seed, 66 of 100 held-out ones were training ones
+    cfg = GymEnvConfig(id="MiniGrid-DoorKey-6x6-v0", train_layouts=300, heldout_layouts=40,
+                       validation_layouts=40)  # fmt: skip
+    train, val, held = (
+        set(_contents(cfg, cfg.seeds(s))) for s in ("train", "validation", "heldout")
+    )
+    assert len(cfg.train_seeds) == 300 and not train & held and not train & val and not val & held
+    assert len(held) == 40 and len(val) == 40, "every evaluation layout is played once"
+    by_seed = GymEnvConfig(id=cfg.id, train_layouts=300, heldout_layouts=40, validation_layouts=40,
+                           split_by="seed")  # fmt: skip
+    leaked = set(_contents(by_seed, by_seed.train_seeds)) & set(
+        _contents(by_seed, by_seed.heldout_seeds)
+    )
+    assert leaked, (
+        "the seed split does leak layouts here, so the content check is what keeps them apart"
+    )
+    rec = cfg.worlds_record()
+    assert rec["split_by"] == "content" and rec["train_seeds_skipped"] > 0
+    assert rec["train_distinct_layouts"] == len(train)
+
+
+def test_an_env_with_too_few_layouts_for_its_splits_is_refused_with_the_fix() -> None:
+    cfg = GymEnvConfig(id=DOORKEY)  # DoorKey-5x5 has fewer than 100 distinct layouts in all
+    with pytest.raises(ValueError, match="held-out layouts.*env.heldout_layouts.*split_by"):
+        _ = cfg.train_seeds
 
 
 def test_run_config_takes_the_env_family_defaults() -> None:

@@ -14,7 +14,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -291,7 +291,7 @@ def _threshold(task) -> str:
     return f"{t:g}" if t != int(t) else str(int(t))
 
 
-def _played(s: dict, held: range) -> str:
+def _played(s: dict, held: Sequence[int]) -> str:
     """How many of the held-out worlds the evaluation played: "100 worlds", "20 of 100 worlds"."""
     played = (s.get("eval_heldout_sampled") or {}).get("worlds", len(held))
     return f"{len(held)} worlds" if played >= len(held) else f"{played} of {len(held)} worlds"
@@ -322,8 +322,8 @@ def format_summary(s: dict, cfg: TrainConfig) -> str:
         f"  training episodes : {s['training_episodes']}, mean {m}"
         f" {s[f'training_mean_{m}']:.2f}, max {s[f'training_max_{m}']:g}",
         f"  held-out worlds   : {row('heldout')}",
-        f"                      ({_played(s, held)} never trained on, seeds {held.start}-"
-        f"{held.stop - 1}; sampled is the policy's way of acting)",
+        f"                      ({_played(s, held)} never trained on, seeds {held[0]}-"
+        f"{held[-1]}; sampled is the policy's way of acting)",
         f"  training worlds   : {row('train')}",
         f"  outputs           : {run}/ (config.json, metrics.jsonl, summary.json, checkpoints/, encoder/"
         + (
@@ -374,7 +374,7 @@ def _eval(args: argparse.Namespace) -> int:
     held = cfg.env.heldout_seeds
     setting = "procedural" if cfg.env.procedural else "fixed"
     print(f"{args.run} ({cfg.method} on {task.env_id}, checkpoint {ckpt.name}, {setting} worlds)")
-    print(f"held-out worlds: seeds {held.start}-{held.stop - 1}, never trained on")
+    print(f"held-out worlds: seeds {held[0]}-{held[-1]}, never trained on")
     m, reach = task.metric, f"reach {_threshold(task)}"
     print(
         f"{'worlds':<9} {'actions':<8} {'episodes':>8} {f'mean {m}':>11} {'max':>5}"

@@ -44,6 +44,9 @@ class Family:
     """Extra ``gym.make`` kwargs from the probed env facts and the frame size."""
     patch_size: Callable[[dict[str, Any], int], int] = lambda probe, size: 8
     """The patch autoencoder's patch side for these frames."""
+    content_key: Callable[[Any, Any], bytes] | None = None
+    """``(env.unwrapped, first observation) -> bytes``: what makes two layouts the same, for
+    the content split (``None``: the env's own first observation)."""
 
     def matches(self, env_id: str) -> bool:
         return any(env_id.startswith(p) for p in self.prefixes)
@@ -66,6 +69,13 @@ def _minigrid_tile(probe: dict[str, Any], size: int) -> int:
     return max(1, size // max(width or 8, height or 8))
 
 
+def _minigrid_content(env: Any, obs: Any) -> bytes:
+    """A MiniGrid layout: every cell's object, colour and state, the agent's pose, the mission."""
+    del obs
+    pose = np.array([*env.agent_pos, env.agent_dir], np.int64)
+    return env.grid.encode().tobytes() + pose.tobytes() + str(env.mission).encode()
+
+
 MINIGRID = Family(
     name="minigrid",
     prefixes=("MiniGrid-", "BabyAI-"),
@@ -79,6 +89,7 @@ MINIGRID = Family(
     # The whole grid, one tile per patch: tiles of size // grid px, no view-cone highlight.
     make_kwargs=lambda probe, size: {"tile_size": _minigrid_tile(probe, size), "highlight": False},
     patch_size=_minigrid_tile,
+    content_key=_minigrid_content,
 )
 """MiniGrid and BabyAI: frames are the full grid drawn at ``size // grid`` px per tile (padded
 to ``size``), so each autoencoder patch is one tile. The env's reward is ``1 - 0.9 * steps /

@@ -12,9 +12,10 @@ like every other task to the trainer:
    stays aligned to its tiles).
 2. :class:`HiddenReward`: the env's reward moves to ``info["task_reward"]``; the learner gets 0.
 3. :class:`Layouts`: every reset plays a layout drawn from a training pool of reset seeds, or the
-   layout ``options={"world_seed": s}`` names (evaluation plays the disjoint held-out seeds).
-   The env must generate its layout from its reset seed, as Gymnasium asks of every env;
-   ``env.reset(seed=s)`` is what plays layout ``s``.
+   layout ``options={"world_seed": s}`` names. The env must generate its layout from its reset
+   seed, as Gymnasium asks of every env; ``env.reset(seed=s)`` is what plays layout ``s``. The
+   training, validation and held-out splits are kept apart by *content*, not by seed
+   (:mod:`dip_core.envs.layouts`): no training seed plays a held-out or validation layout.
 
 Families (:mod:`dip_core.envs.families`) fill in what an id alone does not say: action names, the
 success threshold, the question people are asked, a scripted expert, and the frame layout.
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import functools
 import json
+from collections.abc import Sequence
 from typing import Any, Literal
 
 import cv2
@@ -32,10 +34,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 import dip_core.envs.families as families
-from dip_core.envs.seeds import check_disjoint
+from dip_core.envs import layouts
+from dip_core.envs.seeds import Split, check_disjoint
 from dip_core.task import TaskSpec
-
-Split = Literal["train", "heldout"]
 
 
 class GymEnvConfig(BaseModel):
@@ -53,11 +54,22 @@ class GymEnvConfig(BaseModel):
     pixels: Literal["auto", "obs", "render"] = "auto"
     """Where frames come from: the observation, ``env.render()``, or ``auto`` (see the module)."""
     train_layouts: int = Field(1000, ge=1)
-    """Training pool: reset seeds ``train_seed_start`` and up."""
+    """Training pool: this many reset seeds from ``train_seed_start`` on, passing over any
+    whose layout is a held-out or validation one."""
     train_seed_start: int = Field(10_000, ge=0)
     heldout_layouts: int = Field(100, ge=1)
-    """Held-out evaluation layouts: reset seeds ``heldout_seed_start`` and up; never trained on."""
+    """Held-out evaluation layouts, all different: reset seeds from ``heldout_seed_start`` on
+    (repeats passed over); never trained on, and reported once per decision."""
     heldout_seed_start: int = Field(1_000_000, ge=0)
+    validation_layouts: int = Field(100, ge=1)
+    """Validation layouts, all different and none a held-out one: reset seeds from
+    ``validation_seed_start`` on. Tuning and model selection read these, not the held-out ones."""
+    validation_seed_start: int = Field(2_000_000, ge=0)
+    split_by: Literal["content", "seed"] = "content"
+    """How the splits are kept apart. ``content`` (default): no training seed plays a held-out
+    or validation layout, and each evaluation layout is played once. ``seed``: seed ranges only,
+    for an env whose initial states do not differ by seed (a held-out layout may then be a
+    training one: the summary says so)."""
     fixed_layout: int | None = None
     """Train on this one layout only (the paper's fixed-world setting); ``None``: the pool."""
     split: Split = "train"
@@ -74,25 +86,44 @@ class GymEnvConfig(BaseModel):
 
     @model_validator(mode="after")
     def _disjoint(self) -> GymEnvConfig:
-        check_disjoint(
-            self.train_seeds, self.heldout_seeds, what="layouts",
-            fix="train_seed_start, heldout_seed_start or fixed_layout",
-        )  # fmt: skip
+        # The seeds each split may scan (layouts.SCAN_FACTOR times its size) must not overlap.
+        def scanned(start: int, count: int) -> range:
+            return range(start, start + layouts.SCAN_FACTOR * count)
+
+        train = (
+            range(self.fixed_layout, self.fixed_layout + 1)
+            if self.fixed_layout is not None
+            else scanned(self.train_seed_start, self.train_layouts)
+        )
+        held = scanned(self.heldout_seed_start, self.heldout_layouts)
+        val = scanned(self.validation_seed_start, self.validation_layouts)
+        fix = "train_seed_start, validation_seed_start, heldout_seed_start or fixed_layout"
+        check_disjoint(train, held, what="layouts", fix=fix)
+        check_disjoint(train, val, what="layouts", fix=fix, other="validation")
+        check_disjoint(val, held, what="layouts", fix=fix, first="validation")
         return self
 
     # ------------------------------------------------------------------ layouts
     @property
-    def train_seeds(self) -> range:
-        if self.fixed_layout is not None:
-            return range(self.fixed_layout, self.fixed_layout + 1)
-        return range(self.train_seed_start, self.train_seed_start + self.train_layouts)
+    def splits(self) -> layouts.LayoutSplits:
+        """The three splits, kept apart by content (computed once per process)."""
+        return _splits(self.model_dump_json(exclude={"split"}))
 
     @property
-    def heldout_seeds(self) -> range:
-        return range(self.heldout_seed_start, self.heldout_seed_start + self.heldout_layouts)
+    def train_seeds(self) -> tuple[int, ...]:
+        return self.splits.train
 
-    def seeds(self, split: Split) -> range:
-        return self.train_seeds if split == "train" else self.heldout_seeds
+    @property
+    def validation_seeds(self) -> tuple[int, ...]:
+        return self.splits.validation
+
+    @property
+    def heldout_seeds(self) -> tuple[int, ...]:
+        return self.splits.heldout
+
+    def seeds(self, split: Split) -> tuple[int, ...]:
+        s = self.splits
+        return {"train": s.train, "validation": s.validation, "heldout": s.heldout}[split]
 
     @property
     def procedural(self) -> bool:
@@ -162,16 +193,17 @@ class GymEnvConfig(BaseModel):
         return self
 
     def worlds_record(self) -> dict[str, Any]:
-        """What the summary records about the layouts."""
+        """What the summary records about the layouts (and what the content split found)."""
         held = self.heldout_seeds
         return {
             "setting": "procedural" if self.procedural else "fixed",
             "env_id": self.id,
-            "train_layouts": len(self.train_seeds),
-            "train_seed_start": self.train_seeds.start,
-            "heldout_seed_start": held.start,
-            "heldout_seed_stop": held.stop,
-        }
+            "train_seed_start": self.train_seeds[0],
+            "heldout_seed_start": held[0],
+            "heldout_seed_last": held[-1],
+            "validation_seed_start": self.validation_seeds[0],
+            "split_by": self.split_by,
+        } | self.splits.record()
 
     # ------------------------------------------------------------------ helpers
     def _make_kwargs(self, probe: dict[str, Any]) -> dict[str, Any]:
@@ -182,6 +214,27 @@ class GymEnvConfig(BaseModel):
 
     def _probe(self) -> dict[str, Any]:
         return _probe(self.id, json.dumps(self.kwargs, sort_keys=True), self.pixels)
+
+
+@functools.lru_cache(maxsize=16)
+def _splits(config_json: str) -> layouts.LayoutSplits:
+    cfg = GymEnvConfig.model_validate_json(config_json)
+    cfg._probe()  # an env that does not fit says so first
+    if cfg.split_by == "seed":
+        return layouts.by_seed(
+            train=(cfg.train_seed_start, cfg.train_layouts), fixed=cfg.fixed_layout,
+            validation=(cfg.validation_seed_start, cfg.validation_layouts),
+            heldout=(cfg.heldout_seed_start, cfg.heldout_layouts),
+        )  # fmt: skip
+
+    return layouts.split_layouts(
+        lambda: gym.make(cfg.id, **cfg.kwargs),
+        cfg.family.content_key or layouts.observation_key,
+        train=None if cfg.fixed_layout is not None else (cfg.train_seed_start, cfg.train_layouts),
+        fixed=cfg.fixed_layout,
+        validation=(cfg.validation_seed_start, cfg.validation_layouts),
+        heldout=(cfg.heldout_seed_start, cfg.heldout_layouts),
+    )
 
 
 @functools.lru_cache(maxsize=32)
@@ -276,7 +329,7 @@ class Layouts(gym.Wrapper):
     is reproducible. ``info["world_seed"]`` names the layout in play.
     """
 
-    def __init__(self, env: gym.Env, seeds: range) -> None:
+    def __init__(self, env: gym.Env, seeds: Sequence[int]) -> None:
         super().__init__(env)
         self.seeds = seeds
         self._rng = np.random.default_rng()

@@ -70,8 +70,13 @@ class TreeChopConfig(BaseModel):
     heldout_worlds: int = Field(100, ge=1)
     """Size of the held-out evaluation set: seeds ``heldout_seed_start`` and up. Never trained on."""
     heldout_seed_start: int = Field(1_000_000, ge=0)
-    split: Literal["train", "heldout"] = "train"
-    """Which worlds a ``procedural`` reset draws from (``heldout`` for evaluation)."""
+    validation_worlds: int = Field(100, ge=1)
+    """Size of the validation set: seeds ``validation_seed_start`` and up, never trained on.
+    Tuning and model selection read these, so the held-out figure is reported once."""
+    validation_seed_start: int = Field(2_000_000, ge=0)
+    split: Literal["train", "validation", "heldout"] = "train"
+    """Which worlds a ``procedural`` reset draws from (``heldout`` / ``validation`` for
+    evaluation)."""
     world_cache: str | None = paths.WORLDS
     """Folder of generated worlds (shared by every run); ``None`` keeps them in memory only."""
     size: Literal[64, 128] = 64
@@ -90,10 +95,14 @@ class TreeChopConfig(BaseModel):
 
     @model_validator(mode="after")
     def _disjoint(self) -> TreeChopConfig:
+        fix = "train_seed_start, validation_seed_start, heldout_seed_start or world_seed"
+        check_disjoint(self.train_seeds, self.heldout_seeds, what="worlds", fix=fix)
         check_disjoint(
-            self.train_seeds, self.heldout_seeds, what="worlds",
-            fix="train_seed_start, heldout_seed_start or world_seed",
-        )  # fmt: skip
+            self.train_seeds, self.validation_seeds, what="worlds", fix=fix, other="validation"
+        )
+        check_disjoint(
+            self.validation_seeds, self.heldout_seeds, what="worlds", fix=fix, first="validation"
+        )
         return self
 
     @property
@@ -107,8 +116,16 @@ class TreeChopConfig(BaseModel):
     def heldout_seeds(self) -> range:
         return range(self.heldout_seed_start, self.heldout_seed_start + self.heldout_worlds)
 
-    def seeds(self, split: Literal["train", "heldout"]) -> range:
-        return self.train_seeds if split == "train" else self.heldout_seeds
+    @property
+    def validation_seeds(self) -> range:
+        return range(
+            self.validation_seed_start, self.validation_seed_start + self.validation_worlds
+        )
+
+    def seeds(self, split: Literal["train", "validation", "heldout"]) -> range:
+        if split == "train":
+            return self.train_seeds
+        return self.validation_seeds if split == "validation" else self.heldout_seeds
 
     # ------------------------------------------------------------------ the task protocol
     # The same methods as ``dip_core.envs.gym_env.GymEnvConfig``: the trainer, evaluation and
@@ -133,7 +150,10 @@ class TreeChopConfig(BaseModel):
         )
 
     def make(
-        self, *, split: Literal["train", "heldout"] | None = None, expert: bool = False
+        self,
+        *,
+        split: Literal["train", "validation", "heldout"] | None = None,
+        expert: bool = False,
     ) -> TreeChopEnv:
         """The env (``expert``: with the semantic info the scripted expert plans on)."""
         cfg = self if split is None else self.model_copy(update={"split": split})
@@ -145,9 +165,15 @@ class TreeChopConfig(BaseModel):
         return TreeChopExpert.for_env(env, noise=noise, rng=rng)
 
     def prepare(self, *, progress: bool = True) -> None:
-        """Generate (once, in parallel, cached on disk) every world a run may play."""
-        seeds = [*self.train_seeds, *self.heldout_seeds]
+        """Generate (once, in parallel, cached on disk) every world a run may play, and check
+        that no training world is a held-out or validation world by content (the seeds
+        differ; the content split asks that the terrain does too)."""
+        seeds = [*self.train_seeds, *self.validation_seeds, *self.heldout_seeds]
         worlds.ensure_worlds(self.world_cache, self.peaceful, seeds, progress=progress)
+        worlds.check_content_disjoint(
+            self.world_cache, self.peaceful, self.train_seeds,
+            [*self.validation_seeds, *self.heldout_seeds],
+        )  # fmt: skip
 
     def demo_identity(self) -> dict[str, Any]:
         """Settings demos must have been recorded with (worlds and goal) to train this task."""
@@ -170,7 +196,10 @@ class TreeChopConfig(BaseModel):
             "train_worlds": len(self.train_seeds),
             "train_seed_start": self.train_seeds.start,
             "heldout_seed_start": held.start,
-            "heldout_seed_stop": held.stop,
+            "heldout_seed_last": held[-1],
+            "validation_seed_start": self.validation_seeds.start,
+            "validation_worlds": len(self.validation_seeds),
+            "split_by": "content",
             "logs_target": self.logs_target,
             "max_steps": self.max_steps,
         }

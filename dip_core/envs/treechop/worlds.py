@@ -15,6 +15,7 @@ pickles: only point it at folders this tool wrote.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import pickle
@@ -26,6 +27,7 @@ from importlib.metadata import version
 from multiprocessing import get_context
 from pathlib import Path
 
+import numpy as np
 from crafter import constants, engine, objects, worldgen
 from tqdm import tqdm
 
@@ -169,4 +171,30 @@ def ensure_worlds(
     return bank(root, peaceful).ensure(seeds, progress=progress)
 
 
-__all__ = ["PeacefulPlayer", "WorldBank", "bank", "cache_key", "ensure_worlds", "generate"]
+def content_key(state: tuple[engine.World, objects.Player]) -> str:
+    """What makes two worlds the same: the material map and the player's start."""
+    world, player = state
+    raw = np.ascontiguousarray(world._mat_map).tobytes() + np.asarray(player.pos).tobytes()
+    return hashlib.blake2b(raw, digest_size=16).hexdigest()
+
+
+def check_content_disjoint(
+    root: str | Path | None, peaceful: bool, train: Sequence[int], apart: Sequence[int]
+) -> None:
+    """Raise if a training world has the terrain of a world in ``apart`` (validation or
+    held-out): evaluation there would replay a training world under another seed."""
+    b = bank(root, peaceful)
+    held = {content_key(b.load(int(s))): int(s) for s in apart}
+    for seed in train:
+        other = held.get(content_key(b.load(int(seed))))
+        if other is not None:
+            raise ValueError(
+                f"training world {seed} has the same terrain as world {other} of the validation"
+                " or held-out set; move train_seed_start or the other split's start"
+            )
+
+
+__all__ = [
+    "PeacefulPlayer", "WorldBank", "bank", "cache_key", "check_content_disjoint", "content_key",
+    "ensure_worlds", "generate",
+]  # fmt: skip
