@@ -26,6 +26,7 @@ from dip_core.envs import EnvConfig
 from dip_core.envs.seeds import Split
 from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.methods import Method, method
+from dip_core.provenance import code_record
 from dip_core.registration import TREECHOP_ID
 from dip_core.reward_model import PatchWindow, RewardConfig
 from dip_core.sac import SACConfig
@@ -288,9 +289,21 @@ def save_config(cfg: TrainConfig, run_dir: Path) -> Path:
         "config": cfg.model_dump(mode="json"),
         # The task record, for readers that know nothing of envs (derived: not read back).
         "task": cfg.env.task().model_dump(mode="json"),
+        # The code that made the run (a sweep reuses a run only when the same code made it).
+        "code": code_record(),
     }
     write_atomic(path, json.dumps(payload, indent=2))
     return path
+
+
+def saved_code(run_dir: str | Path) -> dict[str, Any] | None:
+    """The ``code`` record a run's ``config.json`` keeps (None: written before it existed)."""
+    try:
+        payload = json.loads((Path(run_dir) / CONFIG_NAME).read_text())
+    except (OSError, ValueError):
+        return None
+    code = payload.get("code") if isinstance(payload, dict) else None
+    return code if isinstance(code, dict) else None
 
 
 def load_config(run_dir: str | Path) -> TrainConfig:

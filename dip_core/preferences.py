@@ -41,6 +41,7 @@ from dip_core.diagnostics import (
 )
 from dip_core.replay import DemoBuffer, EmbeddingReplay
 from dip_core.reward_model import PreferencePairs, RewardModel, train_reward
+from dip_core.shortcuts import shortcut_metrics
 from dip_core.store import PreferenceData, PreferenceStore, SegmentIn
 
 DIAGNOSTIC_HOLDOUT = 0.1
@@ -288,6 +289,10 @@ class PreferenceRounds:
         metrics |= catch_up | self._drift(demo_segs, agent_segs)
         metrics |= self._human_accuracy(data)
         metrics |= self._diagnostics(data, held, records)
+        metrics |= shortcut_metrics(
+            data, held, n_actions=self.model.n_actions, state_dims=self.model.state_index,
+            rng=np.random.default_rng([self.cfg.seed, self.rounds, 41]),  # not the run's stream
+        )  # fmt: skip
         self._set_review_priorities(review)
         self._set_query_priorities()
         metrics["reward/seconds"] = time.perf_counter() - t0

@@ -174,6 +174,9 @@ class RewardModel(nn.Module):
             extra = np.arange(patch_grid[0] ** 2 * patch_grid[1], emb_dim)
             index = torch.from_numpy(np.concatenate([dims, extra]))
         self.input_index = index
+        frame_dims = emb_dim if patch_grid is None else patch_grid[0] ** 2 * patch_grid[1]
+        self.state_index = np.arange(min(frame_dims, emb_dim)) if index is None else dims
+        """Dims of the frame the model reads, without the step inputs (diagnostics)."""
         in_dim = emb_dim if index is None else len(index)
         g = seeded_generator(seed)
         in_dim += n_actions if c.actions else 0

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dip_core.config import TrainConfig, load_config
+from dip_core.config import TrainConfig, load_config, saved_code
+from dip_core.provenance import code_record
 from dip_core.ray_init import connect, import_ray
 from dip_core.trainer import Trainer
 
@@ -35,12 +36,27 @@ def _same_config(run_dir: Path, cfg: TrainConfig) -> bool:
         return False
 
 
+def _other_code(run_dir: Path) -> str | None:
+    """Why the run in ``run_dir`` was made by other code than this process runs (None: same)."""
+    have = (saved_code(run_dir) or {}).get("code_digest")
+    now = code_record()["code_digest"]
+    if have == now:
+        return None
+    return f"made by other code (digest {have or 'not recorded'}, this code {now})"
+
+
 def run_one(
     cfg: TrainConfig, run_dir: Path, *, fresh: bool, progress: bool = True
 ) -> dict[str, Any]:
     """Train ``cfg`` in ``run_dir`` (reusing a finished run, resuming an unfinished one) and
-    return its ``summary.json``. ``fresh`` deletes the folder first."""
+    return its ``summary.json``. ``fresh`` deletes the folder first. A run with the same config
+    made by other code (``provenance.code_record``) is trained again from the start: a table
+    of this code must not hold an older code's figures."""
     run_dir = Path(run_dir)
+    stale = (run_dir / "config.json").is_file() and _other_code(run_dir)
+    if stale and not fresh and _same_config(run_dir, cfg):
+        print(f"{run_dir}: {stale}; training it again", flush=True)
+        fresh = True
     if fresh and run_dir.exists():
         shutil.rmtree(run_dir)
     has_run = (run_dir / "config.json").is_file()

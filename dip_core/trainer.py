@@ -39,6 +39,7 @@ from dip_core.mixing import (
     through_terminal,
 )
 from dip_core.preferences import PreferenceRounds
+from dip_core.provenance import code_record
 from dip_core.replay import DemoBuffer, EmbeddingReplay
 from dip_core.results import EVAL_KINDS, TrainResult, eval_key, worlds_record
 from dip_core.reward_model import RewardModel
@@ -554,7 +555,11 @@ class Trainer:
             worlds=worlds_record(cfg.env),
             seconds=seconds,
         )
-        summary = result.summary() | {"method": cfg.method, "steps": self.step}
+        summary = result.summary() | {
+            "method": cfg.method,
+            "steps": self.step,
+            "code": code_record(),
+        }
         self.run.write_summary(summary)
         m = self.task.metric
         for key, ev in evals.items():

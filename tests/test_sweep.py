@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from functools import partial
@@ -19,6 +20,7 @@ from test_trainer import _losses, assets, small_config  # noqa: F401  (assets: t
 
 from dip_core.config import TrainConfig
 from dip_core.envs.treechop.env import ACTION_NAMES, TreeChopConfig
+from dip_core.provenance import code_record
 from dip_core.ray_init import RAY_MISSING, import_ray
 from dip_core.sweep import run_on_ray, run_one
 from dip_core.trainer import Trainer
@@ -94,6 +96,22 @@ def test_restart_reuses_finished_runs(first_sweep, assets) -> None:  # noqa: F81
     assert again.errors == {}
     assert again.results == first.results
     assert _stamps(out) == before  # nothing was trained or rewritten
+
+
+def test_a_run_made_by_other_code_is_trained_again(first_sweep, assets, tmp_path) -> None:  # noqa: F811
+    out, first = first_sweep
+    copy = tmp_path / "sqil-s0"
+    shutil.copytree(out / "sqil-s0", copy)
+    cfg = _config(assets, "sqil", 0)
+    assert run_one(cfg, copy, fresh=False, progress=False) == first.results["sqil-s0"]
+    saved = json.loads((copy / "config.json").read_text())
+    assert saved["code"] == code_record() and saved["code"]["code_digest"]
+    saved["code"]["code_digest"] = "0" * 32  # as if an older checkout had made it
+    (copy / "config.json").write_text(json.dumps(saved))
+    before = (copy / "summary.json").stat().st_mtime_ns
+    again = run_one(cfg, copy, fresh=False, progress=False)
+    assert (copy / "summary.json").stat().st_mtime_ns != before, "trained again, not reused"
+    assert again["code"] == code_record() and again["steps"] == 400
 
 
 def test_failing_cell_is_reported_and_the_others_finish(ray_local, assets, tmp_path) -> None:  # noqa: F811
