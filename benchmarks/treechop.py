@@ -105,7 +105,7 @@ def random_summary(cfg: TrainConfig) -> dict[str, Any]:
             seed=cfg.seed + 7, split=split,
         )
         for split, greedy in EVAL_KINDS
-        if not greedy  # a uniform policy has no greedy action
+        if not greedy and cfg.episodes_for(split)  # a uniform policy has no greedy action
     }  # fmt: skip
     return {"method": "random", "seed": cfg.seed} | _eval_summary(evals, task)
 
@@ -118,7 +118,9 @@ def expert_summary(cfg: TrainConfig, noise: float = 0.1) -> dict[str, Any]:
     expert = cfg.env.make_expert(env, noise=noise, rng=rng)
     task = cfg.env.task()
     out: dict[str, Any] = {"method": "expert", "seed": cfg.seed}
-    for split in ("heldout", "train"):
+    for split in ("heldout", "validation", "train"):
+        if not cfg.episodes_for(split):
+            continue
         worlds = eval_worlds(cfg.env, split, cfg.episodes_for(split), cfg.seed + 7)
         eps = [rollout(env, expert, seed=i, rng=rng, world_seed=w) for i, w in enumerate(worlds)]
         r = EvalResult(tuple(e.ret for e in eps), tuple(e.length for e in eps), greedy=False)
@@ -212,6 +214,8 @@ def ppo_summary(cfg: TrainConfig, run_dir: Path, *, fresh: bool) -> dict[str, An
     model.save(run_dir / "ppo.zip")
     evals = {}
     for split, greedy in EVAL_KINDS:
+        if not cfg.episodes_for(split):
+            continue
         torch.manual_seed(cfg.seed + 7)
         evals[eval_key(split, greedy)] = evaluate(
             _PPOPolicy(model), _Pixels(), cfg.env, episodes=cfg.episodes_for(split), greedy=greedy,
@@ -247,6 +251,42 @@ def learning_curve(run_dir: Path, grid: np.ndarray, smooth: int, metric: str) ->
     out = np.interp(grid, step[smooth - 1 :], smoothed[smooth - 1 :])
     out[grid < step[smooth - 1]] = np.nan
     return out
+
+
+def time_to_level(
+    run_dir: Path, level: float, smooth: int, metric: str
+) -> tuple[int | None, float | None]:
+    """Env steps and wall seconds (from the run's first metrics row) until the mean of the last
+    ``smooth`` training episodes first reaches ``level``; ``(None, None)`` if it never does."""
+    key = f"episode/{metric}"
+    rows = list(MetricsLog.read(run_dir / "metrics.jsonl"))
+    episodes = [r for r in rows if key in r]
+    if len(episodes) < smooth or not rows:
+        return None, None
+    values = np.array([r[key] for r in episodes], float)
+    means = np.convolve(values, np.ones(smooth) / smooth, mode="valid")
+    hit = np.flatnonzero(means >= level)
+    if hit.size == 0:
+        return None, None
+    row = episodes[int(hit[0]) + smooth - 1]
+    start = rows[0].get("time")
+    seconds = None if start is None or "time" not in row else float(row["time"] - start)
+    return int(row["step"]), seconds
+
+
+REWARD_FIGURES = (
+    "reward/shortcut_actions_acc", "reward/shortcut_first_step_acc",
+    "reward/acc_auto_holdout", "reward/logged_agent_minus_demo",
+)  # fmt: skip
+"""The last reward round's diagnostics a learned-reward run reports (evaluation only)."""
+
+
+def reward_figures(run_dir: Path) -> dict[str, float]:
+    """The last value of each of ``REWARD_FIGURES`` in the run's metrics (empty without)."""
+    last: dict[str, float] = {}
+    for row in MetricsLog.read(run_dir / "metrics.jsonl"):
+        last |= {k.removeprefix("reward/"): row[k] for k in REWARD_FIGURES if k in row}
+    return last
 
 
 def _mean(values: list[float | None]) -> float | None:
@@ -309,6 +349,25 @@ def print_table(
         )
     print(f"mean {m} [share of episodes reaching {task.success_threshold:g}]; train worlds:"
           " sampled actions; random, expert and BC have no training episodes")  # fmt: skip
+    if any(f.get(f"validation_sampled_mean_{m}") is not None for f in results.values()):
+        print(f"\n{'method':<18} {'validation sampled':>20} {'greedy':>12}  (tune on these)")
+        for method, f in results.items():
+            print(f"{LABELS[method]:<18} {_eval_cell(f, 'validation_sampled', m):>20}"
+                  f" {_eval_cell(f, 'validation_greedy', m):>12}")  # fmt: skip
+    extra = [(method, f) for method, f in results.items()
+             if f.get("reward_figures_per_seed") or f.get("steps_to_90pct_expert_per_seed")]  # fmt: skip
+    if extra:
+        print(f"\n{'method':<18} {'actions-only acc':>17} {'first-step acc':>15}"
+              f" {'steps to 90% of expert (per seed)':>36}")  # fmt: skip
+        for method, f in extra:
+            figs = [r for r in f.get("reward_figures_per_seed", []) if r]
+            act = _mean([r.get("shortcut_actions_acc") for r in figs])
+            first = _mean([r.get("shortcut_first_step_acc") for r in figs])
+            steps = ", ".join("never" if s is None else f"{s}"
+                              for s in f.get("steps_to_90pct_expert_per_seed", []))  # fmt: skip
+            print(f"{LABELS[method]:<18} {_cell(act):>17} {_cell(first):>15} {steps or '-':>36}")
+        print("acc: held-out accuracy of a linear probe telling demo from agent segments by that"
+              " cue alone (0.5: the cue gives nothing away), last reward round")  # fmt: skip
 
 
 def plot_curves(
@@ -375,6 +434,13 @@ def _parse_args() -> argparse.Namespace:
                    help="AE steps if the encoder must be trained (default: AEConfig's)")  # fmt: skip
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
                    help="TrainConfig override for every method, e.g. --set num_envs=8")  # fmt: skip
+    p.add_argument("--data-seeds", action="store_true",
+                   help="each seed records its own demos and diverse frames (other worlds) and"
+                        " pre-trains its own encoder (<folder>-d<seed>): seeds then vary the data"
+                        " too, not only the RL randomness")  # fmt: skip
+    p.add_argument("--validation-episodes", type=int, default=0,
+                   help="also evaluate on this many validation worlds (tune on these, report"
+                        " the held-out figure once)")  # fmt: skip
     add_sweep_arguments(p)
     args = p.parse_args()
     check_sweep_arguments(p, args)
@@ -390,6 +456,7 @@ def _base_config(args: argparse.Namespace) -> TrainConfig:
         "total_steps": args.steps,
         "eval_episodes": args.eval_episodes,
         "eval_train_episodes": args.eval_train_episodes,
+        "eval_validation_episodes": args.validation_episodes,
     }
     treechop = args.env == TREECHOP_ID
     if treechop:
@@ -413,18 +480,37 @@ def _base_config(args: argparse.Namespace) -> TrainConfig:
     return with_overrides(base, overrides | parse_set(args.set))
 
 
+def data_config(base: TrainConfig, seed: int, data_seeds: bool) -> TrainConfig:
+    """``base`` with seed ``seed``'s datasets and encoder (``--data-seeds``: its own folders)."""
+    if not data_seeds:
+        return with_overrides(base, {"seed": seed})
+    return with_overrides(base, {
+        "seed": seed, "demos": f"{base.demos}-d{seed}", "diverse": f"{base.diverse}-d{seed}",
+        "encoder": f"{base.encoder}-d{seed}",
+    })  # fmt: skip
+
+
+def prepare_data(args: argparse.Namespace, base: TrainConfig) -> None:
+    """Record the demos and frames and pre-train the encoder(s) the runs will read."""
+    if not args.data_seeds:
+        prepare(base)
+        return
+    for seed in range(args.seeds):
+        prepare(data_config(base, seed, True), data_seed=seed)
+
+
 def _calls(args: argparse.Namespace, base: TrainConfig) -> dict[str, Callable[[], dict]]:
     """One call per method and seed (``<method>-s<seed>``), each returning that run's summary."""
     calls: dict[str, Callable[[], dict]] = {}
     for method in args.methods:
         for seed in range(args.seeds):
             name = f"{method}-s{seed}"
+            data = data_config(base, seed, args.data_seeds)
             if method in ("random", "expert"):
-                cfg = with_overrides(base, {"seed": seed})
+                cfg = data
                 calls[name] = partial(random_summary if method == "random" else expert_summary, cfg)
                 continue
-            cfg = with_overrides(base, {"method": "sac" if method == "ppo" else method,
-                                        "seed": seed})  # fmt: skip
+            cfg = with_overrides(data, {"method": "sac" if method == "ppo" else method})
             run_dir = args.out / name
             if method == "ppo":
                 calls[name] = partial(ppo_summary, cfg, run_dir, fresh=args.fresh)
@@ -440,7 +526,7 @@ def main() -> None:
     base = _base_config(args)
     task = base.env.task()
     m = task.metric
-    prepare(base)
+    prepare_data(args, base)
     if args.ray:
         base.env.prepare()  # the worlds, once, rather than in every run at the same time
     args.out.mkdir(parents=True, exist_ok=True)
@@ -456,6 +542,15 @@ def main() -> None:
         if method not in NO_TRAINING:
             runs = [args.out / f"{method}-s{s}" for s in seeds]
             curves[method] = np.stack([learning_curve(r, grid, args.smooth, m) for r in runs])
+            results[method]["reward_figures_per_seed"] = [reward_figures(r) for r in runs]
+    expert = (results.get("expert") or {}).get(f"heldout_sampled_mean_{m}")
+    for method, f in results.items():
+        if method in NO_TRAINING or expert is None:
+            continue
+        hits = [time_to_level(args.out / f"{method}-s{s}", 0.9 * expert, args.smooth, m)
+                for s in range(args.seeds) if f"{method}-s{s}" in done]  # fmt: skip
+        f["steps_to_90pct_expert_per_seed"] = [h[0] for h in hits]
+        f["seconds_to_90pct_expert_per_seed"] = [h[1] for h in hits]
     setting = "procedural" if base.env.procedural else "fixed"
     print_table(results, args.steps, setting, task)
     print_failures(errors)
@@ -468,6 +563,8 @@ def main() -> None:
         "worlds": worlds_record(base.env),
         "eval_episodes": args.eval_episodes,
         "encoder": base.encoder,
+        "data_seeds": args.data_seeds,
+        "evaluated_on": ["heldout"] + (["validation"] if args.validation_episodes else []),
         "results": {m: {k: v for k, v in f.items() if k != "per_seed"} for m, f in results.items()},
         "curves_png": str(png),
         "ray": args.ray,

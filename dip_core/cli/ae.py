@@ -132,6 +132,12 @@ def _episode_split(path: Path, fraction: float) -> tuple[np.ndarray, np.ndarray]
     return np.concatenate(episodes[:cut]), hold
 
 
+def data_seeds(data_seed: int) -> tuple[int, int]:
+    """Recording seeds of the demos and the diverse frames for ``data_seed`` (0: the recording
+    defaults, 0 and 1000): each data seed plays other worlds in another order."""
+    return data_seed * 10_007, 1000 + data_seed * 10_007
+
+
 def ensure_frames(
     demos_dir: Path,
     diverse_dir: Path,
@@ -139,20 +145,23 @@ def ensure_frames(
     env_cfg: EnvConfig | None = None,
     demo_episodes: int = DEMO_EPISODES,
     worlds: int = DIVERSE_WORLDS,
+    data_seed: int = 0,
 ) -> None:
     """Record the demos / diverse frames (recording defaults) where a folder has no dataset, and
     finish a recording that was interrupted. Demos need the task's scripted expert; without one
-    the autoencoder trains on diverse frames alone (bring demos for the methods that use them)."""
+    the autoencoder trains on diverse frames alone (bring demos for the methods that use them).
+    ``data_seed`` draws other worlds and episodes (:func:`data_seeds`; 0: the defaults)."""
+    demo_seed, diverse_seed = data_seeds(data_seed)
     env_cfg = env_cfg or TreeChopConfig()
     has_expert = env_cfg.task().expert is not None
     episodes = episodes_to_record(demos_dir, demo_episodes)
     if episodes is not None and has_expert:
         logger.info("demos at %s: recording up to %d", demos_dir, episodes)
-        record_demos(demos_dir, episodes=episodes, config=env_cfg)
+        record_demos(demos_dir, episodes=episodes, config=env_cfg, seed=demo_seed)
     worlds_left = episodes_to_record(diverse_dir, worlds)
     if worlds_left is not None:
         logger.info("diverse frames at %s: recording up to %d worlds", diverse_dir, worlds_left)
-        record_diverse(diverse_dir, worlds=worlds_left, config=env_cfg)
+        record_diverse(diverse_dir, worlds=worlds_left, config=env_cfg, seed=diverse_seed)
 
 
 def tree_pixel_error(model: Autoencoder, frames: np.ndarray) -> float | None:
@@ -261,6 +270,7 @@ def ensure_encoder(
     seed: int,
     env_cfg: EnvConfig | None = None,
     device: str = "cpu",
+    data_seed: int = 0,
 ) -> Path:
     """The folder of a trained encoder for ``cfg``: ``out_dir`` as is when it holds one, else
     train one there (recording the datasets first if they are missing).
@@ -285,7 +295,7 @@ def ensure_encoder(
         diff = {k: v for k, v in have.model_dump().items() if getattr(cfg, k) != v}
         logger.info("reusing the encoder in %s%s", out, f" (differs: {diff})" if diff else "")
         return out
-    ensure_frames(demos, diverse, env_cfg=env_cfg)
+    ensure_frames(demos, diverse, env_cfg=env_cfg, data_seed=data_seed)
     pretrain(out, demos, diverse, cfg, seed=seed, env_cfg=env_cfg, device=device)
     return out
 

@@ -149,19 +149,24 @@ def load_config_file(path: Path) -> dict:
     return raw.get("config", raw)
 
 
-def prepare(cfg: TrainConfig, *, encoder: bool = True) -> None:
+def prepare(cfg: TrainConfig, *, encoder: bool = True, data_seed: int | None = None) -> None:
     """Record demos / diverse frames and pre-train the encoder where missing (``encoder``:
-    False for a resumed run that keeps its own)."""
-    from dip_core.cli.ae import ensure_encoder
+    False for a resumed run that keeps its own). ``data_seed``: record other worlds and
+    episodes, and pre-train with that seed (a benchmark's ``--data-seeds``); ``None``: the
+    recording defaults, and the run's seed for the encoder."""
+    from dip_core.cli.ae import data_seeds, ensure_encoder
     from dip_core.recording import DEMO_EPISODES, episodes_to_record, record_demos
 
+    demo_seed = data_seeds(data_seed or 0)[0]
     if cfg.uses_demos and (episodes := episodes_to_record(cfg.demos, DEMO_EPISODES)) is not None:
-        record_demos(cfg.demos, config=cfg.env, episodes=episodes)
+        record_demos(cfg.demos, config=cfg.env, episodes=episodes, seed=demo_seed)
     if not encoder:
         return
     ensure_encoder(
-        cfg.encoder, cfg.demos, cfg.diverse, cfg.ae, cfg.seed, env_cfg=cfg.env, device=cfg.device
-    )
+        cfg.encoder, cfg.demos, cfg.diverse, cfg.ae,
+        cfg.seed if data_seed is None else data_seed,
+        env_cfg=cfg.env, device=cfg.device, data_seed=data_seed or 0,
+    )  # fmt: skip
 
 
 def check_store(location: Path | str | None) -> None:
