@@ -278,8 +278,7 @@ def _patch_size(env: dict[str, Any]) -> int:
     """The autoencoder patch side that suits ``env``'s frames (its family's choice)."""
     from dip_core.envs.gym_env import GymEnvConfig
 
-    cfg = GymEnvConfig.model_validate(env)
-    return cfg.family.patch_size(cfg._probe(), cfg.size)
+    return GymEnvConfig.model_validate(env).patch_size()
 
 
 def save_config(cfg: TrainConfig, run_dir: Path) -> Path:

@@ -44,6 +44,9 @@ class Family:
     """Extra ``gym.make`` kwargs from the probed env facts and the frame size."""
     patch_size: Callable[[dict[str, Any], int], int] = lambda probe, size: 8
     """The patch autoencoder's patch side for these frames."""
+    agent_frame: Callable[[Any, int], np.ndarray] | None = None
+    """``(env, size) -> frame``: an agent-centred frame (``view="agent"``), for families that
+    can draw one; ``None``: only the env's own frames."""
     content_key: Callable[[Any, Any], bytes] | None = None
     """``(env.unwrapped, first observation) -> bytes``: what makes two layouts the same, for
     the content split (``None``: the env's own first observation)."""
@@ -69,6 +72,25 @@ def _minigrid_tile(probe: dict[str, Any], size: int) -> int:
     return max(1, size // max(width or 8, height or 8))
 
 
+def _minigrid_agent_frame(env: Any, size: int) -> np.ndarray:
+    """What the MiniGrid agent sees, as a picture: its own view cone (``agent_view_size`` tiles
+    a side, facing up, cells it cannot see black), and below the agent the object it carries.
+    One tile per autoencoder patch; the layout outside the cone is not in the frame."""
+    from minigrid.core.grid import Grid
+
+    u = env.unwrapped
+    view = u.agent_view_size
+    tile = size // (view + 1)
+    out = np.zeros((size, size, 3), np.uint8)
+    out[: view * tile, : view * tile] = u.get_pov_render(tile)
+    if u.carrying is not None:
+        col = view // 2
+        out[view * tile : (view + 1) * tile, col * tile : (col + 1) * tile] = Grid.render_tile(
+            u.carrying, tile_size=tile
+        )
+    return out
+
+
 def _minigrid_content(env: Any, obs: Any) -> bytes:
     """A MiniGrid layout: every cell's object, colour and state, the agent's pose, the mission."""
     del obs
@@ -89,6 +111,7 @@ MINIGRID = Family(
     # The whole grid, one tile per patch: tiles of size // grid px, no view-cone highlight.
     make_kwargs=lambda probe, size: {"tile_size": _minigrid_tile(probe, size), "highlight": False},
     patch_size=_minigrid_tile,
+    agent_frame=_minigrid_agent_frame,
     content_key=_minigrid_content,
 )
 """MiniGrid and BabyAI: frames are the full grid drawn at ``size // grid`` px per tile (padded

@@ -34,7 +34,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 import dip_core.envs.families as families
-from dip_core.envs import layouts
+import dip_core.envs.layouts as layouts
 from dip_core.envs.seeds import Split, check_disjoint
 from dip_core.task import TaskSpec
 
@@ -53,6 +53,10 @@ class GymEnvConfig(BaseModel):
     """Frame height and width the learner sees (pixels)."""
     pixels: Literal["auto", "obs", "render"] = "auto"
     """Where frames come from: the observation, ``env.render()``, or ``auto`` (see the module)."""
+    view: Literal["full", "agent"] = "full"
+    """``full``: the frames above. ``agent``: the family's agent-centred frame (MiniGrid: the
+    agent's own view cone and what it carries), which the policy and the reward model both
+    read; a reward model reading a whole frame can tell a demo from the agent by its layout."""
     train_layouts: int = Field(1000, ge=1)
     """Training pool: this many reset seeds from ``train_seed_start`` on, passing over any
     whose layout is a held-out or validation one."""
@@ -172,7 +176,9 @@ class GymEnvConfig(BaseModel):
         del expert
         probe = self._probe()
         env = gym.make(self.id, **self._make_kwargs(probe))
-        env = Frames(env, self.size, probe["pixels"], pad=self.family.pad_frames)
+        env = Frames(
+            env, self.size, probe["pixels"], pad=self.family.pad_frames, draw=self._agent_frame()
+        )
         env = HiddenReward(env)
         return Layouts(env, self.seeds(split or self.split))
 
@@ -206,6 +212,27 @@ class GymEnvConfig(BaseModel):
         } | self.splits.record()
 
     # ------------------------------------------------------------------ helpers
+    def _agent_frame(self):
+        """The family's agent-centred frame drawer (``view="agent"``), else None."""
+        if self.view == "full":
+            return None
+        draw = self.family.agent_frame
+        if draw is None:
+            raise ValueError(
+                f"env {self.id!r}: its family draws no agent-centred frame; set field"
+                " 'env.view' to 'full'"
+            )
+        return draw
+
+    def patch_size(self) -> int:
+        """The autoencoder patch side that suits these frames (one tile per patch)."""
+        if self.view == "agent" and self.family.agent_frame is not None:
+            return max(1, self.size // (self._agent_view() + 1))
+        return self.family.patch_size(self._probe(), self.size)
+
+    def _agent_view(self) -> int:
+        return int(self.kwargs.get("agent_view_size", 7))
+
     def _make_kwargs(self, probe: dict[str, Any]) -> dict[str, Any]:
         kwargs = {**self.family.make_kwargs(probe, self.size), **self.kwargs}
         if probe["pixels"] == "render":
@@ -288,12 +315,16 @@ def _probe(env_id: str, kwargs_json: str, pixels: str) -> dict[str, Any]:
 class Frames(gym.ObservationWrapper):
     """Observations become ``size`` x ``size`` x 3 uint8 frames (see the module docstring)."""
 
-    def __init__(self, env: gym.Env, size: int, source: str, *, pad: bool = False) -> None:
+    def __init__(
+        self, env: gym.Env, size: int, source: str, *, pad: bool = False, draw=None
+    ) -> None:
         super().__init__(env)
-        self.size, self.source, self.pad = size, source, pad
+        self.size, self.source, self.pad, self.draw = size, source, pad, draw
         self.observation_space = gym.spaces.Box(0, 255, (size, size, 3), np.uint8)
 
     def observation(self, observation: Any) -> np.ndarray:
+        if self.draw is not None:  # an agent-centred frame, drawn at ``size`` already
+            return self.draw(self.env, self.size)
         frame = self.env.render() if self.source == "render" else observation
         return fit_frame(np.asarray(frame, np.uint8), self.size, pad=self.pad)
 
