@@ -254,9 +254,7 @@ class PreferenceRounds:
         self._add_queries()
         data = self.store.preference_data(human_weight=d.human_weight)
         records = self.store.pairs(data.pair_ids)  # read once for the round's helpers
-        held = holdout_by_origin(self.store, data.pair_ids, DIAGNOSTIC_HOLDOUT, pairs=records)
-        stopping = np.zeros_like(held)
-        stopping[~held] = self._stopping_holdout(data.pair_ids[~held], records)
+        held, stopping = self.fit_masks(data, records)
         # Scored before the refit, on pairs the model has not trained on yet.
         agent_preferred = self._agent_preferred(bulk)
         threads = torch.get_num_threads()
@@ -297,6 +295,16 @@ class PreferenceRounds:
         self._set_query_priorities()
         metrics["reward/seconds"] = time.perf_counter() - t0
         return metrics
+
+    def fit_masks(self, data: PreferenceData, records: list) -> tuple[np.ndarray, np.ndarray]:
+        """(diagnostics' hold-out, early stopping's hold-out) over ``data``'s pairs, neither ever
+        trained on. Only auto labels are held out: every answer a person or the teacher gave
+        trains (a tenth of them held out for a diagnostic was a tenth of a scarce budget lost)."""
+        held = holdout_by_origin(self.store, data.pair_ids, DIAGNOSTIC_HOLDOUT, pairs=records)
+        stopping = np.zeros_like(held)
+        stopping[~held] = self._stopping_holdout(data.pair_ids[~held], records)
+        people = data.label_source != "auto"
+        return held & ~people, stopping & ~people
 
     def _stopping_holdout(self, pair_ids: np.ndarray, records: list | None = None) -> np.ndarray:
         """The fit's early-stopping hold-out over ``pair_ids`` (``dip.stopping_holdout``)."""

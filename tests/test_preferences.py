@@ -155,3 +155,53 @@ def test_same_step_pairing_draws_agent_windows_at_the_demo_segments_steps() -> N
     emb, _ = rb.segments_at(refs, 4)
     np.testing.assert_array_equal(emb[:, 0, 2], [0, 3, 5, 8, 11])
     assert np.all(np.diff(emb[:, :, 2], axis=1) == 1), "each window within one episode"
+
+
+HUMAN_WEIGHT = 20.0
+"""40 answers at 20 outweigh the 270 auto pairs that train (at 0.01 the auto labels win)."""
+
+
+def test_every_answer_people_give_trains_and_moves_the_reward_their_way(tmp_path) -> None:
+    """Auto pairs say "demo better", and their demo sides have feature 1 low; a handful of
+    people's answers on pairs whose two agent sides differ only in feature 1 say it is better high. Their answers are never held
+    out, and the fitted reward follows them: this fails if the answers are dropped, held out or
+    weighted 0."""
+    from dip_core.reward_model import RewardConfig, RewardModel, train_reward
+    from dip_core.store import PreferenceStore, SegmentIn
+
+    rng = np.random.default_rng(0)
+
+    def seg(source: str, episode: str, start: int, f0: float, f1: float) -> SegmentIn:
+        emb = rng.normal(0, 0.1, (4, 3)).astype(np.float32)
+        emb[:, 0] += f0
+        emb[:, 1] += f1
+        return SegmentIn(source, episode, start, emb, np.zeros(4, np.int64))
+
+    with PreferenceStore.open(tmp_path / "run.db") as store:
+        # the demos differ from the agent only in feature 1, lower: auto labels price it down
+        demos = [seg("demo", f"demo-{i % 25}", i % 6, 0.0, -0.5) for i in range(300)]
+        agents = [seg("agent", f"replay-env{i % 8}", (i * 37) % 900, 0.0, 0.5) for i in range(300)]
+        store.add_auto_pairs(demos, agents)
+        # people: of two agent segments, the one with feature 1 high is better, in 40 pairs
+        ids = store.add_segments(
+            [seg("agent", f"replay-env{i % 8}", 1000 + i, 0.0, 0.5 if i % 2 else -0.5)
+             for i in range(80)]
+        )  # fmt: skip
+        queries = store.add_pairs(list(zip(ids[0::2], ids[1::2], strict=True)), "query")
+        for q in queries:  # the right side has feature 1 high
+            store.submit_label(q, "right", source="human", labeler_id="ann", shown_at=1.0,
+                               require_lease=False)  # fmt: skip
+        cfg = TrainConfig(dip=DipConfig(human_weight=HUMAN_WEIGHT))
+        rounds = PreferenceRounds(cfg, store, None, None, [], np.random.default_rng(0))
+        data = store.preference_data(human_weight=cfg.dip.human_weight)
+        held, stopping = rounds.fit_masks(data, store.pairs(data.pair_ids))
+        people = data.label_source == "human"
+        assert people.sum() == 40 and not (held | stopping)[people].any()
+        assert held[~people].any() and stopping[~people].any(), "auto labels are still held out"
+        model = RewardModel(3, 1, RewardConfig(max_iters=300, ensemble_size=1), seed=0)
+        train_reward(model, data, model.cfg, np.random.default_rng(0), holdout=stopping,
+                     exclude=held)  # fmt: skip
+        probe = np.zeros((2, 4, 3), np.float32)
+        probe[0, :, 1], probe[1, :, 1] = -0.5, 0.5  # the same agent segment, feature 1 low / high
+        low, high = model.segment_returns(probe, np.zeros((2, 4), np.int64)).tolist()
+        assert high > low + 1.0, (low, high)
