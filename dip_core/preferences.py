@@ -52,6 +52,41 @@ STOPPING_HOLDOUT = 0.1
 pairs every round, so a warm-started model is never scored on pairs it trained on before."""
 
 
+def round_offset(rounds_done: int, every: int, growth: float) -> int:
+    """Env steps from the first reward round to round ``rounds_done + 1``: the gaps are
+    ``every``, ``every * growth``, ``every * growth**2``, ... (``growth`` 1: evenly spaced)."""
+    if growth == 1.0:
+        return rounds_done * every
+    return int(round(every * (growth**rounds_done - 1) / (growth - 1)))
+
+
+def round_steps(cfg: TrainConfig) -> list[int]:
+    """Env steps of a run's reward rounds."""
+    d, steps, k = cfg.dip, [], 0
+    while (at := d.first_round_at + round_offset(k, d.reward_every, d.reward_every_growth)) <= (
+        cfg.total_steps
+    ):
+        steps.append(at)
+        k += 1
+    return steps
+
+
+def label_supply(cfg: TrainConfig) -> tuple[int, int]:
+    """(pairs a teacher or person can answer over the run, the teacher's spendable budget).
+    Each round adds ``queries_per_round`` agent-vs-agent queries, and ``review_pairs_per_round``
+    demo-vs-agent pairs with clips where the teacher reviews them; the budget is capped by its
+    rate. (Pairs are added only while the clip pool holds enough agent segments.)"""
+    d, rounds = cfg.dip, len(round_steps(cfg))
+    per_round = d.queries_per_round + (
+        d.review_pairs_per_round if cfg.teacher is not None and cfg.teacher.reviews else 0
+    )
+    t = cfg.teacher
+    budget = (
+        0 if t is None else min(t.budget, int(t.labels_per_1000_steps * cfg.total_steps / 1000))
+    )
+    return rounds * per_round, budget
+
+
 @dataclasses.dataclass(frozen=True)
 class AgentClip:
     """An agent segment kept with its frames (for people to look at)."""

@@ -38,7 +38,7 @@ from dip_core.mixing import (
     sample_mixed,
     through_terminal,
 )
-from dip_core.preferences import PreferenceRounds
+from dip_core.preferences import PreferenceRounds, round_offset
 from dip_core.provenance import code_record
 from dip_core.replay import DemoBuffer, EmbeddingReplay
 from dip_core.results import EVAL_KINDS, TrainResult, eval_key, worlds_record
@@ -81,14 +81,6 @@ class _StepDone:
     z_final: np.ndarray
     """Embeddings of the observations the actions led to (final ones where episodes ended)."""
     step: BatchStep
-
-
-def round_offset(rounds_done: int, every: int, growth: float) -> int:
-    """Env steps from the first reward round to round ``rounds_done + 1``: the gaps are
-    ``every``, ``every * growth``, ``every * growth**2``, ... (``growth`` 1: evenly spaced)."""
-    if growth == 1.0:
-        return rounds_done * every
-    return int(round(every * (growth**rounds_done - 1) / (growth - 1)))
 
 
 class Trainer:

@@ -344,3 +344,22 @@ def test_a_reviewing_teacher_also_answers_demo_vs_agent_pairs(tmp_path: Path) ->
             label = [h for h in store.histories()[pair_id] if h.labeler == "teacher-reviewer"][0]
             demo_side = mine[pair_id].demo_side
             assert (label.choice != demo_side) == agent_better
+
+
+def test_a_teacher_budget_beyond_the_questions_a_run_asks_is_warned_about() -> None:
+    from dip_core.cli.train import supply_shortfall
+    from dip_core.config import DipConfig, TrainConfig
+    from dip_core.preferences import label_supply, round_steps
+
+    cfg = TrainConfig(total_steps=20_000, teacher=make_teacher("oracle", budget=200))
+    assert round_steps(cfg) == [1000 + 2500 * k for k in range(8)]  # 1,000 ... 18,500
+    assert label_supply(cfg) == (32, 200)  # 8 rounds x 4 queries; a budget of 200
+    short = supply_shortfall(cfg)
+    assert short is not None and "asks only 32" in short and "queries_per_round=25" in short
+    enough = cfg.model_copy(update={"dip": DipConfig(queries_per_round=25)})
+    assert supply_shortfall(enough) is None
+    rate_bound = cfg.model_copy(
+        update={"teacher": make_teacher("oracle", budget=200, labels_per_1000_steps=1.0)}
+    )
+    assert label_supply(rate_bound) == (32, 20) and supply_shortfall(rate_bound) is None
+    assert supply_shortfall(TrainConfig()) is None, "no teacher, nothing to warn about"

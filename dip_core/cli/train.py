@@ -169,6 +169,23 @@ def prepare(cfg: TrainConfig, *, encoder: bool = True, data_seed: int | None = N
     )  # fmt: skip
 
 
+def supply_shortfall(cfg: TrainConfig) -> str | None:
+    """Why the teacher cannot spend its budget in this run (None: it can): the rounds add fewer
+    pairs for it to answer than it may answer."""
+    from dip_core.preferences import label_supply, round_steps
+
+    supply, budget = label_supply(cfg)
+    if cfg.teacher is None or budget <= supply:
+        return None
+    rounds = max(1, len(round_steps(cfg)))
+    need = -(-budget // rounds)  # ceil
+    return (
+        f"the teacher may give {budget} answers but this run asks only {supply} questions"
+        f" ({len(round_steps(cfg))} reward rounds x {cfg.dip.queries_per_round} queries); set"
+        f" dip.queries_per_round to {need} (--set dip.queries_per_round={need}) to spend it all"
+    )
+
+
 def check_store(location: Path | str | None) -> None:
     """Refuse a store the run could not open before anything slow runs (recording demos,
     pre-training the encoder): a mistyped URL or a stopped server fails in a second, not after
@@ -258,6 +275,8 @@ def _train(args: argparse.Namespace) -> int:
     run = RunDir(run_dir, store=args.store)
     if cfg.algo.learns_reward:
         check_store(run.store_location())
+        if (short := supply_shortfall(cfg)) is not None:
+            print(f"warning: {short}", file=sys.stderr)
     prepare(cfg, encoder=args.resume is None or run.encoder_of(cfg.encoder) != run.encoder)
     trainer = Trainer(cfg, run_dir, progress=not args.quiet, store=args.store)
     server = None
