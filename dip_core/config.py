@@ -232,7 +232,7 @@ class TrainConfig(BaseModel):
         env = data.get("env")
         env_id = env.get("id", TREECHOP_ID) if isinstance(env, dict) else getattr(env, "id", None)
         if env_id is not None and env_id != TREECHOP_ID:
-            for key, folder in paths.env_folders(env_id).items():
+            for key, folder in paths.env_folders(env_id, _frame_view(env)).items():
                 data.setdefault(key, folder)
             if isinstance(data.get("reward", {}), dict):
                 data["reward"] = {"view": None, **data.get("reward", {})}
@@ -272,6 +272,14 @@ class TrainConfig(BaseModel):
     @property
     def effective_demo_fraction(self) -> float:
         return self.demo_fraction if self.algo.mixes_demos else 0.0
+
+
+def _frame_view(env: Any) -> str:
+    """The frames an env config gets (``full`` or ``agent``; its family's default if unset)."""
+    from dip_core.envs.gym_env import GymEnvConfig
+
+    cfg = env if isinstance(env, GymEnvConfig) else GymEnvConfig.model_validate(env)
+    return cfg.frame_view
 
 
 def _patch_size(env: dict[str, Any]) -> int:

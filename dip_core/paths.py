@@ -23,9 +23,10 @@ def slug(env_id: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", env_id.split(":")[-1].lower()).strip("-")
 
 
-def env_folders(env_id: str) -> dict[str, str]:
-    """Default ``demos``, ``diverse`` and ``encoder`` folders of an env other than TreeChop."""
-    name = slug(env_id)
+def env_folders(env_id: str, view: str = "full") -> dict[str, str]:
+    """Default ``demos``, ``diverse`` and ``encoder`` folders of an env other than TreeChop (of
+    its agent-centred frames apart: ``<env>-agent``)."""
+    name = slug(env_id) + ("" if view == "full" else f"-{view}")
     return {
         "demos": f"{DATASETS}/{name}/demos",
         "diverse": f"{DATASETS}/{name}/diverse",

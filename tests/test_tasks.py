@@ -222,3 +222,25 @@ def test_device_setting_resolves_or_says_why_not() -> None:
     with pytest.raises(ValueError, match="device"):
         TrainConfig(device="gpu")
     assert TrainConfig().device == "auto"
+
+
+def test_agent_centred_frames_show_the_view_cone_and_what_is_carried(tmp_path) -> None:
+    from dip_core.demos import DatasetError, load_dataset
+    from dip_core.recording import record_demos
+
+    cfg = TrainConfig.model_validate({"env": {"id": "MiniGrid-DoorKey-6x6-v0", "view": "agent"}})
+    env_cfg = cfg.env
+    assert cfg.ae.patch_size == 8 and cfg.demos.endswith("-agent/demos"), "own folders, 8 px tiles"
+    env = env_cfg.make(expert=True)
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (64, 64, 3) and not obs[56:].any(), (
+        "nothing carried: the row below is empty"
+    )
+    expert = env_cfg.make_expert(env, noise=0.0, rng=np.random.default_rng(0))
+    while env.unwrapped.carrying is None:
+        obs, *_, info = env.step(expert.act(info))
+    assert obs[56:, 24:32].any() and not obs[56:, :24].any(), "the key, under the agent"
+    full = GymEnvConfig(id="MiniGrid-DoorKey-6x6-v0")
+    record_demos(tmp_path / "full", episodes=1, config=full, progress=False)
+    with pytest.raises(DatasetError, match="env_config.view"):
+        load_dataset(tmp_path / "full", kind="task", env_config=env_cfg.demo_identity())

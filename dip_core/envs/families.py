@@ -44,6 +44,8 @@ class Family:
     """Extra ``gym.make`` kwargs from the probed env facts and the frame size."""
     patch_size: Callable[[dict[str, Any], int], int] = lambda probe, size: 8
     """The patch autoencoder's patch side for these frames."""
+    default_view: str = "full"
+    """``full`` or ``agent``: the frames a config gets when it does not set ``view``."""
     agent_frame: Callable[[Any, int], np.ndarray] | None = None
     """``(env, size) -> frame``: an agent-centred frame (``view="agent"``), for families that
     can draw one; ``None``: only the env's own frames."""

@@ -53,10 +53,11 @@ class GymEnvConfig(BaseModel):
     """Frame height and width the learner sees (pixels)."""
     pixels: Literal["auto", "obs", "render"] = "auto"
     """Where frames come from: the observation, ``env.render()``, or ``auto`` (see the module)."""
-    view: Literal["full", "agent"] = "full"
+    view: Literal["full", "agent"] | None = None
     """``full``: the frames above. ``agent``: the family's agent-centred frame (MiniGrid: the
     agent's own view cone and what it carries), which the policy and the reward model both
-    read; a reward model reading a whole frame can tell a demo from the agent by its layout."""
+    read; a reward model reading a whole frame can tell a demo from the agent by its layout.
+    ``None``: the family's default (:attr:`frame_view`)."""
     train_layouts: int = Field(1000, ge=1)
     """Training pool: this many reset seeds from ``train_seed_start`` on, passing over any
     whose layout is a held-out or validation one."""
@@ -191,8 +192,10 @@ class GymEnvConfig(BaseModel):
         del progress
 
     def demo_identity(self) -> dict[str, Any]:
-        """Settings demos must have been recorded with to be used by a run of this config."""
-        return {"id": self.id, "kwargs": self.kwargs}
+        """Settings demos must have been recorded with to be used by a run of this config (the
+        view only where it is not the full frame, so earlier datasets keep matching)."""
+        full = self.frame_view == "full"
+        return {"id": self.id, "kwargs": self.kwargs} | ({} if full else {"view": "agent"})
 
     def diverse(self) -> GymEnvConfig:
         """The config of non-task frames for the autoencoder (same env: random and noisy play)."""
@@ -212,9 +215,14 @@ class GymEnvConfig(BaseModel):
         } | self.splits.record()
 
     # ------------------------------------------------------------------ helpers
+    @property
+    def frame_view(self) -> Literal["full", "agent"]:
+        """The view in use: ``view``, or the family's default."""
+        return self.view or self.family.default_view
+
     def _agent_frame(self):
         """The family's agent-centred frame drawer (``view="agent"``), else None."""
-        if self.view == "full":
+        if self.frame_view == "full":
             return None
         draw = self.family.agent_frame
         if draw is None:
@@ -226,7 +234,7 @@ class GymEnvConfig(BaseModel):
 
     def patch_size(self) -> int:
         """The autoencoder patch side that suits these frames (one tile per patch)."""
-        if self.view == "agent" and self.family.agent_frame is not None:
+        if self.frame_view == "agent" and self.family.agent_frame is not None:
             return max(1, self.size // (self._agent_view() + 1))
         return self.family.patch_size(self._probe(), self.size)
 
