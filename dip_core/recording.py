@@ -88,7 +88,8 @@ def _writer(
         out,
         kind=kind,
         env_id=cfg.id,
-        env_config=cfg.model_dump(mode="json"),
+        # the settings as given, with what they resolve to (the family's frames) over them
+        env_config=cfg.model_dump(mode="json") | cfg.demo_identity(),
         obs_shape=cfg.obs_shape,
         action_names=cfg.task().action_names,
         overwrite=overwrite,

@@ -133,8 +133,11 @@ def test_an_env_with_too_few_layouts_for_its_splits_is_refused_with_the_fix() ->
 def test_run_config_takes_the_env_family_defaults() -> None:
     cfg = TrainConfig.model_validate({"env": {"id": DOORKEY, "kwargs": {"max_steps": 50}}})
     assert isinstance(cfg.env, GymEnvConfig) and cfg.env.kwargs == {"max_steps": 50}
-    assert cfg.demos == "datasets/minigrid-doorkey-5x5-v0/demos"
-    assert cfg.reward.view is None and cfg.ae.patch_size == 12  # 64 // 5: one tile per patch
+    assert cfg.demos == "datasets/minigrid-doorkey-5x5-v0-agent/demos"
+    assert cfg.reward.view is None and cfg.ae.patch_size == 8  # the agent's 7x7 view: 8 px tiles
+    assert cfg.env.frame_view == "agent" and cfg.demos.endswith("-agent/demos")
+    full = TrainConfig.model_validate({"env": {"id": DOORKEY, "view": "full"}})
+    assert full.ae.patch_size == 12 and full.demos == "datasets/minigrid-doorkey-5x5-v0/demos"
     assert cfg.reward.hidden == TrainConfig().reward.hidden, "the rest of the group is kept"
     old = TrainConfig.model_validate({"env": {"worlds": "fixed"}})  # configs without an id
     assert isinstance(old.env, TreeChopConfig) and old.env.worlds == "fixed"
@@ -240,7 +243,7 @@ def test_agent_centred_frames_show_the_view_cone_and_what_is_carried(tmp_path) -
     while env.unwrapped.carrying is None:
         obs, *_, info = env.step(expert.act(info))
     assert obs[56:, 24:32].any() and not obs[56:, :24].any(), "the key, under the agent"
-    full = GymEnvConfig(id="MiniGrid-DoorKey-6x6-v0")
+    full = GymEnvConfig(id="MiniGrid-DoorKey-6x6-v0", view="full")
     record_demos(tmp_path / "full", episodes=1, config=full, progress=False)
     with pytest.raises(DatasetError, match="env_config.view"):
         load_dataset(tmp_path / "full", kind="task", env_config=env_cfg.demo_identity())

@@ -113,11 +113,15 @@ MINIGRID = Family(
     # The whole grid, one tile per patch: tiles of size // grid px, no view-cone highlight.
     make_kwargs=lambda probe, size: {"tile_size": _minigrid_tile(probe, size), "highlight": False},
     patch_size=_minigrid_tile,
+    default_view="agent",
     agent_frame=_minigrid_agent_frame,
     content_key=_minigrid_content,
 )
-"""MiniGrid and BabyAI: frames are the full grid drawn at ``size // grid`` px per tile (padded
-to ``size``), so each autoencoder patch is one tile. The env's reward is ``1 - 0.9 * steps /
+"""MiniGrid and BabyAI: frames are the agent's own view (:func:`_minigrid_agent_frame`, one tile
+per autoencoder patch); ``view="full"`` draws the whole grid at ``size // grid`` px per tile
+(padded to ``size``) instead. With the whole grid the reward model told demos from the agent by
+their layouts: DoorKey-8x8, 40k steps, seed 0, validation layouts: DIP-RL reached the goal in
+39% of episodes (greedy 7%) with full frames, 94% (greedy 57%) with the agent's view. The env's reward is ``1 - 0.9 * steps /
 max_steps`` on reaching the goal and 0 otherwise, so any success scores at least 0.1."""
 
 GENERIC = Family(name="generic")
