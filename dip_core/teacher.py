@@ -113,18 +113,22 @@ class TeacherConfig(pydantic.BaseModel):
 
 
 PRESETS: dict[str, dict[str, object]] = {
-    "oracle": {},
-    "noisy": {"mistake": 0.1},
-    "mistake": {"mistake": 0.1},
+    "oracle": {"equal_threshold": 0.0},
+    "coin": {},
+    "noisy": {"mistake": 0.1, "equal_threshold": 0.0},
+    "mistake": {"mistake": 0.1, "equal_threshold": 0.0},
     "stoch": {"beta": 1.0},
     "myopic": {"gamma": 0.9},
     "equal": {"equal_threshold": 0.0},
     "skip": {"skip_threshold": 0.0},
 }
 """B-Pref's scripted teachers (``noisy`` is the brief's name for B-Pref's "Mistake" teacher; the
-B-Pref README calls the ``beta = 1`` teacher "Noisy"; here that one is ``stoch``). ``equal`` marks
-exact ties equal and ``skip`` skips pairs where neither segment gains reward (see the thresholds
-note in the module docstring)."""
+B-Pref README calls the ``beta = 1`` teacher "Noisy"; here that one is ``stoch``). The ``oracle``
+and the ``noisy`` teacher answer an exact tie "equal", as a person who sees two clips collect the
+same logs would: most agent-vs-agent windows on TreeChop tie, and a coin flip there is a wrong
+label half the time (``coin`` is the oracle that flips one, B-Pref's setting up to its position
+bias; ``equal`` is kept as a name for the oracle). ``skip`` skips pairs where neither segment
+gains reward (see the thresholds note in the module docstring)."""
 
 
 def make_teacher(name: str, **overrides: object) -> TeacherConfig:

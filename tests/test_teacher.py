@@ -33,13 +33,22 @@ def sigmoid(x: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- noise models
 
 
-def test_oracle_prefers_the_higher_return_and_flips_a_coin_on_ties():
+def test_oracle_prefers_the_higher_return_and_answers_equal_on_ties():
     rng = np.random.default_rng(0)
     left = rng.integers(0, 3, N).astype(float)
     right = rng.integers(0, 3, N).astype(float)
     labels = scripted_labels(make_teacher("oracle"), left, right, rng)
     assert set(labels[left > right]) == {"left"}
     assert set(labels[left < right]) == {"right"}
+    assert set(labels[left == right]) == {"equal"}
+
+
+def test_the_coin_teacher_flips_a_coin_on_ties():
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 3, N).astype(float)
+    right = rng.integers(0, 3, N).astype(float)
+    labels = scripted_labels(make_teacher("coin"), left, right, rng)
+    assert set(labels[left > right]) == {"left"}
     ties = labels[left == right]
     assert set(ties) == {"left", "right"}
     assert abs(np.mean(ties == "left") - 0.5) < 4 * math.sqrt(0.25 / ties.size)
@@ -112,7 +121,7 @@ def test_myopic_weights_later_steps_more():
     assert set(scripted_labels(make_teacher("myopic"), late, early, rng)) == {"left"}
     assert set(scripted_labels(make_teacher("myopic"), early, late, rng)) == {"right"}
     undiscounted = scripted_labels(make_teacher("oracle"), late, early, rng)
-    assert 0.4 < np.mean(undiscounted == "left") < 0.6  # a tie without myopia
+    assert set(undiscounted) == {"equal"}  # a tie without myopia
 
 
 def test_myopic_needs_per_step_rewards():
@@ -223,7 +232,7 @@ def test_teacher_goes_through_the_queue_like_a_person(store):
     # alice skipped pairs[2]: as for any other person, the queue gives it to the teacher.
     assert teacher_labels(store, pairs[2]) == ["right"]
     assert teacher_labels(store, pairs[3]) == ["right"]
-    assert teacher_labels(store, pairs[4]) in (["left"], ["right"])  # a coin on the tie
+    assert teacher_labels(store, pairs[4]) == ["equal"]  # a tie
     assert len(label_ids) == 3
     assert store.pair(pairs[1]).effective.source == "human"
     assert answerable_pairs(store, teacher.labeler_id) == []  # pairs[0] is still bob's
