@@ -434,7 +434,7 @@ def _parse_args() -> argparse.Namespace:
                    help="AE steps if the encoder must be trained (default: AEConfig's)")  # fmt: skip
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
                    help="TrainConfig override for every method, e.g. --set num_envs=8")  # fmt: skip
-    p.add_argument("--data-seeds", action="store_true",
+    p.add_argument("--data-seeds", action=argparse.BooleanOptionalAction, default=False,
                    help="each seed records its own demos and diverse frames (other worlds) and"
                         " pre-trains its own encoder (<folder>-d<seed>): seeds then vary the data"
                         " too, not only the RL randomness")  # fmt: skip
