@@ -470,6 +470,7 @@ def _base_config(args: argparse.Namespace) -> TrainConfig:
         overrides["reward.view"] = [w.model_dump() for w in INVENTORY_REWARD_VIEW]
         overrides["changed_flag"] = False  # and the frame-only input
         overrides["previous_action"] = False
+        overrides["reward.pu_prior"] = 0.0  # and the paper's auto labels
     if args.encoder:
         overrides["encoder"] = args.encoder
     if args.ae_steps is not None:

@@ -208,10 +208,14 @@ class TrainConfig(BaseModel):
         eval_every=25,
         patience=2,
         view=TREECHOP_REWARD_VIEW,
+        pu_prior=0.5,
     )
     """Reward model; fewer iterations than a from-scratch fit, since each round warm-starts
     (patience 2 of 4 checks, so early stopping can fire). It sees the 3x3 patches around the
-    player and the wood count (``TREECHOP_REWARD_VIEW``)."""
+    player and the wood count (``TREECHOP_REWARD_VIEW``). Auto labels are positive-unlabelled
+    (``pu_prior=0.5``): with "demo better" on every auto pair the reward kept pushing the agent's
+    successes below the demos and the policy declined with training (TreeChop, 100k steps,
+    validation worlds, 3 seeds; docs/design.md, "A reward that lets the agent catch up")."""
     dip: DipConfig = DipConfig()
     teacher: TeacherConfig | None = None
     """A simulated teacher answering agent-vs-agent queries from the task reward (``dip`` only;
@@ -324,4 +328,7 @@ def load_config(run_dir: str | Path) -> TrainConfig:
     if isinstance(data, dict):
         # Runs saved before the step inputs existed read frames only (their nets' input size).
         data = {"changed_flag": False, "previous_action": False} | data
+        # Runs saved before positive-unlabelled auto labels trained on "demo better" alone.
+        if isinstance(data.get("reward"), dict):
+            data["reward"] = {"pu_prior": 0.0} | data["reward"]
     return validate(TrainConfig, data, path, where="config")

@@ -195,3 +195,47 @@ def test_a_state_only_reward_ignores_the_action() -> None:
         with_actions.reward(z, torch.zeros(5, dtype=torch.int64)),
         with_actions.reward(z, torch.full((5,), 2, dtype=torch.int64)),
     )
+
+
+def test_a_run_saved_before_positive_unlabelled_labels_keeps_the_papers_auto_labels(tmp_path):
+    import json
+
+    from dip_core.config import TrainConfig, load_config, save_config
+
+    save_config(TrainConfig(), tmp_path)
+    assert load_config(tmp_path).reward.pu_prior == 0.5  # the default now
+    path = tmp_path / "config.json"
+    saved = json.loads(path.read_text())
+    del saved["config"]["reward"]["pu_prior"]  # as a run folder written before the field
+    path.write_text(json.dumps(saved))
+    assert load_config(tmp_path).reward.pu_prior == 0.0, "a resumed old run trains as it did"
+
+
+def test_pu_auto_labels_stop_pushing_demo_like_agent_segments_below_the_demos():
+    """Demo segments carry a style cue (feature 1) that no agent segment has; half the agent
+    segments do the task (feature 0) as the demos do. With "demo better" on every auto pair the
+    fit prices those agent segments far below the demos; the PU loss leaves them closer."""
+    rng = np.random.default_rng(0)
+    n, length, dim = 1000, 5, 6
+    demo = rng.normal(size=(n, length, dim)).astype(np.float32)
+    demo[..., 0] += 2.0
+    demo[..., 1] += 1.0
+    agent = rng.normal(size=(n, length, dim)).astype(np.float32)
+    good = rng.random(n) < 0.5
+    agent[good, :, 0] += 2.0
+    act = np.zeros((n, length), np.int64)
+    pairs = PreferencePairs(demo, act, agent, act, np.ones(n, np.float32), np.ones(n, np.float32))
+    gaps = {}
+    for prior in (0.0, 0.5):
+        cfg = RewardConfig(pu_prior=prior, max_iters=1500, normalise=False, reward_l2=0.1)
+        model = RewardModel(dim, 2, cfg, seed=0)
+        train_reward(model, pairs, auto=np.ones(n, bool))
+        r_demo = model.segment_returns(demo, act).numpy()
+        r_agent = model.segment_returns(agent, act).numpy()
+        # demo minus good agent, in units of good agent minus bad agent (what the task is worth)
+        gaps[prior] = (r_demo.mean() - r_agent[good].mean()) / (
+            r_agent[good].mean() - r_agent[~good].mean()
+        )
+    assert gaps[0.5] < 0.9 * gaps[0.0], (
+        gaps
+    )  # seed 0: 1.03 against 1.24 (seeds 1-2: 0.95, 1.10 against 1.32, 1.25)

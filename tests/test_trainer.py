@@ -233,6 +233,8 @@ def test_dip_run_writes_store_metrics_and_checkpoint(assets, tmp_path: Path) -> 
         "logs_target": 4,
         "train_seeds": [TEST_ENV.train_seeds[0], TEST_ENV.train_seeds[-1]],
         "heldout_seeds": [TEST_ENV.heldout_seeds[0], TEST_ENV.heldout_seeds[-1]],
+        "validation_seeds": [TEST_ENV.validation_seeds[0], TEST_ENV.validation_seeds[-1]],
+        "split_by": "content",
     }
     with pytest.raises(FileExistsError, match="--resume"):
         Trainer(cfg, tmp_path / "run", progress=False).train()
