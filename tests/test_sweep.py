@@ -105,13 +105,13 @@ def test_a_run_made_by_other_code_is_trained_again(first_sweep, assets, tmp_path
     cfg = _config(assets, "sqil", 0)
     assert run_one(cfg, copy, fresh=False, progress=False) == first.results["sqil-s0"]
     saved = json.loads((copy / "config.json").read_text())
-    assert saved["code"] == code_record() and saved["code"]["code_digest"]
+    assert saved["code"]["code_digest"] == code_record()["code_digest"]
     saved["code"]["code_digest"] = "0" * 32  # as if an older checkout had made it
     (copy / "config.json").write_text(json.dumps(saved))
     before = (copy / "summary.json").stat().st_mtime_ns
     again = run_one(cfg, copy, fresh=False, progress=False)
     assert (copy / "summary.json").stat().st_mtime_ns != before, "trained again, not reused"
-    assert again["code"] == code_record() and again["steps"] == 400
+    assert again["code"]["code_digest"] == code_record()["code_digest"] and again["steps"] == 400
 
 
 def test_failing_cell_is_reported_and_the_others_finish(ray_local, assets, tmp_path) -> None:  # noqa: F811

@@ -294,8 +294,9 @@ def test_every_teacher_preset_labels_during_a_run(assets, tmp_path: Path, preset
         ]  # fmt: skip
     assert answers and {h.labeler for h in answers} == {f"teacher-{preset}"}
     choices = {h.choice for h in answers}
-    if preset in ("skip", "equal"):  # most segments collect no log: exact ties get that answer
-        assert preset in choices
+    if preset in ("skip", "equal", "oracle", "noisy", "mistake"):
+        # most segments collect no log: exact ties get "skip" or (the rest) "equal"
+        assert ("skip" if preset == "skip" else "equal") in choices
     else:
         assert choices <= {"left", "right"}
 
