@@ -165,7 +165,7 @@ class _WorkerPool:
     def _receive(self, i: int) -> Any:
         try:
             status, payload = self.conns[i].recv()
-        except EOFError:
+        except (EOFError, ConnectionResetError):  # reset: it died while its answer was on the way
             code = self.procs[i].exitcode
             raise EnvWorkerDied(f"env worker {i} died (exit code {code})") from None
         if status == "error":
