@@ -492,7 +492,15 @@ def data_config(base: TrainConfig, seed: int, data_seeds: bool) -> TrainConfig:
 
 
 def prepare_data(args: argparse.Namespace, base: TrainConfig) -> None:
-    """Record the demos and frames and pre-train the encoder(s) the runs will read."""
+    """Record the demos and frames and pre-train the encoder(s) the runs will read. The fixed
+    world's encoder pre-trains on the diverse frames of the procedural training worlds, as the
+    fixed-world table's did: recorded with the fixed setting they would all show world 2."""
+    if base.env.id == TREECHOP_ID and not base.env.procedural:
+        from dip_core.envs.treechop.env import TreeChopConfig
+        from dip_core.recording import DIVERSE_WORLDS, episodes_to_record, record_diverse
+
+        if (worlds := episodes_to_record(base.diverse, DIVERSE_WORLDS)) is not None:
+            record_diverse(base.diverse, worlds=worlds, config=TreeChopConfig())
     if not args.data_seeds:
         prepare(base)
         return
