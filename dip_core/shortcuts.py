@@ -22,13 +22,12 @@ MAX_TRAIN_PAIRS = 2000
 """Auto pairs a probe is fitted on (a random subset of the training ones beyond this)."""
 
 
-def _sides(data: PreferenceData, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of ``data`` split into (demo side, agent side) indices into [left..., right...]."""
-    demo_left = data.target[rows] > 0.5
-    n = len(data.target)
-    demo = np.where(demo_left, rows, rows + n)
-    agent = np.where(demo_left, rows + n, rows)
-    return demo, agent
+def _sides(target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(demo side, agent side) of each of n pairs with ``target`` (n,), as indices into the
+    pairs' sides stacked left then right (2n)."""
+    demo_left = target > 0.5
+    n, rows = len(target), np.arange(len(target))
+    return np.where(demo_left, rows, rows + n), np.where(demo_left, rows + n, rows)
 
 
 def probe_accuracy(
@@ -74,16 +73,14 @@ def shortcut_metrics(
         return {}
     if len(train_rows) > MAX_TRAIN_PAIRS:
         train_rows = rng.choice(train_rows, MAX_TRAIN_PAIRS, replace=False)
-    rows = np.concatenate([train_rows, test_rows])
-    n = len(data.target)
-    # Features only for the rows used, indexed as [left..., right...] of the whole data.
-    act = np.concatenate([data.left_act, data.right_act])
-    first = np.concatenate([data.left_emb[:, 0], data.right_emb[:, 0]])
-    sides = np.concatenate([rows, rows + n])
-    one_hot = np.zeros((2 * n, act.shape[1], n_actions), np.float32)
-    one_hot[sides[:, None], np.arange(act.shape[1]), act[sides]] = 1.0
-    train, test = _sides(data, train_rows), _sides(data, test_rows)
+    rows = np.concatenate([train_rows, test_rows])  # only these pairs' features are built
+    act = np.concatenate([data.left_act[rows], data.right_act[rows]])  # (2m, L)
+    first = np.concatenate([data.left_emb[rows, 0], data.right_emb[rows, 0]])[:, state_dims]
+    one_hot = np.eye(n_actions, dtype=np.float32)[act].reshape(len(act), -1)
+    demo, agent = _sides(data.target[rows])
+    k = len(train_rows)
+    train, test = (demo[:k], agent[:k]), (demo[k:], agent[k:])
     return {
-        "reward/shortcut_actions_acc": probe_accuracy(one_hot.reshape(2 * n, -1), train, test),
-        "reward/shortcut_first_step_acc": probe_accuracy(first[:, state_dims], train, test),
+        "reward/shortcut_actions_acc": probe_accuracy(one_hot, train, test),
+        "reward/shortcut_first_step_acc": probe_accuracy(first, train, test),
     }

@@ -33,21 +33,23 @@ def sigmoid(x: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- noise models
 
 
-def test_oracle_prefers_the_higher_return_and_answers_equal_on_ties():
+def _integer_returns(preset: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(left returns, right returns, the preset's answers) for N pairs of 0-2 logs a side."""
     rng = np.random.default_rng(0)
     left = rng.integers(0, 3, N).astype(float)
     right = rng.integers(0, 3, N).astype(float)
-    labels = scripted_labels(make_teacher("oracle"), left, right, rng)
+    return left, right, scripted_labels(make_teacher(preset), left, right, rng)
+
+
+def test_oracle_prefers_the_higher_return_and_answers_equal_on_ties():
+    left, right, labels = _integer_returns("oracle")
     assert set(labels[left > right]) == {"left"}
     assert set(labels[left < right]) == {"right"}
     assert set(labels[left == right]) == {"equal"}
 
 
 def test_the_coin_teacher_flips_a_coin_on_ties():
-    rng = np.random.default_rng(0)
-    left = rng.integers(0, 3, N).astype(float)
-    right = rng.integers(0, 3, N).astype(float)
-    labels = scripted_labels(make_teacher("coin"), left, right, rng)
+    left, right, labels = _integer_returns("coin")
     assert set(labels[left > right]) == {"left"}
     ties = labels[left == right]
     assert set(ties) == {"left", "right"}

@@ -177,11 +177,11 @@ def supply_shortfall(cfg: TrainConfig) -> str | None:
     supply, budget = label_supply(cfg)
     if cfg.teacher is None or budget <= supply:
         return None
-    rounds = max(1, len(round_steps(cfg)))
-    need = -(-budget // rounds)  # ceil
+    rounds = len(round_steps(cfg))
+    need = -(-budget // max(1, rounds))  # ceil
     return (
         f"the teacher may give {budget} answers but this run asks only {supply} questions"
-        f" ({len(round_steps(cfg))} reward rounds x {cfg.dip.queries_per_round} queries); set"
+        f" ({rounds} reward rounds x {cfg.dip.queries_per_round} queries); set"
         f" dip.queries_per_round to {need} (--set dip.queries_per_round={need}) to spend it all"
     )
 
