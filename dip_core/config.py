@@ -121,7 +121,7 @@ class TrainConfig(BaseModel):
     total_steps: int = Field(20_000, ge=1)
     """Env steps of training (BC: gradient steps are ``bc_steps`` instead). On procedural worlds
     DIP-RL, SQIL and even SAC on the task reward peak at 15-20k steps and then decline
-    (README, "Benchmarks"), so the default stops at 20k."""
+    (docs/benchmarks.md), so the default stops at 20k."""
     num_envs: int = Field(8, ge=1)
     """Envs stepped together in this process (batched encoder and policy calls)."""
     vector: Literal["sync", "async", "ray"] = "async"

@@ -14,7 +14,7 @@ At each round the trainer calls :meth:`PreferenceRounds.run`, which
 The envs are idle while the model retrains (``dip.fit_threads`` torch threads). Retraining in a background thread while the loop went on with the previous
 model, swapped in a fixed number of steps later, was tried: no faster on 2 cores (the fit then
 competes with the learner for the cores) and it lowered DIP-RL's final evaluation over 12 seeded
-40k-step runs (README, "Training speed").
+40k-step runs (docs/speed.md).
 
 The learner never reads the task reward here: agent clips carry ``task_return`` only as the
 store's evaluation-only column (the teacher and diagnostics read it).
