@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Set up .venv and run the main job on the embedded defaults.
+# Set up .venv (core packages only) and run the main job on the embedded defaults.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh

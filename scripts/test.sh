@@ -3,7 +3,7 @@
 # on two workers (pytest-xdist; see tests/conftest.py for how modules are scheduled).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+bash scripts/setup.sh dev
 . .venv/bin/activate
 ruff check .
 ruff format --check .

@@ -483,14 +483,16 @@ def test_cli_rejects_bad_config(assets, tmp_path: Path) -> None:
     assert bad.returncode == 2 and "segment_length" in bad.stderr
 
 
-def test_short_run_beats_random_policy(assets, tmp_path: Path) -> None:
-    """A short SQIL run on the tiny untrained encoder already chops more than random play (on
-    the paper's fixed world: a few thousand steps do not generalise across worlds)."""
+@pytest.mark.parametrize("method", ["sqil", "dip"])
+def test_short_run_beats_random_policy(assets, tmp_path: Path, method: str) -> None:
+    """A short SQIL or DIP-RL run (no task reward: DIP-RL's comes from its own preference
+    rounds) on the tiny untrained encoder already chops more than random play (on the paper's
+    fixed world: a few thousand steps do not generalise across worlds)."""
     from dip_core.evaluate import evaluate
 
     cfg = small_config(
         assets,
-        method="sqil",
+        method=method,
         env=FIXED_ENV,
         demos=assets["demos_fixed"],
         total_steps=4000,
@@ -499,7 +501,12 @@ def test_short_run_beats_random_policy(assets, tmp_path: Path) -> None:
         update_every=2,
         sac=SACConfig(batch_size=128, hidden=64),
     )
-    trainer = Trainer(cfg, tmp_path / "sqil", progress=False)
+    if method == "dip":  # a reward model that can fit its pairs, refit every 500 steps
+        cfg = cfg.model_copy(update={
+            "reward": RewardConfig(hidden=64, max_iters=200, ensemble_size=2),
+            "dip": DipConfig(first_round_at=500, reward_every=500, pairs_per_round=64, clip_pool=8),
+        })  # fmt: skip
+    trainer = Trainer(cfg, tmp_path / method, progress=False)
     trainer.train()
 
     class Uniform:
