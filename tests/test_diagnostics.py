@@ -184,22 +184,23 @@ def test_segment_metrics_and_metric_keys():
 
 
 def test_works_with_the_torch_reward_model():
-    torch = pytest.importorskip("torch")
+    """Each pair appears twice, sides swapped, "left better" both times: whatever the untrained
+    model scores, exactly one of the two is right, so the accuracy is 1/2 exactly."""
+    pytest.importorskip("torch")
     from dip_core.reward_model import RewardConfig, RewardModel
 
     model = RewardModel(4, 6, RewardConfig(hidden=8, ensemble_size=2), seed=0)
     rng = np.random.default_rng(0)
+    a, b = (rng.standard_normal((3, 3, 4)).astype(np.float32) for _ in range(2))
     data = make_data([0.0] * 6, [0.0] * 6, [1.0] * 6, ["auto"] * 6)
     data = dataclasses.replace(
-        data,
-        left_emb=rng.standard_normal((6, 3, 4)).astype(np.float32),
-        right_emb=rng.standard_normal((6, 3, 4)).astype(np.float32),
+        data, left_emb=np.concatenate([a, b]), right_emb=np.concatenate([b, a])
     )
     diag = reward_diagnostics(data, np.ones(6, bool), model.segment_returns)
-    diff = model.segment_returns(data.left_emb, data.left_act) - model.segment_returns(
-        data.right_emb, data.right_act
-    )
-    assert diag.acc_auto_holdout == pytest.approx(float((diff > 0).to(torch.float32).mean()))
+    assert diag.n_auto_holdout == 6 and diag.acc_auto_holdout == 0.5
+    flipped = dataclasses.replace(data, target=np.array([1, 1, 1, 0, 0, 0], np.float32))
+    acc = reward_diagnostics(flipped, np.ones(6, bool), model.segment_returns).acc_auto_holdout
+    assert acc in (0.0, 1 / 3, 2 / 3, 1.0)  # the same 3 comparisons, each right or wrong twice
 
 
 def test_holdout_mask_is_stable_and_near_the_fraction():

@@ -64,7 +64,11 @@ def test_every_method_trains_and_evaluates_on_heldout_layouts(assets, name: str)
         "max_steps": 40
     }
     held = summary["eval_heldout_sampled"]
-    assert held["episodes"] == 4 and held["worlds"] == 4 and 0.0 <= held["mean_return"] <= 1.0
+    assert held["episodes"] == 4 and held["worlds"] == 4
+    # MiniGrid's return is 1 - 0.9 * steps / limit on reaching the goal, else 0: between 0.1
+    # and 1 for each episode that counts as a success, and 0 for the others
+    assert 0.1 * held["success"] <= held["mean_return"] <= held["success"]
+    assert held["mean_return"] <= held["max_return"] <= 1.0
     worlds = summary["worlds"]
     assert worlds["split_by"] == "content" and worlds["heldout_seeds"][0] == 1_000_000
     assert worlds["heldout_seeds"][1] > 1_000_099, (

@@ -626,15 +626,16 @@ def test_acknowledged_labels_survive_sigkill(tmp_path, new_store):
 
 
 _WRITER = """
-import json, sys, time
+import json, os, sys, time
 import numpy as np
 from dip_core.store import PreferenceStore, SegmentIn
 rng = np.random.default_rng(2)
 def seg(source):
     return SegmentIn(source, "e", 0, rng.standard_normal((20, 50)), rng.integers(0, 6, 20))
 store = PreferenceStore.open(sys.argv[1])
-pairs, end = [], time.monotonic() + float(sys.argv[2])
-while time.monotonic() < end:
+stop, cap = sys.argv[2], time.monotonic() + 600  # adds pairs until the test makes the stop file
+pairs = []
+while not os.path.exists(stop) and time.monotonic() < cap:
     demos, agents = [seg("demo") for _ in range(20)], [seg("agent") for _ in range(20)]
     pairs += store.add_auto_pairs(demos, agents)
     q = store.add_pairs([(store.pair(pairs[-1]).right_id, store.pair(pairs[-2]).left_id)], "query")
@@ -648,8 +649,17 @@ import numpy as np
 from dip_core.store import PreferenceStore
 me, rng = sys.argv[3], np.random.default_rng(abs(hash(sys.argv[3])) % 1000)
 store = PreferenceStore.open(sys.argv[1])
-events, end = [], time.monotonic() + float(sys.argv[2])
-while time.monotonic() < end:
+# the budget: "N" acknowledged labels, or "Ts" seconds; never past 10 minutes
+budget, cap = sys.argv[2], time.monotonic() + 600
+end = time.monotonic() + float(budget[:-1]) if budget.endswith("s") else None
+events = []
+def going():
+    if time.monotonic() >= cap:
+        return False
+    if end is not None:
+        return time.monotonic() < end
+    return sum("label" in ev for ev in events) < int(budget)
+while going():
     q = store.next_query(me, lease_seconds=60)
     if q is None:
         time.sleep(0.01)
@@ -668,28 +678,39 @@ print(json.dumps(events))
 """
 
 
-def test_writer_and_two_labelers_share_one_store(tmp_path, new_store):
-    path = new_store("shared")
-    PreferenceStore.open(path).close()
+def run_writer_and_labelers(tmp_path: Path, store: Path | str, labelers, budget: str) -> dict:
+    """A writer adding pairs and ``labelers`` answering them side by side, each in its own
+    process, until each labeller has its ``budget`` (labels, or ``"Ts"`` seconds); then the
+    writer is told to stop. Returns what each process printed."""
     for name, text in (("writer.py", _WRITER), ("labeler.py", _LABELER)):
         (tmp_path / name).write_text(text)
-    seconds = "3.0"
-    procs = {
-        who: subprocess.Popen(
-            [sys.executable, str(tmp_path / script), str(path), seconds, who],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=_child_env(),
-        )
-        for who, script in (("writer", "writer.py"), ("ann", "labeler.py"), ("ben", "labeler.py"))
-    }
+    stop = tmp_path / "stop-writer"
+
+    def start(script: str, *args: str) -> subprocess.Popen:
+        return subprocess.Popen([sys.executable, str(tmp_path / script), str(store), *args],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                env=_child_env())  # fmt: skip
+
+    writer = start("writer.py", str(stop))
+    procs = {who: start("labeler.py", budget, who) for who in labelers}
     out = {}
     for who, proc in procs.items():
-        stdout, stderr = proc.communicate(timeout=60)
+        stdout, stderr = proc.communicate(timeout=660)
         assert proc.returncode == 0, f"{who} failed: {stderr}"
         assert "locked" not in stderr
         out[who] = json.loads(stdout)
+    stop.touch()
+    stdout, stderr = writer.communicate(timeout=660)
+    assert writer.returncode == 0, f"writer failed: {stderr}"
+    out["writer"] = json.loads(stdout)
+    return out
+
+
+def test_writer_and_two_labelers_share_one_store(tmp_path, new_store):
+    path = new_store("shared")
+    PreferenceStore.open(path).close()
+    out = run_writer_and_labelers(tmp_path, path, ("ann", "ben"), budget="15")
+    assert all(sum("label" in ev for ev in out[who]) == 15 for who in ("ann", "ben"))
     _check_shared_store(path, out)
 
 
@@ -710,7 +731,7 @@ def _check_shared_store(path: Path | str, out: dict, labelers=("ann", "ben")) ->
             elif ev["undo"] is not None:
                 undos += 1
                 assert rows[ev["undo"]].kind == "undo" and rows[ev["undo"]].labeler == who
-    assert len(acked) > 20, "the labelers made too little progress to test anything"
+    assert acked, "the labelers answered nothing"
     for label_id, (who, ev) in acked.items():  # nothing lost, nothing extra
         row = rows[label_id]
         assert (row.pair_id, row.labeler, row.choice) == (ev["pair"], who, ev["choice"])

@@ -20,7 +20,14 @@ import numpy as np
 import psycopg
 import pytest
 from conftest import new_database, raw_sql
-from test_store import _CRASH_CHILD, _LABELER, _WRITER, _check_shared_store, _child_env, seg
+from test_store import (
+    _CRASH_CHILD,
+    _LABELER,
+    _check_shared_store,
+    _child_env,
+    run_writer_and_labelers,
+    seg,
+)
 
 import dip_core.store.pg as store_pg
 import dip_core.store.schema as store_schema
@@ -293,39 +300,16 @@ def test_invite_and_label_commands_take_a_url(db):
 # ----------------------------------------------------------------------------- processes
 
 
-def _run_many(tmp_path: Path, url: str, labelers: list[str], seconds: float) -> dict:
-    for name, text in (("writer.py", _WRITER), ("labeler.py", _LABELER)):
-        (tmp_path / name).write_text(text)
-    roles = [("writer", "writer.py")] + [(who, "labeler.py") for who in labelers]
-    procs = {
-        who: subprocess.Popen(
-            [sys.executable, str(tmp_path / script), url, str(seconds), who],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=_child_env(),
-        )
-        for who, script in roles
-    }
-    out = {}
-    for who, proc in procs.items():
-        stdout, stderr = proc.communicate(timeout=120 + seconds)
-        assert proc.returncode == 0, f"{who} failed: {stderr}"
-        out[who] = json.loads(stdout)
-    return out
-
-
 def test_a_writer_and_four_labellers_lose_and_double_nothing(tmp_path, db):
-    """A few seconds here; ``DIP_RL_TEAM_SECONDS=60`` runs the issue's full minute by hand."""
+    """10 labels each here; ``DIP_RL_TEAM_SECONDS=60`` runs a full minute of answers by hand."""
     PreferenceStore.open(db).close()
     labelers = ["ann", "ben", "cat", "dan"]
-    seconds = float(os.environ.get("DIP_RL_TEAM_SECONDS", "4"))
-    out = _run_many(tmp_path, db, labelers, seconds=seconds)
+    seconds = os.environ.get("DIP_RL_TEAM_SECONDS")
+    out = run_writer_and_labelers(tmp_path, db, labelers, f"{seconds}s" if seconds else "10")
     _check_shared_store(db, out, labelers)
     counts = {who: sum("label" in ev for ev in out[who]) for who in labelers}
-    # labellers really answered side by side (on a loaded machine one may get little CPU)
-    assert sum(n > 0 for n in counts.values()) >= 2, counts
-    print(f"\n{seconds:g} s, 4 labellers: {counts} labels, {len(out['writer']['pairs'])} pairs")
+    assert seconds or set(counts.values()) == {10}, counts
+    print(f"\n4 labellers: {counts} labels, {len(out['writer']['pairs'])} pairs")
 
 
 def test_a_labeller_killed_mid_answer_loses_no_acknowledged_label(tmp_path, db):
@@ -340,7 +324,7 @@ def test_a_labeller_killed_mid_answer_loses_no_acknowledged_label(tmp_path, db):
         env=_child_env(),
     )
     other = subprocess.Popen(
-        [sys.executable, str(tmp_path / "labeler.py"), db, "3", "eve"],
+        [sys.executable, str(tmp_path / "labeler.py"), db, "3s", "eve"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

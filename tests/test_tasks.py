@@ -200,13 +200,18 @@ def test_env_without_an_expert_records_nothing_and_pretrains_on_diverse_frames(t
     assert not (tmp_path / "demos").exists(), "a failed recording leaves no empty dataset"
     ensure_frames(tmp_path / "demos", tmp_path / "diverse", env_cfg=cart, worlds=4)
     assert not (tmp_path / "demos").exists() and (tmp_path / "diverse" / "manifest.json").is_file()
-    tiny = AEConfig(steps=3, batch_size=4, patch_size=8)
-    report = pretrain(
-        tmp_path / "ae", tmp_path / "demos", tmp_path / "diverse", tiny, seed=0,
-        env_cfg=cart, progress=False,
-    )  # fmt: skip
-    assert report["steps"] == 3 and report["tree_adjacent_probe"] is None
-    assert report["holdout_mse_heldout_worlds"] >= 0
+
+    def pretrained(steps: int) -> dict:
+        return pretrain(
+            tmp_path / f"ae{steps}", tmp_path / "demos", tmp_path / "diverse",
+            AEConfig(steps=steps, batch_size=4, patch_size=8), seed=0, env_cfg=cart,
+            progress=False,
+        )  # fmt: skip
+
+    first, report = pretrained(1), pretrained(40)
+    assert report["steps"] == 40 and report["tree_adjacent_probe"] is None
+    # it learned from the diverse frames: held-out worlds' frames are reconstructed better
+    assert report["holdout_mse_heldout_worlds"] < first["holdout_mse_heldout_worlds"]
 
 
 def test_device_setting_resolves_or_says_why_not() -> None:

@@ -193,14 +193,20 @@ def test_dip_run_writes_store_metrics_and_checkpoint(assets, tmp_path: Path) -> 
 
     source = tmp_path / "encoder"  # a copy the test may delete
     shutil.copytree(assets["encoder"], source)
-    cfg = small_config(assets, eval_episodes=3, eval_train_episodes=2, encoder=str(source))
+    # a reward fit long enough to fit its pairs (20 iterations leave it at its initial guess)
+    fit = RewardConfig(hidden=16, max_iters=200, eval_every=10, ensemble_size=2)
+    cfg = small_config(
+        assets, eval_episodes=3, eval_train_episodes=2, encoder=str(source), reward=fit
+    )
     result = Trainer(cfg, tmp_path / "run", progress=False).train()
     rows = MetricsLog.read(tmp_path / "run" / "metrics.jsonl")
     rounds = [r for r in rows if "reward/round" in r]
     assert [r["reward/round"] for r in rounds] == [1, 2]
-    assert all(0.0 <= r["reward/train_acc"] <= 1.0 for r in rounds)
+    # each round fits its pairs (demo better: the tiny encoder tells demos from agent frames)
+    assert all(r["reward/train_acc"] > 0.9 for r in rounds), rounds
     assert "reward/drift" not in rounds[0]  # no earlier round to compare with
-    assert -1.0 <= rounds[1]["reward/drift_spearman"] <= 1.0 and rounds[1]["reward/drift"] > 0
+    # the second round starts from the first's model: it moves, but keeps most of its ranking
+    assert rounds[1]["reward/drift_spearman"] > 0.5 and rounds[1]["reward/drift"] > 0
     assert "reward/logged_agent_segments" in rounds[1]  # scored from the second round on
     # The metrics other programs read (dip_core.metric_keys) are named as declared: what every
     # round writes, the phases and the episodes (human-label figures need human labels, the
@@ -409,9 +415,12 @@ def _bulk_pairs(store: PreferenceStore) -> int:
 
 
 def test_resume_after_kill(assets, tmp_path: Path) -> None:
+    # step checkpoints only (a timed one could land between the checkpoint and the round the
+    # test waits for, on a slow machine)
     cfg = small_config(
-        assets, total_steps=2400, checkpoint_every=400, eval_episodes=1, vector="async"
-    )
+        assets, total_steps=2400, checkpoint_every=400, checkpoint_seconds=1e9, eval_episodes=1,
+        vector="async",
+    )  # fmt: skip
     cmd, run, env = _cli_run(cfg, tmp_path)
     proc = subprocess.Popen(
         cmd,
@@ -420,7 +429,7 @@ def test_resume_after_kill(assets, tmp_path: Path) -> None:
         stderr=subprocess.PIPE,
     )
     pointer = run / "checkpoints" / "latest.json"
-    deadline = time.time() + 120
+    deadline = time.monotonic() + 600  # only so that a hung run fails; the wait is on the run
 
     def round_after_checkpoint() -> bool:  # kill between a checkpoint and the next one
         if not pointer.is_file() or json.loads(pointer.read_text())["step"] < 800:
@@ -429,7 +438,7 @@ def test_resume_after_kill(assets, tmp_path: Path) -> None:
         rows = MetricsLog.read(run / "metrics.jsonl")
         return any("reward/round" in r and r["step"] > at for r in rows)
 
-    while time.time() < deadline and proc.poll() is None and not round_after_checkpoint():
+    while time.monotonic() < deadline and proc.poll() is None and not round_after_checkpoint():
         time.sleep(0.05)
     assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
     proc.send_signal(signal.SIGKILL)
