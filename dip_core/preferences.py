@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import math
 import time
 from pathlib import Path
 
@@ -71,20 +72,42 @@ def round_steps(cfg: TrainConfig) -> list[int]:
     return steps
 
 
+def teacher_allowance(cfg: TrainConfig, step: int) -> int:
+    """Answers the run's teacher may have given by env step ``step`` (its rate, capped by its
+    budget); 0 without a teacher."""
+    t = cfg.teacher
+    if t is None:
+        return 0
+    return min(t.budget, math.floor(step * t.labels_per_1000_steps / 1000 + 1e-9))
+
+
+def queries_for_round(cfg: TrainConfig, round_index: int, supplied: int) -> int:
+    """Agent-vs-agent queries round ``round_index`` (0-based) adds: ``dip.queries_per_round``,
+    or more where a teacher could otherwise run out of questions before the next round. By the
+    next round (the run's end after the last) the teacher may answer
+    :func:`teacher_allowance` pairs; ``supplied`` pairs were made for it before this round
+    (queries, and the review pairs it answers). A round adds at most half the clip pool's
+    segments (each query takes two)."""
+    d, steps = cfg.dip, round_steps(cfg)
+    n = d.queries_per_round
+    if cfg.teacher is not None and round_index < len(steps):
+        until = steps[round_index + 1] if round_index + 1 < len(steps) else cfg.total_steps
+        reviews = d.review_pairs_per_round if cfg.teacher.reviews else 0
+        n = max(n, teacher_allowance(cfg, until) - supplied - reviews)
+    return min(n, d.clip_pool // 2)
+
+
 def label_supply(cfg: TrainConfig) -> tuple[int, int]:
     """(pairs a teacher or person can answer over the run, the teacher's spendable budget).
-    Each round adds ``queries_per_round`` agent-vs-agent queries, and ``review_pairs_per_round``
-    demo-vs-agent pairs with clips where the teacher reviews them; the budget is capped by its
-    rate. (Pairs are added only while the clip pool holds enough agent segments.)"""
+    Each round adds :func:`queries_for_round` agent-vs-agent queries, and
+    ``review_pairs_per_round`` demo-vs-agent pairs with clips where the teacher reviews them.
+    (Pairs are added only while the clip pool holds enough agent segments.)"""
     d, rounds = cfg.dip, len(round_steps(cfg))
-    per_round = d.queries_per_round + (
-        d.review_pairs_per_round if cfg.teacher is not None and cfg.teacher.reviews else 0
-    )
-    t = cfg.teacher
-    budget = (
-        0 if t is None else min(t.budget, int(t.labels_per_1000_steps * cfg.total_steps / 1000))
-    )
-    return rounds * per_round, budget
+    reviews = d.review_pairs_per_round if cfg.teacher is not None and cfg.teacher.reviews else 0
+    supplied = 0
+    for k in range(rounds):
+        supplied += queries_for_round(cfg, k, supplied) + reviews
+    return supplied, teacher_allowance(cfg, cfg.total_steps)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -446,7 +469,11 @@ class PreferenceRounds:
         return self.store.add_auto_pairs(self._demo_segments(n, True), agents, demo_side=sides)
 
     def _add_queries(self) -> list[int]:
-        n = min(self.cfg.dip.queries_per_round, len(self.pool) // 2)
+        supplied = 0
+        if self.cfg.teacher is not None:  # what the teacher was given before this round
+            reviews = self.cfg.dip.review_pairs_per_round if self.cfg.teacher.reviews else 0
+            supplied = self.store.stats().pairs_by_kind.get("query", 0) + self.rounds * reviews
+        n = min(queries_for_round(self.cfg, self.rounds, supplied), len(self.pool) // 2)
         if n == 0:
             return []
         picks = self.rng.choice(len(self.pool), size=2 * n, replace=False)

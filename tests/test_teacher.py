@@ -357,20 +357,33 @@ def test_a_reviewing_teacher_also_answers_demo_vs_agent_pairs(tmp_path: Path) ->
             assert (label.choice != demo_side) == agent_better
 
 
-def test_a_teacher_budget_beyond_the_questions_a_run_asks_is_warned_about() -> None:
+def test_rounds_ask_the_questions_a_teacher_budget_needs_or_train_says_why_not() -> None:
     from dip_core.cli.train import supply_shortfall
     from dip_core.config import DipConfig, TrainConfig
-    from dip_core.preferences import label_supply, round_steps
+    from dip_core.preferences import label_supply, queries_for_round, round_steps
 
     cfg = TrainConfig(total_steps=20_000, teacher=make_teacher("oracle", budget=200))
     assert round_steps(cfg) == [1000 + 2500 * k for k in range(8)]  # 1,000 ... 18,500
-    assert label_supply(cfg) == (32, 200)  # 8 rounds x 4 queries; a budget of 200
-    short = supply_shortfall(cfg)
-    assert short is not None and "asks only 32" in short and "queries_per_round=25" in short
-    enough = cfg.model_copy(update={"dip": DipConfig(queries_per_round=25)})
-    assert supply_shortfall(enough) is None
+    # 10 answers per 1,000 steps: 35 by the second round, capped at half the 64-clip pool
+    assert queries_for_round(cfg, 0, supplied=0) == 32
+    assert queries_for_round(cfg, 1, supplied=32) == 60 - 32
+    assert queries_for_round(cfg, 7, supplied=185) == 200 - 185  # the budget, by the run's end
+    assert label_supply(cfg) == (200, 200) and supply_shortfall(cfg) is None
+    # no teacher (people): the configured number each round
+    assert queries_for_round(TrainConfig(), 3, supplied=0) == DipConfig().queries_per_round
+    assert supply_shortfall(TrainConfig()) is None, "no teacher, nothing to warn about"
     rate_bound = cfg.model_copy(
         update={"teacher": make_teacher("oracle", budget=200, labels_per_1000_steps=1.0)}
     )
     assert label_supply(rate_bound) == (32, 20) and supply_shortfall(rate_bound) is None
-    assert supply_shortfall(TrainConfig()) is None, "no teacher, nothing to warn about"
+    # 400 answers need 50 queries a round: more than half of the default pool
+    big = cfg.model_copy(
+        update={"teacher": make_teacher("oracle", budget=400, labels_per_1000_steps=30.0)}
+    )
+    short = supply_shortfall(big)
+    assert label_supply(big) == (256, 400)
+    assert short is not None and "can ask only 256" in short and "dip.clip_pool=100" in short
+    wider = big.model_copy(update={"dip": DipConfig(clip_pool=100)})
+    assert label_supply(wider) == (400, 400) and supply_shortfall(wider) is None
+    late = cfg.model_copy(update={"total_steps": 900})
+    assert "no reward round" in (supply_shortfall(late) or "")

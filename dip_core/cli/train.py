@@ -170,19 +170,26 @@ def prepare(cfg: TrainConfig, *, encoder: bool = True, data_seed: int | None = N
 
 
 def supply_shortfall(cfg: TrainConfig) -> str | None:
-    """Why the teacher cannot spend its budget in this run (None: it can): the rounds add fewer
-    pairs for it to answer than it may answer."""
+    """Why the teacher cannot spend its budget in this run (None: it can). Rounds add the
+    queries a teacher needs (:func:`~dip_core.preferences.queries_for_round`), at most half the
+    clip pool's segments each; a budget beyond that cap is not spendable."""
     from dip_core.preferences import label_supply, round_steps
 
     supply, budget = label_supply(cfg)
     if cfg.teacher is None or budget <= supply:
         return None
     rounds = len(round_steps(cfg))
-    need = -(-budget // max(1, rounds))  # ceil
+    if rounds == 0:
+        return (
+            f"the teacher may give {budget} answers but this run has no reward round (the first"
+            f" is at step {cfg.dip.first_round_at}, after the run's {cfg.total_steps}); lower"
+            " dip.first_round_at"
+        )
+    need = -(-budget // rounds)  # ceil
     return (
-        f"the teacher may give {budget} answers but this run asks only {supply} questions"
-        f" ({rounds} reward rounds x {cfg.dip.queries_per_round} queries); set"
-        f" dip.queries_per_round to {need} (--set dip.queries_per_round={need}) to spend it all"
+        f"the teacher may give {budget} answers but this run can ask only {supply} questions"
+        f" ({rounds} reward rounds of at most {cfg.dip.clip_pool // 2} queries: half of"
+        f" dip.clip_pool); set --set dip.clip_pool={2 * need} to spend it all"
     )
 
 
