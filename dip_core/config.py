@@ -100,6 +100,13 @@ class DipConfig(BaseModel):
     """Share of the previous reward kept at each round: the agent's reward is an exponential
     moving average of the fitted models' parameters (the fit itself warm-starts from its own
     last parameters). 0: the agent gets each round's fit as it is (the paper, PEBBLE)."""
+    prior_from_reviews: float = Field(20.0, ge=0)
+    """How people's reviews of demo-vs-agent pairs move the auto labels' positive-unlabelled
+    prior (``reward.pu_prior``, the share of agent segments taken to be as good as a demo):
+    each round the prior is the mean of ``reward.pu_prior``, counted as this many reviews, and
+    the reviews themselves (1 where a person said the agent's side was as good or better, 0
+    where the demo's was). So a person who finds the agent caught up in half of the pairs they
+    review moves every auto label, not only the ones they answered. 0: the prior stays fixed."""
     fit_threads: int = Field(1, ge=1)
     """Torch threads of the reward fit (the envs are idle meanwhile). 2 saved 0.3 s of a 1.3 s
     fit on an idle 2-core machine, but with another process busy the fit took 9-17 s: OpenMP

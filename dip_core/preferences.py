@@ -318,12 +318,13 @@ class PreferenceRounds:
         threads = torch.get_num_threads()
         torch.set_num_threads(max(threads, d.fit_threads))
         targets, caught_up = self._auto_targets(data)
+        prior, reviews = self.pu_prior(data, records)
         try:
             served = self._start_fit()
             pairs = dataclasses.replace(data, target=targets)  # no copy of the arrays
             report = train_reward(
-                self.model, pairs, self.cfg.reward, self.rng, holdout=stopping, exclude=held,
-                auto=data.label_source == "auto",
+                self.model, pairs, self.cfg.reward.model_copy(update={"pu_prior": prior}),
+                self.rng, holdout=stopping, exclude=held, auto=data.label_source == "auto",
             )  # fmt: skip
             self._serve(served, data, ~held & ~stopping)
         finally:
@@ -340,6 +341,8 @@ class PreferenceRounds:
             "reward/fit_seconds": report.seconds,
             "reward/agent_preferred": agent_preferred,
             "reward/auto_ties": caught_up,
+            "reward/pu_prior": prior,
+            "reward/reviews": reviews,
             metric_keys.RETRAINED_AT: time.time(),
         }
         metrics |= catch_up | self._drift(demo_segs, agent_segs)
@@ -353,6 +356,22 @@ class PreferenceRounds:
         self._set_query_priorities()
         metrics["reward/seconds"] = time.perf_counter() - t0
         return metrics
+
+    def pu_prior(self, data: PreferenceData, records: list) -> tuple[float, int]:
+        """(The positive-unlabelled prior this round's fit uses, the reviews it counted): see
+        ``DipConfig.prior_from_reviews``. A review is a demo-vs-agent pair whose effective label
+        is a person's or the teacher's (a skip is no label)."""
+        base, weight = self.cfg.reward.pu_prior, self.cfg.dip.prior_from_reviews
+        answered = data.label_source != "auto"
+        demo_side = np.array([r.demo_side or "" for r in records])
+        reviewed = answered & (demo_side != "")
+        n = int(reviewed.sum())
+        if n == 0 or weight == 0:
+            return base, n
+        demo_better = np.where(demo_side[reviewed] == "left", data.target[reviewed] > 0.5,
+                               data.target[reviewed] < 0.5)  # fmt: skip
+        caught_up = float((~demo_better).sum())  # an "equal" counts: as good as the demo
+        return min((weight * base + caught_up) / (weight + n), 0.95), n
 
     def fit_masks(self, data: PreferenceData, records: list) -> tuple[np.ndarray, np.ndarray]:
         """(diagnostics' hold-out, early stopping's hold-out) over ``data``'s pairs, neither ever

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from dip_core.config import DipConfig, TrainConfig
@@ -205,3 +206,42 @@ def test_every_answer_people_give_trains_and_moves_the_reward_their_way(tmp_path
         probe[0, :, 1], probe[1, :, 1] = -0.5, 0.5  # the same agent segment, feature 1 low / high
         low, high = model.segment_returns(probe, np.zeros((2, 4), np.int64)).tolist()
         assert high > low + 1.0, (low, high)
+
+
+@pytest.mark.parametrize(("agent_better", "want"), [(True, (20 * 0.5 + 30) / 50), (False, 10 / 50)])
+def test_reviews_of_demo_vs_agent_pairs_move_the_prior_of_every_auto_label(
+    tmp_path, agent_better: bool, want: float
+) -> None:
+    """30 reviewed demo-vs-agent pairs, all saying the agent was better (or all the demo): the
+    prior moves from 0.5 (counted as 20 reviews) towards what people said; a skip counts for
+    nothing; without reviews, or with ``prior_from_reviews=0``, it stays."""
+    from dip_core.store import PreferenceStore, SegmentIn
+
+    rng = np.random.default_rng(0)
+
+    def seg(source: str, i: int) -> SegmentIn:
+        emb = rng.normal(0, 1, (4, 3)).astype(np.float32)
+        return SegmentIn(source, f"{source}-{i % 7}", i, emb, np.zeros(4, np.int64))
+
+    with PreferenceStore.open(tmp_path / "run.db") as store:
+        sides = ["left" if i % 2 else "right" for i in range(40)]
+        auto = store.add_auto_pairs([seg("demo", i) for i in range(40)],
+                                    [seg("agent", i) for i in range(40)], demo_side=sides)  # fmt: skip
+        cfg = TrainConfig()
+        rounds = PreferenceRounds(cfg, store, None, None, [], np.random.default_rng(0))
+
+        def prior(config: TrainConfig = cfg) -> tuple[float, int]:
+            data = store.preference_data()
+            rounds.cfg = config
+            return rounds.pu_prior(data, store.pairs(data.pair_ids))
+
+        assert prior() == (0.5, 0)
+        for pair_id, side in zip(auto[:30], sides[:30], strict=True):
+            agent_side = "right" if side == "left" else "left"
+            store.submit_label(pair_id, agent_side if agent_better else side, source="teacher",
+                               labeler_id="teacher-oracle", shown_at=1.0, require_lease=False)  # fmt: skip
+        store.submit_label(auto[30], "skip", source="human", labeler_id="ann", shown_at=1.0,
+                           require_lease=False)  # fmt: skip
+        assert prior() == (pytest.approx(want), 30)
+        still = cfg.model_copy(update={"dip": DipConfig(prior_from_reviews=0)})
+        assert prior(still) == (0.5, 30)
