@@ -29,12 +29,14 @@ the others finish).
     python benchmarks/human_value.py --steps 2000 --seeds 1 --eval-episodes 2 --budget 20 \\
         --set dip.first_round_at=500 --set dip.reward_every=500 --set learning_starts=300
     python benchmarks/human_value.py --steps 40000 --seeds 3 --budget 50,200,800
+    python benchmarks/human_value.py --setting poor-demonstrator --seeds 3 --reviews --budget 200
     python benchmarks/human_value.py --steps 40000 --seeds 3 --ray   # the runs at once, on Ray
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import warnings
@@ -52,17 +54,51 @@ from _common import (
     run_calls,
     with_overrides,
 )
-from treechop import learning_curve
+from treechop import expert_summary, learning_curve
 
 from dip_core.autoencoder import load_encoder
 from dip_core.cli.train import prepare
 from dip_core.config import TrainConfig
+from dip_core.recording import episodes_to_record, record_demos
 from dip_core.runs import MetricsLog
 from dip_core.store import PreferenceStore
 from dip_core.sweep import run_one
 from dip_core.teacher import make_teacher
 
 SELECTIONS = ("uniform", "disagreement")
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """A benchmark setting: what it changes in every run, and the demos it records."""
+
+    why: str
+    overrides: dict[str, Any]
+    demo_episodes: int | None = None
+    """Demos to record into the setting's own folder (None: the default demos)."""
+    demo_noise: float = 0.1
+    """The demonstrator's random-action rate (the default demos: 0.1)."""
+
+
+SETTINGS = {
+    "default": Setting(
+        why="TreeChop with the default demos: 25 scripted-expert demos (noise 0.1), 150-step"
+        " limit. The auto labels are right here: the demos are near-optimal.",
+        overrides={},
+    ),
+    "poor-demonstrator": Setting(
+        why="TreeChop under a 40-step limit with 20 demos whose demonstrator takes a random"
+        " action 80%% of the time: 20 such demos averaged 1.05 of 4 logs, while the expert needs a median"
+        " 15 steps for all 4. Human demos are poor, and 'demo better' is then often wrong.",
+        overrides={
+            "env.max_steps": 40,
+            "demos": "datasets/treechop_demos_poor",
+            "encoder": "runs/autoencoder-poor",
+        },
+        demo_episodes=20,
+        demo_noise=0.8,
+    ),
+}
 
 
 # ----------------------------------------------------------------------------- configs
@@ -132,14 +168,18 @@ def _num(row: dict[str, Any], key: str) -> float | None:
 
 
 def reward_figures(run_dir: Path) -> dict[str, Any]:
-    """Last ``reward/spearman`` and ``reward/auc_has_log``, and the Spearman curve."""
+    """Last ``reward/spearman`` and ``reward/auc_has_log``, the Spearman curve, and the last
+    round's answers trained on and positive-unlabelled prior."""
     rows = MetricsLog.read(run_dir / "metrics.jsonl")
     curve = [[int(r["step"]), v] for r in rows if (v := _num(r, "reward/spearman")) is not None]
     auc = [v for r in rows if (v := _num(r, "reward/auc_has_log")) is not None]
+    last = [r for r in rows if "reward/round" in r][-1:] or [{}]
     return {
         "spearman": curve[-1][1] if curve else None,
         "auc_has_log": auc[-1] if auc else None,
         "spearman_curve": curve,
+        "answers_trained_on": _num(last[0], "reward/answers_trained"),
+        "pu_prior": _num(last[0], "reward/pu_prior"),
     }
 
 
@@ -176,6 +216,8 @@ def aggregate(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
         "eval_greedy_mean_logs": ev("greedy"),
         "spearman": _mean([s["spearman"] for s in per_seed]),
         "auc_has_log": _mean([s["auc_has_log"] for s in per_seed]),
+        "answers_trained_on": _mean([s.get("answers_trained_on") for s in per_seed]),
+        "pu_prior": _mean([s.get("pu_prior") for s in per_seed]),
         "labels_by_source": {
             k: _mean([(s["labels_by_source"] or {}).get(k, 0) for s in per_seed]) for k in sources
         }
@@ -242,7 +284,7 @@ def _signed(value: float | None) -> str:
 
 def print_table(results: dict[str, dict[str, Any]], comparison: dict[str, Any], args) -> None:
     print(
-        f"\nTreeChop, {args.steps} env steps per run, {args.seeds} seed(s), teacher {args.teacher!r},"
+        f"\nTreeChop ({args.setting}), {args.steps} env steps per run, {args.seeds} seed(s), teacher {args.teacher!r},"
         f" eval {args.eval_episodes} episodes each (mean over seeds)"
     )
     head = (f"{'method':<26} {'eval sampled':>12} {'eval greedy':>11} {'logs/ep train':>13}"
@@ -350,6 +392,8 @@ def plot(
 
 def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--setting", choices=tuple(SETTINGS), default="default",
+                   help="; ".join(f"{k}: {v.why}" for k, v in SETTINGS.items()))  # fmt: skip
     p.add_argument("--steps", type=int, default=20_000, help="env steps per run")
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument(
@@ -413,7 +457,8 @@ def main() -> None:
     overrides: dict[str, Any] = {"total_steps": args.steps, "eval_episodes": args.eval_episodes}
     if args.encoder:
         overrides["encoder"] = args.encoder
-    base = with_overrides(TrainConfig(), overrides | parse_set(args.set))
+    setting = SETTINGS[args.setting]
+    base = with_overrides(TrainConfig(), setting.overrides | overrides | parse_set(args.set))
     configs = method_configs(
         base, args.budgets, args.label_by, args.query_factor, args.teacher, args.selections,
         reviews=args.reviews,
@@ -421,6 +466,9 @@ def main() -> None:
     if args.no_sqil:
         configs.pop("sqil")
     _check_encoder(base)
+    if setting.demo_episodes is not None:  # the setting's own demonstrator
+        if (n := episodes_to_record(base.demos, setting.demo_episodes)) is not None:
+            record_demos(base.demos, config=base.env, episodes=n, noise=setting.demo_noise)
     prepare(configs["dip-auto"])
     if args.ray:
         base.env.prepare()  # the worlds, once, rather than in every run at the same time
@@ -457,7 +505,7 @@ def main() -> None:
                 | store_figures(run_dir)
                 | {
                     "seed": seed,
-                    "sampled_mean": (summary["eval_heldout_sampled"] or {}).get("mean_logs"),
+                    "sampled_mean": (summary["eval_heldout_sampled"] or {}).get(f"mean_{metric}"),
                 }
             )
         per_seed[method] = rows
@@ -467,12 +515,25 @@ def main() -> None:
         if cfg.method == "dip":
             spearman[method] = [r["spearman_curve"] for r in rows]
     comparison = compare(results, per_seed, args.budgets, args.selections)
+    # the demonstrator's own score, and the expert's, on the same held-out worlds
+    levels = {
+        "demonstrator": expert_summary(base, noise=setting.demo_noise),
+        "expert": expert_summary(base, noise=0.0),
+    }
+    levels = {k: (v["eval_heldout_sampled"] or {}).get(f"mean_{metric}") for k, v in levels.items()}
     print_table(results, comparison, args)
+    print(
+        f"  held-out, the demonstrator (noise {setting.demo_noise}): {_f(levels['demonstrator'])}"
+        f" {metric}; the expert (noise 0): {_f(levels['expert'])}"
+    )
     print_failures(errors)
     png = plot(curves, spearman, grid, args.out / "human_value.png", args)
     dip = configs["dip-auto"].dip
     payload = {
         "benchmark": "human_value",
+        "setting": args.setting,
+        "heldout_demonstrator": levels["demonstrator"],
+        "heldout_expert": levels["expert"],
         "steps": args.steps,
         "seeds": args.seeds,
         "budgets": args.budgets,
@@ -481,6 +542,12 @@ def main() -> None:
         "queries_per_round": dip.queries_per_round,
         "encoder": base.encoder,
         "results": results,
+        "heldout_sampled_per_seed": {
+            m: [r["sampled_mean"] for r in rows] for m, rows in per_seed.items()
+        },
+        "answers_trained_on_per_seed": {
+            m: [r.get("answers_trained_on") for r in rows] for m, rows in per_seed.items()
+        },
         "comparison": comparison,
         "png": str(png),
         "ray": args.ray,

@@ -343,6 +343,9 @@ class PreferenceRounds:
             "reward/auto_ties": caught_up,
             "reward/pu_prior": prior,
             "reward/reviews": reviews,
+            "reward/answers_trained": int(
+                ((data.label_source != "auto") & ~held & ~stopping).sum()
+            ),
             metric_keys.RETRAINED_AT: time.time(),
         }
         metrics |= catch_up | self._drift(demo_segs, agent_segs)
