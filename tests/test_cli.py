@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from dip_core.cli import COMMAND_MODULES, build_parser
 from dip_core.store.pgcluster import free_port
@@ -83,3 +86,93 @@ def test_train_refuses_a_store_it_cannot_open_before_preparing_anything(tmp_path
     assert done.stdout.strip() == "2", done.stdout + done.stderr
     assert said in done.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == (["bad.sqlite"] if store != "url" else [])
+
+
+def _config_error(path: Path, capsys) -> tuple[int, str]:
+    """What ``dip-rl train --config PATH`` says before anything runs (nothing else is set up:
+    the config is read first)."""
+    from dip_core.cli import main
+
+    rc = main(["train", "--config", str(path), "--run-dir", str(path.parent / "run")])
+    err = capsys.readouterr().err
+    return rc, err
+
+
+@pytest.mark.parametrize(
+    ("content", "said"),
+    [
+        (b"[1, 2]", "holds a JSON array; expected a JSON object"),
+        (b'"dip"', "holds a JSON string; expected a JSON object"),
+        (b"method: dip\nseed: 3\n", "not valid JSON (Expecting value at line 1, column 1)"),
+        (b'{"method": "dip", "se', "not valid JSON (Unterminated string"),
+        (b"", "the file is empty; expected a JSON object"),
+        (b"  \n", "the file is empty"),
+        (b"\xff\xfe{}", "not UTF-8 text (byte 0)"),
+        (b'{"config": [1]}', "field 'config' is a JSON array, expected an object"),
+    ],
+)
+def test_a_bad_config_file_gets_one_line_naming_it(tmp_path, capsys, content, said) -> None:
+    path = tmp_path / "my config.yaml"
+    path.write_bytes(content)
+    rc, err = _config_error(path, capsys)
+    assert rc == 2 and err.count("\n") == 1, err
+    assert err.startswith(f"error: --config {path}: ") and said in err, err
+    assert "TrainConfig" in err or "config" in said
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["my config.yaml"]  # nothing written
+
+
+def test_a_config_folder_or_missing_file_gets_one_line(tmp_path, capsys) -> None:
+    run = tmp_path / "old-run"
+    run.mkdir()
+    rc, err = _config_error(run, capsys)
+    assert rc == 2 and err.count("\n") == 1 and "is a folder, not a file" in err, err
+    (run / "config.json").write_text("{}")
+    rc, err = _config_error(run, capsys)
+    assert f"that run's config is --config {run / 'config.json'}" in err, err
+    rc, err = _config_error(tmp_path / "none.json", capsys)
+    assert rc == 2 and err.count("\n") == 1 and "none.json: no such file" in err, err
+
+
+@settings(
+    max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    content=st.one_of(
+        st.binary(max_size=40),
+        st.recursive(
+            st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
+            lambda kids: (
+                st.lists(kids, max_size=3)
+                | st.dictionaries(
+                    st.sampled_from(["config", "env", "seed", "method", "x"]), kids, max_size=3
+                )
+            ),  # fmt: skip
+            max_leaves=8,
+        ).map(lambda v: json.dumps(v).encode()),
+    )
+)
+def test_any_config_file_gives_a_config_or_one_line_naming_the_file(tmp_path, content) -> None:
+    from dip_core.cli.train import build_config
+
+    path = tmp_path / "cfg.json"
+    path.write_bytes(content)
+    args = build_parser(["train"]).parse_args(["train", "--config", str(path), "--env", "x-v0"])
+    try:
+        build_config(args)
+    except (ValueError, FileNotFoundError) as exc:
+        first = str(exc).splitlines()[0]
+        assert first.startswith(f"--config {path}:") or "invalid run config" in first, first
+
+
+@pytest.mark.parametrize("command", [["train"], ["demos", "record"], ["pretrain-ae"]])
+@pytest.mark.parametrize("env", ["", "  ", " TreeChop"])
+def test_an_empty_or_padded_env_id_is_refused(tmp_path, capsys, monkeypatch, command, env) -> None:
+    from dip_core.cli import main
+
+    monkeypatch.chdir(tmp_path)  # what it would record or train lands here
+    with pytest.raises(SystemExit) as exit_:
+        main([*command, "--env", env])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2
+    assert f"argument --env: {env!r}: " in err and ("expected an env id" in err or "spaces" in err)
+    assert list(tmp_path.iterdir()) == []

@@ -131,7 +131,8 @@ def build_config(args: argparse.Namespace) -> TrainConfig:
     if args.device is not None:
         data["device"] = args.device
     if args.env is not None or args.env_kwargs is not None:
-        env_id = args.env or data.get("env", {}).get("id", TREECHOP_ID)
+        env = data.get("env")
+        env_id = args.env or (env.get("id", TREECHOP_ID) if isinstance(env, dict) else TREECHOP_ID)
         data["env"] = env_data(env_id, parse_env_kwargs(args.env_kwargs))
     if args.teacher is not None:
         from dip_core.teacher import make_teacher
@@ -144,9 +145,60 @@ def build_config(args: argparse.Namespace) -> TrainConfig:
         raise ValueError(describe(exc, "invalid run config", TrainConfig)) from exc
 
 
+CONFIG_FILE_HINT = "expected a JSON object of TrainConfig fields, e.g. a run's config.json"
+
+
 def load_config_file(path: Path) -> dict:
-    raw = json.loads(path.read_text())
-    return raw.get("config", raw)
+    """The config fields in a ``--config`` file: a JSON object of TrainConfig fields, or a
+    run's ``config.json`` (its ``config`` entry). Anything else is refused in one line that
+    names the file and says what was expected."""
+    where = f"--config {path}"
+    if path.is_dir():
+        inside = path / "config.json"
+        also = f"; that run's config is --config {inside}" if inside.is_file() else ""
+        raise ValueError(f"{where}: is a folder, not a file ({CONFIG_FILE_HINT}){also}")
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{where}: no such file ({CONFIG_FILE_HINT})") from None
+    except OSError as exc:
+        raise ValueError(f"{where}: cannot be read ({exc.strerror or exc})") from exc
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(
+            f"{where}: not UTF-8 text (byte {exc.start}); {CONFIG_FILE_HINT}"
+        ) from None
+    if not text.strip():
+        raise ValueError(f"{where}: the file is empty; {CONFIG_FILE_HINT}")
+    try:
+        raw = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(
+            f"{where}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno});"
+            f" {CONFIG_FILE_HINT} (YAML and other formats are not read)"
+        ) from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"{where}: holds a JSON {_json_kind(raw)}; {CONFIG_FILE_HINT}")
+    if "config" not in raw:
+        return raw
+    if not isinstance(raw["config"], dict):
+        raise ValueError(
+            f"{where}: field 'config' is a JSON {_json_kind(raw['config'])}, expected an object"
+            " (a run's config.json keeps its config fields there)"
+        )
+    return dict(raw["config"])
+
+
+def _json_kind(value: object) -> str:
+    """What a parsed JSON value is, in JSON's words."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "boolean"
+    if isinstance(value, int | float):
+        return "number"
+    return {str: "string", list: "array", dict: "object"}[type(value)]
 
 
 def prepare(cfg: TrainConfig, *, encoder: bool = True, data_seed: int | None = None) -> None:

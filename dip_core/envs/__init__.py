@@ -57,10 +57,26 @@ def env_config(env_id: str, kwargs: dict[str, Any] | None = None) -> TreeChopCon
         raise ValueError(describe(exc, "invalid env settings (--env-kwargs)", None)) from exc
 
 
+def env_id_argument(text: str) -> str:
+    """``--env ID``: an env id as given; an empty or blank one is refused (it would otherwise
+    read as "not given" and pick TreeChop)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected an env id, e.g. {TREECHOP_ID} or MiniGrid-DoorKey-6x6-v0"
+            " (leave --env out for TreeChop)"
+        )
+    if text != text.strip():
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: the env id has spaces around it; did you mean {text.strip()!r}?"
+        )
+    return text
+
+
 def add_env_arguments(parser: argparse.ArgumentParser) -> None:
     """``--env ID`` and ``--env-kwargs JSON`` (the same in every command that makes an env)."""
     parser.add_argument(
         "--env",
+        type=env_id_argument,
         default=None,
         metavar="ID",
         help=f"Gymnasium env id, e.g. MiniGrid-DoorKey-6x6-v0 (default {TREECHOP_ID})",
@@ -94,5 +110,6 @@ __all__ = [
     "add_env_arguments",
     "env_config",
     "env_data",
+    "env_id_argument",
     "parse_env_kwargs",
 ]
