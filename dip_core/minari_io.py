@@ -185,10 +185,10 @@ def _action_count(space: Any, dataset_id: str) -> tuple[int, int]:
     return int(space.n), int(space.start)
 
 
-def _open_source(source: str | Path) -> tuple[Any, str]:
-    """The :class:`minari.MinariDataset` for a local id or dataset folder, and its id."""
+def _open_source(source: str | Path) -> tuple[Any, str, Path]:
+    """The :class:`minari.MinariDataset` for a local id or dataset folder, its id and its
+    ``data`` folder."""
     minari = _minari()
-    from minari.dataset.minari_storage import MinariStorage
     from minari.storage import get_dataset_path
 
     path = Path(source).expanduser()
@@ -210,7 +210,7 @@ def _open_source(source: str | Path) -> tuple[Any, str]:
                 f" that holds it, pass the dataset folder, or fetch it first with"
                 f" `minari download {dataset_id}`"
             )
-    raw = MinariStorage.read_raw_metadata(data)
+    raw = _read_metadata(data / "metadata.json", dataset_id or str(path))
     name = dataset_id or str(raw.get("dataset_id", path))
     for field in ("observation_space", "action_space"):
         if field not in raw:
@@ -220,16 +220,70 @@ def _open_source(source: str | Path) -> tuple[Any, str]:
                 " re-create the dataset with Minari >= 0.4, which records the spaces"
             )
     try:
-        with _minari_errors():
+        with _minari_errors(), _unreadable(name, data):
             if dataset_id is not None:
                 dataset = minari.load_dataset(dataset_id, download=False)
             else:
                 dataset = minari.MinariDataset(data)
     except (ValueError, KeyError, TypeError) as exc:
-        if isinstance(exc, MinariNotInstalledError):
+        if isinstance(exc, MinariNotInstalledError | DatasetError):
             raise
         raise DatasetError(f"Minari dataset {name!r} at {data}: unreadable ({exc})") from exc
-    return dataset, str(dataset.id)
+    return dataset, str(dataset.id), data
+
+
+def _read_metadata(path: Path, name: str) -> dict[str, Any]:
+    """A Minari dataset's ``metadata.json`` as a dict; a damaged file is named in one line."""
+    fix = "the dataset is damaged: copy it again, or re-create it with Minari"
+    try:
+        raw = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise DatasetError(f"{path}: not UTF-8 text (byte {exc.start}); {fix}") from None
+    except json.JSONDecodeError as exc:
+        raise DatasetError(
+            f"{path}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno}); {fix}"
+        ) from None
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot be read ({exc.strerror or exc}); {fix}") from None
+    if not isinstance(raw, dict):
+        raise DatasetError(
+            f"{path}: holds a JSON {type(raw).__name__}, expected the object Minari writes"
+            f" (Minari dataset {name!r}); {fix}"
+        )
+    return raw
+
+
+@contextlib.contextmanager
+def _unreadable(name: str, data: Path) -> Iterator[None]:
+    """Turn an episode file that HDF5 (or Arrow) cannot read (truncated, random bytes, empty)
+    into one line naming the dataset's files."""
+    try:
+        yield
+    except OSError as exc:
+        files = sorted(p.name for p in data.iterdir() if p.name != "metadata.json")
+        reason = _first_line(exc).removeprefix("Unable to synchronously open file ")
+        raise DatasetError(
+            f"Minari dataset {name!r} at {data}: its episode data ({', '.join(files) or 'none'})"
+            f" cannot be read ({reason}); the file is damaged or incomplete: copy the dataset"
+            " again, or re-create it with Minari"
+        ) from None
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+
+
+def _episodes(dataset: Any, name: str, data: Path) -> Iterator[Any]:
+    """The dataset's episodes, read one at a time; a damaged file is one line (see
+    :func:`_unreadable`), not a traceback halfway through."""
+    episodes = iter(dataset.iterate_episodes())
+    while True:
+        with _unreadable(name, data):
+            try:
+                episode = next(episodes)
+            except StopIteration:
+                return
+        yield episode
 
 
 def _exported_fields(metadata: dict[str, Any], dataset_id: str) -> dict[str, Any] | None:
@@ -368,7 +422,7 @@ def import_minari(
     """
     out = Path(out)
     _check_out(out, overwrite)
-    dataset, dataset_id = _open_source(source)
+    dataset, dataset_id, data = _open_source(source)
     key = _image_key(dataset.observation_space, dataset_id, image_key)
     space = dataset.observation_space.spaces[key] if key is not None else dataset.observation_space
     shape = tuple(int(s) for s in space.shape)
@@ -402,11 +456,12 @@ def import_minari(
     if total == 0:
         raise DatasetError(f"Minari dataset {dataset_id!r}: holds no episodes to import")
     with _minari_errors():
-        seeds = [
-            m.get("seed") for m in dataset.storage.get_episode_metadata(dataset.episode_indices)
-        ]
+        with _unreadable(dataset_id, data):
+            seeds = [
+                m.get("seed") for m in dataset.storage.get_episode_metadata(dataset.episode_indices)
+            ]
         with tqdm(total=total, desc="check", unit="ep", disable=not progress) as bar:
-            for ep in dataset.iterate_episodes():
+            for ep in _episodes(dataset, dataset_id, data):
                 _convert(ep, dataset_id, key, n, start, shape)
                 bar.update()
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -420,7 +475,7 @@ def import_minari(
                 action_names=names,
             )
             with tqdm(total=total, desc="write", unit="ep", disable=not progress) as bar:
-                for ep, seed in zip(dataset.iterate_episodes(), seeds, strict=True):
+                for ep, seed in zip(_episodes(dataset, dataset_id, data), seeds, strict=True):
                     writer.append(
                         _convert(ep, dataset_id, key, n, start, shape),
                         source=IMPORT_SOURCE,

@@ -331,3 +331,57 @@ def test_minari_is_optional(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> 
     monkeypatch.setitem(sys.modules, "minari", None)  # as if not installed
     with pytest.raises(ValueError, match=r"pip install 'dip-rl\[minari\]'"):
         import_minari("diptest/image-v0", tmp_path / "demos", progress=False)
+
+
+def _cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
+    from dip_core.cli import main
+
+    rc = main(argv)
+    return rc, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("damage", ["half", "no tail", "random bytes", "empty"])
+def test_a_damaged_episode_file_is_one_line_by_folder_and_by_id(
+    tmp_path: Path, minari_root: Path, capsys: pytest.CaptureFixture[str], damage: str
+) -> None:
+    collect("diptest/image-v0")
+    data = minari_root / "diptest" / "image-v0" / "data"
+    h5 = data / "main_data.hdf5"
+    whole = h5.read_bytes()
+    h5.write_bytes(
+        {
+            "half": whole[: len(whole) // 2],
+            "no tail": whole[:-100],
+            "random bytes": np.random.default_rng(0).bytes(len(whole)),
+            "empty": b"",
+        }[damage]
+    )
+    for source in ("diptest/image-v0", str(minari_root / "diptest" / "image-v0")):
+        rc, err = _cli(["demos", "import-minari", source, "--out", str(tmp_path / "demos")], capsys)
+        assert rc == 2 and err.count("\n") == 1, err
+        assert err.startswith("error: Minari dataset ") and str(data) in err, err
+        assert "main_data.hdf5" in err and "cannot be read" in err and "damaged" in err, err
+        assert not (tmp_path / "demos").exists()
+
+
+@pytest.mark.parametrize(
+    ("cut", "said"),
+    [
+        (lambda text: text[:90], "not valid JSON (Unterminated string"),
+        (lambda text: "", "not valid JSON (Expecting value at line 1, column 1)"),
+        (lambda text: "[1, 2]", "holds a JSON list"),
+        (lambda text: "\xff", "not UTF-8 text"),
+    ],
+)
+def test_a_damaged_metadata_file_is_named(
+    tmp_path: Path, minari_root: Path, capsys: pytest.CaptureFixture[str], cut: Any, said: str
+) -> None:
+    collect("diptest/image-v0")
+    meta = minari_root / "diptest" / "image-v0" / "data" / "metadata.json"
+    text = cut(meta.read_text())
+    meta.write_bytes(text.encode("latin-1") if text == "\xff" else text.encode())
+    for source in ("diptest/image-v0", str(minari_root / "diptest" / "image-v0")):
+        rc, err = _cli(["demos", "import-minari", source, "--out", str(tmp_path / "demos")], capsys)
+        assert rc == 2 and err.count("\n") == 1, err
+        assert err.startswith(f"error: {meta}: ") and said in err and "damaged" in err, err
+        assert not (tmp_path / "demos").exists()
