@@ -273,3 +273,23 @@ def test_cli_export_and_import_print_the_summary(store_path, new_store, tmp_path
     printed = capsys.readouterr().out
     assert printed.count("7 pairs, 14 segments, 6 clips") == 2
     assert "human-vs-auto agreement: 50.0% over 2 pairs" in printed
+
+
+def test_a_file_where_a_folder_should_be_is_one_line(store_path, tmp_path, capsys):
+    from dip_core.cli import main
+
+    notes = tmp_path / "notes.txt"
+    notes.write_text("keep me")
+    for argv, said in (
+        (["export", str(store_path), str(notes / "sub")], "cannot be made there"),
+        (["export", str(store_path), str(notes / "a" / "b")], "cannot be made there"),
+        (["export", str(store_path), str(notes)], "exists and is not empty"),
+        (["import", str(tmp_path), str(notes / "new.db")], "cannot be made there"),
+    ):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and said in err, err
+        if "made there" in said:
+            assert f"{notes} is a file, not a folder" in err, err
+    assert notes.read_text() == "keep me"
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name != "run.db") == ["notes.txt"]

@@ -128,6 +128,7 @@ def export_store(
     if fmt not in ("jsonl", "parquet"):
         raise StoreError(f"export: fmt must be 'jsonl' or 'parquet', got {fmt!r}")
     out = Path(out_dir)
+    _check_folder_path(out, "export folder")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise StoreError(f"{out}: export folder exists and is not empty; choose a new folder")
     if isinstance(store_path, str):
@@ -162,6 +163,19 @@ def export_store(
     summary = ExportSummary.of(out, stats)
     (out / CARD_FILE).write_text(_dataset_card(summary, fmt, pair_rows))
     return summary
+
+
+def _check_folder_path(path: Path, what: str) -> None:
+    """Refuse ``path`` when a file stands where one of its folders would be (``notes.txt/out``):
+    the folders could not be made."""
+    for above in path.parents:
+        if above.exists():
+            if not above.is_dir():
+                raise StoreError(
+                    f"{path}: {above} is a file, not a folder, so the {what} cannot be made"
+                    " there; choose a path whose parent folders are folders"
+                )
+            return
 
 
 def _segment_rows(segments: Sequence[Segment]) -> dict[int, ExportSegment]:
@@ -298,6 +312,8 @@ def import_export(
         dest = Path(new_store_path)
     if isinstance(dest, Path) and dest.exists():
         raise StoreError(f"{dest}: already exists; import only creates new stores, pick a new path")
+    if isinstance(dest, Path):
+        _check_folder_path(dest, "new store")
     if isinstance(dest, Path) and not dest.parent.is_dir():
         raise StoreError(f"{dest}: folder {dest.parent} does not exist; create it first")
     if not (src / INFO_FILE).is_file():
