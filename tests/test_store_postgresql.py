@@ -15,11 +15,14 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from urllib.parse import quote
 
 import numpy as np
 import psycopg
 import pytest
 from conftest import new_database, raw_sql
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 from test_store import _CRASH_CHILD, _LABELER, _WRITER, _check_shared_store, _child_env, seg
 
 import dip_core.store.pg as store_pg
@@ -27,6 +30,7 @@ import dip_core.store.schema as store_schema
 from dip_core.cli.store import store_location
 from dip_core.store import PreferenceStore, StoreError
 from dip_core.store.export import export_store, import_export
+from dip_core.store.pgcluster import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -373,3 +377,103 @@ def test_a_labeller_killed_mid_answer_loses_no_acknowledged_label(tmp_path, db):
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(0)
+
+
+# ----------------------------------------------------------------------------- secrets in messages
+
+
+def _main(capsys, *argv: str) -> tuple[int, str]:
+    """``dip-rl ARGV`` in this process: its exit code and everything it printed."""
+    from dip_core.cli import main
+
+    try:
+        rc = main(list(argv))
+    except SystemExit as exc:  # argparse refusing an argument
+        rc = int(exc.code or 0)
+    out = capsys.readouterr()
+    return rc, out.out + out.err
+
+
+def test_no_message_shows_a_password(tmp_path, pg_cluster, capsys):
+    closed = free_port()
+    urls = [
+        "mysql://diprl:Diprlpw@db.example:3306/prefs",
+        f"postgresql://diprl:Diprlpw@127.0.0.1:{closed}/prefs",
+        f"postgresql://postgres:Diprlpw@127.0.0.1:{pg_cluster.port}/no_such_db",
+        f"postgresql://diprl:Dip%rlpw@127.0.0.1:{closed}/prefs",  # a bad %-escape: libpq echoes it
+        f"postgresql://diprl:Dip@rlpw@127.0.0.1:{closed}/prefs",  # libpq would take 'rlpw@..' for a host
+        f"postgresql://diprl:Dip/rlpw@127.0.0.1:{closed}/prefs",
+        f"postgresql://diprl:Diprlpw@127.0.0.1:{closed}",  # no database
+    ]
+    export = tmp_path / "export"
+    export.mkdir()
+    for url in urls:
+        commands = [
+            ("train", "--store", url, "--run-dir", str(tmp_path / "run")),
+            ("export", url, str(tmp_path / "out")),
+            ("import", str(export), url),
+            ("label", "--store", url),
+            ("report", url),
+            ("invite", "ann", "--store", url),
+        ]
+        for argv in commands:
+            rc, said = _main(capsys, *argv)
+            assert rc == 2, (argv, said)
+            for secret in ("Diprlpw", "Dip%rlpw", "rlpw", "Dip/", "Dip@", "Dip%"):
+                assert secret not in said, (argv, said)
+            assert ":***@" in said, (argv, said)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["export"]
+
+
+def test_a_url_without_a_database_name_says_so(pg_cluster, capsys):
+    for url in (f"postgresql://postgres@127.0.0.1:{pg_cluster.port}", "postgresql://h:5432/"):
+        with pytest.raises(StoreError, match=r"the URL names no database; add one after the host"):
+            PreferenceStore.open(url)
+        rc, said = _main(capsys, "train", "--store", url)
+        assert rc == 2 and "names no database" in said and "(default)" not in said, said
+    assert (
+        store_pg.parse_location("postgresql:///prefs?host=/tmp") == "postgresql:///prefs?host=/tmp"
+    )
+    assert store_pg.parse_location("postgresql://h/?dbname=prefs") == "postgresql://h/?dbname=prefs"
+
+
+_URL_WORD = st.text("abcdefghijklmnopqrstuvwxyz", min_size=1, max_size=8)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    scheme=st.sampled_from(["postgresql", "postgres", "mysql", "redis"]),
+    user=_URL_WORD,
+    password=st.text(
+        "ABCDEFGHIJKLMNOPQRSTUVWXYZ!$%&+,;=@/?#:~-_.[]'\"\\^`|{}<>", min_size=1, max_size=12
+    ).filter(lambda p: any(c.isupper() for c in p)),
+    host=_URL_WORD,
+    port=st.none() | st.integers(1, 65535),
+    database=st.none() | _URL_WORD,
+    query=st.none() | st.sampled_from(["?sslmode=disable", "?application_name=me@lab", "?x=a/b"]),
+    encoded=st.booleans(),
+)
+@example("postgresql", "u", "A?B", "h", None, "db", "?application_name=me@lab", False)
+@example("postgresql", "u", "P@SS", "h", 5432, "db", "?application_name=me@lab", False)
+@example("postgresql", "u", "A/B", "h", 5432, None, "?x=a/b", False)
+def test_a_url_is_shown_without_its_password(
+    scheme, user, password, host, port, database, query, encoded
+):
+    written = quote(password, safe="") if encoded else password
+    rest = f"{host}{'' if port is None else f':{port}'}/{database or ''}{query or ''}"
+    url = f"{scheme}://{user}:{written}@{rest}"
+    shown = store_pg.display(url)
+    assert written not in shown and password not in shown, shown
+    assert shown.startswith(f"{scheme}://{user}:***@")
+    if not any(c in written for c in "@/?#"):  # a well-formed URL: the rest is shown as it is
+        assert shown == f"{scheme}://{user}:***@{rest}"
+    message = f"could not connect to {url}: bad password {written!r} ({password})"
+    assert written not in store_pg.scrub(message, url) and password not in store_pg.scrub(
+        message, url
+    )
+    try:
+        location = store_pg.parse_location(url)
+    except StoreError as exc:  # the message shows the URL as display() does, no more of it
+        assert str(exc).startswith(f"{shown}: "), str(exc)
+    else:
+        assert location == url and store_pg.is_url(url)
