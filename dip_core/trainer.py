@@ -194,24 +194,36 @@ class Trainer:
     # ------------------------------------------------------------------ main entry
     def train(self, *, resume: bool = False) -> TrainResult:
         t0 = time.time()
-        self.run.root.mkdir(parents=True, exist_ok=True)
-        if not resume:
-            if self.run.metrics.exists():
-                raise FileExistsError(
-                    f"{self.run.root}: a run already exists here; pass --resume to continue it"
-                    " or choose another --run-dir"
-                )
-            save_config(self.cfg, self.run.root)
-            self.run.keep_encoder(self.cfg.encoder)
-        elif self.run.summary.exists():
+        if not resume and self.run.metrics.exists():
+            raise FileExistsError(
+                f"{self.run.root}: a run already exists here; pass --resume to continue it"
+                " or choose another --run-dir"
+            )
+        if resume and self.run.summary.exists():
             raise FileExistsError(
                 f"{self.run.root}: this run is finished (summary.json is written); nothing to "
                 "resume. Read its summary.json, or start a new run with another --run-dir"
             )
+        made = not self.run.root.exists()
+        self.run.root.mkdir(parents=True, exist_ok=True)
         if self.cfg.algo.learns_reward:
-            self._open_store()
-        if resume:
-            self._load_checkpoint()
+            # First: a store this run may not open or write leaves no run folder behind.
+            try:
+                self._open_store()
+            except BaseException:
+                if made and not any(self.run.root.iterdir()):
+                    self.run.root.rmdir()
+                raise
+        try:
+            if not resume:
+                save_config(self.cfg, self.run.root)
+                self.run.keep_encoder(self.cfg.encoder)
+            else:
+                self._load_checkpoint()
+        except BaseException:
+            if self.cfg.algo.learns_reward:
+                self.store.close()
+            raise
         self.metrics = MetricsLog(self.run.metrics)
         try:
             if not self.cfg.algo.env_loop:

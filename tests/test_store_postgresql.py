@@ -261,7 +261,7 @@ def test_sqlite_to_postgresql_and_back_exports_identically(tmp_path, db, pg_clus
     assert clips and clips == sorted(p.name for p in (tmp_path / "b" / "clips").iterdir())
     info = json.loads((tmp_path / "b" / "info.json").read_text())
     assert info["source_store"] == db
-    with pytest.raises(StoreError, match="already holds tables; import only creates new stores"):
+    with pytest.raises(StoreError, match=r"already holds tables \(public.clips owned by postgres,"):
         import_export(tmp_path / "a", db)
 
 
@@ -477,3 +477,95 @@ def test_a_url_is_shown_without_its_password(
         assert str(exc).startswith(f"{shown}: "), str(exc)
     else:
         assert location == url and store_pg.is_url(url)
+
+
+# ----------------------------------------------------------------------------- privileges
+
+LIMITED = "dip_limited"
+"""A role that may connect to any database but owns none (PostgreSQL 15 and later: it may not
+create tables in their public schema)."""
+
+
+@pytest.fixture
+def limited(pg_cluster, db) -> str:
+    """``db``'s URL as :data:`LIMITED` (made once per cluster)."""
+    try:
+        pg_cluster._sql(f"CREATE ROLE {LIMITED} LOGIN")
+    except psycopg.errors.DuplicateObject:
+        pass
+    return db.replace("postgres@", f"{LIMITED}@")
+
+
+def _export_folder(tmp_path: Path) -> Path:
+    from test_store_export import fill_store
+
+    fill_store(tmp_path / "src.db")
+    export_store(tmp_path / "src.db", tmp_path / "export")
+    return tmp_path / "export"
+
+
+def _train_here(tmp_path: Path, url: str) -> subprocess.CompletedProcess:
+    """``dip-rl train --store URL`` in an empty folder: no demos, frames or encoder, so getting
+    past the store would record and pre-train for minutes."""
+    run = tmp_path / "cwd"
+    run.mkdir(exist_ok=True)
+    return subprocess.run(
+        [sys.executable, "-m", "dip_core.cli", "train", "--store", url, "--run-dir", "run"],
+        cwd=run, capture_output=True, text=True, timeout=120, env=_child_env(),
+    )  # fmt: skip
+
+
+def test_a_user_who_may_not_create_tables_is_refused_before_anything_is_written(
+    tmp_path, db, limited
+):
+    export = _export_folder(tmp_path)
+    fix = f"GRANT CREATE ON SCHEMA public TO {LIMITED}"
+    done = _cli("import", str(export), limited)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert f"user {LIMITED} may not create tables in schema public" in done.stderr
+    assert fix in done.stderr and f"createdb --owner {LIMITED}" in done.stderr
+    done = _train_here(tmp_path, limited)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert fix in done.stderr
+    assert list((tmp_path / "cwd").iterdir()) == []  # no run folder, no demos, no encoder
+    assert _tables(db) == []
+
+    # A store made by its owner: without grants the user may not even read it; with SELECT
+    # only, a run (which writes) is refused, and a write that gets through says what to grant.
+    PreferenceStore.open(db).close()
+    done = _train_here(tmp_path, limited)
+    assert done.returncode == 2 and "may not read table public.meta" in done.stderr, done.stderr
+    with psycopg.connect(db, autocommit=True) as conn:
+        conn.execute(f"GRANT SELECT ON ALL TABLES IN SCHEMA public TO {LIMITED}")
+    done = _train_here(tmp_path, limited)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert "may not INSERT, UPDATE, DELETE table public." in done.stderr
+    assert list((tmp_path / "cwd").iterdir()) == []
+    with PreferenceStore.open(limited, create=False) as st:  # reading is enough to open it
+        assert st.stats().pairs == 0
+        with pytest.raises(StoreError, match=f"user {LIMITED} lacks a privilege the store needs"):
+            st.add_segments([seg(np.random.default_rng(0))])
+
+
+def test_import_refuses_a_database_holding_another_roles_or_schemas_table(tmp_path, db, limited):
+    export = _export_folder(tmp_path)
+    with psycopg.connect(db, autocommit=True) as conn:
+        conn.execute("CREATE TABLE theirs (id INT)")  # owned by postgres: invisible to others'
+        conn.execute(f"GRANT CREATE ON SCHEMA public TO {LIMITED}")  # information_schema
+    for url in (limited, db):
+        done = _cli("import", str(export), url)
+        assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+        assert "already holds tables (public.theirs owned by postgres)" in done.stderr
+    done = _train_here(tmp_path, limited)
+    assert done.returncode == 2 and "holds other tables (theirs)" in done.stderr, done.stderr
+    with psycopg.connect(db, autocommit=True) as conn:
+        conn.execute("DROP TABLE theirs")
+        conn.execute("CREATE SCHEMA app")
+        conn.execute("CREATE TABLE app.users (id INT)")
+    done = _cli("import", str(export), limited)
+    assert done.returncode == 2 and "(app.users owned by postgres)" in done.stderr, done.stderr
+    assert _tables(db) == []  # nothing made in public
+    with psycopg.connect(db, autocommit=True) as conn:
+        conn.execute("DROP SCHEMA app CASCADE")
+    done = _cli("import", str(export), limited)  # empty now, and the user may create tables
+    assert done.returncode == 0 and "7 pairs" in done.stdout, done.stderr

@@ -303,11 +303,15 @@ def import_export(
     src = Path(export_dir)
     dest = store_pg.parse_location(new_store_path) if isinstance(new_store_path, str) else None
     if isinstance(dest, str):
-        if not store_pg.database_is_empty(dest):
+        tables = store_pg.tables_in_database(dest)
+        if tables:
+            more = f" and {len(tables) - 5} more" if len(tables) > 5 else ""
             raise StoreError(
-                f"{store_pg.display(dest)}: the database already holds tables; import only "
-                "creates new stores: create an empty database (createdb NAME) and import into it"
+                f"{store_pg.display(dest)}: the database already holds tables"
+                f" ({', '.join(tables[:5])}{more}); import only creates new stores: create an"
+                " empty database (createdb NAME) and import into it"
             )
+        store_pg.check_database(dest)  # may this user make a store here? (before any reading)
     else:
         dest = Path(new_store_path)
     if isinstance(dest, Path) and dest.exists():

@@ -473,6 +473,15 @@ class PgConnection:
                 if not self._raw.closed:
                     self._raw.execute("ROLLBACK")
                 raise
+        except self._errors.InsufficientPrivilege as exc:
+            user = self._raw.info.user if not self._raw.closed else "this user"
+            raise StoreError(
+                f"{self._where}: user {user} lacks a privilege the store needs"
+                f" ({_first_line(exc)}); "
+                + _grant_hint(
+                    user, f"GRANT {', '.join(WRITE_PRIVILEGES)} ON ALL TABLES IN SCHEMA public"
+                )
+            ) from None
         except self._errors.LockNotAvailable as exc:
             raise StoreError(
                 f"{self._where}: the store stayed locked for {RETRY_DEADLINE_S:.0f} s; another "
@@ -517,12 +526,86 @@ def _first_line(exc: BaseException) -> str:
     return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
 
 
+_RELATIONS = (
+    "SELECT n.nspname, c.relname, pg_get_userbyid(c.relowner) FROM pg_catalog.pg_class AS c"
+    " JOIN pg_catalog.pg_namespace AS n ON n.oid = c.relnamespace"
+    " WHERE c.relkind IN ('r', 'p', 'v', 'm', 'f') AND {where} ORDER BY n.nspname, c.relname"
+)
+"""Tables and views from the catalogue, whoever owns them: ``information_schema`` lists only
+those the current user holds a privilege on, so another role's table would look like none."""
+_USER_SCHEMAS = (
+    "n.nspname NOT IN ('pg_catalog', 'information_schema') AND n.nspname NOT LIKE 'pg\\_%'"
+)
+
+
 def _tables(raw: Any) -> list[str]:
-    rows = raw.execute(
-        "SELECT table_name FROM information_schema.tables WHERE table_schema = current_schema()"
-        " ORDER BY table_name"
-    ).fetchall()
-    return [r[0] for r in rows]
+    """Tables and views of the current schema (any owner's), by name."""
+    rows = raw.execute(_RELATIONS.format(where="n.nspname = current_schema()")).fetchall()
+    return [r[1] for r in rows]
+
+
+WRITE_PRIVILEGES = ("SELECT", "INSERT", "UPDATE", "DELETE")
+"""What a store's writers (training, import, the labeler) do to its tables."""
+
+
+def _grant_hint(user: str, grant: str) -> str:
+    return (
+        f"as the database's owner or a superuser run, in psql: {grant} TO {user}; or use a"
+        f" database {user} owns (createdb --owner {user} NAME)"
+    )
+
+
+def _who(raw: Any) -> tuple[str, str, str]:
+    """The current user, schema (None: no schema of the search_path exists) and database."""
+    return raw.execute("SELECT current_user, current_schema(), current_database()").fetchone()
+
+
+def _may(raw: Any, table: str, privilege: str) -> bool:
+    return bool(
+        raw.execute(
+            "SELECT has_table_privilege(quote_ident(current_schema()) || '.' || quote_ident(%s),"
+            " %s)",
+            (table, privilege),
+        ).fetchone()[0]
+    )
+
+
+def _check_privileges(raw: Any, where: str, version: int, *, write: bool) -> None:
+    """Refuse, before anything is written, a store this user could not make or write: a new
+    store (``version`` 0) needs CREATE on the schema (PostgreSQL 15 and later give it only to
+    the database's owner), an existing one SELECT, INSERT, UPDATE and DELETE on its tables.
+    ``write``: the caller will write (else nothing is checked beyond what reading needs)."""
+    if not write:
+        return
+    user, schema, database = _who(raw)
+    if schema is None:
+        raise StoreError(
+            f"{where}: user {user} has no schema to keep the store's tables in (no schema of"
+            " its search_path exists); create one, or set search_path to one it may use"
+        )
+    if version == 0:
+        (may_create,) = raw.execute(
+            "SELECT has_schema_privilege(current_schema(), 'CREATE')"
+        ).fetchone()
+        if not may_create:
+            raise StoreError(
+                f"{where}: user {user} may not create tables in schema {schema} of database"
+                f" {database}, so no preference store can be made there (PostgreSQL 15 and"
+                " later let only the database's owner); "
+                + _grant_hint(user, f"GRANT CREATE ON SCHEMA {schema}")
+            )
+        return
+    have = set(_tables(raw))
+    for table in (t for t in STORE_TABLES if t in have):
+        missing = [p for p in WRITE_PRIVILEGES if not _may(raw, table, p)]
+        if missing:
+            raise StoreError(
+                f"{where}: user {user} may not {', '.join(missing)} table {schema}.{table} of"
+                " the preference store; "
+                + _grant_hint(
+                    user, f"GRANT {', '.join(WRITE_PRIVILEGES)} ON ALL TABLES IN SCHEMA {schema}"
+                )
+            )
 
 
 def _inspect(raw: Any, where: str) -> int:
@@ -532,6 +615,15 @@ def _inspect(raw: Any, where: str) -> int:
         return 0
     marks: dict[str, str] = {}
     if "meta" in tables:
+        if not _may(raw, "meta", "SELECT"):
+            user, schema, _ = _who(raw)
+            raise StoreError(
+                f"{where}: user {user} may not read table {schema}.meta, so whether this"
+                " database holds a preference store cannot be told; "
+                + _grant_hint(
+                    user, f"GRANT {', '.join(WRITE_PRIVILEGES)} ON ALL TABLES IN SCHEMA {schema}"
+                )
+            )
         rows = raw.execute(
             "SELECT key, value FROM meta WHERE key IN ('application_id', 'schema_version')"
         ).fetchall()
@@ -588,6 +680,7 @@ def open_database(url: str, *, create: bool = True) -> PgConnection:
     conn = PgConnection(raw, where)
     try:
         version = _inspect(raw, where)
+        _check_privileges(raw, where, version, write=create)
         if version == 0 and not create:
             raise StoreError(
                 f"{where}: no preference store in this database; a training run creates one "
@@ -603,11 +696,12 @@ def open_database(url: str, *, create: bool = True) -> PgConnection:
 
 def check_database(url: str) -> None:
     """Raise :class:`StoreError` now if :func:`open_database` would refuse ``url`` (bad URL,
-    server unreachable, no such database, other tables, a newer schema). Writes nothing: an
-    empty database stays empty."""
+    server unreachable, no such database, other tables, a newer schema, a user who may not
+    make or write the store). Writes nothing: an empty database stays empty."""
     raw = connect(url)
     try:
-        _inspect(raw, display(url))
+        where = display(url)
+        _check_privileges(raw, where, _inspect(raw, where), write=True)
     finally:
         raw.close()
 
@@ -638,10 +732,17 @@ def drop_store(url: str) -> None:
         raw.close()
 
 
-def database_is_empty(url: str) -> bool:
-    """Whether the database holds no tables (where ``dip-rl import`` may create a store)."""
+def tables_in_database(url: str) -> list[str]:
+    """Every table and view of the database's own schemas, whoever owns it, as
+    ``schema.name owned by role``: none where ``dip-rl import`` may create a store."""
     raw = connect(url)
     try:
-        return not _tables(raw)
+        rows = raw.execute(_RELATIONS.format(where=_USER_SCHEMAS)).fetchall()
+        return [f"{schema}.{name} owned by {owner}" for schema, name, owner in rows]
     finally:
         raw.close()
+
+
+def database_is_empty(url: str) -> bool:
+    """Whether the database holds no tables (where ``dip-rl import`` may create a store)."""
+    return not tables_in_database(url)
