@@ -208,7 +208,7 @@ class DemoWriter:
         manifest_path = self.root / MANIFEST_NAME
         if manifest_path.exists() and not overwrite:
             existing = load_manifest(self.root)
-            _check_matches(manifest_path, existing, fresh)
+            check_matches(manifest_path, existing, fresh)
             self.manifest = existing
         else:
             if overwrite and (self.root / "episodes").exists():
@@ -276,24 +276,43 @@ class DemoWriter:
         write_atomic(self.root / MANIFEST_NAME, text)
 
 
-def _check_matches(path: Path, existing: DemoManifest, fresh: DemoManifest) -> None:
-    for field in ("kind", "env_id", "obs_shape", "action_names"):
+ADD_TO_OTHER_FIX = "write into another folder, or replace the dataset with --overwrite"
+"""What to do when a recording or import would add to a dataset of another env or settings."""
+
+
+def check_matches(
+    path: Path,
+    existing: DemoManifest,
+    fresh: DemoManifest,
+    *,
+    what: str = "this recording",
+    fields: tuple[str, ...] = ("kind", "env_id", "obs_shape", "action_names"),
+) -> None:
+    """Raise unless episodes like ``fresh``'s may be added to the dataset ``existing`` (its
+    manifest at ``path``): same ``fields`` and the same settings for every key ``fresh`` has."""
+    for field in fields:
         if getattr(existing, field) != getattr(fresh, field):
             raise DatasetError(
-                f"{path}: field {field!r} is {getattr(existing, field)!r}, this recording has"
-                f" {getattr(fresh, field)!r}; record into another folder or pass overwrite"
+                f"{path}: field {field!r} is {getattr(existing, field)!r}, {what} has"
+                f" {getattr(fresh, field)!r}; {ADD_TO_OTHER_FIX}"
             )
-    check_env_config(path, existing.env_config, fresh.env_config)
+    check_env_config(path, existing.env_config, fresh.env_config, fix=ADD_TO_OTHER_FIX)
 
 
-def check_env_config(path: Path, have: Mapping[str, Any], want: Mapping[str, Any]) -> None:
+def check_env_config(
+    path: Path,
+    have: Mapping[str, Any],
+    want: Mapping[str, Any],
+    *,
+    fix: str = "record demos with these settings (dip-rl demos record) or change the run's env"
+    " settings",
+) -> None:
     """Raise if any setting in ``want`` differs from ``have`` (the dataset's)."""
     for key, value in want.items():
         if key not in have or have[key] != value:
             raise DatasetError(
                 f"{path}: field 'env_config.{key}' is {have.get(key, '<missing>')!r}, expected"
-                f" {value!r}; record demos with these settings (dip-rl demos record) or change"
-                " the run's env settings"
+                f" {value!r}; {fix}"
             )
 
 

@@ -390,7 +390,7 @@ def _check_out(out: Path, overwrite: bool) -> None:
         )
     if not overwrite:
         raise FileExistsError(
-            f"{out}: a dataset is already here; pass overwrite=True (--overwrite) to replace it"
+            f"{out}: a dataset is already here; replace it with --overwrite, or choose another --out"
         )
 
 
@@ -536,8 +536,8 @@ def export_minari(
         final = get_dataset_path(dataset_id)
         if final.exists() and not overwrite:
             raise FileExistsError(
-                f"{final}: Minari dataset {dataset_id!r} already exists; pass overwrite=True"
-                " (--overwrite) to replace it, or bump the version (-vN)"
+                f"{final}: Minari dataset {dataset_id!r} already exists; replace it with"
+                " --overwrite, or bump the version (-vN)"
             )
         staging = get_dataset_path() / f".dip-rl-export-{os.getpid()}"
         old = final.with_name(f".{final.name}.replaced-{os.getpid()}")

@@ -139,3 +139,27 @@ def test_cli_error_starts_its_own_line_after_the_progress_bar(recordings: Path, 
     assert done.returncode == 2
     errors = [line for line in done.stderr.splitlines() if "error:" in line]
     assert len(errors) == 1 and errors[0].startswith("error: ")
+
+
+def test_importing_into_a_dataset_of_another_env_names_the_folder_and_the_flag(
+    recordings: Path, tmp_path: Path, capsys
+) -> None:
+    from dip_core.cli import main
+    from dip_core.envs.treechop.env import TreeChopConfig
+    from dip_core.recording import record_demos
+    from dip_core.registration import TREECHOP_ID
+
+    out = tmp_path / "crafter_import"
+    record_demos(out, episodes=1, config=TreeChopConfig(worlds="fixed"), progress=False)
+    before = {p.name: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    argv = ["demos", "import-crafter", str(recordings / "clean"), "--out", str(out)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    assert f"error: {out / 'manifest.json'}: field 'env_id' is {TREECHOP_ID!r}" in err, err
+    assert "replace the dataset with --overwrite" in err, err
+    assert ".importing-" not in err and "pass overwrite" not in err, err
+    assert {p.name: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["crafter", "crafter_import"]
+    assert main([*argv, "--overwrite"]) == 0  # the flag it names does replace it
+    assert load_dataset(out).manifest.env_id == "crafter/Recorder"

@@ -22,10 +22,12 @@ from tqdm import tqdm
 
 from dip_core.demos import (
     MANIFEST_NAME,
+    SCHEMA_VERSION,
     DatasetError,
     DemoManifest,
     DemoWriter,
     Episode,
+    check_matches,
     file_sha256,
     load_manifest,
     replacing_folder,
@@ -117,6 +119,19 @@ def convert_recording(
     return episode, counts
 
 
+def _manifest(shape: tuple[int, ...], logs_target: int, size: object) -> DemoManifest:
+    """The manifest fields of an import: what an existing dataset must match to be added to."""
+    return DemoManifest(
+        schema_version=SCHEMA_VERSION,
+        kind="task",
+        env_id=IMPORT_ENV_ID,
+        env_config={"world_seed": None, "size": size, "logs_target": logs_target},
+        obs_shape=shape,
+        action_names=ACTION_NAMES,
+        created=0.0,
+    )
+
+
 def import_crafter(
     src: str | Path,
     out: str | Path,
@@ -138,6 +153,14 @@ def import_crafter(
     if not files:
         raise DatasetError(f"{src}: no .npz recordings found (expected crafter.Recorder output)")
     existing = None if overwrite or not (out / MANIFEST_NAME).is_file() else load_manifest(out)
+    if existing is not None:  # before any file is read: a dataset of another env is refused
+        check_matches(
+            out / MANIFEST_NAME,
+            existing,
+            _manifest(tuple(existing.obs_shape), logs_target, existing.env_config.get("size")),
+            what="this import",
+            fields=("kind", "env_id", "action_names"),
+        )
     seen = {e.source_sha256 for e in existing.episodes} if existing is not None else set()
     digests = {f: file_sha256(f) for f in files}
     already = [f.name for f in files if digests[f] in seen]
@@ -191,14 +214,11 @@ def _write_dataset(
     with replacing_folder(out) as tmp:
         if existing is not None:
             shutil.copytree(out, tmp)
+        m = _manifest(shape, logs_target, int(shape[0]))
         writer = DemoWriter(
-            tmp,
-            kind="task",
-            env_id=IMPORT_ENV_ID,
-            env_config={"world_seed": None, "size": int(shape[0]), "logs_target": logs_target},
-            obs_shape=shape,
-            action_names=ACTION_NAMES,
-        )
+            tmp, kind=m.kind, env_id=m.env_id, env_config=m.env_config, obs_shape=m.obs_shape,
+            action_names=m.action_names,
+        )  # fmt: skip
         for f, episode in episodes:
             writer.append(
                 episode, source="crafter-import", source_file=f.name, source_sha256=digests[f]
