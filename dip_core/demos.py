@@ -317,21 +317,69 @@ def check_env_config(
 
 
 def check_demo_worlds(
-    ds: DemoDataset, train_seeds: Sequence[int], heldout_seeds: Sequence[int]
+    ds: DemoDataset,
+    train_seeds: Sequence[int],
+    heldout_seeds: Sequence[int],
+    *,
+    evaluated_only: Sequence[int] | None = None,
 ) -> None:
     """Raise unless every episode was recorded in a training world (a demo in a held-out world
-    would leak the evaluation set into training)."""
+    would leak the evaluation set into training).
+
+    ``evaluated_only``: the seeds of every world the run evaluates on (held-out, validation);
+    only episodes in one of them are refused (a dataset made elsewhere, whose other seeds
+    need not be this run's training worlds; episodes without a seed are not known to be
+    anywhere)."""
     mpath = ds.root / MANIFEST_NAME
     for entry in ds.manifest.episodes:
         seed = entry.world_seed
         if seed is not None and seed in train_seeds:
             continue
-        where = "a held-out world" if seed in heldout_seeds else "outside the training worlds"
+        if evaluated_only is not None and (seed is None or seed not in evaluated_only):
+            continue
+        held = seed in heldout_seeds
+        if evaluated_only is not None and not held:
+            raise DatasetError(
+                f"{mpath}: field 'episodes[{entry.index}].world_seed' is {seed!r}, a validation"
+                " world of this run; the run must not train on worlds it evaluates on: drop"
+                " that episode or record demos for this run's worlds (dip-rl demos record)"
+            )
+        where = "a held-out world" if held else "outside the training worlds"
         span = f"{train_seeds[0]}-{train_seeds[-1]}"
         raise DatasetError(
             f"{mpath}: field 'episodes[{entry.index}].world_seed' is {seed!r}, {where}; the run"
             f" trains on worlds {span}: record demos for this run's worlds (dip-rl demos record)"
         )
+
+
+RECORDER_SOURCES = frozenset({"expert", "noisy-expert", "random"})
+"""Episode sources of dip-rl's own recorder (``dip-rl demos record``)."""
+
+
+def open_run_demos(root: str | Path, env: Any) -> DemoDataset:
+    """The demo dataset a run on ``env`` (an env config) trains on, checked: the same env id
+    and frame shape, and, for demos recorded by dip-rl (here, or elsewhere and brought back:
+    a Minari export and import keeps their settings and world seeds), the env settings and
+    training worlds of this run. Demos made elsewhere with world or layout seeds are still
+    refused where a seed is a world the run evaluates on. Reads the manifest and the episode
+    files' sizes only: quick enough to run before anything slow."""
+    root = Path(root)
+    manifest = load_manifest(root)
+    task = env.task()
+    if manifest.env_id != task.env_id:
+        raise DatasetError(
+            f"{root / MANIFEST_NAME}: field 'env_id' is {manifest.env_id!r}, this run trains on"
+            f" {task.env_id!r}; record demos of this env (dip-rl demos record --env ...) or set"
+            " field 'demos'"
+        )
+    identity = env.demo_identity()
+    ours = manifest.source_kinds() <= RECORDER_SOURCES or set(identity) <= set(manifest.env_config)
+    ds = load_dataset(
+        root, kind="task", obs_shape=env.obs_shape, env_config=identity if ours else None
+    )
+    evaluated = None if ours else (*env.heldout_seeds, *env.validation_seeds)
+    check_demo_worlds(ds, env.train_seeds, env.heldout_seeds, evaluated_only=evaluated)
+    return ds
 
 
 def load_manifest(root: str | Path) -> DemoManifest:

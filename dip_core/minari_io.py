@@ -14,7 +14,9 @@ rest of dip-rl works without it.
 Export writes raw (lossless) image arrays: this Minari build JPEG-encodes image observations of
 32x32 and larger by default, which would change the frames. Our manifest's env id, settings, kind
 and action names go into the Minari dataset metadata (key ``dip_rl``) and are restored on import,
-so a dataset survives export -> import unchanged (episodes are re-labelled ``minari-import``).
+so a dataset survives export -> import unchanged (episodes are re-labelled ``minari-import``;
+a run checks such demos against its env settings and worlds as it checks recorded ones, since
+their settings and world seeds came back with them).
 Importing a dataset that Minari stored as JPEG gives the decoded (lossy) frames; a warning says so.
 """
 

@@ -28,7 +28,7 @@ from tqdm import tqdm
 from dip_core import metric_keys
 from dip_core.autoencoder import load_encoder
 from dip_core.config import TrainConfig, save_config
-from dip_core.demos import DatasetError, check_demo_worlds, load_dataset, load_manifest
+from dip_core.demos import open_run_demos
 from dip_core.devices import resolve as resolve_device
 from dip_core.evaluate import EvalResult, evaluate
 from dip_core.mixing import (
@@ -140,23 +140,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ set-up
     def _load_demos(self) -> tuple[DemoBuffer, list[np.ndarray]]:
-        env = self.cfg.env
-        manifest = load_manifest(self.cfg.demos)
-        # Demos recorded here must come from the task this run trains on (env, worlds, goal);
-        # demos from elsewhere (e.g. a Minari import) must at least name the same env.
-        recorded = manifest.source_kinds() <= {"expert", "noisy-expert", "random"}
-        if manifest.env_id != self.task.env_id:
-            raise DatasetError(
-                f"{Path(self.cfg.demos) / 'manifest.json'}: field 'env_id' is"
-                f" {manifest.env_id!r}, this run trains on {self.task.env_id!r}; record demos"
-                " of this env (dip-rl demos record --env ...) or set field 'demos'"
-            )
-        ds = load_dataset(
-            self.cfg.demos, kind="task", obs_shape=env.obs_shape,
-            env_config=env.demo_identity() if recorded else None,
-        )  # fmt: skip
-        if recorded:
-            check_demo_worlds(ds, env.train_seeds, env.heldout_seeds)
+        ds = open_run_demos(self.cfg.demos, self.cfg.env)
         embs, acts, frames, term = [], [], [], []
         for episode in ds:
             embs.append(self.encoder.encode_episode(episode.frames, episode.actions))

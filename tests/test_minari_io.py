@@ -385,3 +385,70 @@ def test_a_damaged_metadata_file_is_named(
         assert rc == 2 and err.count("\n") == 1, err
         assert err.startswith(f"error: {meta}: ") and said in err and "damaged" in err, err
         assert not (tmp_path / "demos").exists()
+
+
+def _treechop_demos(root: Path, cfg: Any, seeds: list[int | None], **manifest: Any) -> None:
+    """Demos of TreeChop ``cfg`` in worlds ``seeds`` (noise frames), labelled as dip-rl's
+    recorder labels them unless ``manifest`` says otherwise (``source``, ``env_config``)."""
+    from dip_core.registration import TREECHOP_ID
+
+    rng = np.random.default_rng(1)
+    source = manifest.pop("source", "noisy-expert")
+    writer = DemoWriter(
+        root,
+        kind="task",
+        env_id=TREECHOP_ID,
+        env_config=manifest.pop("env_config", cfg.model_dump(mode="json") | cfg.demo_identity()),
+        obs_shape=cfg.obs_shape,
+        action_names=cfg.task().action_names,
+    )
+    for seed in seeds:
+        ep = Episode(
+            frames=rng.integers(0, 256, (4, *cfg.obs_shape), dtype=np.uint8),
+            actions=rng.integers(0, 6, 3).astype(np.int64),
+            task_reward=np.array([0, 0, 1], np.float32),
+            terminated=True,
+            truncated=False,
+        )
+        writer.append(ep, world_seed=seed, source=source)
+
+
+def test_round_tripped_demos_are_checked_like_recorded_ones(
+    tmp_path: Path, minari_root: Path
+) -> None:
+    from dip_core.demos import open_run_demos
+    from dip_core.envs.treechop.env import TreeChopConfig
+
+    cfg = TreeChopConfig(train_worlds=10, heldout_worlds=4)
+    train, held = list(cfg.train_seeds), list(cfg.heldout_seeds)
+
+    def round_trip(name: str, seeds: list[int | None], **manifest: Any) -> Path:
+        _treechop_demos(tmp_path / name, cfg, seeds, **manifest)
+        export_minari(tmp_path / name, f"dip-rl/{name}-v0", progress=False)
+        import_minari(f"dip-rl/{name}-v0", tmp_path / f"{name}-back", progress=False)
+        return tmp_path / f"{name}-back"
+
+    good = round_trip("good", train[:2])
+    assert load_dataset(good).manifest.source_kinds() == {"minari-import"}
+    assert len(open_run_demos(good, cfg)) == 2
+    with pytest.raises(DatasetError, match=r"field 'env_config.logs_target' is 4, expected 5"):
+        open_run_demos(good, cfg.model_copy(update={"logs_target": 5}))
+    moved = cfg.model_copy(update={"train_seed_start": train[0] + 5})
+    with pytest.raises(DatasetError, match="env_config.train_seed_start"):
+        open_run_demos(good, moved)
+    leak = round_trip("leak", [train[0], held[1]])
+    with pytest.raises(DatasetError, match=r"episodes\[1\].world_seed' is \d+, a held-out world"):
+        open_run_demos(leak, cfg)
+
+    # Made elsewhere (no dip-rl settings), with seeds: only a world the run evaluates on is
+    # refused; seeds of the other dataset's own numbering, or none, are kept.
+    foreign = {"source": "minari-import", "env_config": {"minari_dataset": "them/x-v0"}}
+    _treechop_demos(tmp_path / "theirs", cfg, [None, 10**9, train[3]], **dict(foreign))
+    assert len(open_run_demos(tmp_path / "theirs", cfg)) == 3
+    _treechop_demos(tmp_path / "theirs-held", cfg, [None, held[0]], **dict(foreign))
+    with pytest.raises(DatasetError, match=r"episodes\[1\].world_seed' is \d+, a held-out world"):
+        open_run_demos(tmp_path / "theirs-held", cfg)
+    val = cfg.validation_seeds[2]
+    _treechop_demos(tmp_path / "theirs-val", cfg, [val], **dict(foreign))
+    with pytest.raises(DatasetError, match=r"is \d+, a validation world of this run"):
+        open_run_demos(tmp_path / "theirs-val", cfg)
