@@ -176,3 +176,62 @@ def test_an_empty_or_padded_env_id_is_refused(tmp_path, capsys, monkeypatch, com
     assert exit_.value.code == 2
     assert f"argument --env: {env!r}: " in err and ("expected an env id" in err or "spaces" in err)
     assert list(tmp_path.iterdir()) == []
+
+
+def _demos(root: Path, seeds, **settings) -> None:
+    """Two TreeChop demos of noise frames in worlds ``seeds``, as dip-rl's recorder labels
+    them (``settings``: env settings other than the defaults)."""
+    import numpy as np
+
+    from dip_core.demos import DemoWriter, Episode
+    from dip_core.envs.treechop.env import TreeChopConfig
+
+    cfg = TreeChopConfig(**settings)
+    writer = DemoWriter(
+        root, kind="task", env_id=cfg.id,
+        env_config=cfg.model_dump(mode="json") | cfg.demo_identity(),
+        obs_shape=cfg.obs_shape, action_names=cfg.task().action_names,
+    )  # fmt: skip
+    rng = np.random.default_rng(0)
+    for seed in seeds:
+        episode = Episode(
+            frames=rng.integers(0, 256, (4, *cfg.obs_shape), dtype=np.uint8),
+            actions=np.array([1, 2, 5]),
+            task_reward=np.array([0, 0, 1], np.float32),
+            terminated=True,
+            truncated=False,
+        )
+        writer.append(episode, world_seed=seed, source="noisy-expert")
+
+
+@pytest.mark.parametrize("bad", ["corrupt episode", "other settings", "held-out world"])
+def test_train_refuses_bad_demos_before_preparing_anything(tmp_path, bad) -> None:
+    from dip_core.envs.treechop.env import TreeChopConfig
+
+    # Nothing else here: no world cache, no diverse frames, no encoder. Preparing them takes
+    # minutes, so a refusal in seconds can only come from checking the demos first.
+    cfg = TreeChopConfig()
+    seeds = [
+        cfg.train_seeds[0],
+        cfg.heldout_seeds[3] if bad == "held-out world" else cfg.train_seeds[7],
+    ]
+    _demos(tmp_path / "demos", seeds, **({"logs_target": 3} if bad == "other settings" else {}))
+    if bad == "corrupt episode":
+        episode = tmp_path / "demos" / "episodes" / "episode_000001.npz"
+        data = bytearray(episode.read_bytes())
+        data[len(data) // 2] ^= 0xFF  # same size: only reading the file finds it
+        episode.write_bytes(bytes(data))
+    (tmp_path / "cfg.json").write_text(json.dumps({"demos": str(tmp_path / "demos")}))
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    done = subprocess.run(
+        [sys.executable, "-m", "dip_core.cli", "train", "--config", "cfg.json", "--method",
+         "sqil", "--run-dir", "run"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    said = {
+        "corrupt episode": "episode_000001.npz: field 'sha256' does not match",
+        "other settings": "field 'env_config.logs_target' is 3, expected 4",
+        "held-out world": "a held-out world",
+    }[bad]
+    assert done.returncode == 2 and said in done.stderr, done.stderr[-3000:]
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before

@@ -251,6 +251,25 @@ def check_store(location: Path | str | None) -> None:
         PreferenceStore.open(location, create=False).close()
 
 
+def check_demos(cfg: TrainConfig) -> None:
+    """Refuse demos the run could not train on before anything slow runs (recording, the
+    encoder's pre-training, generating worlds): a corrupt manifest or episode file, demos of
+    another env, other settings or held-out worlds fail in a second, not after minutes of
+    preparation. A missing dataset is fine (it is recorded), and so is a recording that
+    stopped early (it is finished first, and checked as it is)."""
+    from dip_core.demos import MANIFEST_NAME, DatasetError, load_manifest, open_run_demos
+
+    if not cfg.uses_demos:
+        return
+    root = Path(cfg.demos)
+    if root.exists() and not root.is_dir():
+        raise DatasetError(f"{root}: is a file, not a dataset folder; set field 'demos'")
+    if not (root / MANIFEST_NAME).is_file() or load_manifest(root).unfinished:
+        return
+    for _ in open_run_demos(root, cfg.env):  # each episode read: checksums, arrays, shapes
+        pass
+
+
 _FIXED_ON_RESUME = {
     "method": "--method", "steps": "--steps", "seed": "--seed", "num_envs": "--num-envs",
     "run_dir": "--run-dir", "config": "--config", "set": "--set", "teacher": "--teacher",
@@ -327,8 +346,9 @@ def _train(args: argparse.Namespace) -> int:
     run = RunDir(run_dir, store=args.store)
     if cfg.algo.learns_reward:
         check_store(run.store_location())
-        if (short := supply_shortfall(cfg)) is not None:
-            print(f"warning: {short}", file=sys.stderr)
+    check_demos(cfg)
+    if cfg.algo.learns_reward and (short := supply_shortfall(cfg)) is not None:
+        print(f"warning: {short}", file=sys.stderr)
     prepare(cfg, encoder=args.resume is None or run.encoder_of(cfg.encoder) != run.encoder)
     trainer = Trainer(cfg, run_dir, progress=not args.quiet, store=args.store)
     server = None
