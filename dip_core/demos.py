@@ -352,6 +352,20 @@ def check_demo_worlds(
         )
 
 
+def demo_score(manifest: DemoManifest, task: Any) -> dict[str, float | int]:
+    """The demos' own score, as a run's evaluation reports the agent's: episodes, mean and
+    max of the task's metric (``task``: a :class:`~dip_core.task.TaskSpec`) and the share of
+    episodes that reach its success threshold."""
+    values = [e.logs if e.task_return is None else e.task_return for e in manifest.episodes]
+    m = task.metric
+    return {
+        "episodes": len(values),
+        f"mean_{m}": float(np.mean(values)) if values else 0.0,
+        f"max_{m}": float(max(values, default=0.0)),
+        "success": float(np.mean([task.succeeded(v) for v in values])) if values else 0.0,
+    }
+
+
 RECORDER_SOURCES = frozenset({"expert", "noisy-expert", "random"})
 """Episode sources of dip-rl's own recorder (``dip-rl demos record``)."""
 

@@ -4,6 +4,7 @@ autoencoder, for any env config (``dip_core.envs``)."""
 from __future__ import annotations
 
 import logging
+import shutil
 from pathlib import Path
 from typing import Any, Literal
 
@@ -11,7 +12,15 @@ import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
-from dip_core.demos import MANIFEST_NAME, DemoWriter, Episode, EpisodeEntry, load_manifest
+from dip_core.demos import (
+    MANIFEST_NAME,
+    DatasetError,
+    DemoWriter,
+    Episode,
+    EpisodeEntry,
+    demo_score,
+    load_manifest,
+)
 from dip_core.envs import EnvConfig
 from dip_core.envs.treechop.env import TreeChopConfig
 
@@ -20,6 +29,17 @@ logger = logging.getLogger(__name__)
 DiversePolicy = Literal["random", "noisy-expert"]
 DEMO_EPISODES = 25
 """Demos recorded by default (the paper's 25 human demos)."""
+MIN_DEMO_SUCCESS = 0.5
+"""Least share of recorded demos that must reach the task's goal: an expert that fails on
+most episodes (e.g. a family's scripted expert on a layout it cannot solve) records demos
+that teach the learner to fail, so :func:`record_demos` refuses them unless told to keep
+them."""
+
+
+class FailingDemosError(DatasetError):
+    """The scripted expert reached the goal on too few of the episodes it recorded."""
+
+
 DIVERSE_WORLDS = 40
 """Diverse-frame episodes recorded by default for the autoencoder, each in a new world."""
 
@@ -106,32 +126,72 @@ def record_demos(
     seed: int = 0,
     overwrite: bool = False,
     progress: bool = True,
+    min_success: float = MIN_DEMO_SUCCESS,
 ) -> list[EpisodeEntry]:
     """Record expert demonstrations of the task into ``out`` (appends to a matching dataset).
 
     Procedural worlds: each episode is played in its own training world (never a held-out one),
     and the manifest records it. Episode ``i`` uses env seed ``seed + i`` and its own noise
     generator, so a dataset is reproducible and an interrupted recording resumes where it stopped.
+
+    ``min_success``: the share of the ``episodes`` that must reach the task's goal. Once that
+    can no longer happen the recording stops and raises :class:`FailingDemosError`, removing
+    the dataset if this call started it (an earlier one's is left as it was); 0 keeps any.
     """
     cfg = config or TreeChopConfig()
+    task = cfg.task()
     env = cfg.make(expert=True)
     cfg.make_expert(env, noise=noise, rng=np.random.default_rng(0))  # no expert: fail here,
+    started = not (Path(out) / MANIFEST_NAME).is_file() or overwrite
     writer = _writer(Path(out), "task", cfg, overwrite, episodes)  # before a folder exists
     worlds = distinct_worlds(cfg, episodes, seed)
     entries: list[EpisodeEntry] = []
     bar = tqdm(total=episodes, initial=len(writer), desc="demos", unit="ep", disable=not progress)
-    while len(writer) < episodes:
-        i = len(writer)
-        rng = np.random.default_rng([seed, i])
-        expert = cfg.make_expert(env, noise=noise, rng=rng)
-        episode = rollout(env, expert, seed=seed + i, rng=rng, world_seed=worlds[i])
-        source = "noisy-expert" if noise > 0 else "expert"
-        entries.append(writer.append(episode, source=source, world_seed=worlds[i]))
-        bar.update(1)
-        bar.set_postfix({"steps": episode.length, cfg.task().metric: f"{episode.ret:.2f}"})
-    bar.close()
-    env.close()
+
+    def hopeless() -> bool:  # even if every episode left succeeded, too few would
+        score = demo_score(writer.manifest, task)
+        wins = round(score["success"] * len(writer))
+        return wins + episodes - len(writer) < min_success * episodes
+
+    try:
+        while len(writer) < episodes and not hopeless():
+            i = len(writer)
+            rng = np.random.default_rng([seed, i])
+            expert = cfg.make_expert(env, noise=noise, rng=rng)
+            episode = rollout(env, expert, seed=seed + i, rng=rng, world_seed=worlds[i])
+            source = "noisy-expert" if noise > 0 else "expert"
+            entries.append(writer.append(episode, source=source, world_seed=worlds[i]))
+            bar.update(1)
+            bar.set_postfix({"steps": episode.length, task.metric: f"{episode.ret:.2f}"})
+    finally:
+        bar.close()
+        env.close()
+    score = demo_score(writer.manifest, task)
+    logger.info("%s: %s", out, success_line(score, task))
+    if score["episodes"] and score["success"] < min_success:
+        if started:
+            shutil.rmtree(out, ignore_errors=True)
+        kept = "nothing was kept" if started else "the dataset is left as it was"
+        stopped = len(writer) < episodes
+        raise FailingDemosError(
+            f"{out}: {success_line(score, task)}"
+            + (f" (stopped there, out of {episodes} planned)" if stopped else "")
+            + f", and at least {min_success:.0%} must: demos"
+            f" that fail teach the learner to fail ({kept}). The scripted expert of"
+            f" {task.env_id} cannot do this task here; check the env and its settings (and"
+            f" --noise, {noise:g}), or keep them anyway: dip-rl demos record --keep-failing"
+        )
     return entries
+
+
+def success_line(score: dict[str, float | int], task: Any) -> str:
+    """``the demos reach the goal (logs >= 4) in 23 of 25 episodes (92%)``."""
+    n = int(score["episodes"])
+    wins = round(float(score["success"]) * n)
+    return (
+        f"the demos reach the goal ({task.metric} >= {task.success_threshold:g}) in {wins} of"
+        f" {n} episodes ({100 * float(score['success']):.0f}%)"
+    )
 
 
 def record_diverse(

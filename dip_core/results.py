@@ -37,6 +37,8 @@ class TrainResult:
     worlds: dict[str, Any]
     """The worlds trained on and evaluated on (setting, seed ranges)."""
     seconds: float
+    demos: dict[str, Any] | None = None
+    """The demos' own score (episodes, mean and max metric, success), if the method has demos."""
 
     def summary(self) -> dict[str, Any]:
         """The run's ``summary.json``; figures are named after the task's metric
@@ -49,6 +51,7 @@ class TrainResult:
             f"training_mean_{m}": self.mean_return,
             f"training_max_{m}": self.max_return,
             "worlds": self.worlds,
+            "demos": self.demos,
         }
         for split, greedy in EVAL_KINDS:
             r = self.evals.get(eval_key(split, greedy))

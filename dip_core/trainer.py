@@ -28,7 +28,7 @@ from tqdm import tqdm
 from dip_core import metric_keys
 from dip_core.autoencoder import load_encoder
 from dip_core.config import TrainConfig, save_config
-from dip_core.demos import open_run_demos
+from dip_core.demos import demo_score, open_run_demos
 from dip_core.devices import resolve as resolve_device
 from dip_core.evaluate import EvalResult, evaluate
 from dip_core.mixing import (
@@ -106,6 +106,8 @@ class Trainer:
         self._episode_rewards: dict[str, np.ndarray] = {}
         """Per-step task rewards of demo and agent episodes by name. EVALUATION ONLY: read by
         a myopic simulated teacher, never by the learner."""
+        self.demo_score: dict[str, float | int] | None = None
+        """The demos' own score (:func:`dip_core.demos.demo_score`), for the summary."""
         self.demos, self.demo_frames = self._load_demos() if cfg.uses_demos else (None, [])
         # Room for every step plus one tail slot per episode end: nothing is overwritten.
         capacity = int(cfg.total_steps * 1.25) + 100 * cfg.num_envs
@@ -141,6 +143,7 @@ class Trainer:
     # ------------------------------------------------------------------ set-up
     def _load_demos(self) -> tuple[DemoBuffer, list[np.ndarray]]:
         ds = open_run_demos(self.cfg.demos, self.cfg.env)
+        self.demo_score = demo_score(ds.manifest, self.task)
         embs, acts, frames, term = [], [], [], []
         for episode in ds:
             embs.append(self.encoder.encode_episode(episode.frames, episode.actions))
@@ -542,6 +545,7 @@ class Trainer:
             evals=evals,
             worlds=worlds_record(cfg.env),
             seconds=seconds,
+            demos=self.demo_score,
         )
         summary = result.summary() | {
             "method": cfg.method,

@@ -215,3 +215,77 @@ def test_cli_record_and_show(tmp_path: Path) -> None:
         text=True,
     )
     assert bad.returncode == 2 and "no dataset manifest" in bad.stderr
+
+
+def _record_cli(capsys, *argv: str) -> tuple[int, str, str]:
+    from dip_core.cli import main
+
+    rc = main(["demos", "record", "--worlds", "fixed", *argv])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_an_expert_that_fails_is_refused_unless_kept_with_a_warning(tmp_path, capsys) -> None:
+    # Random play (noise 1) in 15 steps never chops 4 logs: the recording stops once half of
+    # the 6 planned demos can no longer succeed, and keeps nothing.
+    out = tmp_path / "failing"
+    failing = ("--noise", "1", "--max-steps", "15", "--episodes", "6", "--out", str(out))
+    rc, _, err = _record_cli(capsys, *failing)
+    assert rc == 2 and err.count("error:") == 1, err
+    err = err[err.index("error:") :]  # after the progress bar
+    assert "in 0 of 4 episodes (0%) (stopped there, out of 6 planned)" in err, err
+    assert "at least 50% must" in err and "--keep-failing" in err, err
+    assert not out.exists()
+    rc, printed, err = _record_cli(capsys, *failing, "--keep-failing")
+    assert rc == 0 and "in 0 of 6 episodes (0%)" in printed, printed
+    assert f"\nwarning: {out}: fewer than 50% of the demos reach the goal" in err, err
+    assert len(load_dataset(out)) == 6
+    rc, printed, err = _record_cli(capsys, "--episodes", "2", "--out", str(tmp_path / "good"))
+    assert rc == 0 and "the demos reach the goal (logs >= 4) in 2 of 2 episodes (100%)" in printed
+    assert "warning" not in err
+
+
+def _three_demos(root: Path, cfg) -> None:
+    """Three noise-frame demos with 0, 2 and 4 logs (4: the goal)."""
+    from dip_core.demos import DemoWriter, Episode
+
+    writer = DemoWriter(
+        root, kind="task", env_id=cfg.env.id, env_config={}, obs_shape=cfg.env.obs_shape,
+        action_names=cfg.env.task().action_names,
+    )  # fmt: skip
+    for logs in (0, 2, 4):
+        rewards = np.zeros(5, np.float32)
+        rewards[:logs] = 1
+        writer.append(
+            Episode(
+                frames=np.zeros((6, *cfg.env.obs_shape), np.uint8),
+                actions=np.zeros(5, np.int64),
+                task_reward=rewards,
+                terminated=logs == 4,
+                truncated=logs != 4,
+            )
+        )
+
+
+def test_the_summary_shows_the_demos_own_score(tmp_path) -> None:
+    from dip_core.cli.train import format_summary
+    from dip_core.config import TrainConfig
+    from dip_core.demos import demo_score
+    from dip_core.recording import success_line
+    from dip_core.results import TrainResult
+
+    cfg = TrainConfig(eval_episodes=0)
+    _three_demos(tmp_path / "demos", cfg)
+    score = demo_score(load_manifest(tmp_path / "demos"), cfg.env.task())
+    assert score == {"episodes": 3, "mean_logs": 2.0, "max_logs": 4.0, "success": 1 / 3}
+    assert success_line(score, cfg.env.task()).endswith("in 1 of 3 episodes (33%)")
+    result = TrainResult(
+        run_dir=Path("runs/x"), task=cfg.env.task(), episodes=1, mean_return=0.0,
+        max_return=0.0, evals={}, worlds={}, seconds=1.0, demos=score,
+    )  # fmt: skip
+    summary = result.summary()
+    assert summary["demos"] == score
+    text = format_summary(summary, cfg)
+    assert "  demos             : 3 episodes, mean 2.00 logs, 33% reach 4" in text, text
+    without = format_summary(summary | {"demos": None}, cfg)  # SAC: no demos
+    assert "demos   " not in without

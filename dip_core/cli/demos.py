@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -10,11 +11,18 @@ from PIL import Image
 
 from dip_core import paths
 from dip_core.cli import minari as minari_cli
-from dip_core.demos import DemoDataset, load_dataset
+from dip_core.demos import DemoDataset, demo_score, load_dataset
 from dip_core.envs import add_env_arguments, env_config, parse_env_kwargs
 from dip_core.envs.treechop.crafter_import import import_crafter
 from dip_core.envs.treechop.env import TreeChopConfig
-from dip_core.recording import DEMO_EPISODES, DIVERSE_WORLDS, record_demos, record_diverse
+from dip_core.recording import (
+    DEMO_EPISODES,
+    DIVERSE_WORLDS,
+    MIN_DEMO_SUCCESS,
+    record_demos,
+    record_diverse,
+    success_line,
+)
 from dip_core.registration import TREECHOP_ID
 
 DEFAULT_DEMOS = Path(paths.TREECHOP_DEMOS)
@@ -47,6 +55,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     rec.add_argument("--size", type=int, choices=(64, 128), default=64, help="TreeChop")
     rec.add_argument("--seed", type=int, default=0)
     rec.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    rec.add_argument(
+        "--keep-failing",
+        action="store_true",
+        help=f"keep the demos even if fewer than {MIN_DEMO_SUCCESS:.0%} reach the goal (a"
+        " warning says so; without it such a recording is refused)",
+    )
     rec.set_defaults(func=_record)
 
     div = sub.add_parser(
@@ -118,8 +132,19 @@ def _record(args: argparse.Namespace) -> int:
         noise=args.noise,
         seed=args.seed,
         overwrite=args.overwrite,
+        min_success=0.0 if args.keep_failing else MIN_DEMO_SUCCESS,
     )
-    print(summary_table(load_dataset(args.out)))
+    ds = load_dataset(args.out)
+    print(summary_table(ds))
+    task = cfg.task()
+    score = demo_score(ds.manifest, task)
+    print(success_line(score, task))
+    if score["success"] < MIN_DEMO_SUCCESS:
+        print(
+            f"warning: {args.out}: fewer than {MIN_DEMO_SUCCESS:.0%} of the demos reach the goal;"
+            " kept as --keep-failing asks, but a learner trained on them learns to fail",
+            file=sys.stderr,
+        )
     return 0
 
 

@@ -257,7 +257,14 @@ def check_demos(cfg: TrainConfig) -> None:
     another env, other settings or held-out worlds fail in a second, not after minutes of
     preparation. A missing dataset is fine (it is recorded), and so is a recording that
     stopped early (it is finished first, and checked as it is)."""
-    from dip_core.demos import MANIFEST_NAME, DatasetError, load_manifest, open_run_demos
+    from dip_core.demos import (
+        MANIFEST_NAME,
+        DatasetError,
+        demo_score,
+        load_manifest,
+        open_run_demos,
+    )
+    from dip_core.recording import MIN_DEMO_SUCCESS, success_line
 
     if not cfg.uses_demos:
         return
@@ -266,8 +273,17 @@ def check_demos(cfg: TrainConfig) -> None:
         raise DatasetError(f"{root}: is a file, not a dataset folder; set field 'demos'")
     if not (root / MANIFEST_NAME).is_file() or load_manifest(root).unfinished:
         return
-    for _ in open_run_demos(root, cfg.env):  # each episode read: checksums, arrays, shapes
+    ds = open_run_demos(root, cfg.env)
+    for _ in ds:  # each episode read: checksums, arrays, shapes
         pass
+    task = cfg.env.task()
+    score = demo_score(ds.manifest, task)
+    if score["success"] < MIN_DEMO_SUCCESS:
+        print(
+            f"warning: {root}: {success_line(score, task)}; a learner trained on demos that"
+            " fail learns to fail",
+            file=sys.stderr,
+        )
 
 
 _FIXED_ON_RESUME = {
@@ -393,6 +409,15 @@ def _played(s: dict, held: Sequence[int]) -> str:
     return f"{len(held)} worlds" if played >= len(held) else f"{played} of {len(held)} worlds"
 
 
+def _demos_row(d: dict, task) -> str:
+    """The demos' own score, as the evaluation rows show the agent's."""
+    m = task.metric
+    return (
+        f"{d['episodes']} episodes, mean {d[f'mean_{m}']:.2f} {m}, {100 * d['success']:.0f}%"
+        f" reach {_threshold(task)} (what the learner imitates)"
+    )
+
+
 def format_summary(s: dict, cfg: TrainConfig) -> str:
     from dip_core.runs import RunDir
 
@@ -421,6 +446,7 @@ def format_summary(s: dict, cfg: TrainConfig) -> str:
         f"                      ({_played(s, held)} never trained on, seeds {held[0]}-"
         f"{held[-1]}; sampled is the policy's way of acting)",
         f"  training worlds   : {row('train')}",
+        *([f"  demos             : {_demos_row(s['demos'], task)}"] if s.get("demos") else []),
         f"  outputs           : {run}/ (config.json, metrics.jsonl, summary.json, checkpoints/, encoder/"
         + (
             (", store.url" if isinstance(store, str) else ", store.sqlite")
