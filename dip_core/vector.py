@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import multiprocessing as mp
+import os
 import signal
 import traceback
 from multiprocessing.connection import Connection
@@ -31,6 +32,7 @@ import gymnasium as gym
 import numpy as np
 
 from dip_core.envs import EnvConfig
+from dip_core.lifeline import die_with_parent, parent_death_signal_ok
 
 VectorMode = Literal["sync", "async", "ray"]
 
@@ -102,11 +104,22 @@ class _Envs:
         self.venv.close()
 
 
-def _worker(conn: Connection, cfg: EnvConfig, n: int, shm_name: str, shape: tuple) -> None:
+def _worker(
+    conn: Connection,
+    cfg: EnvConfig,
+    n: int,
+    shm_name: str,
+    shape: tuple,
+    parent: tuple[int, bool] | None = None,
+) -> None:
     """Serve ``reset`` / ``step`` / ``close`` for a chunk of ``n`` envs; frames go to ``shm``.
 
     Ctrl-C in a terminal reaches every process of the group: the worker leaves it to the
-    trainer, which finishes its step and checkpoints before it closes the workers."""
+    trainer, which finishes its step and checkpoints before it closes the workers. ``parent``:
+    the trainer's pid and whether to ask for the parent-death signal; the worker ends with it
+    (:func:`dip_core.lifeline.die_with_parent`), even killed while this waits on a step."""
+    if parent is not None:
+        die_with_parent(*parent)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     shm = SharedMemory(name=shm_name)
     frames = np.ndarray(shape, np.uint8, buffer=shm.buf)
@@ -149,8 +162,11 @@ class _WorkerPool:
                 self.shms.append(shm)
                 self.frames.append(np.ndarray(shape, np.uint8, buffer=shm.buf))
                 parent, child = ctx.Pipe()
+                lifeline = (os.getpid(), parent_death_signal_ok())
                 proc = ctx.Process(
-                    target=_worker, args=(child, cfg, chunk.size, shm.name, shape), daemon=True
+                    target=_worker,
+                    args=(child, cfg, chunk.size, shm.name, shape, lifeline),
+                    daemon=True,
                 )
                 proc.start()
                 child.close()

@@ -31,6 +31,8 @@ import numpy as np
 from crafter import constants, engine, objects, worldgen
 from tqdm import tqdm
 
+from dip_core.lifeline import die_with_parent, parent_death_signal_ok
+
 logger = logging.getLogger(__name__)
 AREA = (64, 64)
 CHUNK = (12, 12)
@@ -134,7 +136,12 @@ class WorldBank:
         jobs = [(s, self.peaceful) for s in missing]
         if workers > 1:
             try:
-                with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+                with ProcessPoolExecutor(
+                    workers,
+                    mp_context=get_context("spawn"),
+                    initializer=die_with_parent,  # a killed run leaves no worker behind
+                    initargs=(os.getpid(), parent_death_signal_ok()),
+                ) as pool:
                     self._store_all(pool.map(_generate_encoded, jobs, chunksize=8), bar)
             except BrokenProcessPool:
                 # e.g. a __main__ read from stdin cannot be re-imported by a spawned worker
