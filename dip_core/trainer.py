@@ -28,7 +28,7 @@ from tqdm import tqdm
 from dip_core import metric_keys
 from dip_core.autoencoder import load_encoder
 from dip_core.config import TrainConfig, save_config
-from dip_core.demos import DatasetError, check_demo_worlds, load_dataset, load_manifest
+from dip_core.demos import demo_score, open_run_demos
 from dip_core.devices import resolve as resolve_device
 from dip_core.evaluate import EvalResult, evaluate
 from dip_core.mixing import (
@@ -106,6 +106,8 @@ class Trainer:
         self._episode_rewards: dict[str, np.ndarray] = {}
         """Per-step task rewards of demo and agent episodes by name. EVALUATION ONLY: read by
         a myopic simulated teacher, never by the learner."""
+        self.demo_score: dict[str, float | int] | None = None
+        """The demos' own score (:func:`dip_core.demos.demo_score`), for the summary."""
         self.demos, self.demo_frames = self._load_demos() if cfg.uses_demos else (None, [])
         # Room for every step plus one tail slot per episode end: nothing is overwritten.
         capacity = int(cfg.total_steps * 1.25) + 100 * cfg.num_envs
@@ -140,23 +142,8 @@ class Trainer:
 
     # ------------------------------------------------------------------ set-up
     def _load_demos(self) -> tuple[DemoBuffer, list[np.ndarray]]:
-        env = self.cfg.env
-        manifest = load_manifest(self.cfg.demos)
-        # Demos recorded here must come from the task this run trains on (env, worlds, goal);
-        # demos from elsewhere (e.g. a Minari import) must at least name the same env.
-        recorded = manifest.source_kinds() <= {"expert", "noisy-expert", "random"}
-        if manifest.env_id != self.task.env_id:
-            raise DatasetError(
-                f"{Path(self.cfg.demos) / 'manifest.json'}: field 'env_id' is"
-                f" {manifest.env_id!r}, this run trains on {self.task.env_id!r}; record demos"
-                " of this env (dip-rl demos record --env ...) or set field 'demos'"
-            )
-        ds = load_dataset(
-            self.cfg.demos, kind="task", obs_shape=env.obs_shape,
-            env_config=env.demo_identity() if recorded else None,
-        )  # fmt: skip
-        if recorded:
-            check_demo_worlds(ds, env.train_seeds, env.heldout_seeds)
+        ds = open_run_demos(self.cfg.demos, self.cfg.env)
+        self.demo_score = demo_score(ds.manifest, self.task)
         embs, acts, frames, term = [], [], [], []
         for episode in ds:
             embs.append(self.encoder.encode_episode(episode.frames, episode.actions))
@@ -194,24 +181,36 @@ class Trainer:
     # ------------------------------------------------------------------ main entry
     def train(self, *, resume: bool = False) -> TrainResult:
         t0 = time.time()
-        self.run.root.mkdir(parents=True, exist_ok=True)
-        if not resume:
-            if self.run.metrics.exists():
-                raise FileExistsError(
-                    f"{self.run.root}: a run already exists here; pass --resume to continue it"
-                    " or choose another --run-dir"
-                )
-            save_config(self.cfg, self.run.root)
-            self.run.keep_encoder(self.cfg.encoder)
-        elif self.run.summary.exists():
+        if not resume and self.run.metrics.exists():
+            raise FileExistsError(
+                f"{self.run.root}: a run already exists here; pass --resume to continue it"
+                " or choose another --run-dir"
+            )
+        if resume and self.run.summary.exists():
             raise FileExistsError(
                 f"{self.run.root}: this run is finished (summary.json is written); nothing to "
                 "resume. Read its summary.json, or start a new run with another --run-dir"
             )
+        made = not self.run.root.exists()
+        self.run.root.mkdir(parents=True, exist_ok=True)
         if self.cfg.algo.learns_reward:
-            self._open_store()
-        if resume:
-            self._load_checkpoint()
+            # First: a store this run may not open or write leaves no run folder behind.
+            try:
+                self._open_store()
+            except BaseException:
+                if made and not any(self.run.root.iterdir()):
+                    self.run.root.rmdir()
+                raise
+        try:
+            if not resume:
+                save_config(self.cfg, self.run.root)
+                self.run.keep_encoder(self.cfg.encoder)
+            else:
+                self._load_checkpoint()
+        except BaseException:
+            if self.cfg.algo.learns_reward:
+                self.store.close()
+            raise
         self.metrics = MetricsLog(self.run.metrics)
         try:
             if not self.cfg.algo.env_loop:
@@ -546,6 +545,7 @@ class Trainer:
             evals=evals,
             worlds=worlds_record(cfg.env),
             seconds=seconds,
+            demos=self.demo_score,
         )
         summary = result.summary() | {
             "method": cfg.method,

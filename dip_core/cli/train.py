@@ -131,7 +131,8 @@ def build_config(args: argparse.Namespace) -> TrainConfig:
     if args.device is not None:
         data["device"] = args.device
     if args.env is not None or args.env_kwargs is not None:
-        env_id = args.env or data.get("env", {}).get("id", TREECHOP_ID)
+        env = data.get("env")
+        env_id = args.env or (env.get("id", TREECHOP_ID) if isinstance(env, dict) else TREECHOP_ID)
         data["env"] = env_data(env_id, parse_env_kwargs(args.env_kwargs))
     if args.teacher is not None:
         from dip_core.teacher import make_teacher
@@ -144,9 +145,60 @@ def build_config(args: argparse.Namespace) -> TrainConfig:
         raise ValueError(describe(exc, "invalid run config", TrainConfig)) from exc
 
 
+CONFIG_FILE_HINT = "expected a JSON object of TrainConfig fields, e.g. a run's config.json"
+
+
 def load_config_file(path: Path) -> dict:
-    raw = json.loads(path.read_text())
-    return raw.get("config", raw)
+    """The config fields in a ``--config`` file: a JSON object of TrainConfig fields, or a
+    run's ``config.json`` (its ``config`` entry). Anything else is refused in one line that
+    names the file and says what was expected."""
+    where = f"--config {path}"
+    if path.is_dir():
+        inside = path / "config.json"
+        also = f"; that run's config is --config {inside}" if inside.is_file() else ""
+        raise ValueError(f"{where}: is a folder, not a file ({CONFIG_FILE_HINT}){also}")
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{where}: no such file ({CONFIG_FILE_HINT})") from None
+    except OSError as exc:
+        raise ValueError(f"{where}: cannot be read ({exc.strerror or exc})") from exc
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(
+            f"{where}: not UTF-8 text (byte {exc.start}); {CONFIG_FILE_HINT}"
+        ) from None
+    if not text.strip():
+        raise ValueError(f"{where}: the file is empty; {CONFIG_FILE_HINT}")
+    try:
+        raw = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(
+            f"{where}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno});"
+            f" {CONFIG_FILE_HINT} (YAML and other formats are not read)"
+        ) from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"{where}: holds a JSON {_json_kind(raw)}; {CONFIG_FILE_HINT}")
+    if "config" not in raw:
+        return raw
+    if not isinstance(raw["config"], dict):
+        raise ValueError(
+            f"{where}: field 'config' is a JSON {_json_kind(raw['config'])}, expected an object"
+            " (a run's config.json keeps its config fields there)"
+        )
+    return dict(raw["config"])
+
+
+def _json_kind(value: object) -> str:
+    """What a parsed JSON value is, in JSON's words."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "boolean"
+    if isinstance(value, int | float):
+        return "number"
+    return {str: "string", list: "array", dict: "object"}[type(value)]
 
 
 def prepare(cfg: TrainConfig, *, encoder: bool = True, data_seed: int | None = None) -> None:
@@ -204,6 +256,41 @@ def check_store(location: Path | str | None) -> None:
         check_database(str(location))
     elif location is not None and Path(location).exists():
         PreferenceStore.open(location, create=False).close()
+
+
+def check_demos(cfg: TrainConfig) -> None:
+    """Refuse demos the run could not train on before anything slow runs (recording, the
+    encoder's pre-training, generating worlds): a corrupt manifest or episode file, demos of
+    another env, other settings or held-out worlds fail in a second, not after minutes of
+    preparation. A missing dataset is fine (it is recorded), and so is a recording that
+    stopped early (it is finished first, and checked as it is)."""
+    from dip_core.demos import (
+        MANIFEST_NAME,
+        DatasetError,
+        demo_score,
+        load_manifest,
+        open_run_demos,
+    )
+    from dip_core.recording import MIN_DEMO_SUCCESS, success_line
+
+    if not cfg.uses_demos:
+        return
+    root = Path(cfg.demos)
+    if root.exists() and not root.is_dir():
+        raise DatasetError(f"{root}: is a file, not a dataset folder; set field 'demos'")
+    if not (root / MANIFEST_NAME).is_file() or load_manifest(root).unfinished:
+        return
+    ds = open_run_demos(root, cfg.env)
+    for _ in ds:  # each episode read: checksums, arrays, shapes
+        pass
+    task = cfg.env.task()
+    score = demo_score(ds.manifest, task)
+    if score["success"] < MIN_DEMO_SUCCESS:
+        print(
+            f"warning: {root}: {success_line(score, task)}; a learner trained on demos that"
+            " fail learns to fail",
+            file=sys.stderr,
+        )
 
 
 _FIXED_ON_RESUME = {
@@ -282,8 +369,9 @@ def _train(args: argparse.Namespace) -> int:
     run = RunDir(run_dir, store=args.store)
     if cfg.algo.learns_reward:
         check_store(run.store_location())
-        if (short := supply_shortfall(cfg)) is not None:
-            print(f"warning: {short}", file=sys.stderr)
+    check_demos(cfg)
+    if cfg.algo.learns_reward and (short := supply_shortfall(cfg)) is not None:
+        print(f"warning: {short}", file=sys.stderr)
     prepare(cfg, encoder=args.resume is None or run.encoder_of(cfg.encoder) != run.encoder)
     trainer = Trainer(cfg, run_dir, progress=not args.quiet, store=args.store)
     server = None
@@ -328,6 +416,15 @@ def _played(s: dict, held: Sequence[int]) -> str:
     return f"{len(held)} worlds" if played >= len(held) else f"{played} of {len(held)} worlds"
 
 
+def _demos_row(d: dict, task) -> str:
+    """The demos' own score, as the evaluation rows show the agent's."""
+    m = task.metric
+    return (
+        f"{d['episodes']} episodes, mean {d[f'mean_{m}']:.2f} {m}, {100 * d['success']:.0f}%"
+        f" reach {_threshold(task)} (what the learner imitates)"
+    )
+
+
 def format_summary(s: dict, cfg: TrainConfig) -> str:
     from dip_core.runs import RunDir
 
@@ -356,6 +453,7 @@ def format_summary(s: dict, cfg: TrainConfig) -> str:
         f"                      ({_played(s, held)} never trained on, seeds {held[0]}-"
         f"{held[-1]}; sampled is the policy's way of acting)",
         f"  training worlds   : {row('train')}",
+        *([f"  demos             : {_demos_row(s['demos'], task)}"] if s.get("demos") else []),
         f"  outputs           : {run}/ (config.json, metrics.jsonl, summary.json, checkpoints/, encoder/"
         + (
             (", store.url" if isinstance(store, str) else ", store.sqlite")

@@ -128,6 +128,7 @@ def export_store(
     if fmt not in ("jsonl", "parquet"):
         raise StoreError(f"export: fmt must be 'jsonl' or 'parquet', got {fmt!r}")
     out = Path(out_dir)
+    _check_folder_path(out, "export folder")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise StoreError(f"{out}: export folder exists and is not empty; choose a new folder")
     if isinstance(store_path, str):
@@ -162,6 +163,19 @@ def export_store(
     summary = ExportSummary.of(out, stats)
     (out / CARD_FILE).write_text(_dataset_card(summary, fmt, pair_rows))
     return summary
+
+
+def _check_folder_path(path: Path, what: str) -> None:
+    """Refuse ``path`` when a file stands where one of its folders would be (``notes.txt/out``):
+    the folders could not be made."""
+    for above in path.parents:
+        if above.exists():
+            if not above.is_dir():
+                raise StoreError(
+                    f"{path}: {above} is a file, not a folder, so the {what} cannot be made"
+                    " there; choose a path whose parent folders are folders"
+                )
+            return
 
 
 def _segment_rows(segments: Sequence[Segment]) -> dict[int, ExportSegment]:
@@ -289,15 +303,21 @@ def import_export(
     src = Path(export_dir)
     dest = store_pg.parse_location(new_store_path) if isinstance(new_store_path, str) else None
     if isinstance(dest, str):
-        if not store_pg.database_is_empty(dest):
+        tables = store_pg.tables_in_database(dest)
+        if tables:
+            more = f" and {len(tables) - 5} more" if len(tables) > 5 else ""
             raise StoreError(
-                f"{store_pg.display(dest)}: the database already holds tables; import only "
-                "creates new stores: create an empty database (createdb NAME) and import into it"
+                f"{store_pg.display(dest)}: the database already holds tables"
+                f" ({', '.join(tables[:5])}{more}); import only creates new stores: create an"
+                " empty database (createdb NAME) and import into it"
             )
+        store_pg.check_database(dest)  # may this user make a store here? (before any reading)
     else:
         dest = Path(new_store_path)
     if isinstance(dest, Path) and dest.exists():
         raise StoreError(f"{dest}: already exists; import only creates new stores, pick a new path")
+    if isinstance(dest, Path):
+        _check_folder_path(dest, "new store")
     if isinstance(dest, Path) and not dest.parent.is_dir():
         raise StoreError(f"{dest}: folder {dest.parent} does not exist; create it first")
     if not (src / INFO_FILE).is_file():

@@ -36,7 +36,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
-from urllib.parse import urlsplit
+from urllib.parse import quote, unquote, urlsplit
 
 from dip_core.store.records import StoreError
 from dip_core.store.schema import APPLICATION_ID, RETRY_DEADLINE_S
@@ -254,25 +254,97 @@ def parse_location(text: str) -> str | Path:
     """A ``--store`` value: a ``postgresql://`` URL (kept as text) or a SQLite file path."""
     if "://" in text and not is_url(text):
         raise StoreError(
-            f"{text}: --store takes a SQLite file path or a postgresql:// URL "
+            f"{display(text)}: --store takes a SQLite file path or a postgresql:// URL "
             "(postgresql://USER:PASSWORD@HOST:PORT/DATABASE), not a "
             f"{text.split('://', 1)[0]!r} URL"
         )
-    return text if is_url(text) else Path(text)
+    if is_url(text):
+        check_url(text)
+        return text
+    return Path(text)
+
+
+def check_url(url: str) -> None:
+    """Refuse a ``postgresql://`` URL that names no database (the server would pick one named
+    after the user, which is seldom what was meant) or whose password would be cut short."""
+    if database_name(url) == "" and "dbname=" not in url.partition("?")[2]:
+        raise StoreError(
+            f"{display(url)}: the URL names no database; add one after the host, as in"
+            " postgresql://USER:PASSWORD@HOST:PORT/DATABASE (create it first with createdb"
+            " DATABASE)"
+        )
+    reserved = reserved_in_password(url)
+    if reserved is not None:
+        raise StoreError(
+            f"{display(url)}: the password holds {reserved!r}, which ends a URL's password;"
+            f" write it percent-encoded ({reserved!r} is {quote(reserved, safe='')})"
+        )
+
+
+def _password_span(url: str) -> tuple[int, int] | None:
+    """Where the password of ``scheme://user:password@host...`` lies in ``url`` (None: it has
+    none). Read generously, so that a password written with characters a URL reserves (``@``,
+    ``/``, ``?``, ``#``, unencoded) is still all of it: it runs from the first ``:`` after the
+    user to the first ``@`` that a host follows (text up to the next ``/``, ``?``, ``#`` or the
+    end that holds no ``@``), so an ``@`` in the query does not end or extend it."""
+    scheme = url.find("://")
+    if scheme < 0:
+        return None
+    start = scheme + 3
+    colon = url.find(":", start)
+    if colon < 0 or any(c in url[start:colon] for c in "@/?#"):
+        return None  # no colon in the user part: no password (a ':' later is host:port)
+    slash = url.find("/", colon)
+    first_at = url.find("@", colon)
+    if first_at < 0 or (slash >= 0 and url[colon + 1 : slash].isdigit() and first_at > slash):
+        return None  # host:port/..., an '@' only in the path or query
+    at = first_at
+    while at >= 0:
+        host = re.split(r"[/?#]", url[at + 1 :], maxsplit=1)[0]
+        if "@" not in host:
+            return colon + 1, at
+        at = url.find("@", at + 1)
+    return None  # unreachable: the last '@' is always followed by a host
 
 
 def display(url: str) -> str:
-    """The URL without its password, for messages."""
-    parts = urlsplit(url)
-    if parts.password is None:
+    """The URL with its password written ``***``: how every message shows a store URL (any
+    scheme: a ``mysql://`` URL given by mistake is masked too)."""
+    span = _password_span(url)
+    if span is None or span[0] == span[1]:
         return url
-    netloc = parts.netloc.replace(f":{parts.password}@", ":***@", 1)
-    return parts._replace(netloc=netloc).geturl()
+    return f"{url[: span[0]]}***{url[span[1] :]}"
+
+
+def scrub(text: str, url: str) -> str:
+    """``text`` (e.g. a driver's error message about ``url``) with ``url`` shown by
+    :func:`display` and its password, as written or percent-decoded, replaced by ``***``."""
+    text = text.replace(url, display(url))
+    span = _password_span(url)
+    if span is None or span[0] == span[1]:
+        return text
+    password = url[span[0] : span[1]]
+    for secret in sorted({password, unquote(password, errors="replace")}, key=len, reverse=True):
+        if secret:
+            text = text.replace(secret, "***")
+    return text
+
+
+def reserved_in_password(url: str) -> str | None:
+    """A character of the password that the server's URL parser would cut it at (``@`` or
+    ``/`` unencoded), or None: libpq would then take part of the password for the host or
+    port, and could echo that part in its error."""
+    span = _password_span(url)
+    password = url[span[0] : span[1]] if span is not None else ""
+    return next((c for c in "@/" if c in password), None)
 
 
 def database_name(url: str) -> str:
-    """The database a URL names."""
-    return urlsplit(url).path.lstrip("/") or "(default)"
+    """The database a URL names ("" if none: the path after the host is empty)."""
+    span = _password_span(url)
+    if span is not None:  # read the rest without the password, which may hold '/' or '?'
+        url = url[: span[0]] + url[span[1] :]
+    return unquote(urlsplit(url).path.lstrip("/"))
 
 
 # ----------------------------------------------------------------------------- dialect
@@ -401,6 +473,15 @@ class PgConnection:
                 if not self._raw.closed:
                     self._raw.execute("ROLLBACK")
                 raise
+        except self._errors.InsufficientPrivilege as exc:
+            user = self._raw.info.user if not self._raw.closed else "this user"
+            raise StoreError(
+                f"{self._where}: user {user} lacks a privilege the store needs"
+                f" ({_first_line(exc)}); "
+                + _grant_hint(
+                    user, f"GRANT {', '.join(WRITE_PRIVILEGES)} ON ALL TABLES IN SCHEMA public"
+                )
+            ) from None
         except self._errors.LockNotAvailable as exc:
             raise StoreError(
                 f"{self._where}: the store stayed locked for {RETRY_DEADLINE_S:.0f} s; another "
@@ -445,12 +526,86 @@ def _first_line(exc: BaseException) -> str:
     return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
 
 
+_RELATIONS = (
+    "SELECT n.nspname, c.relname, pg_get_userbyid(c.relowner) FROM pg_catalog.pg_class AS c"
+    " JOIN pg_catalog.pg_namespace AS n ON n.oid = c.relnamespace"
+    " WHERE c.relkind IN ('r', 'p', 'v', 'm', 'f') AND {where} ORDER BY n.nspname, c.relname"
+)
+"""Tables and views from the catalogue, whoever owns them: ``information_schema`` lists only
+those the current user holds a privilege on, so another role's table would look like none."""
+_USER_SCHEMAS = (
+    "n.nspname NOT IN ('pg_catalog', 'information_schema') AND n.nspname NOT LIKE 'pg\\_%'"
+)
+
+
 def _tables(raw: Any) -> list[str]:
-    rows = raw.execute(
-        "SELECT table_name FROM information_schema.tables WHERE table_schema = current_schema()"
-        " ORDER BY table_name"
-    ).fetchall()
-    return [r[0] for r in rows]
+    """Tables and views of the current schema (any owner's), by name."""
+    rows = raw.execute(_RELATIONS.format(where="n.nspname = current_schema()")).fetchall()
+    return [r[1] for r in rows]
+
+
+WRITE_PRIVILEGES = ("SELECT", "INSERT", "UPDATE", "DELETE")
+"""What a store's writers (training, import, the labeler) do to its tables."""
+
+
+def _grant_hint(user: str, grant: str) -> str:
+    return (
+        f"as the database's owner or a superuser run, in psql: {grant} TO {user}; or use a"
+        f" database {user} owns (createdb --owner {user} NAME)"
+    )
+
+
+def _who(raw: Any) -> tuple[str, str, str]:
+    """The current user, schema (None: no schema of the search_path exists) and database."""
+    return raw.execute("SELECT current_user, current_schema(), current_database()").fetchone()
+
+
+def _may(raw: Any, table: str, privilege: str) -> bool:
+    return bool(
+        raw.execute(
+            "SELECT has_table_privilege(quote_ident(current_schema()) || '.' || quote_ident(%s),"
+            " %s)",
+            (table, privilege),
+        ).fetchone()[0]
+    )
+
+
+def _check_privileges(raw: Any, where: str, version: int, *, write: bool) -> None:
+    """Refuse, before anything is written, a store this user could not make or write: a new
+    store (``version`` 0) needs CREATE on the schema (PostgreSQL 15 and later give it only to
+    the database's owner), an existing one SELECT, INSERT, UPDATE and DELETE on its tables.
+    ``write``: the caller will write (else nothing is checked beyond what reading needs)."""
+    if not write:
+        return
+    user, schema, database = _who(raw)
+    if schema is None:
+        raise StoreError(
+            f"{where}: user {user} has no schema to keep the store's tables in (no schema of"
+            " its search_path exists); create one, or set search_path to one it may use"
+        )
+    if version == 0:
+        (may_create,) = raw.execute(
+            "SELECT has_schema_privilege(current_schema(), 'CREATE')"
+        ).fetchone()
+        if not may_create:
+            raise StoreError(
+                f"{where}: user {user} may not create tables in schema {schema} of database"
+                f" {database}, so no preference store can be made there (PostgreSQL 15 and"
+                " later let only the database's owner); "
+                + _grant_hint(user, f"GRANT CREATE ON SCHEMA {schema}")
+            )
+        return
+    have = set(_tables(raw))
+    for table in (t for t in STORE_TABLES if t in have):
+        missing = [p for p in WRITE_PRIVILEGES if not _may(raw, table, p)]
+        if missing:
+            raise StoreError(
+                f"{where}: user {user} may not {', '.join(missing)} table {schema}.{table} of"
+                " the preference store; "
+                + _grant_hint(
+                    user, f"GRANT {', '.join(WRITE_PRIVILEGES)} ON ALL TABLES IN SCHEMA {schema}"
+                )
+            )
 
 
 def _inspect(raw: Any, where: str) -> int:
@@ -460,6 +615,15 @@ def _inspect(raw: Any, where: str) -> int:
         return 0
     marks: dict[str, str] = {}
     if "meta" in tables:
+        if not _may(raw, "meta", "SELECT"):
+            user, schema, _ = _who(raw)
+            raise StoreError(
+                f"{where}: user {user} may not read table {schema}.meta, so whether this"
+                " database holds a preference store cannot be told; "
+                + _grant_hint(
+                    user, f"GRANT {', '.join(WRITE_PRIVILEGES)} ON ALL TABLES IN SCHEMA {schema}"
+                )
+            )
         rows = raw.execute(
             "SELECT key, value FROM meta WHERE key IN ('application_id', 'schema_version')"
         ).fetchall()
@@ -482,24 +646,25 @@ def connect(url: str) -> Any:
     """A psycopg connection (autocommit: the store issues its own BEGIN/COMMIT)."""
     psycopg = _psycopg()
     where = display(url)
+    check_url(url)
     try:
         raw = psycopg.connect(url, autocommit=True, connect_timeout=10)
     except psycopg.ProgrammingError as exc:
         raise StoreError(
-            f"{where}: not a valid PostgreSQL URL ({_first_line(exc)}); write it as "
+            f"{where}: not a valid PostgreSQL URL ({scrub(_first_line(exc), url)}); write it as "
             "postgresql://USER:PASSWORD@HOST:PORT/DATABASE"
-        ) from exc
+        ) from None
     except psycopg.OperationalError as exc:
-        text = _first_line(exc)
+        text = scrub(_first_line(exc), url)
         if "does not exist" in text and "database" in text:
             raise StoreError(
                 f"{where}: database {database_name(url)!r} does not exist; create it first "
                 f"(createdb {database_name(url)}, or CREATE DATABASE in psql)"
-            ) from exc
+            ) from None
         raise StoreError(
             f"{where}: cannot connect to the PostgreSQL server ({text}); check the host, port, "
             "user and password in the URL, and that the server runs"
-        ) from exc
+        ) from None
     raw.execute(f"SET lock_timeout = '{int(RETRY_DEADLINE_S)}s'")
     return raw
 
@@ -515,6 +680,7 @@ def open_database(url: str, *, create: bool = True) -> PgConnection:
     conn = PgConnection(raw, where)
     try:
         version = _inspect(raw, where)
+        _check_privileges(raw, where, version, write=create)
         if version == 0 and not create:
             raise StoreError(
                 f"{where}: no preference store in this database; a training run creates one "
@@ -530,11 +696,12 @@ def open_database(url: str, *, create: bool = True) -> PgConnection:
 
 def check_database(url: str) -> None:
     """Raise :class:`StoreError` now if :func:`open_database` would refuse ``url`` (bad URL,
-    server unreachable, no such database, other tables, a newer schema). Writes nothing: an
-    empty database stays empty."""
+    server unreachable, no such database, other tables, a newer schema, a user who may not
+    make or write the store). Writes nothing: an empty database stays empty."""
     raw = connect(url)
     try:
-        _inspect(raw, display(url))
+        where = display(url)
+        _check_privileges(raw, where, _inspect(raw, where), write=True)
     finally:
         raw.close()
 
@@ -565,10 +732,17 @@ def drop_store(url: str) -> None:
         raw.close()
 
 
-def database_is_empty(url: str) -> bool:
-    """Whether the database holds no tables (where ``dip-rl import`` may create a store)."""
+def tables_in_database(url: str) -> list[str]:
+    """Every table and view of the database's own schemas, whoever owns it, as
+    ``schema.name owned by role``: none where ``dip-rl import`` may create a store."""
     raw = connect(url)
     try:
-        return not _tables(raw)
+        rows = raw.execute(_RELATIONS.format(where=_USER_SCHEMAS)).fetchall()
+        return [f"{schema}.{name} owned by {owner}" for schema, name, owner in rows]
     finally:
         raw.close()
+
+
+def database_is_empty(url: str) -> bool:
+    """Whether the database holds no tables (where ``dip-rl import`` may create a store)."""
+    return not tables_in_database(url)
