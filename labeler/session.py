@@ -21,7 +21,6 @@ import html
 import logging
 import threading
 import time
-import uuid
 from collections.abc import Callable
 
 import numpy as np
@@ -30,7 +29,7 @@ import viser
 from dip_core.store import Query, StoreError
 from labeler.clips import PairFrames
 from labeler.context import SessionContext
-from labeler.names import check_name
+from labeler.names import check_name, generated_id
 from labeler.page_script import (
     ANSWERS,
     INVITE_BUTTON,
@@ -104,7 +103,7 @@ class LabelSession:
     def __init__(self, ctx: SessionContext, client: viser.ClientHandle) -> None:
         self.ctx = ctx
         self.client = client
-        self.labeler_id = f"unnamed-{uuid.uuid4().hex[:12]}"
+        self.labeler_id = generated_id()
         """Until the person gives a name: a one-off id that never labels (no pair is shown)."""
         self.identified = False
         """Whether the person gave a name; nobody answers before that."""
@@ -479,7 +478,8 @@ class LabelSession:
                 name = check_name(self.gui_name.value.strip())
             except ValueError as exc:
                 self.client.add_notification("Name not changed", str(exc), color="red")
-                self.gui_name.value = self.labeler_id
+                # the name in use, or nothing: a tab's generated id is never offered as a name
+                self.gui_name.value = self.labeler_id if self.identified else ""
                 return
             if name == self.labeler_id and self.identified:
                 return
@@ -538,7 +538,7 @@ class LabelSession:
             self.ctx.store.release(self.labeler_id)
         self.client.local_storage.remove_item(INVITE_STORAGE_KEY)
         self.identified, self._invite = False, None
-        self.labeler_id = f"unnamed-{uuid.uuid4().hex[:12]}"
+        self.labeler_id = generated_id()
         self._show(None)
 
     # ------------------------------------------------------------------ status and lifetime
@@ -548,7 +548,10 @@ class LabelSession:
         training = self.ctx.metrics.poll() if self.ctx.metrics is not None else None
         person = self.ctx.person_counts(self.labeler_id)
         stats = self.ctx.stats()
-        text = status_markdown(self.labeler_id, person, stats, training)
+        # a tab's generated id is never shown: it is nobody's name
+        text = status_markdown(
+            self.labeler_id if self.identified else None, person, stats, training
+        )
         research = researcher_markdown(stats, training)
         phase_note = "" if training is None else PHASE_HEADLINES.get(training.phase, "")
         with self._lock:

@@ -38,21 +38,27 @@ def _rate(value: float | None, n: int | None, what: str) -> str:
 
 
 def status_markdown(
-    labeler_id: str,
+    labeler_id: str | None,
     person: PersonCounts,
     stats: StoreStats,
     training: TrainingStatus | None,
     now: float | None = None,
 ) -> str:
-    """The status panel's text (markdown): every rate with the count it rests on."""
+    """The status panel's text (markdown): every rate with the count it rests on.
+    ``labeler_id`` is ``None`` until the person says who they are."""
     now = time.time() if now is None else now
     pace = "" if person.seconds_per_label is None else f", {person.seconds_per_label:.1f} s each"
     skips = f" ({person.skips} skipped)" if person.skips else ""
     lines = []
     if training is not None and training.phase in _PHASE_NOTES:
         lines.append(_PHASE_NOTES[training.phase])
+    mine = (
+        "**Your answers:** none yet (say who is labelling to start)"
+        if labeler_id is None
+        else f"**Your answers ({labeler_id}):** {person.labels}{skips}{pace}"
+    )
     lines += [
-        f"**Your answers ({labeler_id}):** {person.labels}{skips}{pace}",
+        mine,
         f"**All people's answers:** {person.team_labels} by {person.people} "
         f"{'person' if person.people == 1 else 'people'} &nbsp; **pairs waiting for an answer:** "
         f"{stats.unlabelled_pairs}",

@@ -278,6 +278,29 @@ def test_nobody_answers_before_giving_a_valid_name(browser, mixed) -> None:
     assert [row[4] for row in _human_labels(mixed.store_path)] == ["fay"]
 
 
+def test_no_generated_id_is_shown_or_becomes_a_name(browser, mixed) -> None:
+    """An unnamed tab's one-off ``unnamed-…`` id never appears on the page, is never put into
+    the name field after a refused name, and is refused when typed or pressed as a name."""
+    page = _open(browser, mixed.url, name=None)
+    page.get_by_text("Your answers: none yet").wait_for(timeout=READY_TIMEOUT_MS)
+    tab_id = _session(mixed).labeler_id
+    assert tab_id.startswith("unnamed-") and tab_id not in page.locator("body").inner_text()
+    _set_name(page, "not a name!")  # refused: the field is emptied, not refilled with an id
+    page.get_by_text("Name not changed").first.wait_for(timeout=READY_TIMEOUT_MS)
+    _wait_for(lambda: _name_field(page).input_value() == "")
+    _button(page, "Use this name").click()  # "Use this name" on what the page left there
+    generated = "unnamed-0123456789ab"  # and one typed in the generated ids' form
+    _set_name(page, generated)
+    _wait_for(lambda: _name_field(page).input_value() == "")
+    assert page.get_by_text("Who is labelling?").count() == 1
+    assert _button(page, "Undo last answer").count() == 0 and _leases(mixed.store_path) == {}
+    assert tab_id not in page.locator("body").inner_text()
+    _set_name(page, "kit")
+    page.get_by_text("Your answers (kit): 0").wait_for(timeout=READY_TIMEOUT_MS)
+    _answer(page, "Equal")
+    assert {row[4] for row in _human_labels(mixed.store_path)} == {"kit"}
+
+
 def test_name_survives_reload_and_a_new_tab(browser, mixed) -> None:
     context = browser.new_context(viewport=VIEWPORT)
     page = _open(browser, mixed.url, context, name="gus")
