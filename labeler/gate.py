@@ -1,7 +1,8 @@
 """Invite-only access to the labeler: a gate in front of the Viser server for remote labellers.
 
 When the labeler serves another address than loopback, Viser binds a free port on 127.0.0.1
-and :class:`InviteGate` listens on the public address. Every request must carry a valid invite
+(answering only requests that carry a secret the gate adds, :mod:`labeler.upstream`) and
+:class:`InviteGate` listens on the public address. Every request must carry a valid invite
 token (``dip_core.store.invites``): the link's ``?invite=TOKEN`` on the first visit, after which
 the gate sets an HTTP-only cookie, or that cookie. Without one the gate answers ``403`` with a
 line of text and nothing else: no page, no script, no websocket, so no clip and no label reaches
@@ -41,6 +42,9 @@ REFUSAL = (
     b" in ?invite=...); ask the researcher for one (dip-rl invite NAME --store STORE).\n"
 )
 _PASSED_HEADERS = ("Content-Type", "Content-Encoding", "Cache-Control", "Last-Modified", "ETag")
+SECRET_HEADER = "X-Dip-Gate"
+"""The request header that carries the gate's secret to the Viser server behind it
+(:mod:`labeler.upstream`)."""
 MAX_MESSAGE = 50 * 2**20
 """Largest websocket message relayed (Viser's own limit)."""
 
@@ -77,6 +81,8 @@ class InviteGate:
         host, port: the public address (``port=0``: a free port, see :attr:`port`).
         upstream_port: the Viser server's port on 127.0.0.1.
         recheck_seconds: how often open websockets are checked against ``check``.
+        upstream_secret: sent to Viser with every forwarded request
+            (:data:`SECRET_HEADER`): the Viser server answers nothing else.
     """
 
     def __init__(
@@ -87,8 +93,10 @@ class InviteGate:
         upstream_port: int,
         *,
         recheck_seconds: float = 5.0,
+        upstream_secret: str | None = None,
     ) -> None:
         self.check = check
+        self._upstream_headers = {} if upstream_secret is None else {SECRET_HEADER: upstream_secret}
         self.host, self.port = host, int(port)
         self.upstream_port = int(upstream_port)
         self.recheck_seconds = float(recheck_seconds)
@@ -169,6 +177,7 @@ class InviteGate:
         conn = http.client.HTTPConnection("127.0.0.1", self.upstream_port, timeout=30)
         try:
             wanted = {k: request.headers[k] for k in ("Accept-Encoding",) if k in request.headers}
+            wanted.update(self._upstream_headers)
             conn.request("GET", urlsplit(request.path).path or "/", headers=wanted)
             got = conn.getresponse()
             body = got.read()
@@ -184,6 +193,7 @@ class InviteGate:
         async with connect(
             f"ws://127.0.0.1:{self.upstream_port}{urlsplit(browser.request.path).path}",
             subprotocols=protocols,
+            additional_headers=self._upstream_headers,
             max_size=MAX_MESSAGE,
             compression=None,
             open_timeout=30,

@@ -26,7 +26,8 @@ The server binds 127.0.0.1 unless another host is asked for, and hides Viser's s
 only feature that would reach the internet). On any other address it is invite-only: Viser
 binds a free loopback port and :class:`~labeler.gate.InviteGate` serves the address, admitting
 only requests with a valid invite token (``dip-rl invite NAME --store ...``); each person is
-who their invite says. ``port=0`` takes a free port (see :attr:`url`); a
+who their invite says. The loopback port answers only requests carrying a secret the gate adds
+(:mod:`labeler.upstream`), so no listening socket serves anything without an invite. ``port=0`` takes a free port (see :attr:`url`); a
 port in use makes Viser try the next ones. One background thread plays every tab's clips
 (10 frames/s at 1x), and every ``poll_seconds`` refreshes status panels, shows new pairs to idle
 tabs and renews leases held by tabs left open. What the status panel reads from the metrics
@@ -37,6 +38,7 @@ position-bias analysis) goes to ``<store>.views.jsonl`` (:mod:`labeler.viewlog`)
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -52,6 +54,7 @@ from labeler.context import SessionContext
 from labeler.gate import InviteGate, is_loopback
 from labeler.metrics import MetricsTail
 from labeler.session import LabelSession, saved_identity
+from labeler.upstream import start_viser
 from labeler.viewlog import ViewLog, views_path
 
 logger = logging.getLogger(__name__)
@@ -141,12 +144,17 @@ class LabelerServer:
             lease_seconds=self.lease_seconds,
             invites=self.invites,
         )
-        if self.invites:  # Viser on loopback only; the gate serves the address asked for
-            server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-            self._gate = InviteGate(store.invitee, self.host, self.port, server.get_port())
+        if self.invites:
+            # Viser on loopback, answering the gate only (a secret of this process's); the
+            # gate serves the address asked for
+            secret = secrets.token_urlsafe(32)
+            server = start_viser("127.0.0.1", 0, secret)
+            self._gate = InviteGate(
+                store.invitee, self.host, self.port, server.get_port(), upstream_secret=secret
+            )
             self._gate.start()
         else:
-            server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
+            server = start_viser(self.host, self.port)
         server.gui.configure_theme(show_share_button=False, control_width="large")
         server.scene.set_up_direction("+z")
         server.on_client_connect(self._on_connect)

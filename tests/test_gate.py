@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import asyncio
 import http.client
+import ipaddress
+import os
 import time
 from urllib.parse import urlsplit
 
@@ -92,6 +94,76 @@ def test_an_invite_link_admits_its_person_and_sets_a_cookie(served) -> None:
             return await asyncio.wait_for(ws.recv(), timeout=30)  # Viser's first messages
 
     assert len(asyncio.run(admitted())) > 0
+
+
+def _listening_tcp() -> set[tuple[str, int]]:
+    """(host, port) of every TCP socket this process listens on (from /proc: the sockets named
+    in its file descriptors, looked up in the kernel's TCP tables)."""
+    mine = set()
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            target = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:  # closed meanwhile
+            continue
+        if target.startswith("socket:["):
+            mine.add(target[8:-1])
+    found = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        with open(table) as f:
+            rows = [line.split() for line in f.readlines()[1:]]
+        for row in rows:
+            local, state, inode = row[1], row[3], row[9]
+            if state != "0A" or inode not in mine:  # 0A: LISTEN
+                continue
+            address, port = local.split(":")
+            raw = bytes.fromhex(address)
+            # the kernel writes each 32-bit word of the address in host (little-endian) order
+            packed = b"".join(raw[i : i + 4][::-1] for i in range(0, len(raw), 4))
+            host = str(ipaddress.ip_address(packed))
+            found.add(("127.0.0.1" if host in ("0.0.0.0", "::") else host, int(port, 16)))
+    return found
+
+
+def test_every_listening_port_refuses_a_visitor_without_an_invite(tmp_path, capfd) -> None:
+    """Not only the gate: the Viser server behind it listens too (on loopback), and answers
+    neither a page nor a websocket without the gate's secret; the terminal never names it."""
+    path = tmp_path / "run.sqlite"
+    with PreferenceStore.open(path) as store:
+        token = store.invite("carol")
+    before = _listening_tcp()
+    server = LabelerServer(path, port=0, invites=True, poll_seconds=0.5)
+    server.start()
+    try:
+        ports = _listening_tcp() - before
+        upstream = server._server.get_port()
+        gate = int(urlsplit(server.url).port)
+        assert {port for _, port in ports} == {gate, upstream}, ports
+        admitted = set()
+        for host, port in sorted(ports):
+            url = f"http://{host}:{port}"
+            for path_asked in ("/", "/index.html", "/?invite=guess-guess-guess-guess"):
+                response, body = _get(url, path_asked)
+                assert response.status == 403 and b"<html" not in body.lower(), (port, path_asked)
+            if _get(url, f"/?invite={token}")[0].status == 200:
+                admitted.add(port)
+
+            async def refused(url=url, port=port) -> None:
+                for cookie in (None, "forged", token):
+                    try:
+                        async with _ws(url, cookie) as ws:
+                            await asyncio.wait_for(ws.recv(), timeout=30)
+                    except websockets.InvalidStatus as exc:
+                        assert exc.response.status_code == 403
+                    else:
+                        assert cookie == token and port == gate, (port, cookie)
+
+            asyncio.run(refused())
+        assert admitted == {gate}, "the invite opens the gate, and nothing else"
+    finally:
+        server.stop()
+    printed = capfd.readouterr()
+    assert f":{upstream}" not in printed.out + printed.err
+    assert f":{gate}" in printed.out
 
 
 def test_revoking_an_invite_closes_its_open_connection(served) -> None:
