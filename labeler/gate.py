@@ -6,9 +6,10 @@ When the labeler serves another address than loopback, Viser binds a free port o
 token (``dip_core.store.invites``): the link's ``?invite=TOKEN`` on the first visit, after which
 the gate sets an HTTP-only cookie, or that cookie. Without one the gate answers ``403`` with a
 line of text and nothing else: no page, no script, no websocket, so no clip and no label reaches
-the visitor. With one, page requests are fetched from Viser and websocket messages relayed both
+the visitor (a token that no invite has, or no longer has, gets a line saying so). With one, page requests are fetched from Viser and websocket messages relayed both
 ways. Open connections are re-checked every ``recheck_seconds``: revoking an invite closes its
-tabs. The token also identifies the person: the page hands it to its session, which asks the
+tabs, and such a tab, finding the gate's ``403`` while it tries to reconnect, reloads into
+that line and stops (:mod:`labeler.page_script`). The token also identifies the person: the page hands it to its session, which asks the
 store whose it is (:mod:`labeler.session`), so the name a label carries is the invite's.
 
 The gate speaks plain HTTP; for use over the internet put it behind a TLS reverse proxy
@@ -41,6 +42,12 @@ REFUSAL = (
     b"This labeler is open by invitation only. Open the personal link you were given (it ends"
     b" in ?invite=...); ask the researcher for one (dip-rl invite NAME --store STORE).\n"
 )
+NOT_VALID = (
+    b"This labeler is open by invitation only, and the invite this browser carries is no longer"
+    b" valid: it was revoked, or replaced by a newer link. Ask the researcher for a new link"
+    b" (dip-rl invite NAME --store STORE); every answer the labeler confirmed is stored.\n"
+)
+"""The refusal of a request that carries a token no invite has (any more)."""
 _PASSED_HEADERS = ("Content-Type", "Content-Encoding", "Cache-Control", "Last-Modified", "ETag")
 SECRET_HEADER = "X-Dip-Gate"
 """The request header that carries the gate's secret to the Viser server behind it
@@ -160,8 +167,8 @@ class InviteGate:
             return Response(
                 http.HTTPStatus.FORBIDDEN,
                 "Forbidden",
-                Headers({"Content-Type": "text/plain; charset=utf-8"}),
-                REFUSAL,
+                Headers({"Content-Type": "text/plain; charset=utf-8", "Cache-Control": "no-store"}),
+                REFUSAL if token is None else NOT_VALID,
             )
         if request.headers.get("Upgrade", "").lower() == "websocket":
             return None  # accepted: _relay takes the connection

@@ -63,6 +63,20 @@ _FROM_LINK = (
 )
 
 
+INVITE_CHECK_PATH = "/dip-invite-check"
+"""What an invite-only page asks the gate for while it cannot reach the server: ``403`` means
+the invite it carries is no longer valid (any other answer, or none, that the server is away)."""
+_REVOKED_CHECK = (
+    # Invite-only, while reconnecting: ask the gate at most every 2 s whether this browser's
+    # invite still admits it. A 403 is the gate refusing the invite (revoked or replaced):
+    # reload, so the tab shows the gate's line saying so and nothing retries any more.
+    "if(!window.__dipAsk){window.__dipAsk=1;"
+    f"fetch({json.dumps(INVITE_CHECK_PATH)},{{cache:'no-store',credentials:'same-origin'}})"
+    ".then(function(r){if(r.status===403){location.reload();}},function(){})"
+    ".then(function(){setTimeout(function(){window.__dipAsk=0;},2000);});}"
+)
+
+
 def page_script_html(invites: bool = False) -> str:
     """A hidden image whose load-error handler runs the page's two scripts.
 
@@ -78,7 +92,10 @@ def page_script_html(invites: bool = False) -> str:
        browser's storage through Viser: :meth:`labeler.session.LabelSession.recall`).
     3. Viser's "software WebGL rendering" notice is closed: the page draws no 3-D scene.
     4. While the server cannot be reached, a banner says so and names the last answer the
-       server confirmed (every confirmed answer is in the store; none waits in the page).
+       server confirmed (every confirmed answer is in the store; none waits in the page). With
+       ``invites``, the page asks the gate whether its invite still admits it
+       (:data:`INVITE_CHECK_PATH`); refused, it reloads into the gate's line saying the invite
+       was revoked or replaced, and nothing retries any more.
     5. Answer buttons under the clips (:func:`labeler.player.answer_row_html`, class
        ``dip-proxy``) press the server's answer buttons of the same label, which are hidden
        while such a proxy is on the page; each proxy is disabled exactly while its server button
@@ -137,7 +154,7 @@ def page_script_html(invites: bool = False) -> str:
         "var t=x.textContent.trim();return x.children.length===0&&"
         "(t==='Connecting...'||t==='Inactive');});"
         "var o=document.getElementById('dip-outage');"
-        "if(!down){if(o)o.remove();return;}if(o)return;"
+        "if(!down){if(o)o.remove();return;}" + (_REVOKED_CHECK if invites else "") + "if(o)return;"
         "var fb=document.querySelector('.dip-feedback'),last=fb?fb.textContent.trim():'';"
         "o=document.createElement('div');o.id='dip-outage';"
         "o.style.cssText='position:fixed;top:0;left:0;right:0;z-index:100000;padding:8px 12px;"

@@ -181,8 +181,11 @@ def test_revoking_an_invite_closes_its_open_connection(served) -> None:
             return time.monotonic() - t0
 
     asyncio.run(run())  # closed (the recv raised), not timed out
-    response, _ = _get(server.url, f"/?invite={token}")
-    assert response.status == 403
+    response, body = _get(server.url, f"/?invite={token}")
+    assert response.status == 403 and b"no longer valid" in body, "the refusal says why"
+    response, body = _get(server.url, "/dip-invite-check", {"Cookie": f"{COOKIE}={token}"})
+    assert response.status == 403 and b"revoked, or replaced" in body
+    assert b"no longer valid" not in _get(server.url, "/")[1], "no token: the plain refusal"
 
 
 def test_loopback_stays_open_and_other_addresses_need_invites() -> None:

@@ -675,9 +675,9 @@ def test_keyboard_shortcuts_answer_undo_and_pause(browser, mixed) -> None:
     assert len(_human_labels(mixed.store_path)) == 3  # left, its undo... and equal
 
 
-def test_an_invite_link_is_the_only_way_in_and_revoking_it_ends_the_session(
-    browser, template, tmp_path
-) -> None:
+@pytest.fixture
+def invited(template, tmp_path) -> Iterator[tuple[LabelerServer, str, Path]]:
+    """An invite-only labeler on the 'mixed' store, carol's invite token, the store's path."""
     path = tmp_path / "prefs.sqlite"
     shutil.copy(template["mixed"], path)
     with PreferenceStore.open(path) as store:
@@ -685,31 +685,46 @@ def test_an_invite_link_is_the_only_way_in_and_revoking_it_ends_the_session(
     server = LabelerServer(path, port=0, seed=0, poll_seconds=0.5, invites=True)
     server.start()
     server._gate.recheck_seconds = 0.5
-    try:
-        context = browser.new_context(viewport=VIEWPORT)
-        stranger = context.new_page()
-        stranger.goto(server.url)  # no invite: a line of text, no page
-        assert "invitation only" in stranger.locator("body").inner_text()
-        assert stranger.locator("button").count() == 0 and stranger.locator("canvas").count() == 0
-        page = context.new_page()
-        page.goto(f"{server.url}/?invite={token}")
-        _button(page, "Undo last answer").wait_for(timeout=READY_TIMEOUT_MS)
-        assert "invite=" not in page.evaluate("location.href"), "token out of the address bar"
-        page.get_by_text("Your answers (carol): 0").wait_for(timeout=READY_TIMEOUT_MS)
-        assert page.get_by_text("Use this name").count() == 0, "no typed names"
-        _answer(page, "Left better")
-        page.reload()  # the cookie lets the page in, the browser's storage names the person
-        page.get_by_text("Your answers (carol): 1").wait_for(timeout=READY_TIMEOUT_MS)
-        assert [row[4] for row in _human_labels(path)] == ["carol"]
-        with PreferenceStore.open(path) as store:
-            assert store.revoke("carol")
-        page.locator("#dip-outage").wait_for(timeout=READY_TIMEOUT_MS)  # the gate closed it
-        page.reload()
-        _wait_for(lambda: "invitation only" in page.locator("body").inner_text())
-        assert [row[4] for row in _human_labels(path)] == ["carol"]
-        context.close()
-    finally:
-        server.stop()
+    yield server, token, path
+    server.stop()
+
+
+def test_an_invite_link_is_the_only_way_in(browser, invited) -> None:
+    server, token, path = invited
+    context = browser.new_context(viewport=VIEWPORT)
+    stranger = context.new_page()
+    stranger.goto(server.url)  # no invite: a line of text, no page
+    assert "invitation only" in stranger.locator("body").inner_text()
+    assert stranger.locator("button").count() == 0 and stranger.locator("canvas").count() == 0
+    page = context.new_page()
+    page.goto(f"{server.url}/?invite={token}")
+    _button(page, "Undo last answer").wait_for(timeout=READY_TIMEOUT_MS)
+    assert "invite=" not in page.evaluate("location.href"), "token out of the address bar"
+    page.get_by_text("Your answers (carol): 0").wait_for(timeout=READY_TIMEOUT_MS)
+    assert page.get_by_text("Use this name").count() == 0, "no typed names"
+    _answer(page, "Left better")
+    page.reload()  # the cookie lets the page in, the browser's storage names the person
+    page.get_by_text("Your answers (carol): 1").wait_for(timeout=READY_TIMEOUT_MS)
+    assert [row[4] for row in _human_labels(path)] == ["carol"]
+
+
+def test_a_revoked_invitee_is_told_so_and_the_tab_stops_retrying(browser, invited) -> None:
+    """Revoking an invite closes its tab's connection; the tab, refused by the gate as it tries
+    to reconnect, says the invite was revoked or replaced, and no script is left to retry."""
+    server, token, path = invited
+    page = browser.new_page(viewport=VIEWPORT)
+    page.goto(f"{server.url}/?invite={token}")
+    _button(page, "Undo last answer").wait_for(timeout=READY_TIMEOUT_MS)
+    _answer(page, "Left better")
+    with PreferenceStore.open(path) as store:
+        assert store.revoke("carol")
+    page.get_by_text("no longer valid: it was revoked, or replaced").wait_for(
+        timeout=READY_TIMEOUT_MS
+    )
+    assert "cannot be reached" not in page.locator("body").inner_text()
+    # the gate's plain-text line: no page script, no Viser client, so nothing reconnects
+    assert page.evaluate("[document.contentType, document.scripts.length]") == ["text/plain", 0]
+    assert [row[4] for row in _human_labels(path)] == ["carol"], "the answer given stays"
 
 
 def test_a_labeler_on_a_postgresql_store_serves_the_trainers_pairs(
