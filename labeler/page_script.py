@@ -92,7 +92,10 @@ def page_script_html(invites: bool = False) -> str:
        browser's storage through Viser: :meth:`labeler.session.LabelSession.recall`).
     3. Viser's "software WebGL rendering" notice is closed: the page draws no 3-D scene.
     4. While the server cannot be reached, a banner says so and names the last answer the
-       server confirmed (every confirmed answer is in the store; none waits in the page). With
+       server confirmed (every confirmed answer is in the store; none waits in the page); a
+       server that stopped on purpose told the page why first (``.dip-ended``, the run finished
+       or the labeler was stopped: :meth:`labeler.session.LabelSession.farewell`), and the
+       banner says that instead of "reconnecting". With
        ``invites``, the page asks the gate whether its invite still admits it
        (:data:`INVITE_CHECK_PATH`); refused, it reloads into the gate's line saying the invite
        was revoked or replaced, and nothing retries any more.
@@ -156,11 +159,15 @@ def page_script_html(invites: bool = False) -> str:
         "var o=document.getElementById('dip-outage');"
         "if(!down){if(o)o.remove();return;}" + (_REVOKED_CHECK if invites else "") + "if(o)return;"
         "var fb=document.querySelector('.dip-feedback'),last=fb?fb.textContent.trim():'';"
+        "var saved=last.indexOf('Recorded')>=0?'Saved: '+last.replace('\\u2713','').trim()+'. ':'';"
+        # A server that stopped on purpose said why before it went (.dip-ended): say that.
+        "var end=document.querySelector('.dip-ended');"
         "o=document.createElement('div');o.id='dip-outage';"
         "o.style.cssText='position:fixed;top:0;left:0;right:0;z-index:100000;padding:8px 12px;"
-        "background:#fff3bf;color:#5c3c00;font:14px sans-serif;border-bottom:1px solid #e8b600';"
-        "o.textContent='The labeler server cannot be reached; reconnecting. '+"
-        "(last.indexOf('Recorded')>=0?'Saved: '+last.replace('\\u2713','').trim()+'. ':'')+"
+        "font:14px sans-serif;'+(end?'background:#e7f5ff;color:#1864ab;border-bottom:1px solid "
+        "#74c0fc':'background:#fff3bf;color:#5c3c00;border-bottom:1px solid #e8b600');"
+        "o.textContent=end?saved+end.textContent.trim():"
+        "'The labeler server cannot be reached; reconnecting. '+saved+"
         "'Every answer the page confirmed as Recorded is in the store; nothing else is waiting.';"
         "document.body.appendChild(o);},500);}"
     )

@@ -173,7 +173,8 @@ class LabelerServer:
         return self.url
 
     def stop(self) -> None:
-        """Release every tab's lease, stop the web server and close the store (idempotent)."""
+        """Tell every open tab the labeler is going (and whether the run finished), release
+        their leases, stop the web server and close the store (idempotent)."""
         if self._server is None:
             return
         self._stop.set()
@@ -182,12 +183,21 @@ class LabelerServer:
         with self._sessions_lock:
             sessions = list(self._sessions.values())
             self._sessions.clear()
-        for session in sessions:
-            try:  # a last status (e.g. "the run has finished") before the page loses the server
+
+        def farewell(session: LabelSession) -> bool:
+            try:  # the run's last phase, then the page told the server is going, and why
                 session.refresh_status()
+                return session.farewell()
             except Exception:
-                logger.exception("labeler: final status of %s failed", session.labeler_id)
+                logger.exception("labeler: farewell to %s failed", session.labeler_id)
+                return False
+
+        with ThreadPoolExecutor(8, thread_name_prefix="labeler-farewell") as pool:
+            told = sum(pool.map(farewell, sessions))
+        for session in sessions:
             session.close()
+        if sessions:
+            print(f"labeler: stopped; {told} of {len(sessions)} open tab(s) told so", flush=True)
         if self._gate is not None:
             self._gate.stop()
             self._gate = None

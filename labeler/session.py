@@ -64,6 +64,17 @@ PHASE_HEADLINES = {
     "or an export, but this run will not train on them.",
     "finished": "This run has finished: your answers are stored for the next run or an export.",
 }
+ENDED = {
+    "finished": "This run has finished and its labeler has stopped. Every answer this page "
+    "confirmed as Recorded is in the store; there is nothing left to do here, and you can close "
+    "this tab.",
+    "stopped": "The labeler has stopped. Every answer this page confirmed as Recorded is in the "
+    "store. This page comes back by itself if the labeler is started again.",
+}
+"""What a tab says once the server has gone (:meth:`LabelSession.farewell`), by whether the run
+had finished."""
+FAREWELL_TIMEOUT_S = 3.0
+"""How long a stopping server waits for a tab to confirm it has the last message."""
 _MIRROR = {"left": "right", "right": "left", "equal": "equal", "skip": "skip"}
 _KIND_TEXT = {
     "query": "agent vs agent: only a person can answer",
@@ -124,6 +135,10 @@ class LabelSession:
         """Clicks that answered nothing: meant for a pair no longer shown, or too soon."""
         self._phase_note = ""
         """Where the run stands, when no further reward round will use new answers."""
+        self._phase = "training"
+        """The run's phase as the metrics file last said (``run/phase``)."""
+        self._ended: str | None = None
+        """Once the server is stopping: what the page says instead of a pair."""
         self._build()
 
     # ------------------------------------------------------------------ layout
@@ -379,6 +394,13 @@ class LabelSession:
                 f'border-radius:4px;margin-bottom:4px">{html.escape(self._phase_note)}</div>' + note
             )
         shown = self._shown
+        if self._ended is not None:
+            self.gui_header.content = (
+                '<div class="dip-ended" style="background:#e7f5ff;color:#1864ab;padding:6px 8px;'
+                f'border-radius:4px;margin-bottom:4px">{html.escape(self._ended)}</div>'
+                + (note if saved else "")
+            )
+            return
         if not self.identified:
             self.gui_header.content = (
                 '<p class="dip-who"><b>Who is labelling?</b> Open your personal invite link, or'
@@ -557,6 +579,7 @@ class LabelSession:
         with self._lock:
             if self._closed:
                 return
+            self._phase = "training" if training is None else training.phase
             self.gui_status.content = text
             self.gui_research.content = research
             if phase_note != self._phase_note:
@@ -588,6 +611,31 @@ class LabelSession:
                     self._show(renewed)
                 else:
                     shown.query = renewed
+
+    def farewell(self) -> bool:
+        """The server is stopping: put on the page that it has gone and why (:data:`ENDED`: the
+        run finished, or the labeler was stopped), with no pair and no buttons, and wait until
+        the browser has it: a round trip through its storage, answered after every message sent
+        before it. Then the page keeps saying so once the connection is gone, not only that the
+        server cannot be reached. ``False`` if the tab did not answer in time."""
+        with self._lock:
+            if self._closed:
+                return False
+            self._ended = ENDED["finished" if self._phase == "finished" else "stopped"]
+            self._shown = None
+            with self.client.atomic():
+                for handle in self._per_query:
+                    handle.remove()
+                self._per_query = []
+                self.gui_clip.content = ""
+                self._render_header()
+            self._closed = True
+        key = INVITE_STORAGE_KEY if self.ctx.invites else NAME_STORAGE_KEY
+        try:
+            self.client.local_storage.get_item(key, timeout=FAREWELL_TIMEOUT_S)
+        except (RuntimeError, TimeoutError):
+            return False
+        return True
 
     def close(self) -> None:
         """The tab went away: release its lease so another labeler can take the pair."""

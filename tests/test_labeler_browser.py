@@ -331,10 +331,11 @@ def test_name_survives_a_server_restart_and_undo_stays_personal(
         saved = page.locator(".dip-feedback").inner_text().removeprefix("✓ ")
     finally:
         first.stop()
-    # While the server is down the page says so, and which answer was saved.
+    # While the server is down the page says so (it was stopped), and which answer was saved.
     outage = page.locator("#dip-outage")
     outage.wait_for(timeout=READY_TIMEOUT_MS)
-    assert "cannot be reached" in outage.inner_text() and f"Saved: {saved}." in outage.inner_text()
+    assert "The labeler has stopped" in outage.inner_text() and "comes back" in outage.inner_text()
+    assert f"Saved: {saved}." in outage.inner_text()
     second = LabelerServer(first.store_path, port=port, seed=0, poll_seconds=0.5)
     second.start()  # a new process would start the same way: same store, same port
     try:
@@ -559,6 +560,28 @@ def test_the_page_says_when_the_run_will_not_use_answers(browser, clipless) -> N
         f.write(json.dumps({"step": 200, "run/phase": "finished"}) + "\n")
     page.get_by_text("This run has finished").first.wait_for(timeout=READY_TIMEOUT_MS)
     assert "stored for the next run or an export" in page.locator("body").inner_text()
+
+
+def test_a_live_run_that_ends_tells_its_page_so(browser, mixed, capfd) -> None:
+    """A training run's labeler stops the moment training returns (``dip-rl train --labeler``);
+    before it goes, each open page is told the run has finished, and says so (not that the
+    server cannot be reached) once the connection is gone."""
+    page = _open(browser, mixed.url, name="lee")
+    _answer(page, "Left better")
+    saved = page.locator(".dip-feedback").inner_text().removeprefix("✓ ")
+    with mixed.metrics_path.open("a") as f:  # the trainer's last lines: evaluation, the end
+        f.write(json.dumps({"step": 1000, "run/phase": "evaluating"}) + "\n")
+        f.write(json.dumps({"step": 1000, "run/phase": "finished"}) + "\n")
+    mixed.stop()  # as the train command does right after
+    assert "1 of 1 open tab(s) told so" in capfd.readouterr().out
+    outage = page.locator("#dip-outage")
+    outage.wait_for(timeout=READY_TIMEOUT_MS)
+    text = outage.inner_text()
+    assert "This run has finished and its labeler has stopped" in text, text
+    assert "cannot be reached" not in text and f"Saved: {saved}." in text
+    assert "close this tab" in page.locator(".dip-ended").inner_text()
+    assert page.locator("button.dip-proxy").count() == 0, "no answer buttons left to press"
+    assert _button(page, "Left better").count() == 0 and page.locator(".dip-pair").count() == 0
 
 
 _LAYOUT_JS = """() => {
