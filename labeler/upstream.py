@@ -14,8 +14,9 @@ before Viser's own handler sees the request (page files and websocket upgrades a
 Viser version ever started its server another way the check would not be installed:
 :func:`start_viser` then stops that server and raises rather than serve an open port.
 
-Viser also prints a panel with its address when it starts; it is not shown (the labeler
-prints the address people use, which behind the gate is the gate's).
+Viser also prints a panel with its address when it starts, and its server logs the address
+it listens on; neither is shown (the labeler prints the address people use, which behind the
+gate is the gate's).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import hmac
 import http
+import logging
 import threading
 
 import rich
@@ -32,6 +34,9 @@ import websockets.asyncio.server as ws_server
 from labeler.gate import SECRET_HEADER
 
 _REFUSAL = "This port serves the labeler's invite gate only.\n"
+_QUIET = logging.getLogger(__name__ + ".websockets")
+"""The Viser server's websockets logger: warnings only (its info lines name its address)."""
+_QUIET.setLevel(logging.WARNING)
 _building = threading.Lock()
 """One Viser server built at a time: the wrapped ``serve`` is the module's, for that while."""
 
@@ -50,14 +55,17 @@ def _checked(secret: str, inner):
 
 
 @contextlib.contextmanager
-def _servers_check(secret: str, started: list[int]):
-    """While entered, servers started through ``websockets.asyncio.server.serve`` check
-    ``secret``; ``started`` counts them."""
+def _servers_check(secret: str | None, started: list[int]):
+    """While entered, servers started through ``websockets.asyncio.server.serve`` log quietly
+    and, with ``secret``, check it; ``started`` counts them."""
     original = ws_server.serve
 
     def serve(*args, process_request=None, **kwargs):
         started.append(1)
-        return original(*args, process_request=_checked(secret, process_request), **kwargs)
+        if secret is not None:
+            process_request = _checked(secret, process_request)
+        kwargs.setdefault("logger", _QUIET)
+        return original(*args, process_request=process_request, **kwargs)
 
     ws_server.serve = serve
     try:
@@ -75,7 +83,7 @@ def start_viser(host: str, port: int, secret: str | None = None) -> viser.ViserS
     with _building:
         quiet, console.quiet = console.quiet, True
         try:
-            with _servers_check(secret, started) if secret else contextlib.nullcontext():
+            with _servers_check(secret, started):
                 server = viser.ViserServer(host=host, port=port, verbose=False)
         finally:
             console.quiet = quiet

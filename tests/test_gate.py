@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import http.client
 import ipaddress
+import logging
 import os
 import time
 from urllib.parse import urlsplit
@@ -124,12 +125,13 @@ def _listening_tcp() -> set[tuple[str, int]]:
     return found
 
 
-def test_every_listening_port_refuses_a_visitor_without_an_invite(tmp_path, capfd) -> None:
+def test_every_listening_port_refuses_a_visitor_without_an_invite(tmp_path, capfd, caplog) -> None:
     """Not only the gate: the Viser server behind it listens too (on loopback), and answers
     neither a page nor a websocket without the gate's secret; the terminal never names it."""
     path = tmp_path / "run.sqlite"
     with PreferenceStore.open(path) as store:
         token = store.invite("carol")
+    caplog.set_level(logging.INFO)  # as a training run logs
     before = _listening_tcp()
     server = LabelerServer(path, port=0, invites=True, poll_seconds=0.5)
     server.start()
@@ -162,7 +164,7 @@ def test_every_listening_port_refuses_a_visitor_without_an_invite(tmp_path, capf
     finally:
         server.stop()
     printed = capfd.readouterr()
-    assert f":{upstream}" not in printed.out + printed.err
+    assert f":{upstream}" not in printed.out + printed.err + caplog.text
     assert f":{gate}" in printed.out
 
 
