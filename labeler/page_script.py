@@ -85,7 +85,8 @@ def page_script_html(invites: bool = False) -> str:
 
     1. Keyboard shortcuts (installed once per page): a key presses the labelled button, so every
        rule of a click (the query token, the answer guard) applies to keys too. Keys typed into
-       a text field are left alone.
+       a text field, or into a control that takes keys itself (the frame slider's arrows, the
+       speed list), are left alone.
     2. With ``invites``, an invite link's token (``?invite=``) is taken out of the address bar
        (and screenshots), typed into the invite field and *Use this invite* pressed. Remembering
        the person across reloads is the server's job (it keeps the name or token in the
@@ -121,7 +122,11 @@ def page_script_html(invites: bool = False) -> str:
         f"var m={json.dumps(keys)};"
         "document.addEventListener('keydown',function(e){"
         "var t=e.target&&e.target.tagName;if(t==='INPUT'||t==='TEXTAREA'||e.ctrlKey||e.metaKey"
-        "||e.altKey)return;var want=m[e.key];if(!want)return;"
+        "||e.altKey)return;"
+        # a control that takes keys itself (the frame slider's arrows, the speed list)
+        "if(e.target&&e.target.closest&&e.target.closest("
+        "'[role=slider],[role=combobox],[role=listbox],[contenteditable=true]'))return;"
+        "var want=m[e.key];if(!want)return;"
         "var b=dipBtn(want);if(b){e.preventDefault();b.click();}});"
         "}"
         + (

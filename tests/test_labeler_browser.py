@@ -692,6 +692,14 @@ def test_keyboard_shortcuts_answer_undo_and_pause(browser, mixed) -> None:
     _button(page, "Play").wait_for(timeout=READY_TIMEOUT_MS)  # paused
     page.wait_for_timeout(1000 * ANSWER_GUARD_S + 50)
     _name_field(page).press("r")  # typing into the name field answers nothing
+    # the arrow keys on the frame slider move the slider and answer nothing
+    _, token = _current(page)
+    frame = int(page.locator(".dip-pair").get_attribute("data-frame"))
+    page.get_by_role("slider").first.focus()
+    page.keyboard.press("ArrowLeft" if frame > 0 else "ArrowRight")
+    moved = frame - 1 if frame > 0 else 1
+    page.locator(f'.dip-pair[data-frame="{moved}"]').wait_for(timeout=READY_TIMEOUT_MS)
+    assert _current(page)[1] == token, "the same pair: no answer was given"
     page.evaluate("document.activeElement.blur()")
     page.keyboard.press(" ")
     _button(page, "Pause").wait_for(timeout=READY_TIMEOUT_MS)
@@ -804,10 +812,12 @@ def test_play_pause_slider_and_speed(browser, mixed) -> None:
     slider = page.get_by_role("slider").first
     assert slider.get_attribute("aria-valuenow") == str(frame + 1), "the slider shows it too"
     slider.focus()
-    target = 1 if frame > 0 else 2
+    _, token = _current(page)
+    moved = frame - 1 if frame > 0 else 1  # one step back (or on from the first)
     page.keyboard.press("ArrowLeft" if frame > 0 else "ArrowRight")
-    page.locator(f'.dip-pair[data-frame="{target - 1}"]').wait_for(timeout=READY_TIMEOUT_MS)
-    assert page.evaluate(_STEP_SHOWN_JS)[:2] == [target - 1, target - 1], "the slider seeks"
+    page.locator(f'.dip-pair[data-frame="{moved}"]').wait_for(timeout=READY_TIMEOUT_MS)
+    assert page.evaluate(_STEP_SHOWN_JS)[:2] == [moved, moved], "the slider seeks"
+    assert _current(page)[1] == token, "the slider's arrow keys answered nothing"
     period_1x = float(page.evaluate(_STEP_SHOWN_JS)[2].rstrip("s"))
     page.get_by_role("textbox", name="Speed").or_(page.locator("input[value='1x']")).first.click()
     page.get_by_role("option", name="0.25x").click()
