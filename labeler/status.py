@@ -60,8 +60,8 @@ def status_markdown(
     lines += [
         mine,
         f"**All people's answers:** {person.team_labels} by {person.people} "
-        f"{'person' if person.people == 1 else 'people'} &nbsp; **pairs waiting for an answer:** "
-        f"{stats.unlabelled_pairs}",
+        f"{'person' if person.people == 1 else 'people'}",
+        _waiting_line(stats),
     ]
     if training is None:
         lines.append("*No training run attached: answers are stored for a later run.*")
@@ -75,6 +75,18 @@ def status_markdown(
             f"{stamp} ({_ago(max(0.0, now - training.retrained_at))})"
         )
     return "  \n".join(lines)
+
+
+def _waiting_line(stats: StoreStats) -> str:
+    """How many pairs wait for a person, by what they ask: the queue serves agent-vs-agent
+    queries first, then demo-vs-agent pairs to review (auto-labelled, still open to people)."""
+    waiting = stats.waiting_for_people
+    queries = waiting.get("query", 0) + waiting.get("added", 0)
+    reviews = waiting.get("auto", 0)
+    return (
+        f"**Pairs waiting for a person:** {queries + reviews} ({queries} agent vs agent to "
+        f"answer, {reviews} demo vs agent to review)"
+    )
 
 
 def researcher_markdown(stats: StoreStats, training: TrainingStatus | None) -> str:

@@ -114,8 +114,11 @@ def test_labeler_counts_and_status_text(tmp_path) -> None:
     )
     assert store.person_counts("alice") == PersonCounts(1, 3.0, skips=0, team_labels=1, people=1)
     assert store.person_counts("bob") == PersonCounts(0, None, skips=0, team_labels=1, people=1)
-    text = status_markdown("alice", store.person_counts("alice"), store.stats(), None)
+    stats = store.stats()
+    text = status_markdown("alice", store.person_counts("alice"), stats, None)
     assert "Your answers (alice):** 1, 3.0 s each" in text
+    assert stats.waiting_for_people == {}, "answered, and no clips to show anyway"
+    assert "**Pairs waiting for a person:** 0 (0 agent vs agent" in text
     assert "All people's answers:** 1 by 1 person" in text
     assert "0% of 1 reviewed demo-vs-agent pairs" in researcher_markdown(store.stats(), None), (
         "alice disagreed with the auto label"

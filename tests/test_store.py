@@ -455,6 +455,24 @@ def test_stats_counts_and_agreement(store, rng):
     assert stats.last_update is not None and store.integrity_check() == "ok"
 
 
+def test_pairs_waiting_for_people_count_auto_labelled_ones_and_need_clips(store, rng):
+    """What a labeller reads as waiting: pairs with clips nobody has answered, auto-labelled
+    demo-vs-agent pairs included (the queue serves them for review); a skip leaves one waiting."""
+    demos = [seg(rng, "demo", clip=True) for _ in range(3)]
+    auto = store.add_auto_pairs(demos, [seg(rng, clip=True) for _ in range(3)])
+    store.add_auto_pairs([seg(rng, "demo")], [seg(rng)])  # no clips: never shown to a person
+    a, b, c, d = store.add_segments([seg(rng, clip=True) for _ in range(4)])
+    queries = store.add_pairs([(a, b), (c, d)], "query")
+    assert store.stats().waiting_for_people == {"auto": 3, "query": 2}
+    label(store, auto[0], "left")
+    label(store, queries[0], "right", source="teacher")
+    label(store, auto[1], "skip", who="bob")
+    undone = label(store, queries[1], "equal", who="carol")
+    assert store.stats().waiting_for_people == {"auto": 2}
+    assert undone and store.undo_last("carol") is not None  # an undone answer answers nothing
+    assert store.stats().waiting_for_people == {"auto": 2, "query": 1}
+
+
 # ----------------------------------------------------------------------------- bad files
 
 

@@ -64,6 +64,18 @@ FROM human JOIN live_labels AS auto ON auto.pair_id = human.pair_id AND auto.sou
 """
 
 
+_WAITING_SQL = """
+SELECT p.kind, count(*) FROM pairs AS p
+WHERE EXISTS (SELECT 1 FROM clips AS c WHERE c.segment_id = p.left_id)
+  AND EXISTS (SELECT 1 FROM clips AS c WHERE c.segment_id = p.right_id)
+  AND NOT EXISTS (
+      SELECT 1 FROM live_labels AS l
+      WHERE l.pair_id = p.id AND l.source IN ('human', 'teacher') AND l.choice != 'skip')
+GROUP BY p.kind
+"""
+"""Pairs per kind that wait for a person (``StoreStats.waiting_for_people``)."""
+
+
 @functools.lru_cache(maxsize=256)
 def shape_text(shape: tuple[int, ...]) -> str:
     """``"20,50"`` for shape (20, 50) (cached: a store sees few shapes)."""
@@ -205,6 +217,7 @@ def load_stats(conn: sqlite3.Connection) -> StoreStats:
         undos=int(one("SELECT count(*) FROM labels WHERE kind = 'undo'")),
         effective_by_source=effective,
         unlabelled_pairs=n_pairs - sum(effective.values()),
+        waiting_for_people=by(_WAITING_SQL),
         agreement=(int(agree_yes) / agree_n) if agree_n else None,
         agreement_pairs=int(agree_n),
         clips=int(one("SELECT count(*) FROM clips")),

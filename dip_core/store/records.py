@@ -276,6 +276,10 @@ class StoreStats:
     """Pairs per source of their effective label."""
     unlabelled_pairs: int
     """Pairs without an effective label (no label yet, or skip only)."""
+    waiting_for_people: dict[str, int]
+    """Pairs per kind that a person could be shown (both clips stored) and nobody has answered
+    yet (no live human or teacher answer but skips): agent-vs-agent queries to answer,
+    demo-vs-agent pairs to review. An auto label does not count as an answer."""
     agreement: float | None
     """Share of pairs with both a live human and an auto label where the two agree."""
     agreement_pairs: int
