@@ -11,6 +11,8 @@ import json
 
 UNDO_BUTTON = "Undo last answer"
 """The undo button's label; a tab shows it only once the person is identified."""
+REVEAL_BUTTON = "Show auto label"
+"""The button that shows a demo-vs-agent pair's auto label."""
 ANSWERS: tuple[tuple[str, str], ...] = (
     ("Left better", "left"),
     ("Right better", "right"),
@@ -104,6 +106,8 @@ def page_script_html(invites: bool = False) -> str:
        ``dip-proxy``) press the server's answer buttons of the same label, which are hidden
        while such a proxy is on the page; each proxy is disabled exactly while its server button
        is (the answer guard), kept in step by a ``MutationObserver`` before the page is drawn.
+       *Undo last answer* and *Show auto label* get proxies there too, shown only while the
+       server has the button.
     6. The strip of empty 3-D viewport that Viser always keeps between the panels is drawn as
        a grey gutter, its canvas taken out of the page.
     """
@@ -149,6 +153,8 @@ def page_script_html(invites: bool = False) -> str:
         "[].slice.call(document.querySelectorAll('button.dip-proxy')).forEach(function(p){"
         "var r=dipBtn(p.getAttribute('data-press')),off=!r||r.disabled;"
         "if(p.disabled!==off)p.disabled=off;"
+        "if(p.hasAttribute('data-optional')){var gone=r?'':'none';"
+        "if(p.style.display!==gone)p.style.display=gone;}"
         "if(r&&r.parentElement.style.display!=='none')r.parentElement.style.display='none';});"
         "var c=document.querySelector('canvas[data-engine]'),w=c&&c.parentElement.parentElement;"
         "if(w&&w.style.display!=='none'){w.style.display='none';"

@@ -25,7 +25,7 @@ from __future__ import annotations
 import html
 
 from labeler.clips import GAP_PX, PairFrames
-from labeler.page_script import ANSWERS
+from labeler.page_script import ANSWERS, REVEAL_BUTTON, UNDO_BUTTON
 
 SPEEDS: dict[str, float] = {"1x": 1.0, "0.5x": 0.5, "0.25x": 0.25}
 BASE_FPS = 10.0
@@ -38,11 +38,17 @@ presses Play: a tab left open between bursts of labelling costs the machine ~4% 
 Chromium instead of ~15% (measured headless, software-drawn). The next pair plays again."""
 
 KEYFRAMES = "@keyframes dip-play{from{transform:translateY(0)}to{transform:translateY(-100%)}}"
+EDGE_CLIP = "clip-path:inset(1px 0)"
+"""The clips' window drops its top and bottom pixel row: the picture of all steps moves by a
+fraction of a pixel at most sizes (its step is not a whole number of pixels), and the browser
+rounds it, so without this a line of the next (or last) step showed at the window's edge
+(seen at 1920x1080)."""
 LINE_EM = 1.4
 """Height of one line of the action names and of the step counter."""
-CHROME_PX = 430
-"""Height of the page around the clips (header, names, answers): the clips are made no taller
-than the window minus this."""
+CHROME_PX = 500
+"""Height of the page around the clips (title, name, pair header and last answer, action names,
+answers, playback controls; measured at 1280x900): the clips are made no taller than the
+window minus this, so everything down to the playback controls fits the window."""
 ANSWER_CSS = (
     ".dip-proxy{font:600 14px/1 sans-serif;border-radius:4px;cursor:pointer;padding:0 14px}"
     ".dip-main{flex:1;height:40px;background:#228be6;color:#fff;border:0}"
@@ -51,28 +57,34 @@ ANSWER_CSS = (
     "font-weight:500;min-width:90px}"
     ".dip-minor:hover:not(:disabled){background:#f1f3f5}"
     ".dip-proxy:disabled{opacity:.45;cursor:default}"
+    ".dip-minor:not(.dip-aside)+.dip-aside{margin-left:16px}"
 )
 
 
-def answer_row_html(gap_percent: float) -> str:
+def answer_row_html(gap_percent: float, reveal: bool = False) -> str:
     """The answer buttons laid out for the clips: *Left better* under the left clip, *Right
-    better* under the right one, *Equal* and *Skip* smaller between them underneath. Each
-    presses the server's button of the same label (:func:`labeler.page_script.page_script_html`,
-    item 5), so the server's rules for a click (the query token, the answer guard) hold."""
+    better* under the right one, *Equal* and *Skip* smaller between them underneath, and beside
+    those *Undo last answer* (and, with ``reveal``, *Show auto label*). Each presses the
+    server's button of the same label (:func:`labeler.page_script.page_script_html`, item 5),
+    so the server's rules for a click (the query token, the answer guard) hold; the last two
+    hide themselves when the server has no such button (``data-optional``)."""
 
-    def button(label: str, kind: str) -> str:
+    def button(label: str, kind: str, optional: bool = False) -> str:
         js = html.escape(f"dipPress({label!r})")
         return (
             f'<button type="button" class="dip-proxy {kind}" data-press="{label}"'
-            f' onclick="{js}" disabled>{label}</button>'
+            f'{" data-optional" if optional else ""} onclick="{js}" disabled>{label}</button>'
         )
 
     (left, _), (right, _), (equal, _), (skip, _) = ANSWERS
+    aside = (button(REVEAL_BUTTON, "dip-minor dip-aside", True) if reveal else "") + button(
+        UNDO_BUTTON, "dip-minor dip-aside", True
+    )
     return (
         f'<div class="dip-answers" style="display:flex;gap:{gap_percent:.2f}%;margin-top:6px">'
         f"{button(left, 'dip-main')}{button(right, 'dip-main')}</div>"
-        '<div style="display:flex;justify-content:center;gap:10px;margin-top:8px">'
-        f"{button(equal, 'dip-minor')}{button(skip, 'dip-minor')}</div>"
+        '<div style="display:flex;flex-wrap:wrap;justify-content:center;gap:8px 10px;'
+        f'margin-top:8px">{button(equal, "dip-minor")}{button(skip, "dip-minor")}{aside}</div>'
     )
 
 
@@ -106,14 +118,16 @@ def clip_html(
     playing: bool,
     fps: float,
     answers: bool = True,
+    reveal: bool = False,
 ) -> str:
     """The two clips, the action names under each and the step counter, at step ``position``,
-    playing at ``fps`` steps a second or held there; with ``answers``, the answer buttons."""
+    playing at ``fps`` steps a second or held there; with ``answers``, the answer buttons (and
+    with ``reveal`` the one that shows the auto label)."""
     n = len(pair)
     t = pair.clamp(int(position))
     anim = _animation(n, position, playing, fps)
-    left = [f"left: <b>{html.escape(a or '-')}</b>" for a in pair.left_actions]
-    right = [f"right: <b>{html.escape(a or '-')}</b>" for a in pair.right_actions]
+    left = [f"action: <b>{html.escape(a or '-')}</b>" for a in pair.left_actions]
+    right = [f"action: <b>{html.escape(a or '-')}</b>" for a in pair.right_actions]
     steps = [f"step {i + 1} / {n}" for i in range(n)]
     height, width = pair.picture_size
     # side padding keeps the clips and buttons clear of the panel's scrollbar
@@ -123,7 +137,8 @@ def clip_html(
         f"<style>{KEYFRAMES}{ANSWER_CSS if answers else ''}</style>"
         f'<div class="dip-pair" data-pair-id="{pair_id}" data-frame="{t}"'
         f' data-playing="{int(playing)}" style="{block}">'
-        f'<div style="position:relative;width:100%;aspect-ratio:{width}/{height};overflow:hidden">'
+        f'<div style="position:relative;width:100%;aspect-ratio:{width}/{height};overflow:hidden;'
+        f'{EDGE_CLIP}">'
         f'<img src="{pair.sprite_uri()}" alt="pair {pair_id}, {n} steps" class="dip-sprite"'
         f' style="position:absolute;left:0;top:0;width:100%;image-rendering:pixelated;{anim}">'
         "</div>"
@@ -132,6 +147,6 @@ def clip_html(
         + _strip(right, anim, "act-right", "flex:1")
         + "</div>"
         + _strip(steps, anim, "dip-step", "text-align:center;font-size:0.8em;color:#666")
-        + (answer_row_html(100 * GAP_PX / width) if answers else "")
+        + (answer_row_html(100 * GAP_PX / width, reveal) if answers else "")
         + "</div>"
     )

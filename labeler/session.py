@@ -38,6 +38,7 @@ from labeler.page_script import (
     NAME_BUTTON,
     NAME_FIELD,
     NAME_STORAGE_KEY,
+    REVEAL_BUTTON,
     SHORTCUT_HELP,
     UNDO_BUTTON,
     page_script_html,
@@ -75,6 +76,11 @@ ENDED = {
 had finished."""
 FAREWELL_TIMEOUT_S = 3.0
 """How long a stopping server waits for a tab to confirm it has the last message."""
+RESEARCH_BUTTON = {
+    False: "For the researcher: the reward model ▸",
+    True: "For the researcher: the reward model ▾",
+}
+"""The status panel's button that shows (``False``: the figures are hidden) or hides them."""
 _MIRROR = {"left": "right", "right": "left", "equal": "equal", "skip": "skip"}
 _KIND_TEXT = {
     "query": "agent vs agent: only a person can answer",
@@ -169,8 +175,11 @@ class LabelSession:
             self.gui_set_name.on_click(self._on_rename)
         self.gui_header = gui.add_html("")
         self.gui_clip = gui.add_html("")
-        self.gui_answers = gui.add_folder("Your answer")
-        with gui.add_folder("Playback"):
+        # The per-query buttons' place (no box of its own: the answers people press are under
+        # the clips); shown once the person is known, playback only while a pair is shown.
+        self.gui_answers = gui.add_folder(None, visible=False)
+        self.gui_playback = gui.add_folder("Playback", visible=False)
+        with self.gui_playback:
             self.gui_play = gui.add_button("Pause", color="gray")
             self.gui_frame = gui.add_slider("Frame", min=1, max=2, step=1, initial_value=1)
             self.gui_speed = gui.add_dropdown("Speed", tuple(SPEEDS), initial_value="1x")
@@ -185,8 +194,10 @@ class LabelSession:
         metric = self.ctx.metric
         with panel.add_tab("Status"):
             self.gui_status = gui.add_markdown("")
-            with gui.add_folder("For the researcher: the reward model", expand_by_default=False):
-                self.gui_research = gui.add_markdown("")
+            # A button, not a folder: a closed folder reads as an empty text box.
+            self.gui_research_toggle = gui.add_button(RESEARCH_BUTTON[False], color="gray")
+            self.gui_research_toggle.on_click(self._on_research)
+            self.gui_research = gui.add_markdown("", visible=False)
             self.gui_plot = gui.add_uplot(
                 data=(np.zeros(1), np.zeros(1)),
                 series=({"label": "episode"}, {"label": metric, "stroke": "#2f9e44", "width": 2}),
@@ -246,6 +257,13 @@ class LabelSession:
                 self._render_clip()
             else:
                 self.gui_clip.content = ""
+            self._set_visible(self.gui_answers, self.identified)
+            self._set_visible(self.gui_playback, self._shown is not None)
+
+    @staticmethod
+    def _set_visible(handle, visible: bool) -> None:
+        if handle.visible != visible:
+            handle.visible = visible
 
     def _make_buttons(self, token: int) -> list:
         gui = self.client.gui
@@ -266,7 +284,7 @@ class LabelSession:
                     button.on_click(self._answer_callback(token, choice))
                     made.append(button)
                 if self._shown.query.auto_choice is not None:
-                    reveal = gui.add_button("Show auto label", color="gray")
+                    reveal = gui.add_button(REVEAL_BUTTON, color="gray")
                     reveal.on_click(self._guarded(token, self._reveal_auto))
                     made.append(reveal)
             undo = gui.add_button(UNDO_BUTTON, color="gray")
@@ -370,9 +388,9 @@ class LabelSession:
         if shown is None:
             return
         shown.auto_revealed = True
-        for handle in self._per_query:
-            if getattr(handle, "label", None) == "Show auto label":
-                handle.visible = False
+        for handle in [h for h in self._per_query if getattr(h, "label", None) == REVEAL_BUTTON]:
+            handle.remove()  # its button under the clips hides itself with it
+            self._per_query.remove(handle)
         self._render_header()
 
     # ------------------------------------------------------------------ rendering
@@ -439,7 +457,7 @@ class LabelSession:
         fps = BASE_FPS * SPEEDS.get(self.gui_speed.value, 1.0)
         self.gui_clip.content = clip_html(
             shown.frames, pair_id=shown.query.pair_id, position=self._position,
-            playing=self._playing, fps=fps,
+            playing=self._playing, fps=fps, reveal=shown.query.auto_choice is not None,
         )  # fmt: skip
         self._slider_at = time.monotonic()
         self.gui_frame.value = shown.frames.clamp(int(self._position)) + 1
@@ -493,6 +511,12 @@ class LabelSession:
             self.gui_play.label = "Play"
             self._position = float(self.gui_frame.value - 1)
             self._render_clip()
+
+    def _on_research(self, _event: object) -> None:
+        with self._lock:
+            shown = not self.gui_research.visible
+            self.gui_research.visible = shown
+            self.gui_research_toggle.label = RESEARCH_BUTTON[shown]
 
     def _on_rename(self, _event: object) -> None:
         with self._lock:
@@ -629,6 +653,8 @@ class LabelSession:
                 self._per_query = []
                 self.gui_clip.content = ""
                 self._render_header()
+                self._set_visible(self.gui_answers, False)
+                self._set_visible(self.gui_playback, False)
             self._closed = True
         key = INVITE_STORAGE_KEY if self.ctx.invites else NAME_STORAGE_KEY
         try:

@@ -19,6 +19,7 @@ import pytest
 from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.sample_store import record_segments
 from dip_core.store import PreferenceStore
+from labeler.player import CHROME_PX
 from labeler.server import LabelerServer
 from labeler.session import ANSWER_GUARD_S
 from labeler.viewlog import ViewLog, views_path
@@ -228,6 +229,8 @@ def test_page_shows_two_clips_and_records_named_label(browser, mixed) -> None:
     for side in ("left", "right"):
         shown = page.locator(f".act-{side} b").all_inner_texts()
         assert len(shown) == steps and set(shown) <= names, shown
+        captions = page.locator(f".act-{side} > div").all_inner_texts()
+        assert all(c.startswith("action: ") for c in captions), "an action, not a side"
     assert page.get_by_text("which clip is closer to chopping trees well?").count() == 1
     assert "agent vs agent" in page.locator("[data-token]").inner_text(), "query pairs first"
     assert page.get_by_role("button", name="Show auto label").count() == 0
@@ -256,7 +259,7 @@ def test_page_shows_two_clips_and_records_named_label(browser, mixed) -> None:
     panel = page.locator("body").inner_text()
     assert "Your answers last used: the reward model retrained at" in panel and "s ago" in panel
     assert "agrees with people" not in panel, "the reward model's figures are folded away"
-    page.get_by_text("For the researcher: the reward model").click()
+    _button(page, "For the researcher: the reward model ▸").click()  # a button, not a box
     page.get_by_text("The reward model agrees with people: 62% of 8 answered pairs").wait_for(
         timeout=READY_TIMEOUT_MS
     )
@@ -268,6 +271,10 @@ def test_nobody_answers_before_giving_a_valid_name(browser, mixed) -> None:
     assert (
         _button(page, "Left better").count() == 0 and _button(page, "Undo last answer").count() == 0
     )
+    # the name prompt alone: no empty answer box, no playback controls with nothing to play
+    assert page.get_by_text("Playback", exact=True).count() == 0
+    assert page.get_by_text("Your answer", exact=True).count() == 0
+    assert _button(page, "Pause").count() == 0 and page.get_by_role("slider").count() == 0
     page.keyboard.press("1")  # shortcuts press buttons: there are none yet
     assert _leases(mixed.store_path) == {}, "no pair is leased to an unnamed tab"
     _set_name(page, "<b>x</b> y")
@@ -600,10 +607,13 @@ _LAYOUT_JS = """() => {
     e.textContent.trim() === 'Status');
   return {
     clip: box(document.querySelector('.dip-pair img.dip-sprite').parentElement),
+    pane: box(document.querySelector('.dip-pair').parentElement),
     proxies: Object.fromEntries(names.map((w) => [w, box(proxy(w))])),
     realShown: names.filter((w) => real(w).some(shown)),
     realCount: names.map((w) => real(w).length),
     canvasHidden: canvas === null || canvas.getClientRects().length === 0,
+    speed: box([...document.querySelectorAll('label')].find((e) =>
+      e.textContent.trim() === 'Speed').closest('.mantine-Flex-root')),
     statusLeft: status ? box(status).left : null,
     window: [innerWidth, innerHeight],
   };
@@ -611,7 +621,7 @@ _LAYOUT_JS = """() => {
 """Where the clips, the answer buttons under them and the panels are on the page."""
 
 
-@pytest.mark.parametrize("size", [(1280, 800), (1920, 1080)])
+@pytest.mark.parametrize("size", [(1280, 800), (1280, 900), (1920, 1080)])
 def test_answer_buttons_sit_under_their_clips(browser, mixed, size) -> None:
     page = browser.new_page(viewport={"width": size[0], "height": size[1]})
     page.goto(mixed.url)
@@ -630,13 +640,14 @@ def test_answer_buttons_sit_under_their_clips(browser, mixed, size) -> None:
         box = proxies[minor]
         assert box["top"] > left["bottom"] and box["height"] < left["height"], "secondary"
         assert box["width"] < left["width"] / 2
-    # the answers fit the window; the clips use the width the window has
-    assert proxies["Skip"]["bottom"] <= size[1], at
-    assert clip["width"] > 0.5 * size[0] or clip["height"] > 0.45 * size[1], at
+    # the answers and the playback controls fit the window; the clips use the room left
+    assert proxies["Skip"]["bottom"] <= at["speed"]["bottom"] <= size[1], at
+    assert clip["width"] > 0.5 * size[0] or clip["height"] >= size[1] - CHROME_PX - 1, at
     # the server's own answer buttons (which the ones above press) are hidden, not gone
     assert at["realCount"] == [1, 1, 1, 1]
     # no empty white viewport between the panels: Viser's minimum strip is a grey gutter
-    assert at["canvasHidden"] and at["statusLeft"] - clip["right"] < 200, at
+    assert at["canvasHidden"] and at["statusLeft"] - at["pane"]["right"] < 200, at
+    assert clip["right"] <= at["pane"]["right"] and clip["left"] >= at["pane"]["left"]
 
     # the buttons under the clips answer, through the server's buttons and their guard
     # (and a new pair's buttons are disabled in its first moments, then enabled)
@@ -650,6 +661,9 @@ def test_answer_buttons_sit_under_their_clips(browser, mixed, size) -> None:
     page.wait_for_function("() => window.__dipFirstSeen !== null", timeout=READY_TIMEOUT_MS)
     assert page.evaluate("window.__dipFirstSeen") == [True] * 4
     _wait_for(lambda: page.evaluate(f"({_PROXIES_DISABLED_JS})()") == [False] * 4)
+    # with the last answer's line above the pair, the playback controls still fit
+    page.locator(".dip-feedback", has_text="Recorded").wait_for(timeout=READY_TIMEOUT_MS)
+    assert page.evaluate(_LAYOUT_JS)["speed"]["bottom"] <= size[1]
 
 
 _PROXIES_DISABLED_JS = """(root) => ['Left better', 'Right better', 'Equal', 'Skip'].map((w) =>
@@ -659,7 +673,7 @@ _WATCH_NEXT_PAIR_JS = (
     """(pairId) => { window.__dipFirstSeen = null; const iv = setInterval(() => {
   const pair = document.querySelector('.dip-pair');
   if (pair && Number(pair.getAttribute('data-pair-id')) !== pairId &&
-      pair.querySelectorAll('button.dip-proxy').length === 4) {
+      pair.querySelectorAll('button.dip-proxy:not([data-optional])').length === 4) {
     window.__dipFirstSeen = ("""
     + _PROXIES_DISABLED_JS
     + """)(pair); clearInterval(iv); } }, 5); }"""
