@@ -1,13 +1,15 @@
 """Invite-only access to the labeler: a gate in front of the Viser server for remote labellers.
 
 When the labeler serves another address than loopback, Viser binds a free port on 127.0.0.1
-and :class:`InviteGate` listens on the public address. Every request must carry a valid invite
+(answering only requests that carry a secret the gate adds, :mod:`labeler.upstream`) and
+:class:`InviteGate` listens on the public address. Every request must carry a valid invite
 token (``dip_core.store.invites``): the link's ``?invite=TOKEN`` on the first visit, after which
 the gate sets an HTTP-only cookie, or that cookie. Without one the gate answers ``403`` with a
 line of text and nothing else: no page, no script, no websocket, so no clip and no label reaches
-the visitor. With one, page requests are fetched from Viser and websocket messages relayed both
+the visitor (a token that no invite has, or no longer has, gets a line saying so). With one, page requests are fetched from Viser and websocket messages relayed both
 ways. Open connections are re-checked every ``recheck_seconds``: revoking an invite closes its
-tabs. The token also identifies the person: the page hands it to its session, which asks the
+tabs, and such a tab, finding the gate's ``403`` while it tries to reconnect, reloads into
+that line and stops (:mod:`labeler.page_script`). The token also identifies the person: the page hands it to its session, which asks the
 store whose it is (:mod:`labeler.session`), so the name a label carries is the invite's.
 
 The gate speaks plain HTTP; for use over the internet put it behind a TLS reverse proxy
@@ -40,7 +42,16 @@ REFUSAL = (
     b"This labeler is open by invitation only. Open the personal link you were given (it ends"
     b" in ?invite=...); ask the researcher for one (dip-rl invite NAME --store STORE).\n"
 )
+NOT_VALID = (
+    b"This labeler is open by invitation only, and the invite this browser carries is no longer"
+    b" valid: it was revoked, or replaced by a newer link. Ask the researcher for a new link"
+    b" (dip-rl invite NAME --store STORE); every answer the labeler confirmed is stored.\n"
+)
+"""The refusal of a request that carries a token no invite has (any more)."""
 _PASSED_HEADERS = ("Content-Type", "Content-Encoding", "Cache-Control", "Last-Modified", "ETag")
+SECRET_HEADER = "X-Dip-Gate"
+"""The request header that carries the gate's secret to the Viser server behind it
+(:mod:`labeler.upstream`)."""
 MAX_MESSAGE = 50 * 2**20
 """Largest websocket message relayed (Viser's own limit)."""
 
@@ -77,6 +88,8 @@ class InviteGate:
         host, port: the public address (``port=0``: a free port, see :attr:`port`).
         upstream_port: the Viser server's port on 127.0.0.1.
         recheck_seconds: how often open websockets are checked against ``check``.
+        upstream_secret: sent to Viser with every forwarded request
+            (:data:`SECRET_HEADER`): the Viser server answers nothing else.
     """
 
     def __init__(
@@ -87,8 +100,10 @@ class InviteGate:
         upstream_port: int,
         *,
         recheck_seconds: float = 5.0,
+        upstream_secret: str | None = None,
     ) -> None:
         self.check = check
+        self._upstream_headers = {} if upstream_secret is None else {SECRET_HEADER: upstream_secret}
         self.host, self.port = host, int(port)
         self.upstream_port = int(upstream_port)
         self.recheck_seconds = float(recheck_seconds)
@@ -152,8 +167,8 @@ class InviteGate:
             return Response(
                 http.HTTPStatus.FORBIDDEN,
                 "Forbidden",
-                Headers({"Content-Type": "text/plain; charset=utf-8"}),
-                REFUSAL,
+                Headers({"Content-Type": "text/plain; charset=utf-8", "Cache-Control": "no-store"}),
+                REFUSAL if token is None else NOT_VALID,
             )
         if request.headers.get("Upgrade", "").lower() == "websocket":
             return None  # accepted: _relay takes the connection
@@ -169,6 +184,7 @@ class InviteGate:
         conn = http.client.HTTPConnection("127.0.0.1", self.upstream_port, timeout=30)
         try:
             wanted = {k: request.headers[k] for k in ("Accept-Encoding",) if k in request.headers}
+            wanted.update(self._upstream_headers)
             conn.request("GET", urlsplit(request.path).path or "/", headers=wanted)
             got = conn.getresponse()
             body = got.read()
@@ -184,6 +200,7 @@ class InviteGate:
         async with connect(
             f"ws://127.0.0.1:{self.upstream_port}{urlsplit(browser.request.path).path}",
             subprotocols=protocols,
+            additional_headers=self._upstream_headers,
             max_size=MAX_MESSAGE,
             compression=None,
             open_timeout=30,

@@ -11,6 +11,8 @@ import json
 
 UNDO_BUTTON = "Undo last answer"
 """The undo button's label; a tab shows it only once the person is identified."""
+REVEAL_BUTTON = "Show auto label"
+"""The button that shows a demo-vs-agent pair's auto label."""
 ANSWERS: tuple[tuple[str, str], ...] = (
     ("Left better", "left"),
     ("Right better", "right"),
@@ -63,6 +65,20 @@ _FROM_LINK = (
 )
 
 
+INVITE_CHECK_PATH = "/dip-invite-check"
+"""What an invite-only page asks the gate for while it cannot reach the server: ``403`` means
+the invite it carries is no longer valid (any other answer, or none, that the server is away)."""
+_REVOKED_CHECK = (
+    # Invite-only, while reconnecting: ask the gate at most every 2 s whether this browser's
+    # invite still admits it. A 403 is the gate refusing the invite (revoked or replaced):
+    # reload, so the tab shows the gate's line saying so and nothing retries any more.
+    "if(!window.__dipAsk){window.__dipAsk=1;"
+    f"fetch({json.dumps(INVITE_CHECK_PATH)},{{cache:'no-store',credentials:'same-origin'}})"
+    ".then(function(r){if(r.status===403){location.reload();}},function(){})"
+    ".then(function(){setTimeout(function(){window.__dipAsk=0;},2000);});}"
+)
+
+
 def page_script_html(invites: bool = False) -> str:
     """A hidden image whose load-error handler runs the page's two scripts.
 
@@ -71,18 +87,27 @@ def page_script_html(invites: bool = False) -> str:
 
     1. Keyboard shortcuts (installed once per page): a key presses the labelled button, so every
        rule of a click (the query token, the answer guard) applies to keys too. Keys typed into
-       a text field are left alone.
+       a text field, or into a control that takes keys itself (the frame slider's arrows, the
+       speed list), are left alone.
     2. With ``invites``, an invite link's token (``?invite=``) is taken out of the address bar
        (and screenshots), typed into the invite field and *Use this invite* pressed. Remembering
        the person across reloads is the server's job (it keeps the name or token in the
        browser's storage through Viser: :meth:`labeler.session.LabelSession.recall`).
     3. Viser's "software WebGL rendering" notice is closed: the page draws no 3-D scene.
     4. While the server cannot be reached, a banner says so and names the last answer the
-       server confirmed (every confirmed answer is in the store; none waits in the page).
+       server confirmed (every confirmed answer is in the store; none waits in the page); a
+       server that stopped on purpose told the page why first (``.dip-ended``, the run finished
+       or the labeler was stopped: :meth:`labeler.session.LabelSession.farewell`), and the
+       banner says that instead of "reconnecting". With
+       ``invites``, the page asks the gate whether its invite still admits it
+       (:data:`INVITE_CHECK_PATH`); refused, it reloads into the gate's line saying the invite
+       was revoked or replaced, and nothing retries any more.
     5. Answer buttons under the clips (:func:`labeler.player.answer_row_html`, class
        ``dip-proxy``) press the server's answer buttons of the same label, which are hidden
        while such a proxy is on the page; each proxy is disabled exactly while its server button
        is (the answer guard), kept in step by a ``MutationObserver`` before the page is drawn.
+       *Undo last answer* and *Show auto label* get proxies there too, shown only while the
+       server has the button.
     6. The strip of empty 3-D viewport that Viser always keeps between the panels is drawn as
        a grey gutter, its canvas taken out of the page.
     """
@@ -101,7 +126,11 @@ def page_script_html(invites: bool = False) -> str:
         f"var m={json.dumps(keys)};"
         "document.addEventListener('keydown',function(e){"
         "var t=e.target&&e.target.tagName;if(t==='INPUT'||t==='TEXTAREA'||e.ctrlKey||e.metaKey"
-        "||e.altKey)return;var want=m[e.key];if(!want)return;"
+        "||e.altKey)return;"
+        # a control that takes keys itself (the frame slider's arrows, the speed list)
+        "if(e.target&&e.target.closest&&e.target.closest("
+        "'[role=slider],[role=combobox],[role=listbox],[contenteditable=true]'))return;"
+        "var want=m[e.key];if(!want)return;"
         "var b=dipBtn(want);if(b){e.preventDefault();b.click();}});"
         "}"
         + (
@@ -124,6 +153,8 @@ def page_script_html(invites: bool = False) -> str:
         "[].slice.call(document.querySelectorAll('button.dip-proxy')).forEach(function(p){"
         "var r=dipBtn(p.getAttribute('data-press')),off=!r||r.disabled;"
         "if(p.disabled!==off)p.disabled=off;"
+        "if(p.hasAttribute('data-optional')){var gone=r?'':'none';"
+        "if(p.style.display!==gone)p.style.display=gone;}"
         "if(r&&r.parentElement.style.display!=='none')r.parentElement.style.display='none';});"
         "var c=document.querySelector('canvas[data-engine]'),w=c&&c.parentElement.parentElement;"
         "if(w&&w.style.display!=='none'){w.style.display='none';"
@@ -137,13 +168,17 @@ def page_script_html(invites: bool = False) -> str:
         "var t=x.textContent.trim();return x.children.length===0&&"
         "(t==='Connecting...'||t==='Inactive');});"
         "var o=document.getElementById('dip-outage');"
-        "if(!down){if(o)o.remove();return;}if(o)return;"
+        "if(!down){if(o)o.remove();return;}" + (_REVOKED_CHECK if invites else "") + "if(o)return;"
         "var fb=document.querySelector('.dip-feedback'),last=fb?fb.textContent.trim():'';"
+        "var saved=last.indexOf('Recorded')>=0?'Saved: '+last.replace('\\u2713','').trim()+'. ':'';"
+        # A server that stopped on purpose said why before it went (.dip-ended): say that.
+        "var end=document.querySelector('.dip-ended');"
         "o=document.createElement('div');o.id='dip-outage';"
         "o.style.cssText='position:fixed;top:0;left:0;right:0;z-index:100000;padding:8px 12px;"
-        "background:#fff3bf;color:#5c3c00;font:14px sans-serif;border-bottom:1px solid #e8b600';"
-        "o.textContent='The labeler server cannot be reached; reconnecting. '+"
-        "(last.indexOf('Recorded')>=0?'Saved: '+last.replace('\\u2713','').trim()+'. ':'')+"
+        "font:14px sans-serif;'+(end?'background:#e7f5ff;color:#1864ab;border-bottom:1px solid "
+        "#74c0fc':'background:#fff3bf;color:#5c3c00;border-bottom:1px solid #e8b600');"
+        "o.textContent=end?saved+end.textContent.trim():"
+        "'The labeler server cannot be reached; reconnecting. '+saved+"
         "'Every answer the page confirmed as Recorded is in the store; nothing else is waiting.';"
         "document.body.appendChild(o);},500);}"
     )

@@ -21,7 +21,6 @@ import html
 import logging
 import threading
 import time
-import uuid
 from collections.abc import Callable
 
 import numpy as np
@@ -30,7 +29,7 @@ import viser
 from dip_core.store import Query, StoreError
 from labeler.clips import PairFrames
 from labeler.context import SessionContext
-from labeler.names import check_name
+from labeler.names import check_name, generated_id
 from labeler.page_script import (
     ANSWERS,
     INVITE_BUTTON,
@@ -39,6 +38,7 @@ from labeler.page_script import (
     NAME_BUTTON,
     NAME_FIELD,
     NAME_STORAGE_KEY,
+    REVEAL_BUTTON,
     SHORTCUT_HELP,
     UNDO_BUTTON,
     page_script_html,
@@ -65,6 +65,22 @@ PHASE_HEADLINES = {
     "or an export, but this run will not train on them.",
     "finished": "This run has finished: your answers are stored for the next run or an export.",
 }
+ENDED = {
+    "finished": "This run has finished and its labeler has stopped. Every answer this page "
+    "confirmed as Recorded is in the store; there is nothing left to do here, and you can close "
+    "this tab.",
+    "stopped": "The labeler has stopped. Every answer this page confirmed as Recorded is in the "
+    "store. This page comes back by itself if the labeler is started again.",
+}
+"""What a tab says once the server has gone (:meth:`LabelSession.farewell`), by whether the run
+had finished."""
+FAREWELL_TIMEOUT_S = 3.0
+"""How long a stopping server waits for a tab to confirm it has the last message."""
+RESEARCH_BUTTON = {
+    False: "For the researcher: the reward model ▸",
+    True: "For the researcher: the reward model ▾",
+}
+"""The status panel's button that shows (``False``: the figures are hidden) or hides them."""
 _MIRROR = {"left": "right", "right": "left", "equal": "equal", "skip": "skip"}
 _KIND_TEXT = {
     "query": "agent vs agent: only a person can answer",
@@ -104,7 +120,7 @@ class LabelSession:
     def __init__(self, ctx: SessionContext, client: viser.ClientHandle) -> None:
         self.ctx = ctx
         self.client = client
-        self.labeler_id = f"unnamed-{uuid.uuid4().hex[:12]}"
+        self.labeler_id = generated_id()
         """Until the person gives a name: a one-off id that never labels (no pair is shown)."""
         self.identified = False
         """Whether the person gave a name; nobody answers before that."""
@@ -125,6 +141,10 @@ class LabelSession:
         """Clicks that answered nothing: meant for a pair no longer shown, or too soon."""
         self._phase_note = ""
         """Where the run stands, when no further reward round will use new answers."""
+        self._phase = "training"
+        """The run's phase as the metrics file last said (``run/phase``)."""
+        self._ended: str | None = None
+        """Once the server is stopping: what the page says instead of a pair."""
         self._build()
 
     # ------------------------------------------------------------------ layout
@@ -155,8 +175,11 @@ class LabelSession:
             self.gui_set_name.on_click(self._on_rename)
         self.gui_header = gui.add_html("")
         self.gui_clip = gui.add_html("")
-        self.gui_answers = gui.add_folder("Your answer")
-        with gui.add_folder("Playback"):
+        # The per-query buttons' place (no box of its own: the answers people press are under
+        # the clips); shown once the person is known, playback only while a pair is shown.
+        self.gui_answers = gui.add_folder(None, visible=False)
+        self.gui_playback = gui.add_folder("Playback", visible=False)
+        with self.gui_playback:
             self.gui_play = gui.add_button("Pause", color="gray")
             self.gui_frame = gui.add_slider("Frame", min=1, max=2, step=1, initial_value=1)
             self.gui_speed = gui.add_dropdown("Speed", tuple(SPEEDS), initial_value="1x")
@@ -171,8 +194,10 @@ class LabelSession:
         metric = self.ctx.metric
         with panel.add_tab("Status"):
             self.gui_status = gui.add_markdown("")
-            with gui.add_folder("For the researcher: the reward model", expand_by_default=False):
-                self.gui_research = gui.add_markdown("")
+            # A button, not a folder: a closed folder reads as an empty text box.
+            self.gui_research_toggle = gui.add_button(RESEARCH_BUTTON[False], color="gray")
+            self.gui_research_toggle.on_click(self._on_research)
+            self.gui_research = gui.add_markdown("", visible=False)
             self.gui_plot = gui.add_uplot(
                 data=(np.zeros(1), np.zeros(1)),
                 series=({"label": "episode"}, {"label": metric, "stroke": "#2f9e44", "width": 2}),
@@ -232,6 +257,13 @@ class LabelSession:
                 self._render_clip()
             else:
                 self.gui_clip.content = ""
+            self._set_visible(self.gui_answers, self.identified)
+            self._set_visible(self.gui_playback, self._shown is not None)
+
+    @staticmethod
+    def _set_visible(handle, visible: bool) -> None:
+        if handle.visible != visible:
+            handle.visible = visible
 
     def _make_buttons(self, token: int) -> list:
         gui = self.client.gui
@@ -252,7 +284,7 @@ class LabelSession:
                     button.on_click(self._answer_callback(token, choice))
                     made.append(button)
                 if self._shown.query.auto_choice is not None:
-                    reveal = gui.add_button("Show auto label", color="gray")
+                    reveal = gui.add_button(REVEAL_BUTTON, color="gray")
                     reveal.on_click(self._guarded(token, self._reveal_auto))
                     made.append(reveal)
             undo = gui.add_button(UNDO_BUTTON, color="gray")
@@ -356,9 +388,9 @@ class LabelSession:
         if shown is None:
             return
         shown.auto_revealed = True
-        for handle in self._per_query:
-            if getattr(handle, "label", None) == "Show auto label":
-                handle.visible = False
+        for handle in [h for h in self._per_query if getattr(h, "label", None) == REVEAL_BUTTON]:
+            handle.remove()  # its button under the clips hides itself with it
+            self._per_query.remove(handle)
         self._render_header()
 
     # ------------------------------------------------------------------ rendering
@@ -380,6 +412,13 @@ class LabelSession:
                 f'border-radius:4px;margin-bottom:4px">{html.escape(self._phase_note)}</div>' + note
             )
         shown = self._shown
+        if self._ended is not None:
+            self.gui_header.content = (
+                '<div class="dip-ended" style="background:#e7f5ff;color:#1864ab;padding:6px 8px;'
+                f'border-radius:4px;margin-bottom:4px">{html.escape(self._ended)}</div>'
+                + (note if saved else "")
+            )
+            return
         if not self.identified:
             self.gui_header.content = (
                 '<p class="dip-who"><b>Who is labelling?</b> Open your personal invite link, or'
@@ -418,7 +457,7 @@ class LabelSession:
         fps = BASE_FPS * SPEEDS.get(self.gui_speed.value, 1.0)
         self.gui_clip.content = clip_html(
             shown.frames, pair_id=shown.query.pair_id, position=self._position,
-            playing=self._playing, fps=fps,
+            playing=self._playing, fps=fps, reveal=shown.query.auto_choice is not None,
         )  # fmt: skip
         self._slider_at = time.monotonic()
         self.gui_frame.value = shown.frames.clamp(int(self._position)) + 1
@@ -473,13 +512,20 @@ class LabelSession:
             self._position = float(self.gui_frame.value - 1)
             self._render_clip()
 
+    def _on_research(self, _event: object) -> None:
+        with self._lock:
+            shown = not self.gui_research.visible
+            self.gui_research.visible = shown
+            self.gui_research_toggle.label = RESEARCH_BUTTON[shown]
+
     def _on_rename(self, _event: object) -> None:
         with self._lock:
             try:
                 name = check_name(self.gui_name.value.strip())
             except ValueError as exc:
                 self.client.add_notification("Name not changed", str(exc), color="red")
-                self.gui_name.value = self.labeler_id
+                # the name in use, or nothing: a tab's generated id is never offered as a name
+                self.gui_name.value = self.labeler_id if self.identified else ""
                 return
             if name == self.labeler_id and self.identified:
                 return
@@ -538,7 +584,7 @@ class LabelSession:
             self.ctx.store.release(self.labeler_id)
         self.client.local_storage.remove_item(INVITE_STORAGE_KEY)
         self.identified, self._invite = False, None
-        self.labeler_id = f"unnamed-{uuid.uuid4().hex[:12]}"
+        self.labeler_id = generated_id()
         self._show(None)
 
     # ------------------------------------------------------------------ status and lifetime
@@ -548,12 +594,16 @@ class LabelSession:
         training = self.ctx.metrics.poll() if self.ctx.metrics is not None else None
         person = self.ctx.person_counts(self.labeler_id)
         stats = self.ctx.stats()
-        text = status_markdown(self.labeler_id, person, stats, training)
+        # a tab's generated id is never shown: it is nobody's name
+        text = status_markdown(
+            self.labeler_id if self.identified else None, person, stats, training
+        )
         research = researcher_markdown(stats, training)
         phase_note = "" if training is None else PHASE_HEADLINES.get(training.phase, "")
         with self._lock:
             if self._closed:
                 return
+            self._phase = "training" if training is None else training.phase
             self.gui_status.content = text
             self.gui_research.content = research
             if phase_note != self._phase_note:
@@ -585,6 +635,33 @@ class LabelSession:
                     self._show(renewed)
                 else:
                     shown.query = renewed
+
+    def farewell(self) -> bool:
+        """The server is stopping: put on the page that it has gone and why (:data:`ENDED`: the
+        run finished, or the labeler was stopped), with no pair and no buttons, and wait until
+        the browser has it: a round trip through its storage, answered after every message sent
+        before it. Then the page keeps saying so once the connection is gone, not only that the
+        server cannot be reached. ``False`` if the tab did not answer in time."""
+        with self._lock:
+            if self._closed:
+                return False
+            self._ended = ENDED["finished" if self._phase == "finished" else "stopped"]
+            self._shown = None
+            with self.client.atomic():
+                for handle in self._per_query:
+                    handle.remove()
+                self._per_query = []
+                self.gui_clip.content = ""
+                self._render_header()
+                self._set_visible(self.gui_answers, False)
+                self._set_visible(self.gui_playback, False)
+            self._closed = True
+        key = INVITE_STORAGE_KEY if self.ctx.invites else NAME_STORAGE_KEY
+        try:
+            self.client.local_storage.get_item(key, timeout=FAREWELL_TIMEOUT_S)
+        except (RuntimeError, TimeoutError):
+            return False
+        return True
 
     def close(self) -> None:
         """The tab went away: release its lease so another labeler can take the pair."""

@@ -38,24 +38,30 @@ def _rate(value: float | None, n: int | None, what: str) -> str:
 
 
 def status_markdown(
-    labeler_id: str,
+    labeler_id: str | None,
     person: PersonCounts,
     stats: StoreStats,
     training: TrainingStatus | None,
     now: float | None = None,
 ) -> str:
-    """The status panel's text (markdown): every rate with the count it rests on."""
+    """The status panel's text (markdown): every rate with the count it rests on.
+    ``labeler_id`` is ``None`` until the person says who they are."""
     now = time.time() if now is None else now
     pace = "" if person.seconds_per_label is None else f", {person.seconds_per_label:.1f} s each"
     skips = f" ({person.skips} skipped)" if person.skips else ""
     lines = []
     if training is not None and training.phase in _PHASE_NOTES:
         lines.append(_PHASE_NOTES[training.phase])
+    mine = (
+        "**Your answers:** none yet (say who is labelling to start)"
+        if labeler_id is None
+        else f"**Your answers ({labeler_id}):** {person.labels}{skips}{pace}"
+    )
     lines += [
-        f"**Your answers ({labeler_id}):** {person.labels}{skips}{pace}",
+        mine,
         f"**All people's answers:** {person.team_labels} by {person.people} "
-        f"{'person' if person.people == 1 else 'people'} &nbsp; **pairs waiting for an answer:** "
-        f"{stats.unlabelled_pairs}",
+        f"{'person' if person.people == 1 else 'people'}",
+        _waiting_line(stats),
     ]
     if training is None:
         lines.append("*No training run attached: answers are stored for a later run.*")
@@ -69,6 +75,18 @@ def status_markdown(
             f"{stamp} ({_ago(max(0.0, now - training.retrained_at))})"
         )
     return "  \n".join(lines)
+
+
+def _waiting_line(stats: StoreStats) -> str:
+    """How many pairs wait for a person, by what they ask: the queue serves agent-vs-agent
+    queries first, then demo-vs-agent pairs to review (auto-labelled, still open to people)."""
+    waiting = stats.waiting_for_people
+    queries = waiting.get("query", 0) + waiting.get("added", 0)
+    reviews = waiting.get("auto", 0)
+    return (
+        f"**Pairs waiting for a person:** {queries + reviews} ({queries} agent vs agent to "
+        f"answer, {reviews} demo vs agent to review)"
+    )
 
 
 def researcher_markdown(stats: StoreStats, training: TrainingStatus | None) -> str:

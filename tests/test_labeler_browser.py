@@ -19,6 +19,7 @@ import pytest
 from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.sample_store import record_segments
 from dip_core.store import PreferenceStore
+from labeler.player import CHROME_PX
 from labeler.server import LabelerServer
 from labeler.session import ANSWER_GUARD_S
 from labeler.viewlog import ViewLog, views_path
@@ -228,6 +229,8 @@ def test_page_shows_two_clips_and_records_named_label(browser, mixed) -> None:
     for side in ("left", "right"):
         shown = page.locator(f".act-{side} b").all_inner_texts()
         assert len(shown) == steps and set(shown) <= names, shown
+        captions = page.locator(f".act-{side} > div").all_inner_texts()
+        assert all(c.startswith("action: ") for c in captions), "an action, not a side"
     assert page.get_by_text("which clip is closer to chopping trees well?").count() == 1
     assert "agent vs agent" in page.locator("[data-token]").inner_text(), "query pairs first"
     assert page.get_by_role("button", name="Show auto label").count() == 0
@@ -256,7 +259,7 @@ def test_page_shows_two_clips_and_records_named_label(browser, mixed) -> None:
     panel = page.locator("body").inner_text()
     assert "Your answers last used: the reward model retrained at" in panel and "s ago" in panel
     assert "agrees with people" not in panel, "the reward model's figures are folded away"
-    page.get_by_text("For the researcher: the reward model").click()
+    _button(page, "For the researcher: the reward model ▸").click()  # a button, not a box
     page.get_by_text("The reward model agrees with people: 62% of 8 answered pairs").wait_for(
         timeout=READY_TIMEOUT_MS
     )
@@ -268,6 +271,10 @@ def test_nobody_answers_before_giving_a_valid_name(browser, mixed) -> None:
     assert (
         _button(page, "Left better").count() == 0 and _button(page, "Undo last answer").count() == 0
     )
+    # the name prompt alone: no empty answer box, no playback controls with nothing to play
+    assert page.get_by_text("Playback", exact=True).count() == 0
+    assert page.get_by_text("Your answer", exact=True).count() == 0
+    assert _button(page, "Pause").count() == 0 and page.get_by_role("slider").count() == 0
     page.keyboard.press("1")  # shortcuts press buttons: there are none yet
     assert _leases(mixed.store_path) == {}, "no pair is leased to an unnamed tab"
     _set_name(page, "<b>x</b> y")
@@ -276,6 +283,29 @@ def test_nobody_answers_before_giving_a_valid_name(browser, mixed) -> None:
     _set_name(page, "fay")
     _answer(page, "Equal")
     assert [row[4] for row in _human_labels(mixed.store_path)] == ["fay"]
+
+
+def test_no_generated_id_is_shown_or_becomes_a_name(browser, mixed) -> None:
+    """An unnamed tab's one-off ``unnamed-…`` id never appears on the page, is never put into
+    the name field after a refused name, and is refused when typed or pressed as a name."""
+    page = _open(browser, mixed.url, name=None)
+    page.get_by_text("Your answers: none yet").wait_for(timeout=READY_TIMEOUT_MS)
+    tab_id = _session(mixed).labeler_id
+    assert tab_id.startswith("unnamed-") and tab_id not in page.locator("body").inner_text()
+    _set_name(page, "not a name!")  # refused: the field is emptied, not refilled with an id
+    page.get_by_text("Name not changed").first.wait_for(timeout=READY_TIMEOUT_MS)
+    _wait_for(lambda: _name_field(page).input_value() == "")
+    _button(page, "Use this name").click()  # "Use this name" on what the page left there
+    generated = "unnamed-0123456789ab"  # and one typed in the generated ids' form
+    _set_name(page, generated)
+    _wait_for(lambda: _name_field(page).input_value() == "")
+    assert page.get_by_text("Who is labelling?").count() == 1
+    assert _button(page, "Undo last answer").count() == 0 and _leases(mixed.store_path) == {}
+    assert tab_id not in page.locator("body").inner_text()
+    _set_name(page, "kit")
+    page.get_by_text("Your answers (kit): 0").wait_for(timeout=READY_TIMEOUT_MS)
+    _answer(page, "Equal")
+    assert {row[4] for row in _human_labels(mixed.store_path)} == {"kit"}
 
 
 def test_name_survives_reload_and_a_new_tab(browser, mixed) -> None:
@@ -308,10 +338,11 @@ def test_name_survives_a_server_restart_and_undo_stays_personal(
         saved = page.locator(".dip-feedback").inner_text().removeprefix("✓ ")
     finally:
         first.stop()
-    # While the server is down the page says so, and which answer was saved.
+    # While the server is down the page says so (it was stopped), and which answer was saved.
     outage = page.locator("#dip-outage")
     outage.wait_for(timeout=READY_TIMEOUT_MS)
-    assert "cannot be reached" in outage.inner_text() and f"Saved: {saved}." in outage.inner_text()
+    assert "The labeler has stopped" in outage.inner_text() and "comes back" in outage.inner_text()
+    assert f"Saved: {saved}." in outage.inner_text()
     second = LabelerServer(first.store_path, port=port, seed=0, poll_seconds=0.5)
     second.start()  # a new process would start the same way: same store, same port
     try:
@@ -538,6 +569,28 @@ def test_the_page_says_when_the_run_will_not_use_answers(browser, clipless) -> N
     assert "stored for the next run or an export" in page.locator("body").inner_text()
 
 
+def test_a_live_run_that_ends_tells_its_page_so(browser, mixed, capfd) -> None:
+    """A training run's labeler stops the moment training returns (``dip-rl train --labeler``);
+    before it goes, each open page is told the run has finished, and says so (not that the
+    server cannot be reached) once the connection is gone."""
+    page = _open(browser, mixed.url, name="lee")
+    _answer(page, "Left better")
+    saved = page.locator(".dip-feedback").inner_text().removeprefix("✓ ")
+    with mixed.metrics_path.open("a") as f:  # the trainer's last lines: evaluation, the end
+        f.write(json.dumps({"step": 1000, "run/phase": "evaluating"}) + "\n")
+        f.write(json.dumps({"step": 1000, "run/phase": "finished"}) + "\n")
+    mixed.stop()  # as the train command does right after
+    assert "1 of 1 open tab(s) told so" in capfd.readouterr().out
+    outage = page.locator("#dip-outage")
+    outage.wait_for(timeout=READY_TIMEOUT_MS)
+    text = outage.inner_text()
+    assert "This run has finished and its labeler has stopped" in text, text
+    assert "cannot be reached" not in text and f"Saved: {saved}." in text
+    assert "close this tab" in page.locator(".dip-ended").inner_text()
+    assert page.locator("button.dip-proxy").count() == 0, "no answer buttons left to press"
+    assert _button(page, "Left better").count() == 0 and page.locator(".dip-pair").count() == 0
+
+
 _LAYOUT_JS = """() => {
   const box = (e) => { const r = e.getBoundingClientRect();
     return {left: r.left, right: r.right, top: r.top, bottom: r.bottom, width: r.width,
@@ -554,10 +607,13 @@ _LAYOUT_JS = """() => {
     e.textContent.trim() === 'Status');
   return {
     clip: box(document.querySelector('.dip-pair img.dip-sprite').parentElement),
+    pane: box(document.querySelector('.dip-pair').parentElement),
     proxies: Object.fromEntries(names.map((w) => [w, box(proxy(w))])),
     realShown: names.filter((w) => real(w).some(shown)),
     realCount: names.map((w) => real(w).length),
     canvasHidden: canvas === null || canvas.getClientRects().length === 0,
+    speed: box([...document.querySelectorAll('label')].find((e) =>
+      e.textContent.trim() === 'Speed').closest('.mantine-Flex-root')),
     statusLeft: status ? box(status).left : null,
     window: [innerWidth, innerHeight],
   };
@@ -565,7 +621,7 @@ _LAYOUT_JS = """() => {
 """Where the clips, the answer buttons under them and the panels are on the page."""
 
 
-@pytest.mark.parametrize("size", [(1280, 800), (1920, 1080)])
+@pytest.mark.parametrize("size", [(1280, 800), (1280, 900), (1920, 1080)])
 def test_answer_buttons_sit_under_their_clips(browser, mixed, size) -> None:
     page = browser.new_page(viewport={"width": size[0], "height": size[1]})
     page.goto(mixed.url)
@@ -584,13 +640,14 @@ def test_answer_buttons_sit_under_their_clips(browser, mixed, size) -> None:
         box = proxies[minor]
         assert box["top"] > left["bottom"] and box["height"] < left["height"], "secondary"
         assert box["width"] < left["width"] / 2
-    # the answers fit the window; the clips use the width the window has
-    assert proxies["Skip"]["bottom"] <= size[1], at
-    assert clip["width"] > 0.5 * size[0] or clip["height"] > 0.45 * size[1], at
+    # the answers and the playback controls fit the window; the clips use the room left
+    assert proxies["Skip"]["bottom"] <= at["speed"]["bottom"] <= size[1], at
+    assert clip["width"] > 0.5 * size[0] or clip["height"] >= size[1] - CHROME_PX - 1, at
     # the server's own answer buttons (which the ones above press) are hidden, not gone
     assert at["realCount"] == [1, 1, 1, 1]
     # no empty white viewport between the panels: Viser's minimum strip is a grey gutter
-    assert at["canvasHidden"] and at["statusLeft"] - clip["right"] < 200, at
+    assert at["canvasHidden"] and at["statusLeft"] - at["pane"]["right"] < 200, at
+    assert clip["right"] <= at["pane"]["right"] and clip["left"] >= at["pane"]["left"]
 
     # the buttons under the clips answer, through the server's buttons and their guard
     # (and a new pair's buttons are disabled in its first moments, then enabled)
@@ -604,6 +661,9 @@ def test_answer_buttons_sit_under_their_clips(browser, mixed, size) -> None:
     page.wait_for_function("() => window.__dipFirstSeen !== null", timeout=READY_TIMEOUT_MS)
     assert page.evaluate("window.__dipFirstSeen") == [True] * 4
     _wait_for(lambda: page.evaluate(f"({_PROXIES_DISABLED_JS})()") == [False] * 4)
+    # with the last answer's line above the pair, the playback controls still fit
+    page.locator(".dip-feedback", has_text="Recorded").wait_for(timeout=READY_TIMEOUT_MS)
+    assert page.evaluate(_LAYOUT_JS)["speed"]["bottom"] <= size[1]
 
 
 _PROXIES_DISABLED_JS = """(root) => ['Left better', 'Right better', 'Equal', 'Skip'].map((w) =>
@@ -613,7 +673,7 @@ _WATCH_NEXT_PAIR_JS = (
     """(pairId) => { window.__dipFirstSeen = null; const iv = setInterval(() => {
   const pair = document.querySelector('.dip-pair');
   if (pair && Number(pair.getAttribute('data-pair-id')) !== pairId &&
-      pair.querySelectorAll('button.dip-proxy').length === 4) {
+      pair.querySelectorAll('button.dip-proxy:not([data-optional])').length === 4) {
     window.__dipFirstSeen = ("""
     + _PROXIES_DISABLED_JS
     + """)(pair); clearInterval(iv); } }, 5); }"""
@@ -646,15 +706,23 @@ def test_keyboard_shortcuts_answer_undo_and_pause(browser, mixed) -> None:
     _button(page, "Play").wait_for(timeout=READY_TIMEOUT_MS)  # paused
     page.wait_for_timeout(1000 * ANSWER_GUARD_S + 50)
     _name_field(page).press("r")  # typing into the name field answers nothing
+    # the arrow keys on the frame slider move the slider and answer nothing
+    _, token = _current(page)
+    frame = int(page.locator(".dip-pair").get_attribute("data-frame"))
+    page.get_by_role("slider").first.focus()
+    page.keyboard.press("ArrowLeft" if frame > 0 else "ArrowRight")
+    moved = frame - 1 if frame > 0 else 1
+    page.locator(f'.dip-pair[data-frame="{moved}"]').wait_for(timeout=READY_TIMEOUT_MS)
+    assert _current(page)[1] == token, "the same pair: no answer was given"
     page.evaluate("document.activeElement.blur()")
     page.keyboard.press(" ")
     _button(page, "Pause").wait_for(timeout=READY_TIMEOUT_MS)
     assert len(_human_labels(mixed.store_path)) == 3  # left, its undo... and equal
 
 
-def test_an_invite_link_is_the_only_way_in_and_revoking_it_ends_the_session(
-    browser, template, tmp_path
-) -> None:
+@pytest.fixture
+def invited(template, tmp_path) -> Iterator[tuple[LabelerServer, str, Path]]:
+    """An invite-only labeler on the 'mixed' store, carol's invite token, the store's path."""
     path = tmp_path / "prefs.sqlite"
     shutil.copy(template["mixed"], path)
     with PreferenceStore.open(path) as store:
@@ -662,31 +730,46 @@ def test_an_invite_link_is_the_only_way_in_and_revoking_it_ends_the_session(
     server = LabelerServer(path, port=0, seed=0, poll_seconds=0.5, invites=True)
     server.start()
     server._gate.recheck_seconds = 0.5
-    try:
-        context = browser.new_context(viewport=VIEWPORT)
-        stranger = context.new_page()
-        stranger.goto(server.url)  # no invite: a line of text, no page
-        assert "invitation only" in stranger.locator("body").inner_text()
-        assert stranger.locator("button").count() == 0 and stranger.locator("canvas").count() == 0
-        page = context.new_page()
-        page.goto(f"{server.url}/?invite={token}")
-        _button(page, "Undo last answer").wait_for(timeout=READY_TIMEOUT_MS)
-        assert "invite=" not in page.evaluate("location.href"), "token out of the address bar"
-        page.get_by_text("Your answers (carol): 0").wait_for(timeout=READY_TIMEOUT_MS)
-        assert page.get_by_text("Use this name").count() == 0, "no typed names"
-        _answer(page, "Left better")
-        page.reload()  # the cookie lets the page in, the browser's storage names the person
-        page.get_by_text("Your answers (carol): 1").wait_for(timeout=READY_TIMEOUT_MS)
-        assert [row[4] for row in _human_labels(path)] == ["carol"]
-        with PreferenceStore.open(path) as store:
-            assert store.revoke("carol")
-        page.locator("#dip-outage").wait_for(timeout=READY_TIMEOUT_MS)  # the gate closed it
-        page.reload()
-        _wait_for(lambda: "invitation only" in page.locator("body").inner_text())
-        assert [row[4] for row in _human_labels(path)] == ["carol"]
-        context.close()
-    finally:
-        server.stop()
+    yield server, token, path
+    server.stop()
+
+
+def test_an_invite_link_is_the_only_way_in(browser, invited) -> None:
+    server, token, path = invited
+    context = browser.new_context(viewport=VIEWPORT)
+    stranger = context.new_page()
+    stranger.goto(server.url)  # no invite: a line of text, no page
+    assert "invitation only" in stranger.locator("body").inner_text()
+    assert stranger.locator("button").count() == 0 and stranger.locator("canvas").count() == 0
+    page = context.new_page()
+    page.goto(f"{server.url}/?invite={token}")
+    _button(page, "Undo last answer").wait_for(timeout=READY_TIMEOUT_MS)
+    assert "invite=" not in page.evaluate("location.href"), "token out of the address bar"
+    page.get_by_text("Your answers (carol): 0").wait_for(timeout=READY_TIMEOUT_MS)
+    assert page.get_by_text("Use this name").count() == 0, "no typed names"
+    _answer(page, "Left better")
+    page.reload()  # the cookie lets the page in, the browser's storage names the person
+    page.get_by_text("Your answers (carol): 1").wait_for(timeout=READY_TIMEOUT_MS)
+    assert [row[4] for row in _human_labels(path)] == ["carol"]
+
+
+def test_a_revoked_invitee_is_told_so_and_the_tab_stops_retrying(browser, invited) -> None:
+    """Revoking an invite closes its tab's connection; the tab, refused by the gate as it tries
+    to reconnect, says the invite was revoked or replaced, and no script is left to retry."""
+    server, token, path = invited
+    page = browser.new_page(viewport=VIEWPORT)
+    page.goto(f"{server.url}/?invite={token}")
+    _button(page, "Undo last answer").wait_for(timeout=READY_TIMEOUT_MS)
+    _answer(page, "Left better")
+    with PreferenceStore.open(path) as store:
+        assert store.revoke("carol")
+    page.get_by_text("no longer valid: it was revoked, or replaced").wait_for(
+        timeout=READY_TIMEOUT_MS
+    )
+    assert "cannot be reached" not in page.locator("body").inner_text()
+    # the gate's plain-text line: no page script, no Viser client, so nothing reconnects
+    assert page.evaluate("[document.contentType, document.scripts.length]") == ["text/plain", 0]
+    assert [row[4] for row in _human_labels(path)] == ["carol"], "the answer given stays"
 
 
 def test_a_labeler_on_a_postgresql_store_serves_the_trainers_pairs(
@@ -743,10 +826,12 @@ def test_play_pause_slider_and_speed(browser, mixed) -> None:
     slider = page.get_by_role("slider").first
     assert slider.get_attribute("aria-valuenow") == str(frame + 1), "the slider shows it too"
     slider.focus()
-    target = 1 if frame > 0 else 2
+    _, token = _current(page)
+    moved = frame - 1 if frame > 0 else 1  # one step back (or on from the first)
     page.keyboard.press("ArrowLeft" if frame > 0 else "ArrowRight")
-    page.locator(f'.dip-pair[data-frame="{target - 1}"]').wait_for(timeout=READY_TIMEOUT_MS)
-    assert page.evaluate(_STEP_SHOWN_JS)[:2] == [target - 1, target - 1], "the slider seeks"
+    page.locator(f'.dip-pair[data-frame="{moved}"]').wait_for(timeout=READY_TIMEOUT_MS)
+    assert page.evaluate(_STEP_SHOWN_JS)[:2] == [moved, moved], "the slider seeks"
+    assert _current(page)[1] == token, "the slider's arrow keys answered nothing"
     period_1x = float(page.evaluate(_STEP_SHOWN_JS)[2].rstrip("s"))
     page.get_by_role("textbox", name="Speed").or_(page.locator("input[value='1x']")).first.click()
     page.get_by_role("option", name="0.25x").click()
