@@ -13,7 +13,7 @@ that line and stops (:mod:`labeler.page_script`). The token also identifies the 
 store whose it is (:mod:`labeler.session`), so the name a label carries is the invite's.
 
 The gate speaks plain HTTP; for use over the internet put it behind a TLS reverse proxy
-(README, "Remote labellers").
+(docs/labelling.md, "Remote labellers").
 """
 
 from __future__ import annotations
