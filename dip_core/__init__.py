@@ -1,6 +1,7 @@
 """dip-rl: Demonstration-Inferred Preference Reinforcement Learning.
 
-Importing the package registers the Gymnasium environments (``dip_core/TreeChop-v0``).
+Importing the package registers the Gymnasium environments (``dip_core/TreeChop-v0``,
+``dip_core/WoodPickaxe-v0``).
 """
 
 from __future__ import annotations

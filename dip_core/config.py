@@ -27,7 +27,7 @@ from dip_core.envs.seeds import Split
 from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.methods import Method, method
 from dip_core.provenance import code_record
-from dip_core.registration import TREECHOP_ID
+from dip_core.registration import CRAFTER_IDS, TREECHOP_ID, WOODPICKAXE_ID
 from dip_core.reward_model import PatchWindow, RewardConfig
 from dip_core.sac import SACConfig
 from dip_core.teacher import TeacherConfig
@@ -41,6 +41,17 @@ TREECHOP_REWARD_VIEW = (
 player (row 3, column 4) and the inventory's wood patch (row 7, column 5). Not the rest of the
 inventory rows: health, food, drink and energy fall with time, so they tell a 15-step demo from
 a late agent step without saying anything about chopping trees."""
+WOODPICKAXE_REWARD_VIEW = (
+    PatchWindow(rows=(2, 5), cols=(3, 6)),
+    PatchWindow(rows=(7, 8), cols=(5, 6)),
+    PatchWindow(rows=(8, 9), cols=(1, 2)),
+)
+"""The reward model's view of a WoodPickaxe frame: TreeChop's (the 3x3 patches around the player,
+which are also the cells where a table counts as nearby for crafting, and the wood count) and the
+inventory's wood-pickaxe patch (row 8, column 1: Crafter draws item ``i`` of its inventory at
+row ``7 + i // 9``, column ``i % 9``, and the wood pickaxe is item 10)."""
+CRAFTER_REWARD_VIEWS = {TREECHOP_ID: TREECHOP_REWARD_VIEW, WOODPICKAXE_ID: WOODPICKAXE_REWARD_VIEW}
+"""Each Crafter task's default reward view."""
 INVENTORY_REWARD_VIEW = (
     PatchWindow(rows=(2, 5), cols=(3, 6)),
     PatchWindow(rows=(7, 9), cols=(0, 9)),
@@ -134,8 +145,8 @@ class TrainConfig(BaseModel):
     the envs on one core and the learner on the other of a 2-core machine; raise it with the
     number of cores."""
     env: EnvConfig = TreeChopConfig()
-    """The task's env: TreeChop's settings, or ``{"id": ..., "kwargs": ...}`` for any
-    Gymnasium env (``dip_core.envs``)."""
+    """The task's env: TreeChop's settings, WoodPickaxe's (``{"id": "dip_core/WoodPickaxe-v0",
+    ...}``), or ``{"id": ..., "kwargs": ...}`` for any Gymnasium env (``dip_core.envs``)."""
     demos: str = paths.TREECHOP_DEMOS
     """Demonstration dataset folder (recorded with the defaults when missing). Other envs:
     ``datasets/<env>/demos`` unless set."""
@@ -228,19 +239,23 @@ class TrainConfig(BaseModel):
     def _defaults(cls, data: Any) -> Any:
         """Fill what a partial config leaves out: a group given in part (``--set sac.lr=...``)
         keeps this config's defaults for its other fields, and an env other than TreeChop gets
-        its own dataset folders, the whole frame as the reward model's view and its family's
-        autoencoder patch size (unless set)."""
+        its own dataset folders and, unless set, its reward view (another Crafter task: its own,
+        ``CRAFTER_REWARD_VIEWS``; any other env: the whole frame) and its family's autoencoder
+        patch size (Crafter tasks keep TreeChop's)."""
         if not isinstance(data, dict):
             return data
         data = dict(data)
         env = data.get("env")
         env_id = env.get("id", TREECHOP_ID) if isinstance(env, dict) else getattr(env, "id", None)
         if env_id is not None and env_id != TREECHOP_ID:
-            for key, folder in paths.env_folders(env_id, _frame_view(env)).items():
+            crafter = env_id in CRAFTER_IDS
+            view = "full" if crafter else _frame_view(env)
+            for key, folder in paths.env_folders(env_id, view).items():
                 data.setdefault(key, folder)
             if isinstance(data.get("reward", {}), dict):
-                data["reward"] = {"view": None, **data.get("reward", {})}
-            if isinstance(data.get("ae", {}), dict) and isinstance(env, dict):
+                own = CRAFTER_REWARD_VIEWS[env_id] if crafter else None
+                data["reward"] = {"view": own, **data.get("reward", {})}
+            if not crafter and isinstance(data.get("ae", {}), dict) and isinstance(env, dict):
                 data["ae"] = {"patch_size": _patch_size(env), **data.get("ae", {})}
         for name, field in cls.model_fields.items():
             default, given = field.default, data.get(name)

@@ -13,7 +13,7 @@ from tqdm import tqdm
 
 from dip_core.demos import MANIFEST_NAME, DemoWriter, Episode, EpisodeEntry, load_manifest
 from dip_core.envs import EnvConfig
-from dip_core.envs.treechop.env import TreeChopConfig
+from dip_core.envs.treechop.env import CrafterConfig, TreeChopConfig
 
 logger = logging.getLogger(__name__)
 
@@ -148,11 +148,12 @@ def record_diverse(
 
     Even episodes act uniformly at random; odd ones follow a very noisy expert (noise 0.5), so
     frames show the task's objects in many states (TreeChop: longer episodes that go on to 9
-    logs, ``config.diverse()``; ``max_steps`` replaces its time limit). Held-out worlds are never
+    logs, WoodPickaxe: on after the pickaxe, ``config.diverse()``; ``max_steps`` replaces a
+    Crafter task's time limit). Held-out worlds are never
     recorded: the encoder is judged on frames of worlds it has not seen.
     """
     cfg = (config or TreeChopConfig()).diverse()
-    if max_steps is not None and isinstance(cfg, TreeChopConfig):
+    if max_steps is not None and isinstance(cfg, CrafterConfig):
         cfg = cfg.model_copy(update={"max_steps": max_steps})
     writer = _writer(Path(out), "diverse", cfg, overwrite, worlds)
     env = cfg.make(expert=True)

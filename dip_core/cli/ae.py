@@ -36,7 +36,7 @@ from dip_core.autoencoder import (
 from dip_core.demos import load_dataset
 from dip_core.devices import resolve as resolve_device
 from dip_core.envs import EnvConfig, add_env_arguments, env_config, parse_env_kwargs
-from dip_core.envs.treechop.env import TreeChopConfig
+from dip_core.envs.treechop.env import CrafterConfig, TreeChopConfig
 from dip_core.recording import (
     DEMO_EPISODES,
     DIVERSE_WORLDS,
@@ -212,10 +212,11 @@ def pretrain(
     """Train on all but the last ``holdout_episodes`` of each dataset; write model, report, PNG.
 
     The reconstruction error is also scored on frames of ``env_cfg``'s held-out worlds; on
-    TreeChop the tree probe is scored on the held-out episodes and on those frames too.
+    TreeChop (any Crafter task) the tree probe is scored on the held-out episodes and on those
+    frames too.
     """
     env_cfg = env_cfg or TreeChopConfig(size=cfg.image_size)
-    treechop = isinstance(env_cfg, TreeChopConfig) and cfg.image_size == 64
+    treechop = isinstance(env_cfg, CrafterConfig) and cfg.image_size == 64  # Crafter's trees
     div, div_hold = _episode_split(diverse_dir, holdout_episodes)
     if (demos_dir / "manifest.json").is_file():
         task, task_hold = _episode_split(demos_dir, holdout_episodes)

@@ -15,7 +15,7 @@ from dip_core.envs import add_env_arguments, env_config, parse_env_kwargs
 from dip_core.envs.treechop.crafter_import import import_crafter
 from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.recording import DEMO_EPISODES, DIVERSE_WORLDS, record_demos, record_diverse
-from dip_core.registration import TREECHOP_ID
+from dip_core.registration import CRAFTER_IDS, TREECHOP_ID
 
 DEFAULT_DEMOS = Path(paths.TREECHOP_DEMOS)
 DEFAULT_DIVERSE = Path(paths.TREECHOP_DIVERSE)
@@ -39,12 +39,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--worlds",
         choices=("procedural", "fixed"),
         default="procedural",
-        help="TreeChop: procedural: each demo in its own training world (default); fixed: the"
-        " paper's one world (--world-seed)",
+        help="Crafter tasks: procedural: each demo in its own training world (default); fixed:"
+        " the paper's one world (--world-seed)",
     )
     rec.add_argument("--world-seed", type=int, default=TreeChopConfig().world_seed)
-    rec.add_argument("--max-steps", type=int, default=TreeChopConfig().max_steps, help="TreeChop")
-    rec.add_argument("--size", type=int, choices=(64, 128), default=64, help="TreeChop")
+    rec.add_argument(
+        "--max-steps", type=int, default=None,
+        help=f"Crafter tasks: time limit (default the task's: TreeChop {TreeChopConfig().max_steps})",
+    )  # fmt: skip
+    rec.add_argument("--size", type=int, choices=(64, 128), default=64, help="Crafter tasks")
     rec.add_argument("--seed", type=int, default=0)
     rec.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     rec.set_defaults(func=_record)
@@ -60,7 +63,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     div.add_argument(
         "--worlds", type=int, default=DIVERSE_WORLDS, help="episodes, each on a new world"
     )
-    div.add_argument("--max-steps", type=int, default=200)
+    div.add_argument(
+        "--max-steps", type=int, default=None,
+        help="Crafter tasks: episode length (default the task's diverse play: TreeChop 200)",
+    )  # fmt: skip
     div.add_argument("--size", type=int, choices=(64, 128), default=64)
     div.add_argument("--seed", type=int, default=1000)
     div.add_argument("--overwrite", action="store_true")
@@ -89,12 +95,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     minari_cli.register(sub)
 
 
-def _env(args: argparse.Namespace, treechop: dict):
-    """The env config of ``--env`` / ``--env-kwargs`` (TreeChop: its flags, then the kwargs)."""
+def _env(args: argparse.Namespace, crafter: dict):
+    """The env config of ``--env`` / ``--env-kwargs`` (a Crafter task: its flags that were
+    given, then the kwargs)."""
     kwargs = parse_env_kwargs(args.env_kwargs)
-    if args.env in (None, TREECHOP_ID):
-        return env_config(TREECHOP_ID, {**treechop, **kwargs})
-    return env_config(args.env, kwargs)
+    env_id = args.env or TREECHOP_ID
+    if env_id in CRAFTER_IDS:
+        given = {k: v for k, v in crafter.items() if v is not None}
+        return env_config(env_id, {**given, **kwargs})
+    return env_config(env_id, kwargs)
 
 
 def _folder(given: Path | None, env, key: str) -> Path:

@@ -1,8 +1,9 @@
 """Environments as tasks: one config type per kind of env, and one protocol they all follow.
 
 ``EnvConfig`` is what a run's config holds: :class:`~dip_core.envs.treechop.env.TreeChopConfig` for TreeChop
-(Crafter worlds, its own cache and settings) or :class:`~dip_core.envs.gym_env.GymEnvConfig` for
-any other registered Gymnasium env (MiniGrid and BabyAI among them). Both offer the same
+and :class:`~dip_core.envs.woodpickaxe.env.WoodPickaxeConfig` for WoodPickaxe (Crafter worlds,
+their own cache and settings) or :class:`~dip_core.envs.gym_env.GymEnvConfig` for any other
+registered Gymnasium env (MiniGrid and BabyAI among them). Both offer the same
 methods, which is all the trainer, evaluation and recording use:
 
 ``obs_shape``, ``train_seeds`` / ``heldout_seeds`` / ``seeds(split)``, ``procedural``,
@@ -11,7 +12,8 @@ methods, which is all the trainer, evaluation and recording use:
 ``diverse()``.
 
 A config's ``id`` picks its kind: TreeChop's id (or none, as in configs written before other envs
-existed) gives a ``TreeChopConfig``, any other id a ``GymEnvConfig``.
+existed) gives a ``TreeChopConfig``, WoodPickaxe's a ``WoodPickaxeConfig``, any other id a
+``GymEnvConfig``.
 """
 
 from __future__ import annotations
@@ -23,32 +25,37 @@ from typing import Annotated, Any
 from pydantic import Discriminator, Tag, TypeAdapter, ValidationError
 
 from dip_core.envs.gym_env import GymEnvConfig
-from dip_core.envs.treechop.env import TreeChopConfig
-from dip_core.registration import TREECHOP_ID
+from dip_core.envs.treechop.env import CrafterConfig, TreeChopConfig
+from dip_core.envs.woodpickaxe.env import WoodPickaxeConfig
+from dip_core.registration import CRAFTER_IDS, TREECHOP_ID, WOODPICKAXE_ID
 from dip_core.validation import describe
 
 
 def _kind(value: Any) -> str:
     env_id = value.get("id", TREECHOP_ID) if isinstance(value, dict) else getattr(value, "id", None)
-    return "kind=treechop" if env_id == TREECHOP_ID else "kind=gym"
+    if env_id == TREECHOP_ID:
+        return "kind=treechop"
+    return "kind=woodpickaxe" if env_id == WOODPICKAXE_ID else "kind=gym"
 
 
 EnvConfig = Annotated[
-    Annotated[TreeChopConfig, Tag("kind=treechop")] | Annotated[GymEnvConfig, Tag("kind=gym")],
+    Annotated[TreeChopConfig, Tag("kind=treechop")]
+    | Annotated[WoodPickaxeConfig, Tag("kind=woodpickaxe")]
+    | Annotated[GymEnvConfig, Tag("kind=gym")],
     Discriminator(_kind),
 ]
-"""A run's env: TreeChop's own config, or any Gymnasium env's."""
+"""A run's env: a Crafter task's own config (TreeChop, WoodPickaxe), or any Gymnasium env's."""
 
 
 def env_data(env_id: str, kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The ``env`` entry of a run config for ``env_id`` made with ``kwargs`` (TreeChop reads
-    them as its own settings, any other env passes them to ``gym.make``)."""
-    if env_id == TREECHOP_ID:
+    """The ``env`` entry of a run config for ``env_id`` made with ``kwargs`` (the Crafter tasks
+    read them as their own settings, any other env passes them to ``gym.make``)."""
+    if env_id in CRAFTER_IDS:
         return {"id": env_id, **(kwargs or {})}
     return {"id": env_id, "kwargs": kwargs or {}}
 
 
-def env_config(env_id: str, kwargs: dict[str, Any] | None = None) -> TreeChopConfig | GymEnvConfig:
+def env_config(env_id: str, kwargs: dict[str, Any] | None = None) -> CrafterConfig | GymEnvConfig:
     """The validated config of ``env_id`` made with ``kwargs``; errors name the field."""
     data = env_data(env_id, kwargs)
     try:
@@ -63,14 +70,15 @@ def add_env_arguments(parser: argparse.ArgumentParser) -> None:
         "--env",
         default=None,
         metavar="ID",
-        help=f"Gymnasium env id, e.g. MiniGrid-DoorKey-6x6-v0 (default {TREECHOP_ID})",
+        help=f"Gymnasium env id, e.g. {WOODPICKAXE_ID} or MiniGrid-DoorKey-6x6-v0 (default"
+        f" {TREECHOP_ID})",
     )
     parser.add_argument(
         "--env-kwargs",
         default=None,
         metavar="JSON",
-        help="keyword arguments of the env, e.g. '{\"max_steps\": 100}' (TreeChop: its"
-        ' settings, e.g. \'{"worlds": "fixed"}\')',
+        help="keyword arguments of the env, e.g. '{\"max_steps\": 100}' (TreeChop, WoodPickaxe:"
+        ' their settings, e.g. \'{"worlds": "fixed"}\')',
     )
 
 
@@ -88,9 +96,11 @@ def parse_env_kwargs(raw: str | None) -> dict[str, Any]:
 
 
 __all__ = [
+    "CrafterConfig",
     "EnvConfig",
     "GymEnvConfig",
     "TreeChopConfig",
+    "WoodPickaxeConfig",
     "add_env_arguments",
     "env_config",
     "env_data",

@@ -17,6 +17,10 @@ each reset (~0.3 ms); the first frame after a reset equals a fresh generation bi
 picks creatures to despawn from a Python ``set``, whose order depends on memory addresses; this env
 orders them by position so runs are identical across processes.
 
+:class:`CrafterConfig` and :class:`CrafterEnv` hold what every Crafter task shares (the worlds and
+their splits, frames, Crafter's dynamics); a task subclasses both with its actions, its progress
+(the task reward) and its end (TreeChop here, ``dip_core.envs.woodpickaxe`` a longer chain).
+
 Example:
     >>> import gymnasium as gym
     >>> import dip_core  # registers the env
@@ -52,12 +56,14 @@ CRAFTER_ACTIONS: tuple[str, ...] = ("noop", "move_left", "move_right", "move_up"
 _VIEW = (9, 9)
 
 
-class TreeChopConfig(BaseModel):
-    """Settings of the TreeChop task. Frozen: a run's config is saved next to its outputs."""
+class CrafterConfig(BaseModel):
+    """Settings every Crafter task shares: the worlds and their splits, frames, the time limit.
+    A task subclasses it with its ``id`` (a ``Literal``), its time limit and its goal. Frozen: a
+    run's config is saved next to its outputs."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    id: Literal["dip_core/TreeChop-v0"] = TREECHOP_ID
+    id: str
     """The Gymnasium id (this config's kind: other envs use ``GymEnvConfig``)."""
     worlds: Literal["procedural", "fixed"] = "procedural"
     """``procedural``: a world drawn from the training pool at every reset; ``fixed``: the
@@ -78,23 +84,19 @@ class TreeChopConfig(BaseModel):
     """Which worlds a ``procedural`` reset draws from (``heldout`` / ``validation`` for
     evaluation)."""
     world_cache: str | None = paths.WORLDS
-    """Folder of generated worlds (shared by every run); ``None`` keeps them in memory only."""
+    """Folder of generated worlds (shared by every run and every Crafter task: a world's state
+    does not depend on the task); ``None`` keeps them in memory only."""
     size: Literal[64, 128] = 64
     """Observation height and width in pixels (RGB uint8)."""
     max_steps: int = Field(150, gt=0)
-    """Time limit: the episode is truncated after this many steps. On the 100 held-out worlds a
-    uniform random policy reaches 4 logs in 19% of episodes within 250 steps, 6% within 150 (the
-    expert needs a median 16); the paper's fixed-world table used 250 (world 2 is harder:
-    random 1% at 250)."""
-    logs_target: int = Field(4, gt=0)
-    """The episode terminates once this many logs are collected."""
+    """Time limit: the episode is truncated after this many steps."""
     peaceful: bool = True
     """No zombies or skeletons, and no damage from hunger, thirst or fatigue."""
     daylight_cycle: bool = False
     """Crafter's day/night cycle (nights darken and add noise to frames). Off: always day."""
 
     @model_validator(mode="after")
-    def _disjoint(self) -> TreeChopConfig:
+    def _disjoint(self) -> CrafterConfig:
         fix = "train_seed_start, validation_seed_start, heldout_seed_start or world_seed"
         check_disjoint(self.train_seeds, self.heldout_seeds, what="worlds", fix=fix)
         check_disjoint(
@@ -129,7 +131,8 @@ class TreeChopConfig(BaseModel):
 
     # ------------------------------------------------------------------ the task protocol
     # The same methods as ``dip_core.envs.gym_env.GymEnvConfig``: the trainer, evaluation and
-    # recording see any env through them.
+    # recording see any env through them. A task adds ``task()``, ``make_expert()``,
+    # ``demo_identity()`` and ``diverse()``, and names its env class in ``env_class()``.
     @property
     def procedural(self) -> bool:
         return self.worlds == "procedural"
@@ -138,31 +141,19 @@ class TreeChopConfig(BaseModel):
     def obs_shape(self) -> tuple[int, int, int]:
         return (self.size, self.size, 3)
 
-    def task(self) -> TaskSpec:
-        return TaskSpec(
-            env_id=self.id,
-            env_kwargs=self.model_dump(mode="json", exclude={"id"}),
-            action_names=ACTION_NAMES,
-            metric="logs",
-            success_threshold=float(self.logs_target),
-            question="Which clip is closer to chopping trees well?",
-            expert="dip_core.envs.treechop.expert:TreeChopExpert",
-        )
+    @classmethod
+    def env_class(cls) -> type[CrafterEnv]:
+        raise NotImplementedError
 
     def make(
         self,
         *,
         split: Literal["train", "validation", "heldout"] | None = None,
         expert: bool = False,
-    ) -> TreeChopEnv:
+    ) -> CrafterEnv:
         """The env (``expert``: with the semantic info the scripted expert plans on)."""
         cfg = self if split is None else self.model_copy(update={"split": split})
-        return TreeChopEnv(cfg, semantic_info=expert)
-
-    def make_expert(self, env: TreeChopEnv, *, noise: float, rng: np.random.Generator):
-        from dip_core.envs.treechop.expert import TreeChopExpert  # the expert imports this module
-
-        return TreeChopExpert.for_env(env, noise=noise, rng=rng)
+        return self.env_class()(cfg, semantic_info=expert)
 
     def prepare(self, *, progress: bool = True) -> None:
         """Generate (once, in parallel, cached on disk) every world a run may play, and check
@@ -175,16 +166,10 @@ class TreeChopConfig(BaseModel):
             [*self.validation_seeds, *self.heldout_seeds],
         )  # fmt: skip
 
-    def demo_identity(self) -> dict[str, Any]:
-        """Settings demos must have been recorded with (worlds and goal) to train this task."""
-        keys = ("worlds", "logs_target", "peaceful")
-        keys += ("world_seed",) if self.worlds == "fixed" else ("train_seed_start",)
+    def _worlds_identity(self) -> dict[str, Any]:
+        """The world settings demos must have been recorded with."""
+        keys = ("worlds",) + (("world_seed",) if self.worlds == "fixed" else ("train_seed_start",))
         return {k: getattr(self, k) for k in keys}
-
-    def diverse(self) -> TreeChopConfig:
-        """Non-task play for the autoencoder: longer episodes that go on to 9 logs, so frames
-        show chopped trees and wood in the inventory."""
-        return self.model_copy(update={"max_steps": 200, "logs_target": 9})
 
     def worlds_record(self) -> dict[str, Any]:
         """What the summary records about the worlds."""
@@ -200,13 +185,63 @@ class TreeChopConfig(BaseModel):
             "validation_seed_start": self.validation_seeds.start,
             "validation_worlds": len(self.validation_seeds),
             "split_by": "content",
-            "logs_target": self.logs_target,
             "max_steps": self.max_steps,
         }
 
 
-class TreeChopEnv(gym.Env):
-    """Gymnasium env: TreeChop on Crafter. See the module docstring.
+class TreeChopConfig(CrafterConfig):
+    """Settings of the TreeChop task. Frozen: a run's config is saved next to its outputs."""
+
+    id: Literal["dip_core/TreeChop-v0"] = TREECHOP_ID
+    """The Gymnasium id (this config's kind: other envs use ``GymEnvConfig``)."""
+    max_steps: int = Field(150, gt=0)
+    """Time limit: the episode is truncated after this many steps. On the 100 held-out worlds a
+    uniform random policy reaches 4 logs in 19% of episodes within 250 steps, 6% within 150 (the
+    expert needs a median 16); the paper's fixed-world table used 250 (world 2 is harder:
+    random 1% at 250)."""
+    logs_target: int = Field(4, gt=0)
+    """The episode terminates once this many logs are collected."""
+
+    @classmethod
+    def env_class(cls) -> type[TreeChopEnv]:
+        return TreeChopEnv
+
+    def task(self) -> TaskSpec:
+        return TaskSpec(
+            env_id=self.id,
+            env_kwargs=self.model_dump(mode="json", exclude={"id"}),
+            action_names=ACTION_NAMES,
+            metric="logs",
+            success_threshold=float(self.logs_target),
+            question="Which clip is closer to chopping trees well?",
+            expert="dip_core.envs.treechop.expert:TreeChopExpert",
+        )
+
+    def make_expert(self, env: TreeChopEnv, *, noise: float, rng: np.random.Generator):
+        from dip_core.envs.treechop.expert import TreeChopExpert  # the expert imports this module
+
+        return TreeChopExpert.for_env(env, noise=noise, rng=rng)
+
+    def demo_identity(self) -> dict[str, Any]:
+        """Settings demos must have been recorded with (worlds and goal) to train this task."""
+        keys = ("worlds", "logs_target", "peaceful")
+        keys += ("world_seed",) if self.worlds == "fixed" else ("train_seed_start",)
+        return {k: getattr(self, k) for k in keys}
+
+    def diverse(self) -> TreeChopConfig:
+        """Non-task play for the autoencoder: longer episodes that go on to 9 logs, so frames
+        show chopped trees and wood in the inventory."""
+        return self.model_copy(update={"max_steps": 200, "logs_target": 9})
+
+    def worlds_record(self) -> dict[str, Any]:
+        record = super().worlds_record()
+        max_steps = record.pop("max_steps")
+        return record | {"logs_target": self.logs_target, "max_steps": max_steps}
+
+
+class CrafterEnv(gym.Env):
+    """Gymnasium env: a Crafter task. See the module docstring. A task subclasses it with its
+    config class, its actions and :meth:`_progress` (the task reward and the episode's end).
 
     Args:
         config: task settings; keyword arguments override its fields
@@ -217,25 +252,30 @@ class TreeChopEnv(gym.Env):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    config_class: type[CrafterConfig] = CrafterConfig
+    action_names: tuple[str, ...] = ()
+    """The task's actions, by index."""
+    crafter_actions: tuple[str, ...] = ()
+    """Crafter's name of each action (``player.action``)."""
 
     def __init__(
         self,
-        config: TreeChopConfig | None = None,
+        config: CrafterConfig | None = None,
         *,
         semantic_info: bool = False,
         render_mode: str | None = None,
         **overrides: Any,
     ) -> None:
-        base = config or TreeChopConfig()
+        base = config or self.config_class()
         self.config = base.model_copy(update=overrides) if overrides else base
-        self.config = TreeChopConfig.model_validate(self.config.model_dump())
+        self.config = self.config_class.model_validate(self.config.model_dump())
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r}: only 'rgb_array' is supported")
         self.render_mode = render_mode
         self.semantic_info = semantic_info
         size = self.config.size
         self.observation_space = gym.spaces.Box(0, 255, (size, size, 3), np.uint8)
-        self.action_space = gym.spaces.Discrete(len(ACTION_NAMES))
+        self.action_space = gym.spaces.Discrete(len(self.action_names))
         self._textures = engine.Textures(constants.root / "assets")
         self._world = engine.World(_AREA, constants.materials, _CHUNK)
         self._size = np.array((size, size))
@@ -246,10 +286,22 @@ class TreeChopEnv(gym.Env):
         self._player: objects.Player | None = None
         self._bind_views()
         self._step_count = 0
-        self._logs = 0
+        self._begin_task()
         self._last_obs: np.ndarray | None = None
         self.current_world_seed: int | None = None
         """Seed of the world in play (set when a world is generated)."""
+
+    # ------------------------------------------------------------------ the task
+    def _begin_task(self) -> None:
+        """Reset the task's progress at the start of an episode."""
+
+    def _progress(self) -> tuple[float, bool]:
+        """After a step: the task reward it earned, and whether the task is done (terminates)."""
+        raise NotImplementedError
+
+    def _task_info(self) -> dict[str, Any]:
+        """The task's entries of ``info`` (its progress, and ``success``)."""
+        return {}
 
     # ------------------------------------------------------------------ world state
     @property
@@ -292,7 +344,7 @@ class TreeChopEnv(gym.Env):
 
     def _begin_episode(self) -> None:
         self._step_count = 0
-        self._logs = 0
+        self._begin_task()
         self._update_daylight()
 
     # ------------------------------------------------------------------ gym API
@@ -318,13 +370,13 @@ class TreeChopEnv(gym.Env):
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._player is None:
-            raise RuntimeError("TreeChopEnv.step() called before reset()")
+            raise RuntimeError(f"{type(self).__name__}.step() called before reset()")
         if not self.action_space.contains(action):
             raise ValueError(f"action {action!r} is not in Discrete({self.action_space.n})")
         player = self._player
         self._step_count += 1
         self._update_daylight()
-        player.action = CRAFTER_ACTIONS[int(action)]
+        player.action = self.crafter_actions[int(action)]
         reach = 2 * max(_VIEW)
         for obj in self._world.objects:
             if player.distance(obj) < reach:
@@ -332,10 +384,8 @@ class TreeChopEnv(gym.Env):
         if self._step_count % 10 == 0:
             for chunk, objs in self._world.chunks.items():
                 self._balance_chunk(chunk, objs)
-        logs = int(player.achievements["collect_wood"])
-        task_reward = float(logs - self._logs)
-        self._logs = logs
-        terminated = logs >= self.config.logs_target or player.health <= 0
+        task_reward, done = self._progress()
+        terminated = done or player.health <= 0
         truncated = not terminated and self._step_count >= self.config.max_steps
         self._last_obs = self._render()
         return self._last_obs, 0.0, terminated, truncated, self._info(task_reward)
@@ -349,8 +399,7 @@ class TreeChopEnv(gym.Env):
         assert self._player is not None
         info: dict[str, Any] = {
             "task_reward": task_reward,
-            "logs": self._logs,
-            "success": self._logs >= self.config.logs_target,
+            **self._task_info(),
             "died": self._player.health <= 0,
             "world_seed": self.current_world_seed,
         }
@@ -430,6 +479,29 @@ class TreeChopEnv(gym.Env):
                 self._world.remove(obj)
 
 
+class TreeChopEnv(CrafterEnv):
+    """Gymnasium env: TreeChop on Crafter (collect ``logs_target`` wood). See the module
+    docstring and :class:`CrafterEnv` for the arguments."""
+
+    config_class = TreeChopConfig
+    action_names = ACTION_NAMES
+    crafter_actions = CRAFTER_ACTIONS
+    config: TreeChopConfig
+
+    def _begin_task(self) -> None:
+        self._logs = 0
+
+    def _progress(self) -> tuple[float, bool]:
+        assert self._player is not None
+        logs = int(self._player.achievements["collect_wood"])
+        task_reward = float(logs - self._logs)
+        self._logs = logs
+        return task_reward, logs >= self.config.logs_target
+
+    def _task_info(self) -> dict[str, Any]:
+        return {"logs": self._logs, "success": self._logs >= self.config.logs_target}
+
+
 def make_env(config: TreeChopConfig | None = None, **kwargs: Any) -> TreeChopEnv:
     """Build a TreeChop env (the plain class, without Gymnasium's checker wrappers)."""
     return TreeChopEnv(config, **kwargs)
@@ -455,6 +527,8 @@ def make_vector_env(
 __all__ = [
     "ACTION_NAMES",
     "CRAFTER_ACTIONS",
+    "CrafterConfig",
+    "CrafterEnv",
     "TreeChopConfig",
     "TreeChopEnv",
     "make_env",

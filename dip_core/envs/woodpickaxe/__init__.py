@@ -1,0 +1,1 @@
+"""WoodPickaxe: wood, a table, a wood pickaxe on Crafter (TreeChop's worlds and splits)."""
