@@ -18,7 +18,10 @@ in its own run folder under ``--out`` (``<method>-s<seed>``); a finished run wit
 is reused, an unfinished one resumes from its last checkpoint. Writes ``learning_curves.png``
 (logs per training episode vs env step, smoothed, mean over seeds) and ``results.json`` into
 ``--out``. The last stdout line is one JSON object: per method ``heldout_sampled_mean_logs``,
-``heldout_greedy_mean_logs``, ``train_sampled_mean_logs`` and their per-seed values.
+``heldout_greedy_mean_logs``, ``train_sampled_mean_logs``, the success rates
+(``heldout_sampled_success``, ``heldout_greedy_success``, ...) and their per-seed values. PPO
+needs Stable-Baselines3: without it, ``ppo`` in the default ``--methods`` is skipped with a note
+(the JSON's ``skipped``) and asked for by name it is refused before any run starts.
 
 ``--ray`` runs the grid's runs at once as Ray tasks (``pip install -e ".[ray]"``; a local Ray
 instance of ``--ray-cpus`` cores, or the cluster at ``RAY_ADDRESS``): the same run folders, so a
@@ -59,7 +62,7 @@ from dip_core.config import INVENTORY_REWARD_VIEW, TrainConfig
 from dip_core.envs import EnvConfig, env_data, parse_env_kwargs
 from dip_core.evaluate import EvalResult, eval_worlds, evaluate
 from dip_core.recording import rollout
-from dip_core.registration import TREECHOP_ID
+from dip_core.registration import CRAFTER_IDS, TREECHOP_ID
 from dip_core.results import EVAL_KINDS, eval_key, worlds_record
 from dip_core.runs import MetricsLog
 from dip_core.sweep import run_one
@@ -313,6 +316,7 @@ def aggregate(summaries: list[dict[str, Any]], m: str) -> dict[str, Any]:
         out[f"{short}_mean_{m}"] = _mean(per_seed(name))
         out[f"{short}_success"] = _mean(per_seed(name, "success"))
         out[f"{short}_mean_{m}_per_seed"] = per_seed(name)
+        out[f"{short}_success_per_seed"] = per_seed(name, "success")
     out["seconds"] = _mean([s.get("seconds") for s in summaries])
     out["per_seed"] = summaries
     return out
@@ -404,7 +408,9 @@ def plot_curves(
     ax.set_ylim(0, top)
     ax.set_xlim(0, grid[-1])
     seeds = max((len(c) for c in curves.values()), default=0)
-    name = "TreeChop" if task.env_id == TREECHOP_ID else task.env_id
+    name = task.env_id
+    if name in CRAFTER_IDS:  # the project's own tasks: TreeChop, WoodPickaxe
+        name = name.removeprefix("dip_core/").removesuffix("-v0")
     ax.set_title(f"{name} learning curves (mean over {seeds} seed{'s' if seeds != 1 else ''})")
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
@@ -420,9 +426,10 @@ def _parse_args() -> argparse.Namespace:
     p.add_argument("--env-kwargs", default=None, metavar="JSON", help="the env's kwargs")
     p.add_argument("--steps", type=int, default=40_000, help="env steps per run (not BC)")
     p.add_argument("--seeds", type=int, default=1)
-    p.add_argument("--methods", default=",".join(METHODS), help=f"comma list of {METHODS}")
+    p.add_argument("--methods", default=None,
+                   help=f"comma list of {METHODS} (default: all)")  # fmt: skip
     p.add_argument("--worlds", choices=("procedural", "fixed"), default="procedural",
-                   help="TreeChop only")  # fmt: skip
+                   help="Crafter tasks only (TreeChop, WoodPickaxe)")  # fmt: skip
     p.add_argument("--eval-episodes", type=int, default=100,
                    help="held-out episodes of each of sampled and greedy (one per world)")  # fmt: skip
     p.add_argument("--eval-train-episodes", type=int, default=20)
@@ -444,11 +451,28 @@ def _parse_args() -> argparse.Namespace:
     add_sweep_arguments(p)
     args = p.parse_args()
     check_sweep_arguments(p, args)
-    args.methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    asked = args.methods is not None
+    args.methods = [m.strip() for m in (args.methods or ",".join(METHODS)).split(",") if m.strip()]
     unknown = sorted(set(args.methods) - set(METHODS))
     if unknown:
         p.error(f"--methods: unknown {unknown}; choose from {METHODS}")
+    args.skipped = {}
+    if "ppo" in args.methods and (missing := _missing_ppo()) is not None:
+        if asked:
+            p.error(f"--methods ppo: {missing}")
+        args.methods.remove("ppo")
+        args.skipped["ppo"] = missing
+        print(f"skipping ppo: {missing}", flush=True)
     return args
+
+
+def _missing_ppo() -> str | None:
+    """Why the PPO reference cannot run here (None: it can)."""
+    import importlib.util
+
+    if importlib.util.find_spec("stable_baselines3") is None:
+        return "needs Stable-Baselines3, not installed: pip install -e '.[bench]'"
+    return None
 
 
 def _base_config(args: argparse.Namespace) -> TrainConfig:
@@ -459,7 +483,7 @@ def _base_config(args: argparse.Namespace) -> TrainConfig:
         "eval_validation_episodes": args.validation_episodes,
     }
     treechop = args.env == TREECHOP_ID
-    if treechop:
+    if args.env in CRAFTER_IDS:
         overrides["env.worlds"] = args.worlds
     if treechop and args.worlds == "fixed":  # the paper's world has demos and an encoder of its own
         overrides["demos"] = "datasets/treechop_demos_fixed"
@@ -579,6 +603,7 @@ def main() -> None:
         "ray": args.ray,
         "runs_seconds": args.runs_seconds,
         "failed": errors,
+        "skipped": args.skipped,
     }
     (args.out / "results.json").write_text(json.dumps(payload | {"full": results}, indent=2))
     print(f"\nwrote {png} and {args.out / 'results.json'}")

@@ -101,12 +101,14 @@ def raw() -> Callable[[Path | str, str], list[tuple]]:
 # share one worker, so a module fixture such as a Ray instance or a trained encoder is made
 # once; --no-loadscope-reorder: modules go to the workers in collection order). The longest
 # modules go first, so neither worker is left with a long one at the end (measured on two
-# workers: trainer ~365 s, browser ~200 s, sweep ~110 s, MiniGrid ~90 s, the rest ~310 s).
+# workers: trainer ~365 s, browser ~200 s, sweep ~110 s, MiniGrid ~90 s, the rest ~310 s;
+# WoodPickaxe ~160 s measured on one worker).
 LONGEST_MODULES = (
     "test_trainer.py",
     "test_labeler_browser.py",
     "test_sweep.py",
     "test_minigrid_pipeline.py",
+    "test_woodpickaxe.py",
     "test_autoencoder.py",
     "test_ae_cli.py",
 )
