@@ -65,9 +65,9 @@ class WoodPickaxeConfig(CrafterConfig):
     """The Gymnasium id (this config's kind)."""
     max_steps: int = Field(100, gt=0)
     """Time limit: the episode is truncated after this many steps. On the 100 held-out worlds
-    (5 episodes each) the scripted expert with the demos' noise (0.1) made the pickaxe in 500 of
-    500 episodes within 100 steps (a median 15 steps, at most 41) and a uniform random policy in
-    3 of 500 (0.6%; 1.4% within 120 steps, 3.0% within 150): docs/woodpickaxe.md."""
+    the scripted expert with the demos' noise (0.1) made the pickaxe in 500 of 500 episodes
+    within 100 steps (a median 15 steps, at most 41) and a uniform random policy in 7 of 1,000
+    (0.7%; 1.5% within 120 steps, 3.0% within 150): docs/woodpickaxe.md."""
     terminate_on_success: bool = True
     """End the episode once the pickaxe is made. Off (``diverse()``): play on to the time limit,
     so frames show the pickaxe held."""
