@@ -468,7 +468,9 @@ def main() -> None:
     _check_encoder(base)
     if setting.demo_episodes is not None:  # the setting's own demonstrator
         if (n := episodes_to_record(base.demos, setting.demo_episodes)) is not None:
-            record_demos(base.demos, config=base.env, episodes=n, noise=setting.demo_noise)
+            record_demos(
+                base.demos, config=base.env, episodes=n, noise=setting.demo_noise, min_success=0.0
+            )  # poor by design: no demo reaches 4 logs
     prepare(configs["dip-auto"])
     if args.ray:
         base.env.prepare()  # the worlds, once, rather than in every run at the same time
