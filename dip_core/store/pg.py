@@ -474,12 +474,15 @@ class PgConnection:
                     self._raw.execute("ROLLBACK")
                 raise
         except self._errors.InsufficientPrivilege as exc:
-            user = self._raw.info.user if not self._raw.closed else "this user"
+            try:  # rolled back: the connection still answers
+                user, schema, _ = _who(self._raw)
+            except _psycopg().Error:
+                user, schema = self._raw.info.user, "public"
             raise StoreError(
                 f"{self._where}: user {user} lacks a privilege the store needs"
                 f" ({_first_line(exc)}); "
                 + _grant_hint(
-                    user, f"GRANT {', '.join(WRITE_PRIVILEGES)} ON ALL TABLES IN SCHEMA public"
+                    user, f"GRANT {', '.join(WRITE_PRIVILEGES)} ON ALL TABLES IN SCHEMA {schema}"
                 )
             ) from None
         except self._errors.LockNotAvailable as exc:
