@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from dip_core.config import TrainConfig
 from dip_core.envs.treechop.env import ACTION_NAMES, TreeChopConfig, TreeChopEnv
+from dip_core.run.config import TrainConfig
 
 CHROMIUM = "/usr/bin/chromium"
 """Debian's Chromium: the benchmarks that drive the labeler never download a browser."""
@@ -141,7 +141,7 @@ def add_sweep_arguments(p) -> None:
 def check_sweep_arguments(p, args) -> None:
     """Refuse ``--ray`` before any work when Ray is not installed (the error names the fix)."""
     if args.ray:
-        from dip_core.ray_init import import_ray
+        from dip_core.run.ray_init import import_ray
 
         try:
             import_ray()
@@ -155,7 +155,7 @@ def run_calls(calls: dict[str, Callable[[], Any]], args) -> tuple[dict[str, Any]
     and the others go on). Prints how long the runs took."""
     t = time.perf_counter()
     if args.ray:
-        from dip_core.sweep import run_on_ray
+        from dip_core.run.sweep import run_on_ray
 
         sweep = run_on_ray(calls, num_cpus=args.ray_cpus, cpus_per_run=args.cpus_per_run)
         results, errors = sweep.results, sweep.errors

@@ -26,11 +26,11 @@ import time
 
 import numpy as np
 
+from dip_core.data.recording import rollout
 from dip_core.envs.treechop.env import TreeChopConfig, TreeChopEnv, make_vector_env
 from dip_core.envs.treechop.expert import TreeChopExpert
 from dip_core.envs.treechop.worlds import WorldBank, ensure_worlds
-from dip_core.recording import rollout
-from dip_core.vector import EnvBatch
+from dip_core.envs.vector import EnvBatch
 
 
 def _timed(fn, repeats: int) -> np.ndarray:

@@ -56,14 +56,14 @@ from _common import (
 )
 from treechop import expert_summary, learning_curve
 
-from dip_core.autoencoder import load_encoder
 from dip_core.cli.train import prepare
-from dip_core.config import TrainConfig
-from dip_core.recording import episodes_to_record, record_demos
-from dip_core.runs import MetricsLog
+from dip_core.data.recording import episodes_to_record, record_demos
+from dip_core.encoding.autoencoder import load_encoder
+from dip_core.reward.teacher import make_teacher
+from dip_core.run.config import TrainConfig
+from dip_core.run.runs import MetricsLog
+from dip_core.run.sweep import run_one
 from dip_core.store import PreferenceStore
-from dip_core.sweep import run_one
-from dip_core.teacher import make_teacher
 
 SELECTIONS = ("uniform", "disagreement")
 

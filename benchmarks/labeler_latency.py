@@ -38,7 +38,7 @@ import numpy as np
 from _common import CHROMIUM, CHROMIUM_ARGS, give_name
 from playwright.sync_api import sync_playwright
 
-from dip_core.sample_store import record_segments
+from dip_core.data.sample_store import record_segments
 from dip_core.store import PreferenceStore
 from labeler.server import LabelerServer
 from labeler.session import ANSWER_GUARD_S

@@ -31,10 +31,10 @@ import numpy as np
 import torch
 from _common import parse_set, print_json_last, with_overrides
 
-from dip_core.autoencoder import load_encoder
-from dip_core.config import TrainConfig
-from dip_core.diagnostics import holdout_mask
-from dip_core.reward_model import RewardModel, train_reward
+from dip_core.encoding.autoencoder import load_encoder
+from dip_core.reward.diagnostics import holdout_mask
+from dip_core.reward.model import RewardModel, train_reward
+from dip_core.run.config import TrainConfig
 from dip_core.store import PreferenceStore, SegmentIn
 
 

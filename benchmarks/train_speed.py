@@ -62,17 +62,17 @@ from _common import (
     with_overrides,
 )
 
-import dip_core.preferences as preferences_mod
-import dip_core.trainer as trainer_mod
-from dip_core.autoencoder import FrozenEncoder, load_encoder
+import dip_core.reward.preferences as preferences_mod
+import dip_core.run.trainer as trainer_mod
 from dip_core.cli.train import prepare
-from dip_core.config import TrainConfig
+from dip_core.encoding.autoencoder import FrozenEncoder, load_encoder
+from dip_core.encoding.step_encoder import run_encoder
 from dip_core.envs.treechop.env import ACTION_NAMES, TreeChopEnv
-from dip_core.preferences import PreferenceRounds
-from dip_core.replay import EmbeddingReplay
-from dip_core.runs import MetricsLog
-from dip_core.sac import DiscreteSAC
-from dip_core.step_encoder import run_encoder
+from dip_core.learner.replay import EmbeddingReplay
+from dip_core.learner.sac import DiscreteSAC
+from dip_core.reward.preferences import PreferenceRounds
+from dip_core.run.config import TrainConfig
+from dip_core.run.runs import MetricsLog
 
 TARGET_RATIO = 0.4
 ROUND_KEYS = ("round", "pairs", "iterations", "seconds", "fit_seconds")

@@ -58,14 +58,14 @@ from _common import (
 )
 
 from dip_core.cli.train import prepare
-from dip_core.config import INVENTORY_REWARD_VIEW, TrainConfig
+from dip_core.data.recording import rollout
 from dip_core.envs import EnvConfig, env_data, parse_env_kwargs
-from dip_core.evaluate import EvalResult, eval_worlds, evaluate
-from dip_core.recording import rollout
 from dip_core.registration import CRAFTER_IDS, TREECHOP_ID
-from dip_core.results import EVAL_KINDS, eval_key, worlds_record
-from dip_core.runs import MetricsLog
-from dip_core.sweep import run_one
+from dip_core.run.config import INVENTORY_REWARD_VIEW, TrainConfig
+from dip_core.run.evaluate import EvalResult, eval_worlds, evaluate
+from dip_core.run.results import EVAL_KINDS, eval_key, worlds_record
+from dip_core.run.runs import MetricsLog
+from dip_core.run.sweep import run_one
 from dip_core.task import TaskSpec
 
 METHODS = ("random", "expert", "bc", "sac", "sqil", "dip", "ppo")
@@ -98,7 +98,7 @@ class _Uniform:
 
 def random_summary(cfg: TrainConfig) -> dict[str, Any]:
     """The uniform random policy under the final evaluation of every run (no learning)."""
-    from dip_core.autoencoder import load_encoder
+    from dip_core.encoding.autoencoder import load_encoder
 
     encoder = load_encoder(cfg.encoder)
     task = cfg.env.task()
@@ -520,8 +520,8 @@ def prepare_data(args: argparse.Namespace, base: TrainConfig) -> None:
     world's encoder pre-trains on the diverse frames of the procedural training worlds, as the
     fixed-world table's did: recorded with the fixed setting they would all show world 2."""
     if base.env.id == TREECHOP_ID and not base.env.procedural:
+        from dip_core.data.recording import DIVERSE_WORLDS, episodes_to_record, record_diverse
         from dip_core.envs.treechop.env import TreeChopConfig
-        from dip_core.recording import DIVERSE_WORLDS, episodes_to_record, record_diverse
 
         if (worlds := episodes_to_record(base.diverse, DIVERSE_WORLDS)) is not None:
             record_diverse(base.diverse, worlds=worlds, config=TreeChopConfig())

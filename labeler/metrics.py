@@ -1,7 +1,7 @@
 """Reading a training run's metrics JSONL for the labeler's status panel.
 
 The trainer appends one JSON object per line. The labeler reads only these keys, declared in
-:mod:`dip_core.metric_keys` (all optional; other keys and unparsable lines are ignored):
+:mod:`dip_core.run.metric_keys` (all optional; other keys and unparsable lines are ignored):
 
 ``step``
     Env step of the line (int).
@@ -11,7 +11,7 @@ The trainer appends one JSON object per line. The labeler reads only these keys,
     Unix seconds when the reward model last finished retraining.
 ``reward/holdout_acc``, ``reward/acc_human_holdout``, ``reward/spearman``, ``reward/auc_has_log``,
 ``reward/agent_preferred``
-    The reward diagnostics of the last round (:mod:`dip_core.diagnostics`, held-out data only).
+    The reward diagnostics of the last round (:mod:`dip_core.reward.diagnostics`, held-out data only).
 ``reward/human_pairs``, ``reward/n_auto_holdout``, ``reward/n_human_holdout``,
 ``reward/n_segments``, ``reward/acc_auto_holdout``
     How many pairs or segments each rate rests on (shown beside it), and the auto-label accuracy.
@@ -36,7 +36,7 @@ import math
 import threading
 from pathlib import Path
 
-from dip_core import metric_keys
+from dip_core.run import metric_keys
 
 logger = logging.getLogger(__name__)
 

@@ -48,7 +48,7 @@ import numpy as np
 import viser
 
 from dip_core.store import PreferenceStore
-from dip_core.store.pg import display, is_url
+from dip_core.store.urls import display, is_url
 from dip_core.task import TaskSpec
 from labeler.context import SessionContext
 from labeler.gate import InviteGate, is_loopback

@@ -16,7 +16,7 @@ import threading
 from pathlib import Path
 from typing import Literal
 
-from dip_core.store.pg import database_name, is_url
+from dip_core.store.urls import database_name, is_url
 
 Side = Literal["left", "right"]
 

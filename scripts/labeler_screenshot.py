@@ -4,7 +4,7 @@ Usage::
 
     python scripts/labeler_screenshot.py [docs/labeler.png] [--run runs/<run>]
 
-Without ``--run`` it builds a sample store (:mod:`dip_core.sample_store`) and a metrics file with a
+Without ``--run`` it builds a sample store (:mod:`dip_core.data.sample_store`) and a metrics file with a
 few episodes; with ``--run`` it uses a copy of that training run's store and its metrics (the run
 itself is not changed). It answers pairs as ``alice`` in headless Chromium and saves a
 screenshot of the next pair.
@@ -23,7 +23,7 @@ from pathlib import Path
 
 from playwright.sync_api import sync_playwright
 
-from dip_core.sample_store import make_sample_store
+from dip_core.data.sample_store import make_sample_store
 from labeler.server import LabelerServer
 
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]

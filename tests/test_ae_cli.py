@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from dip_core.autoencoder import AEConfig, load_encoder
 from dip_core.cli.ae import (
     PLAYER_TILE,
     ensure_encoder,
@@ -21,7 +20,8 @@ from dip_core.cli.ae import (
     tree_pixels,
     tree_tiles,
 )
-from dip_core.demos import load_dataset
+from dip_core.data.demos import load_dataset
+from dip_core.encoding.autoencoder import AEConfig, load_encoder
 from dip_core.envs.treechop.env import TreeChopEnv
 from dip_core.envs.treechop.expert import TreeChopExpert
 
@@ -53,8 +53,8 @@ def test_cli_records_trains_and_reports(cli_run) -> None:
     assert report["steps"] == 5 and report["seed"] == 1 and report["train_seconds"] > 0
     assert report["holdout_frames"]["task"] > 0 and report["holdout_frames"]["diverse"] > 0
     # the reported errors are those of the saved model on the held-out (last) episodes
-    from dip_core.autoencoder import load_autoencoder, reconstruction_error
     from dip_core.cli.ae import _episode_split
+    from dip_core.encoding.autoencoder import load_autoencoder, reconstruction_error
 
     model = load_autoencoder(root / "ae")
     for name, folder in (("task", "demos"), ("diverse", "diverse")):

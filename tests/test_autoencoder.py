@@ -9,7 +9,8 @@ import pytest
 import torch
 from PIL import Image
 
-from dip_core.autoencoder import (
+from dip_core.cli.ae import tree_pixels
+from dip_core.encoding.autoencoder import (
     AEConfig,
     Autoencoder,
     load_autoencoder,
@@ -20,7 +21,6 @@ from dip_core.autoencoder import (
     save_reconstructions,
     train_autoencoder,
 )
-from dip_core.cli.ae import tree_pixels
 from dip_core.envs.treechop.env import TreeChopEnv
 from dip_core.envs.treechop.expert import TreeChopExpert
 

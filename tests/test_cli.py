@@ -60,7 +60,7 @@ def test_a_misspelt_command_lists_them_all(capsys) -> None:
 )
 def test_the_summary_says_how_many_held_out_worlds_were_played(worlds: int, said: str) -> None:
     from dip_core.cli.train import format_summary
-    from dip_core.config import TrainConfig
+    from dip_core.run.config import TrainConfig
 
     ev = {"mean_logs": 3.5, "success": 0.8, "episodes": worlds, "worlds": worlds}
     summary = {
@@ -183,7 +183,7 @@ def _demos(root: Path, seeds, **settings) -> None:
     them (``settings``: env settings other than the defaults)."""
     import numpy as np
 
-    from dip_core.demos import DemoWriter, Episode
+    from dip_core.data.demos import DemoWriter, Episode
     from dip_core.envs.treechop.env import TreeChopConfig
 
     cfg = TreeChopConfig(**settings)

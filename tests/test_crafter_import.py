@@ -10,7 +10,7 @@ import crafter
 import numpy as np
 import pytest
 
-from dip_core.demos import DatasetError, load_dataset
+from dip_core.data.demos import DatasetError, load_dataset
 from dip_core.envs.treechop.crafter_import import import_crafter
 from dip_core.envs.treechop.expert import TreeChopExpert
 
@@ -145,8 +145,8 @@ def test_importing_into_a_dataset_of_another_env_names_the_folder_and_the_flag(
     recordings: Path, tmp_path: Path, capsys
 ) -> None:
     from dip_core.cli import main
+    from dip_core.data.recording import record_demos
     from dip_core.envs.treechop.env import TreeChopConfig
-    from dip_core.recording import record_demos
     from dip_core.registration import TREECHOP_ID
 
     out = tmp_path / "crafter_import"

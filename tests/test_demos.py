@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dip_core.demos import DatasetError, load_dataset, load_manifest
+from dip_core.data.demos import DatasetError, load_dataset, load_manifest
+from dip_core.data.recording import record_demos, record_diverse
 from dip_core.envs.treechop.env import TreeChopConfig
-from dip_core.recording import record_demos, record_diverse
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +75,7 @@ def test_resume_appends_and_mismatch_refuses(tmp_path: Path) -> None:
 def test_an_interrupted_recording_is_known_and_finished_where_it_stopped(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import dip_core.recording as recording
+    import dip_core.data.recording as recording
     from dip_core.cli.ae import ensure_frames
 
     out, calls, real = tmp_path / "d", [], recording.rollout
@@ -171,7 +171,7 @@ def test_diverse_frames(tmp_path: Path) -> None:
 
 
 def test_demos_each_in_its_own_training_world(demos: Path) -> None:
-    from dip_core.demos import check_demo_worlds
+    from dip_core.data.demos import check_demo_worlds
 
     ds = load_dataset(demos)
     cfg = TreeChopConfig()
@@ -247,7 +247,7 @@ def test_an_expert_that_fails_is_refused_unless_kept_with_a_warning(tmp_path, ca
 
 def _three_demos(root: Path, cfg) -> None:
     """Three noise-frame demos with 0, 2 and 4 logs (4: the goal)."""
-    from dip_core.demos import DemoWriter, Episode
+    from dip_core.data.demos import DemoWriter, Episode
 
     writer = DemoWriter(
         root, kind="task", env_id=cfg.env.id, env_config={}, obs_shape=cfg.env.obs_shape,
@@ -269,10 +269,10 @@ def _three_demos(root: Path, cfg) -> None:
 
 def test_the_summary_shows_the_demos_own_score(tmp_path) -> None:
     from dip_core.cli.train import format_summary
-    from dip_core.config import TrainConfig
-    from dip_core.demos import demo_score
-    from dip_core.recording import success_line
-    from dip_core.results import TrainResult
+    from dip_core.data.demos import demo_score
+    from dip_core.data.recording import success_line
+    from dip_core.run.config import TrainConfig
+    from dip_core.run.results import TrainResult
 
     cfg = TrainConfig(eval_episodes=0)
     _three_demos(tmp_path / "demos", cfg)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dip_core.diagnostics import (
+from dip_core.reward.diagnostics import (
     HeldOutSegments,
     RewardDiagnostics,
     average_ranks,
@@ -187,7 +187,7 @@ def test_works_with_the_torch_reward_model():
     """Each pair appears twice, sides swapped, "left better" both times: whatever the untrained
     model scores, exactly one of the two is right, so the accuracy is 1/2 exactly."""
     pytest.importorskip("torch")
-    from dip_core.reward_model import RewardConfig, RewardModel
+    from dip_core.reward.model import RewardConfig, RewardModel
 
     model = RewardModel(4, 6, RewardConfig(hidden=8, ensemble_size=2), seed=0)
     rng = np.random.default_rng(0)
@@ -233,7 +233,12 @@ def test_holdout_agent_segments_skips_demos_and_trained_segments(tmp_path: Path)
 
 
 def test_holdout_by_origin_keeps_whole_demo_episodes_and_replay_ranges_out(tmp_path: Path):
-    from dip_core.diagnostics import REPLAY_BLOCK, _group_held, holdout_by_origin, origin_groups
+    from dip_core.reward.diagnostics import (
+        REPLAY_BLOCK,
+        _group_held,
+        holdout_by_origin,
+        origin_groups,
+    )
 
     rng = np.random.default_rng(1)
 
@@ -282,7 +287,7 @@ def test_diagnostics_record_is_frozen():
 
 
 def test_replay_ranges_of_different_envs_are_held_out_independently():
-    from dip_core.diagnostics import _group_held
+    from dip_core.reward.diagnostics import _group_held
 
     for salt in (0, 1):
         held = np.array(

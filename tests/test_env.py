@@ -11,9 +11,9 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import dip_core  # noqa: F401  (registers the env)
+from dip_core.data.recording import rollout
 from dip_core.envs.treechop.env import ACTION_NAMES, TreeChopConfig, TreeChopEnv, make_vector_env
 from dip_core.envs.treechop.expert import TreeChopExpert
-from dip_core.recording import rollout
 
 
 def test_make_and_check_env() -> None:
@@ -216,7 +216,7 @@ def test_digest_helper_is_sensitive() -> None:
 
 
 def test_env_batch_workers_match_in_process_stepping() -> None:
-    from dip_core.vector import EnvBatch
+    from dip_core.envs.vector import EnvBatch
 
     cfg = TreeChopConfig(max_steps=15)  # several same-step resets in 40 steps
     actions = np.random.default_rng(0).integers(0, len(ACTION_NAMES), (40, 4))
@@ -239,7 +239,7 @@ def test_env_batch_workers_match_in_process_stepping() -> None:
 
 
 def test_env_batch_reports_a_worker_error() -> None:
-    from dip_core.vector import EnvBatch
+    from dip_core.envs.vector import EnvBatch
 
     envs = EnvBatch(TreeChopConfig(), 2, "async", workers=2)
     try:
@@ -267,9 +267,9 @@ def test_world_cache_fills_even_when_workers_cannot_start(tmp_path) -> None:
 
 
 def test_a_death_is_reported_apart_from_success() -> None:
-    from dip_core.vector import _Envs
+    from dip_core.envs.local import LocalEnvs
 
-    envs = _Envs(TreeChopConfig(worlds="fixed"), 2)
+    envs = LocalEnvs(TreeChopConfig(worlds="fixed"), 2)
     envs.reset(0)
     envs.venv.envs[0]._player.health = 0  # the agent dies on its next step
     _, rest = envs.step(np.array([0, 0]))

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import pytest
 
+from dip_core.data.sample_store import record_segments
 from dip_core.envs.treechop.env import TreeChopConfig
-from dip_core.sample_store import record_segments
 from dip_core.store import PreferenceStore
 from labeler.player import CHROME_PX
 from labeler.server import LabelerServer

@@ -1,4 +1,5 @@
-"""The code's layout: no import cycles between the project's modules, no module over 600 lines."""
+"""The code's layout: one sub-package per concept, no import cycles between the project's
+modules (counting imports made inside functions too), no module over 600 lines."""
 
 from __future__ import annotations
 
@@ -8,6 +9,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("dip_core", "labeler")
 MAX_LINES = 600
+SUBPACKAGES = ("cli", "data", "encoding", "envs", "learner", "reward", "run", "store")
+"""dip_core's concepts, each a sub-package that says in its docstring what it owns."""
+TOP_LEVEL = ("__init__", "registration", "task", "validation", "versioned")
+"""The few modules every concept shares, which stay at dip_core's top level."""
 
 
 def _modules() -> dict[str, Path]:
@@ -19,19 +24,41 @@ def _modules() -> dict[str, Path]:
     return mods
 
 
+def _type_checking_nodes(tree: ast.AST) -> set[int]:
+    """Nodes under ``if TYPE_CHECKING:`` (imports for annotations, never run)."""
+    skip: set[int] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            skip.update(id(sub) for sub in ast.walk(node))
+    return skip
+
+
 def _import_graph(mods: dict[str, Path]) -> dict[str, set[str]]:
-    """Module -> project modules it imports when it is imported (top-level statements only:
-    imports inside functions or ``if TYPE_CHECKING`` run later or never)."""
+    """Module -> project modules it imports, anywhere in it (an import inside a function is a
+    dependency too, made later), but not under ``if TYPE_CHECKING``."""
     graph: dict[str, set[str]] = {m: set() for m in mods}
     for name, path in mods.items():
-        for node in ast.parse(path.read_text()).body:
-            if isinstance(node, ast.ImportFrom) and node.module:
-                targets = [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+        tree = ast.parse(path.read_text())
+        skip = _type_checking_nodes(tree)
+        package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+        for node in ast.walk(tree):
+            if id(node) in skip:
+                continue
+            if isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    parts = package.split(".")[: len(package.split(".")) - node.level + 1]
+                    base = ".".join([*parts, base] if base else parts)
+                targets = [base, *(f"{base}.{a.name}" for a in node.names)]
             elif isinstance(node, ast.Import):
                 targets = [a.name for a in node.names]
             else:
                 continue
-            graph[name].update(t for t in targets if t in mods and t != name)
+            for target in targets:
+                while target and target not in mods:  # a name inside a module: the module
+                    target = target.rpartition(".")[0]
+                if target and target != name:
+                    graph[name].add(target)
     return graph
 
 
@@ -53,6 +80,27 @@ def test_no_import_cycles() -> None:
         if module not in state:
             visit(module, [module])
     assert cycles == [], [" -> ".join(c) for c in cycles]
+
+
+def test_a_function_level_import_cycle_is_found(tmp_path) -> None:
+    """The graph sees an import made inside a function (the kind that hides a cycle)."""
+    (tmp_path / "a.py").write_text("import b\n")
+    (tmp_path / "b.py").write_text("def f():\n    from a import x\n")
+    graph = _import_graph({"a": tmp_path / "a.py", "b": tmp_path / "b.py"})
+    assert graph == {"a": {"b"}, "b": {"a"}}
+
+
+def test_dip_core_is_one_sub_package_per_concept() -> None:
+    core = ROOT / "dip_core"
+    flat = sorted(p.stem for p in core.glob("*.py"))
+    assert flat == sorted(TOP_LEVEL), (
+        f"modules to move into a sub-package: {set(flat) - set(TOP_LEVEL)}"
+    )
+    packages = sorted(p.name for p in core.iterdir() if (p / "__init__.py").is_file())
+    assert packages == sorted(SUBPACKAGES)
+    for name in SUBPACKAGES:
+        doc = ast.get_docstring(ast.parse((core / name / "__init__.py").read_text()))
+        assert doc and len(doc.split()) >= 8, f"dip_core/{name}/__init__.py: say what it owns"
 
 
 def test_no_module_over_600_lines() -> None:

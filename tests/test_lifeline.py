@@ -98,7 +98,7 @@ def test_env_workers_end_with_a_killed_parent(tmp_path: Path) -> None:
         "from pathlib import Path\n"
         "import numpy as np\n"
         "from dip_core.envs.treechop.env import TreeChopConfig\n"
-        "from dip_core.vector import EnvBatch\n"
+        "from dip_core.envs.vector import EnvBatch\n"
         "envs = EnvBatch(TreeChopConfig(worlds='fixed'), 2, 'async', workers=2)\n"
         "envs.reset(0)\n"
         f"Path({str(ready)!r}).touch()\n"
@@ -117,7 +117,7 @@ def test_a_worker_whose_parent_is_gone_ends_at_once() -> None:
     """The parent may die before the worker asks for the signal: it is noticed at start."""
     code = (
         "import os\n"
-        "from dip_core.lifeline import die_with_parent\n"
+        "from dip_core.run.lifeline import die_with_parent\n"
         "die_with_parent(os.getppid() + 1_000_000)\n"  # no such parent: not ours
         "print('still here')\n"
     )

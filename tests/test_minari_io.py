@@ -21,10 +21,11 @@ pytest.importorskip("jax")  # DataCollector needs it (minari[create])
 import gymnasium as gym  # noqa: E402
 from gymnasium.envs.registration import EnvSpec  # noqa: E402
 
-from dip_core import minari_io  # noqa: E402
 from dip_core.cli.minari import register  # noqa: E402
-from dip_core.demos import DatasetError, DemoWriter, Episode, load_dataset  # noqa: E402
-from dip_core.minari_io import export_minari, import_minari, validate_dataset_id  # noqa: E402
+from dip_core.data import minari_io  # noqa: E402
+from dip_core.data.demos import DatasetError, DemoWriter, Episode, load_dataset  # noqa: E402
+from dip_core.data.minari_export import export_minari  # noqa: E402
+from dip_core.data.minari_io import import_minari, validate_dataset_id  # noqa: E402
 
 SIZE = 16
 
@@ -322,7 +323,9 @@ def test_minari_is_optional(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> 
     import subprocess
     import sys
 
-    code = "import sys, dip_core.minari_io, dip_core.cli.minari; print('minari' in sys.modules)"
+    code = (
+        "import sys, dip_core.data.minari_io, dip_core.cli.minari; print('minari' in sys.modules)"
+    )
     repo = Path(__file__).resolve().parents[1]
     done = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=repo
@@ -416,7 +419,7 @@ def _treechop_demos(root: Path, cfg: Any, seeds: list[int | None], **manifest: A
 def test_round_tripped_demos_are_checked_like_recorded_ones(
     tmp_path: Path, minari_root: Path
 ) -> None:
-    from dip_core.demos import open_run_demos
+    from dip_core.data.demos import open_run_demos
     from dip_core.envs.treechop.env import TreeChopConfig
 
     cfg = TreeChopConfig(train_worlds=10, heldout_worlds=4)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from dip_core.methods import METHODS
+from dip_core.run.methods import METHODS
 from dip_core.store import PreferenceStore
 
 ENV = ["--env", "MiniGrid-DoorKey-6x6-v0", "--env-kwargs", '{"max_steps": 40}']

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from dip_core.config import DipConfig, TrainConfig
-from dip_core.preferences import PreferenceRounds
+from dip_core.reward.preferences import PreferenceRounds
+from dip_core.run.config import DipConfig, TrainConfig
 from dip_core.store import PreferenceData
 
 
@@ -54,7 +54,7 @@ def test_auto_labels_are_soft_and_become_ties_once_the_agent_catches_up() -> Non
 
 
 def test_reward_round_schedule_even_or_growing() -> None:
-    from dip_core.trainer import round_offset
+    from dip_core.run.trainer import round_offset
 
     assert [round_offset(k, 2500, 1.0) for k in range(4)] == [0, 2500, 5000, 7500]
     grown = [round_offset(k, 2500, 1.5) for k in range(5)]
@@ -64,7 +64,7 @@ def test_reward_round_schedule_even_or_growing() -> None:
 
 
 def test_early_stopping_can_hold_out_whole_demo_episodes(tmp_path) -> None:
-    from dip_core.diagnostics import _group_held
+    from dip_core.reward.diagnostics import _group_held
     from dip_core.store import PreferenceStore, SegmentIn
 
     rng = np.random.default_rng(0)
@@ -96,8 +96,8 @@ def test_early_stopping_can_hold_out_whole_demo_episodes(tmp_path) -> None:
 
 
 def test_reward_ema_serves_an_average_while_the_fit_keeps_its_own_parameters() -> None:
-    from dip_core.pairs import PreferencePairs
-    from dip_core.reward_model import RewardConfig, RewardModel
+    from dip_core.reward.model import RewardConfig, RewardModel
+    from dip_core.reward.pairs import PreferencePairs
 
     model = RewardModel(2, 3, RewardConfig(hidden=4, ensemble_size=2), seed=0)
     rounds = PreferenceRounds(TrainConfig(dip=DipConfig(reward_ema=0.75)), None, model, None,
@@ -144,7 +144,7 @@ def test_same_step_pairing_draws_agent_windows_at_the_demo_segments_steps() -> N
     sys.path.insert(0, str(Path(__file__).parent))
     from test_replay import fill
 
-    from dip_core.replay import EmbeddingReplay
+    from dip_core.learner.replay import EmbeddingReplay
 
     rb = EmbeddingReplay(capacity=400, emb_dim=3, num_envs=2)
     fill(rb, [[12, 9], [15]], steps=150)  # the embedding holds (env, episode, step) exactly
@@ -167,7 +167,7 @@ def test_every_answer_people_give_trains_and_moves_the_reward_their_way(tmp_path
     people's answers on pairs whose two agent sides differ only in feature 1 say it is better high. Their answers are never held
     out, and the fitted reward follows them: this fails if the answers are dropped, held out or
     weighted 0."""
-    from dip_core.reward_model import RewardConfig, RewardModel, train_reward
+    from dip_core.reward.model import RewardConfig, RewardModel, train_reward
     from dip_core.store import PreferenceStore, SegmentIn
 
     rng = np.random.default_rng(0)

@@ -6,8 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from dip_core.mixing import env_reward, relabel, sample_mixed, sqil_reward
-from dip_core.replay import BYTES_PER_TRANSITION_D50, DemoBuffer, EmbeddingReplay, as_float32
+from dip_core.learner.mixing import env_reward, relabel, sample_mixed, sqil_reward
+from dip_core.learner.replay import (
+    BYTES_PER_TRANSITION_D50,
+    DemoBuffer,
+    EmbeddingReplay,
+    as_float32,
+)
 
 torch.set_num_threads(1)
 D = 3
@@ -187,7 +192,7 @@ def test_deaths_are_kept_apart_from_other_terminations(tmp_path) -> None:
 
 
 def test_an_imitation_target_bootstraps_through_success_not_through_death() -> None:
-    from dip_core.mixing import through_terminal
+    from dip_core.learner.mixing import through_terminal
 
     rb = EmbeddingReplay(capacity=40, emb_dim=D, num_envs=3)
     z = np.arange(3, dtype=np.float32)[:, None] * np.ones((3, D), np.float32)
@@ -196,7 +201,7 @@ def test_an_imitation_target_bootstraps_through_success_not_through_death() -> N
            model_reward=np.array([-2.0, 1.0, 0.5], np.float32),
            died=np.array([True, False, False]))  # fmt: skip
     idx = np.array([0, rb.slots_per_env, 2 * rb.slots_per_env])
-    from dip_core.mixing import MixedBatch, model_reward
+    from dip_core.learner.mixing import MixedBatch, model_reward
 
     batch = relabel(MixedBatch(batch=rb.gather(idx), is_demo=np.zeros(3, bool)), model_reward)
     assert batch.done.tolist() == [1.0, 1.0, 0.0] and batch.died.tolist() == [1.0, 0.0, 0.0]

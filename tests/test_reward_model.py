@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from dip_core.mixing import learned_reward, relabel, sample_mixed
-from dip_core.replay import DemoBuffer
-from dip_core.reward_model import PreferencePairs, RewardConfig, RewardModel, train_reward
+from dip_core.learner.mixing import learned_reward, relabel, sample_mixed
+from dip_core.learner.replay import DemoBuffer
+from dip_core.reward.model import PreferencePairs, RewardConfig, RewardModel, train_reward
 
 torch.set_num_threads(1)
 D, A, L = 8, 6, 10
@@ -117,8 +117,8 @@ def test_soft_targets_and_relabel_hook(trained) -> None:
 
 
 def test_reward_view_reads_only_the_patches_in_its_windows() -> None:
-    from dip_core.autoencoder import AEConfig, PatchEncoder
-    from dip_core.reward_model import PatchWindow
+    from dip_core.encoding.autoencoder import AEConfig, PatchEncoder
+    from dip_core.reward.model import PatchWindow
 
     ae = AEConfig(patch_latent=3, num_filters=4)
     encoder = PatchEncoder(ae)
@@ -149,7 +149,7 @@ def test_reward_view_reads_only_the_patches_in_its_windows() -> None:
         PatchWindow(rows=(3, 3), cols=(0, 1))
 
     # A fit builds its pairs' inputs once: the view's dims (cut with numpy), then the actions
-    from dip_core.reward_model import _Tensors
+    from dip_core.reward.model import _Tensors
 
     rng = np.random.default_rng(0)
     emb = rng.standard_normal((5, L, ae.embedding_dim), dtype=np.float32)
@@ -200,7 +200,7 @@ def test_a_state_only_reward_ignores_the_action() -> None:
 def test_a_run_saved_before_positive_unlabelled_labels_keeps_the_papers_auto_labels(tmp_path):
     import json
 
-    from dip_core.config import TrainConfig, load_config, save_config
+    from dip_core.run.config import TrainConfig, load_config, save_config
 
     save_config(TrainConfig(), tmp_path)
     assert load_config(tmp_path).reward.pu_prior == 0.5  # the default now

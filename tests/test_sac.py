@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from dip_core.mixing import env_reward, relabel, sample_mixed
-from dip_core.replay import EmbeddingReplay
-from dip_core.sac import DiscreteSAC, SACConfig
+from dip_core.learner.mixing import env_reward, relabel, sample_mixed
+from dip_core.learner.replay import EmbeddingReplay
+from dip_core.learner.sac import DiscreteSAC, SACConfig
 
 torch.set_num_threads(1)
 N_STATES, GOAL, N_ACTIONS, HORIZON = 8, 7, 4, 20  # actions: left, right, stay, stay

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from dip_core.pairs import PreferenceData
-from dip_core.shortcuts import shortcut_metrics
+from dip_core.reward.pairs import PreferenceData
+from dip_core.reward.shortcuts import shortcut_metrics
 
 N, L, D, A = 600, 10, 20, 6
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from dip_core.autoencoder import AEConfig, FrozenEncoder, PatchEncoder
-from dip_core.reward_model import PatchWindow, RewardConfig, RewardModel
-from dip_core.step_encoder import StepEncoder, as_step_encoder
+from dip_core.encoding.autoencoder import AEConfig, FrozenEncoder, PatchEncoder
+from dip_core.encoding.step_encoder import StepEncoder, as_step_encoder
+from dip_core.reward.model import PatchWindow, RewardConfig, RewardModel
 
 AE = AEConfig(patch_latent=3, num_filters=4)
 
@@ -87,7 +87,7 @@ def test_previous_action_is_the_one_hot_of_the_action_that_led_to_the_frame() ->
 def test_a_run_saved_before_the_step_inputs_reads_frames_only(tmp_path) -> None:
     import json
 
-    from dip_core.config import TrainConfig, load_config, save_config
+    from dip_core.run.config import TrainConfig, load_config, save_config
 
     save_config(TrainConfig(), tmp_path)
     assert load_config(tmp_path).changed_flag and load_config(tmp_path).previous_action

@@ -34,6 +34,7 @@ from test_store import (
 
 import dip_core.store.pg as store_pg
 import dip_core.store.schema as store_schema
+import dip_core.store.urls as store_urls
 from dip_core.cli.store import store_location
 from dip_core.store import PreferenceStore, StoreError
 from dip_core.store.export import export_store, import_export
@@ -93,7 +94,7 @@ def test_store_arguments_take_paths_and_postgresql_urls_only():
     assert store_location("runs/a/store.sqlite") == Path("runs/a/store.sqlite")
     url = "postgresql://ann:secret@db.example:5432/prefs"
     assert store_location(url) == url
-    assert store_pg.display(url) == "postgresql://ann:***@db.example:5432/prefs"
+    assert store_urls.display(url) == "postgresql://ann:***@db.example:5432/prefs"
     with pytest.raises(argparse.ArgumentTypeError, match="a SQLite file path or a postgresql://"):
         store_location("mysql://db.example/prefs")
     with pytest.raises(StoreError, match="not a 'sqlite' URL"):
@@ -416,9 +417,12 @@ def test_a_url_without_a_database_name_says_so(pg_cluster, capsys):
         rc, said = _main(capsys, "train", "--store", url)
         assert rc == 2 and "names no database" in said and "(default)" not in said, said
     assert (
-        store_pg.parse_location("postgresql:///prefs?host=/tmp") == "postgresql:///prefs?host=/tmp"
+        store_urls.parse_location("postgresql:///prefs?host=/tmp")
+        == "postgresql:///prefs?host=/tmp"
     )
-    assert store_pg.parse_location("postgresql://h/?dbname=prefs") == "postgresql://h/?dbname=prefs"
+    assert (
+        store_urls.parse_location("postgresql://h/?dbname=prefs") == "postgresql://h/?dbname=prefs"
+    )
 
 
 _URL_WORD = st.text("abcdefghijklmnopqrstuvwxyz", min_size=1, max_size=8)
@@ -446,21 +450,21 @@ def test_a_url_is_shown_without_its_password(
     written = quote(password, safe="") if encoded else password
     rest = f"{host}{'' if port is None else f':{port}'}/{database or ''}{query or ''}"
     url = f"{scheme}://{user}:{written}@{rest}"
-    shown = store_pg.display(url)
+    shown = store_urls.display(url)
     assert written not in shown and password not in shown, shown
     assert shown.startswith(f"{scheme}://{user}:***@")
     if not any(c in written for c in "@/?#"):  # a well-formed URL: the rest is shown as it is
         assert shown == f"{scheme}://{user}:***@{rest}"
     message = f"could not connect to {url}: bad password {written!r} ({password})"
-    assert written not in store_pg.scrub(message, url) and password not in store_pg.scrub(
+    assert written not in store_urls.scrub(message, url) and password not in store_urls.scrub(
         message, url
     )
     try:
-        location = store_pg.parse_location(url)
+        location = store_urls.parse_location(url)
     except StoreError as exc:  # the message shows the URL as display() does, no more of it
         assert str(exc).startswith(f"{shown}: "), str(exc)
     else:
-        assert location == url and store_pg.is_url(url)
+        assert location == url and store_urls.is_url(url)
 
 
 # ----------------------------------------------------------------------------- privileges

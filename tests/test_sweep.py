@@ -18,13 +18,13 @@ import numpy as np
 import pytest
 from test_trainer import _losses, assets, small_config  # noqa: F401  (assets: the module's fixture)
 
-from dip_core.config import TrainConfig
 from dip_core.envs.treechop.env import ACTION_NAMES, TreeChopConfig
-from dip_core.provenance import code_record
-from dip_core.ray_init import RAY_MISSING, import_ray
-from dip_core.sweep import run_on_ray, run_one
-from dip_core.trainer import Trainer
-from dip_core.vector import EnvBatch
+from dip_core.envs.vector import EnvBatch
+from dip_core.run.config import TrainConfig
+from dip_core.run.provenance import code_record
+from dip_core.run.ray_init import RAY_MISSING, import_ray
+from dip_core.run.sweep import run_on_ray, run_one
+from dip_core.run.trainer import Trainer
 
 ROOT = Path(__file__).resolve().parents[1]
 METHODS = ("sqil", "dip")
@@ -144,7 +144,7 @@ def test_missing_ray_names_the_fix(monkeypatch) -> None:
 
 def test_importing_dip_core_does_not_import_ray() -> None:
     code = (
-        "import sys, dip_core, dip_core.sweep, dip_core.cli, dip_core.trainer\n"
+        "import sys, dip_core, dip_core.run.sweep, dip_core.cli, dip_core.run.trainer\n"
         "dip_core.cli.build_parser()\n"
         "print(sorted(m for m in sys.modules if m == 'ray' or m.startswith('ray.')))"
     )
@@ -240,7 +240,7 @@ def test_ray_envs_start_and_stop_ray_when_none_runs() -> None:
     code = (
         "import numpy as np, ray\n"
         "from dip_core.envs.treechop.env import TreeChopConfig\n"
-        "from dip_core.vector import EnvBatch\n"
+        "from dip_core.envs.vector import EnvBatch\n"
         "envs = EnvBatch(TreeChopConfig(), 2, 'ray')\n"
         "obs = envs.reset(seed=0)\n"
         "envs.step_async(np.array([0, 1]))\n"

@@ -12,10 +12,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from dip_core.config import TrainConfig
 from dip_core.envs import GymEnvConfig, env_config, parse_env_kwargs
 from dip_core.envs.treechop.env import TreeChopConfig
-from dip_core.methods import METHODS, method
+from dip_core.run.config import TrainConfig
+from dip_core.run.methods import METHODS, method
 from dip_core.store import PreferenceStore, StoreError
 from dip_core.task import TaskSpec
 
@@ -180,7 +180,7 @@ def test_labeler_imports_no_env_code() -> None:
         "import labeler.server, labeler.session, labeler.clips, labeler.report\n"
         "import labeler.status, labeler.metrics, labeler.viewlog, labeler.names, labeler.page_script\n"
         "env = ('crafter', 'minigrid', 'minari', 'dip_core.envs.treechop.env', 'dip_core.envs',\n"
-        "       'dip_core.envs.treechop.expert', 'dip_core.envs.treechop.worlds', 'dip_core.recording', 'dip_core.config')\n"
+        "       'dip_core.envs.treechop.expert', 'dip_core.envs.treechop.worlds', 'dip_core.data.recording', 'dip_core.run.config')\n"
         "print(sorted(m for m in sys.modules if m in env or m.split('.')[0] in env))\n"
     )
     out = subprocess.run(
@@ -190,9 +190,9 @@ def test_labeler_imports_no_env_code() -> None:
 
 
 def test_env_without_an_expert_records_nothing_and_pretrains_on_diverse_frames(tmp_path) -> None:
-    from dip_core.autoencoder import AEConfig
     from dip_core.cli.ae import ensure_frames, pretrain
-    from dip_core.recording import record_demos
+    from dip_core.data.recording import record_demos
+    from dip_core.encoding.autoencoder import AEConfig
 
     cart = GymEnvConfig(id="CartPole-v1", kwargs={"max_episode_steps": 20})
     with pytest.raises(ValueError, match="no scripted expert: bring demonstrations"):
@@ -217,7 +217,7 @@ def test_env_without_an_expert_records_nothing_and_pretrains_on_diverse_frames(t
 def test_device_setting_resolves_or_says_why_not() -> None:
     import torch
 
-    from dip_core.devices import resolve
+    from dip_core.run.devices import resolve
 
     assert resolve("cpu") == torch.device("cpu")
     cuda = torch.cuda.is_available()
@@ -233,8 +233,8 @@ def test_device_setting_resolves_or_says_why_not() -> None:
 
 
 def test_agent_centred_frames_show_the_view_cone_and_what_is_carried(tmp_path) -> None:
-    from dip_core.demos import DatasetError, load_dataset
-    from dip_core.recording import record_demos
+    from dip_core.data.demos import DatasetError, load_dataset
+    from dip_core.data.recording import record_demos
 
     cfg = TrainConfig.model_validate({"env": {"id": "MiniGrid-DoorKey-6x6-v0", "view": "agent"}})
     env_cfg = cfg.env

@@ -9,8 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dip_core.store import PreferenceStore, SegmentIn
-from dip_core.teacher import (
+from dip_core.reward.teacher import (
     PRESETS,
     SimulatedTeacher,
     TeacherConfig,
@@ -21,6 +20,7 @@ from dip_core.teacher import (
     preference_probability,
     scripted_labels,
 )
+from dip_core.store import PreferenceStore, SegmentIn
 
 N = 5000
 
@@ -359,8 +359,8 @@ def test_a_reviewing_teacher_also_answers_demo_vs_agent_pairs(tmp_path: Path) ->
 
 def test_rounds_ask_the_questions_a_teacher_budget_needs_or_train_says_why_not() -> None:
     from dip_core.cli.train import supply_shortfall
-    from dip_core.config import DipConfig, TrainConfig
-    from dip_core.preferences import label_supply, queries_for_round, round_steps
+    from dip_core.reward.preferences import label_supply, queries_for_round, round_steps
+    from dip_core.run.config import DipConfig, TrainConfig
 
     cfg = TrainConfig(total_steps=20_000, teacher=make_teacher("oracle", budget=200))
     assert round_steps(cfg) == [1000 + 2500 * k for k in range(8)]  # 1,000 ... 18,500

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dip_core.runs import TENSORBOARD_DIR, MetricsLog
+from dip_core.run.runs import TENSORBOARD_DIR, MetricsLog
 
 needs_tensorboard = pytest.mark.skipif(
     importlib.util.find_spec("tensorboard") is None, reason="the tensorboard extra"
@@ -89,7 +89,7 @@ def test_non_numeric_values_are_skipped(tmp_path: Path, caplog: pytest.LogCaptur
         "run/huge": 10**400,
         "losses/q": 0.5,
     }
-    with caplog.at_level(logging.WARNING, logger="dip_core.runs"):
+    with caplog.at_level(logging.WARNING, logger="dip_core.run.runs"):
         log.write(5, values)
         log.close()
     assert not caplog.records
@@ -128,7 +128,7 @@ def test_a_failing_writer_warns_once_and_keeps_the_jsonl(
         raise OSError("disk full")
 
     log._tb.write = broken  # type: ignore[method-assign]
-    with caplog.at_level(logging.WARNING, logger="dip_core.runs"):
+    with caplog.at_level(logging.WARNING, logger="dip_core.run.runs"):
         for step in (1, 2, 3):
             log.write(step, {"episode/return": float(step)})
         log.close()
@@ -141,7 +141,7 @@ def test_unwritable_tensorboard_dir_does_not_fail_the_run(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     (tmp_path / TENSORBOARD_DIR).write_text("a file where the folder should be")
-    with caplog.at_level(logging.WARNING, logger="dip_core.runs"):
+    with caplog.at_level(logging.WARNING, logger="dip_core.run.runs"):
         log = MetricsLog(tmp_path / "metrics.jsonl")
         log.write(1, {"episode/return": 1.0})
         log.close()
@@ -156,7 +156,7 @@ def test_missing_tensorboard_costs_nothing(
 ) -> None:  # fmt: skip
     for name in TENSORBOARD_MODULES:
         monkeypatch.setitem(sys.modules, name, None)  # importing it raises ImportError
-    with caplog.at_level(logging.WARNING, logger="dip_core.runs"):
+    with caplog.at_level(logging.WARNING, logger="dip_core.run.runs"):
         log = MetricsLog(tmp_path / "metrics.jsonl", tensorboard=asked)
         log.write(1, {"episode/return": 1.0})
         log.close()

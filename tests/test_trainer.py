@@ -16,18 +16,18 @@ import numpy as np
 import pytest
 import torch
 
-from dip_core import metric_keys
-from dip_core.autoencoder import AEConfig, Autoencoder, load_encoder, save_autoencoder
 from dip_core.cli import main as cli_main
-from dip_core.config import DipConfig, TrainConfig, load_config
+from dip_core.data.recording import record_demos
+from dip_core.encoding.autoencoder import AEConfig, Autoencoder, load_encoder, save_autoencoder
 from dip_core.envs.treechop.env import TreeChopConfig, TreeChopEnv
-from dip_core.recording import record_demos
-from dip_core.reward_model import RewardConfig
-from dip_core.runs import MetricsLog
-from dip_core.sac import SACConfig
+from dip_core.learner.sac import SACConfig
+from dip_core.reward.model import RewardConfig
+from dip_core.reward.teacher import PRESETS, make_teacher
+from dip_core.run import metric_keys
+from dip_core.run.config import DipConfig, TrainConfig, load_config
+from dip_core.run.runs import MetricsLog
+from dip_core.run.trainer import Trainer
 from dip_core.store import PreferenceStore
-from dip_core.teacher import PRESETS, make_teacher
-from dip_core.trainer import Trainer
 
 TINY_AE = AEConfig(arch="conv", num_filters=8, num_layers=2, latent_dim=16, steps=1)
 """An untrained tiny encoder: random conv features are enough to test the harness."""
@@ -124,7 +124,7 @@ def test_learner_cannot_read_task_reward(
 
 
 def test_stored_rewards_are_the_current_reward_models(assets, tmp_path: Path) -> None:
-    from dip_core.mixing import learned_reward, model_reward, relabel, sample_mixed
+    from dip_core.learner.mixing import learned_reward, model_reward, relabel, sample_mixed
 
     trainer = Trainer(small_config(assets), tmp_path / "run", progress=False)
     trainer.train()
@@ -208,7 +208,7 @@ def test_dip_run_writes_store_metrics_and_checkpoint(assets, tmp_path: Path) -> 
     # the second round starts from the first's model: it moves, but keeps most of its ranking
     assert rounds[1]["reward/drift_spearman"] > 0.5 and rounds[1]["reward/drift"] > 0
     assert "reward/logged_agent_segments" in rounds[1]  # scored from the second round on
-    # The metrics other programs read (dip_core.metric_keys) are named as declared: what every
+    # The metrics other programs read (dip_core.run.metric_keys) are named as declared: what every
     # round writes, the phases and the episodes (human-label figures need human labels, the
     # held-out diagnostics a held-out split: other tests cover them).
     every_round = {metric_keys.HOLDOUT_ACC, metric_keys.RETRAINED_AT}
@@ -497,7 +497,7 @@ def test_short_run_beats_random_policy(assets, tmp_path: Path, method: str) -> N
     """A short SQIL or DIP-RL run (no task reward: DIP-RL's comes from its own preference
     rounds) on the tiny untrained encoder already chops more than random play (on the paper's
     fixed world: a few thousand steps do not generalise across worlds)."""
-    from dip_core.evaluate import evaluate
+    from dip_core.run.evaluate import evaluate
 
     cfg = small_config(
         assets,
@@ -530,7 +530,7 @@ def test_short_run_beats_random_policy(assets, tmp_path: Path, method: str) -> N
 
 
 def test_demos_of_other_worlds_are_refused(assets, tmp_path: Path) -> None:
-    from dip_core.demos import DatasetError
+    from dip_core.data.demos import DatasetError
 
     fixed5 = TreeChopConfig(worlds="fixed", world_seed=5)
     cfg = small_config(assets, env=fixed5)

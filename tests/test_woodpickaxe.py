@@ -16,7 +16,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import dip_core  # noqa: F401  (registers the envs)
-from dip_core.config import TREECHOP_REWARD_VIEW, WOODPICKAXE_REWARD_VIEW, TrainConfig
+from dip_core.data.recording import rollout
 from dip_core.envs import env_config
 from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.envs.woodpickaxe.env import (
@@ -26,9 +26,9 @@ from dip_core.envs.woodpickaxe.env import (
     WoodPickaxeEnv,
 )
 from dip_core.envs.woodpickaxe.expert import WoodPickaxeExpert
-from dip_core.methods import METHODS
-from dip_core.recording import rollout
 from dip_core.registration import WOODPICKAXE_ID
+from dip_core.run.config import TREECHOP_REWARD_VIEW, WOODPICKAXE_REWARD_VIEW, TrainConfig
+from dip_core.run.methods import METHODS
 from dip_core.store import PreferenceStore
 
 ROOT = Path(__file__).resolve().parents[1]

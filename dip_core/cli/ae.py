@@ -20,8 +20,16 @@ import numpy as np
 import torch
 from crafter import constants, engine
 
-from dip_core import paths
-from dip_core.autoencoder import (
+from dip_core.data.demos import load_dataset
+from dip_core.data.recording import (
+    DEMO_EPISODES,
+    DIVERSE_WORLDS,
+    episodes_to_record,
+    record_demos,
+    record_diverse,
+    rollout,
+)
+from dip_core.encoding.autoencoder import (
     CONFIG_FILE,
     ENCODER_FILE,
     AEConfig,
@@ -33,18 +41,10 @@ from dip_core.autoencoder import (
     save_reconstructions,
     train_autoencoder,
 )
-from dip_core.demos import load_dataset
-from dip_core.devices import resolve as resolve_device
 from dip_core.envs import EnvConfig, add_env_arguments, env_config, parse_env_kwargs
 from dip_core.envs.treechop.env import CrafterConfig, TreeChopConfig
-from dip_core.recording import (
-    DEMO_EPISODES,
-    DIVERSE_WORLDS,
-    episodes_to_record,
-    record_demos,
-    record_diverse,
-    rollout,
-)
+from dip_core.run import paths
+from dip_core.run.devices import resolve as resolve_device
 
 logger = logging.getLogger(__name__)
 DEFAULT_DEMOS = Path(paths.TREECHOP_DEMOS)
@@ -330,7 +330,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _pretrain_cmd(args: argparse.Namespace) -> int:
-    from dip_core.config import TrainConfig
+    from dip_core.run.config import TrainConfig
 
     env = env_config(args.env, parse_env_kwargs(args.env_kwargs)) if args.env else None
     # The env's defaults (folders, patch size) come from the run config it would train with.

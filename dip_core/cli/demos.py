@@ -9,13 +9,9 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from dip_core import paths
 from dip_core.cli import minari as minari_cli
-from dip_core.demos import DemoDataset, demo_score, load_dataset
-from dip_core.envs import add_env_arguments, env_config, parse_env_kwargs
-from dip_core.envs.treechop.crafter_import import import_crafter
-from dip_core.envs.treechop.env import TreeChopConfig
-from dip_core.recording import (
+from dip_core.data.demos import DemoDataset, demo_score, load_dataset
+from dip_core.data.recording import (
     DEMO_EPISODES,
     DIVERSE_WORLDS,
     MIN_DEMO_SUCCESS,
@@ -23,7 +19,11 @@ from dip_core.recording import (
     record_diverse,
     success_line,
 )
+from dip_core.envs import add_env_arguments, env_config, parse_env_kwargs
+from dip_core.envs.treechop.crafter_import import import_crafter
+from dip_core.envs.treechop.env import TreeChopConfig
 from dip_core.registration import CRAFTER_IDS, TREECHOP_ID
+from dip_core.run import paths
 
 DEFAULT_DEMOS = Path(paths.TREECHOP_DEMOS)
 DEFAULT_DIVERSE = Path(paths.TREECHOP_DIVERSE)
@@ -122,7 +122,7 @@ def _env(args: argparse.Namespace, crafter: dict):
 
 def _folder(given: Path | None, env, key: str) -> Path:
     """``given``, else the folder a run of ``env`` reads (``demos`` or ``diverse``)."""
-    from dip_core.config import TrainConfig
+    from dip_core.run.config import TrainConfig
 
     return given or Path(getattr(TrainConfig.model_validate({"env": env.model_dump()}), key))
 

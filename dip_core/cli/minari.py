@@ -10,7 +10,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dip_core.minari_io import export_minari, import_minari
+from dip_core.data.minari_export import export_minari
+from dip_core.data.minari_io import import_minari
 
 
 def register(sub: argparse._SubParsersAction) -> None:

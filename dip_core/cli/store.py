@@ -6,8 +6,8 @@ import argparse
 from pathlib import Path
 
 from dip_core.store.export import export_store, import_export
-from dip_core.store.pg import parse_location
 from dip_core.store.records import StoreError
+from dip_core.store.urls import parse_location
 
 STORE_HELP = "a SQLite file or a postgresql://USER:PASSWORD@HOST:PORT/DATABASE URL"
 

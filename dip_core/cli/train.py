@@ -20,12 +20,12 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
-from dip_core import paths
 from dip_core.cli.store import STORE_HELP, store_location
-from dip_core.config import TrainConfig, load_config
 from dip_core.envs import add_env_arguments, env_data, parse_env_kwargs
-from dip_core.methods import METHODS
 from dip_core.registration import TREECHOP_ID
+from dip_core.run import paths
+from dip_core.run.config import TrainConfig, load_config
+from dip_core.run.methods import METHODS
 from dip_core.validation import describe
 
 
@@ -135,7 +135,7 @@ def build_config(args: argparse.Namespace) -> TrainConfig:
         env_id = args.env or (env.get("id", TREECHOP_ID) if isinstance(env, dict) else TREECHOP_ID)
         data["env"] = env_data(env_id, parse_env_kwargs(args.env_kwargs))
     if args.teacher is not None:
-        from dip_core.teacher import make_teacher
+        from dip_core.reward.teacher import make_teacher
 
         data["teacher"] = make_teacher(args.teacher).model_dump()
     data = _apply_overrides(data, args.set)
@@ -207,7 +207,7 @@ def prepare(cfg: TrainConfig, *, encoder: bool = True, data_seed: int | None = N
     episodes, and pre-train with that seed (a benchmark's ``--data-seeds``); ``None``: the
     recording defaults, and the run's seed for the encoder."""
     from dip_core.cli.ae import data_seeds, ensure_encoder
-    from dip_core.recording import DEMO_EPISODES, episodes_to_record, record_demos
+    from dip_core.data.recording import DEMO_EPISODES, episodes_to_record, record_demos
 
     demo_seed = data_seeds(data_seed or 0)[0]
     if cfg.uses_demos and (episodes := episodes_to_record(cfg.demos, DEMO_EPISODES)) is not None:
@@ -223,9 +223,9 @@ def prepare(cfg: TrainConfig, *, encoder: bool = True, data_seed: int | None = N
 
 def supply_shortfall(cfg: TrainConfig) -> str | None:
     """Why the teacher cannot spend its budget in this run (None: it can). Rounds add the
-    queries a teacher needs (:func:`~dip_core.preferences.queries_for_round`), at most half the
+    queries a teacher needs (:func:`~dip_core.reward.preferences.queries_for_round`), at most half the
     clip pool's segments each; a budget beyond that cap is not spendable."""
-    from dip_core.preferences import label_supply, round_steps
+    from dip_core.reward.preferences import label_supply, round_steps
 
     supply, budget = label_supply(cfg)
     if cfg.teacher is None or budget <= supply:
@@ -250,7 +250,8 @@ def check_store(location: Path | str | None) -> None:
     pre-training the encoder): a mistyped URL or a stopped server fails in a second, not after
     minutes of preparation. A new SQLite file or an empty database is fine."""
     from dip_core.store import PreferenceStore
-    from dip_core.store.pg import check_database, is_url
+    from dip_core.store.pg import check_database
+    from dip_core.store.urls import is_url
 
     if is_url(location):
         check_database(str(location))
@@ -264,14 +265,14 @@ def check_demos(cfg: TrainConfig) -> None:
     another env, other settings or held-out worlds fail in a second, not after minutes of
     preparation. A missing dataset is fine (it is recorded), and so is a recording that
     stopped early (it is finished first, and checked as it is)."""
-    from dip_core.demos import (
+    from dip_core.data.demos import (
         MANIFEST_NAME,
         DatasetError,
         demo_score,
         load_manifest,
         open_run_demos,
     )
-    from dip_core.recording import MIN_DEMO_SUCCESS, success_line
+    from dip_core.data.recording import MIN_DEMO_SUCCESS, success_line
 
     if not cfg.uses_demos:
         return
@@ -344,8 +345,8 @@ def _stop_on_signals(trainer) -> Iterator[list[int]]:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from dip_core.runs import RunDir
-    from dip_core.trainer import Trainer, TrainingStopped
+    from dip_core.run.runs import RunDir
+    from dip_core.run.trainer import Trainer, TrainingStopped
 
     if args.resume is not None:
         _refuse_changes_on_resume(args)
@@ -426,7 +427,7 @@ def _demos_row(d: dict, task) -> str:
 
 
 def format_summary(s: dict, cfg: TrainConfig) -> str:
-    from dip_core.runs import RunDir
+    from dip_core.run.runs import RunDir
 
     task = cfg.env.task()
     m = task.metric
@@ -471,12 +472,12 @@ def format_summary(s: dict, cfg: TrainConfig) -> str:
 def _eval(args: argparse.Namespace) -> int:
     import torch
 
-    from dip_core.autoencoder import load_encoder
-    from dip_core.devices import resolve as resolve_device
-    from dip_core.evaluate import evaluate
-    from dip_core.runs import RunDir
-    from dip_core.sac import DiscreteSAC
-    from dip_core.step_encoder import run_encoder
+    from dip_core.encoding.autoencoder import load_encoder
+    from dip_core.encoding.step_encoder import run_encoder
+    from dip_core.learner.sac import DiscreteSAC
+    from dip_core.run.devices import resolve as resolve_device
+    from dip_core.run.evaluate import evaluate
+    from dip_core.run.runs import RunDir
 
     cfg = load_config(args.run)
     task = cfg.env.task()

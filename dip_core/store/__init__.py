@@ -12,7 +12,7 @@ migrations), ``pgcluster`` (a throwaway local PostgreSQL server for tests and be
 
 from __future__ import annotations
 
-from dip_core.pairs import PreferenceData
+from dip_core.reward.pairs import PreferenceData
 from dip_core.store.core import DEFAULT_CLIP_CAP_BYTES, PreferenceStore
 from dip_core.store.invites import InviteRecord
 from dip_core.store.records import (

@@ -68,7 +68,8 @@ import numpy as np
 
 import dip_core.store.pg as store_pg
 import dip_core.store.schema as store_schema
-from dip_core.pairs import PreferenceData
+import dip_core.store.urls as store_urls
+from dip_core.reward.pairs import PreferenceData
 from dip_core.store.invites import StoreInvites
 from dip_core.store.meta import StoreMeta
 from dip_core.store.pg import PgConnection
@@ -162,10 +163,10 @@ class PreferenceStore(LabelQueue, StoreMeta, StoreInvites):
         if clip_cap_bytes < 0:
             raise StoreError(f"clip_cap_bytes must be >= 0, got {clip_cap_bytes}")
         if isinstance(path, str):
-            path = store_pg.parse_location(path)
+            path = store_urls.parse_location(path)
         if isinstance(path, str):
             conn = store_pg.open_database(path, create=create)
-            return cls(conn, store_pg.display(path), clip_cap_bytes, conn)
+            return cls(conn, store_urls.display(path), clip_cap_bytes, conn)
         return cls(store_schema.open_database(path, create=create), path, clip_cap_bytes)
 
     @property

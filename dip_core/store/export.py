@@ -43,6 +43,7 @@ import pydantic
 
 from dip_core.store import DEFAULT_CLIP_CAP_BYTES, PreferenceStore
 from dip_core.store import pg as store_pg
+from dip_core.store import urls as store_urls
 from dip_core.store.records import (
     LabelRecord,
     PairRecord,
@@ -132,11 +133,11 @@ def export_store(
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise StoreError(f"{out}: export folder exists and is not empty; choose a new folder")
     if isinstance(store_path, str):
-        store_path = store_pg.parse_location(store_path)
+        store_path = store_urls.parse_location(store_path)
     if isinstance(store_path, Path) and not store_path.exists():
         raise StoreError(f"{store_path}: no such store file")
     source = (
-        store_pg.display(store_path) if isinstance(store_path, str) else str(store_path.resolve())
+        store_urls.display(store_path) if isinstance(store_path, str) else str(store_path.resolve())
     )
     with PreferenceStore.open(store_path, create=False) as store, store.snapshot():
         pairs = store.pairs()
@@ -301,13 +302,13 @@ def import_export(
     ``clip_cap_bytes`` defaults to the store's default cap, raised to fit every exported clip.
     """
     src = Path(export_dir)
-    dest = store_pg.parse_location(new_store_path) if isinstance(new_store_path, str) else None
+    dest = store_urls.parse_location(new_store_path) if isinstance(new_store_path, str) else None
     if isinstance(dest, str):
         tables = store_pg.tables_in_database(dest)
         if tables:
             more = f" and {len(tables) - 5} more" if len(tables) > 5 else ""
             raise StoreError(
-                f"{store_pg.display(dest)}: the database already holds tables"
+                f"{store_urls.display(dest)}: the database already holds tables"
                 f" ({', '.join(tables[:5])}{more}); import only creates new stores: create an"
                 " empty database (createdb NAME) and import into it"
             )
@@ -363,7 +364,7 @@ def _import_into_database(
             store.restore(segments, pairs, labels)
             if info.task is not None:
                 store.set_task(info.task)
-            return ExportSummary.of(store_pg.display(url), store.stats())
+            return ExportSummary.of(store_urls.display(url), store.stats())
     except BaseException:
         store_pg.drop_store(url)
         raise

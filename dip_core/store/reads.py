@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dip_core.pairs import PreferenceData
+from dip_core.reward.pairs import PreferenceData
 from dip_core.store.records import (
     LABEL_PRECEDENCE,
     TARGET_OF_CHOICE,

@@ -20,7 +20,7 @@ import numpy as np
 from crafter import constants
 from tqdm import tqdm
 
-from dip_core.demos import (
+from dip_core.data.demos import (
     MANIFEST_NAME,
     SCHEMA_VERSION,
     DatasetError,

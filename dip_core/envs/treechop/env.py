@@ -39,19 +39,15 @@ import numpy as np
 from crafter import constants, engine, objects
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from dip_core import paths
 from dip_core.envs.seeds import check_disjoint
 from dip_core.envs.treechop import worlds
+from dip_core.envs.treechop.actions import ACTION_NAMES, CRAFTER_ACTIONS
 from dip_core.envs.treechop.worlds import AREA as _AREA
 from dip_core.envs.treechop.worlds import CHUNK as _CHUNK
 from dip_core.envs.treechop.worlds import PeacefulPlayer as _PeacefulPlayer
 from dip_core.registration import TREECHOP_ID
+from dip_core.run import paths
 from dip_core.task import TaskSpec
-
-ACTION_NAMES: tuple[str, ...] = ("noop", "left", "right", "up", "down", "do")
-"""The reduced action set, in order; index i maps to Crafter's action ``CRAFTER_ACTIONS[i]``."""
-CRAFTER_ACTIONS: tuple[str, ...] = ("noop", "move_left", "move_right", "move_up", "move_down", "do")
-"""Crafter's names for the six actions (Crafter's indices 0-5 are these, in this order)."""
 
 _VIEW = (9, 9)
 

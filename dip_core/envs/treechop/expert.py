@@ -10,11 +10,14 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from dip_core.envs.treechop.env import ACTION_NAMES, TreeChopEnv
+from dip_core.envs.treechop.actions import ACTION_NAMES
+
+if TYPE_CHECKING:  # the env builds its expert: importing it here would be a cycle
+    from dip_core.envs.treechop.env import TreeChopEnv
 
 _MOVES: dict[tuple[int, int], int] = {
     (-1, 0): ACTION_NAMES.index("left"),

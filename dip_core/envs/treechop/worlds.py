@@ -31,7 +31,7 @@ import numpy as np
 from crafter import constants, engine, objects, worldgen
 from tqdm import tqdm
 
-from dip_core.lifeline import die_with_parent, parent_death_signal_ok
+from dip_core.run.lifeline import die_with_parent, parent_death_signal_ok
 
 logger = logging.getLogger(__name__)
 AREA = (64, 64)

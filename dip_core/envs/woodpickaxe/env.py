@@ -29,31 +29,19 @@ from __future__ import annotations
 from typing import Any, Literal
 
 import numpy as np
-from crafter import constants
 from pydantic import Field
 
-from dip_core.envs.treechop import env as treechop
 from dip_core.envs.treechop.env import CrafterConfig, CrafterEnv
+from dip_core.envs.woodpickaxe.recipes import (
+    ACTION_NAMES,
+    CRAFTER_ACTIONS,
+    PICKAXE_WOOD,
+    TABLE_WOOD,
+    WOOD_NEEDED,
+)
 from dip_core.registration import WOODPICKAXE_ID
 from dip_core.task import TaskSpec
 
-ACTION_NAMES: tuple[str, ...] = (*treechop.ACTION_NAMES, "place_table", "make_wood_pickaxe")
-"""TreeChop's six actions, then the two the chain needs; index i is Crafter's ``CRAFTER_ACTIONS[i]``."""
-CRAFTER_ACTIONS: tuple[str, ...] = (*treechop.CRAFTER_ACTIONS, "place_table", "make_wood_pickaxe")
-
-
-def _wood(uses: dict[str, int], what: str) -> int:
-    if set(uses) != {"wood"}:
-        raise RuntimeError(f"Crafter's {what} recipe uses {uses}: WoodPickaxe expects wood only")
-    return int(uses["wood"])
-
-
-TABLE_WOOD = _wood(constants.place["table"]["uses"], "table")
-"""Wood a table uses (Crafter's ``data.yaml``)."""
-PICKAXE_WOOD = _wood(constants.make["wood_pickaxe"]["uses"], "wood pickaxe")
-"""Wood a wood pickaxe uses (it also needs a table ``nearby``: within one cell)."""
-WOOD_NEEDED = TABLE_WOOD + PICKAXE_WOOD
-"""Wood the whole chain uses: the first stage."""
 STAGES: tuple[str, ...] = ("wood", "table", "pickaxe")
 """The stages, in the order the chain reaches them."""
 

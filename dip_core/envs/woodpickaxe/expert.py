@@ -18,12 +18,15 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from dip_core.envs.treechop.expert import TreeChopExpert
-from dip_core.envs.woodpickaxe.env import ACTION_NAMES, PICKAXE_WOOD, WOOD_NEEDED, WoodPickaxeEnv
+from dip_core.envs.woodpickaxe.recipes import ACTION_NAMES, PICKAXE_WOOD, WOOD_NEEDED
+
+if TYPE_CHECKING:  # the env builds its expert: importing it here would be a cycle
+    from dip_core.envs.woodpickaxe.env import WoodPickaxeEnv
 
 _MOVES: dict[tuple[int, int], int] = {
     (-1, 0): ACTION_NAMES.index("left"),

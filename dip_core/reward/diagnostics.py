@@ -40,8 +40,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from dip_core.metric_keys import diagnostic_key
-from dip_core.pairs import PreferenceData
+from dip_core.reward.pairs import PreferenceData
+from dip_core.run.metric_keys import diagnostic_key
 from dip_core.store import PairRecord, PreferenceStore
 
 SegmentReturns = Callable[[np.ndarray, np.ndarray], object]

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from dip_core.demos import write_atomic
+from dip_core.data.demos import write_atomic
 
 if TYPE_CHECKING:
     from tensorboard.summary.writer.event_file_writer import EventFileWriter
@@ -247,7 +247,7 @@ class RunDir:
     def keep_encoder(self, source: str | Path) -> None:
         """Copy the encoder in ``source`` into the run (``config.json`` last: a folder with
         one holds a complete encoder). Tens of kB; the decoder is not needed."""
-        from dip_core.autoencoder import CONFIG_FILE, ENCODER_FILE
+        from dip_core.encoding.autoencoder import CONFIG_FILE, ENCODER_FILE
 
         self.encoder.mkdir(parents=True, exist_ok=True)
         (self.encoder / CONFIG_FILE).unlink(missing_ok=True)

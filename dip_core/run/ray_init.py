@@ -1,6 +1,6 @@
 """Ray, an optional extra (``pip install -e ".[ray]"``): importing it with an error that names
 the fix, and connecting to a cluster or starting a local instance. Only the modules that use Ray
-(``dip_core.sweep``'s ``run_on_ray``, the envs of ``vector="ray"``) call these; importing
+(``dip_core.run.sweep``'s ``run_on_ray``, the envs of ``vector="ray"``) call these; importing
 ``dip_core`` never imports Ray."""
 
 from __future__ import annotations

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dip_core.nets import EnsembleMLP, seeded_generator
+from dip_core.learner.nets import EnsembleMLP, seeded_generator
 
 
 class SACConfig(pydantic.BaseModel):

@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 
 from dip_core.envs import EnvConfig
-from dip_core.ray_init import connect, import_ray
-from dip_core.vector import STEP_FIELDS, _Envs
+from dip_core.envs.local import STEP_FIELDS, LocalEnvs
+from dip_core.run.ray_init import connect, import_ray
 
 ray = import_ray()
 
@@ -27,7 +27,7 @@ class _EnvActor:
     """A chunk of envs (what one async worker process steps), in a Ray actor."""
 
     def __init__(self, cfg: EnvConfig, n: int) -> None:
-        self.envs = _Envs(cfg, n)
+        self.envs = LocalEnvs(cfg, n)
 
     def reset(self, seed: int) -> np.ndarray:
         return self.envs.reset(seed)

@@ -1,7 +1,7 @@
 """The methods the harness trains, one record each, in one registry.
 
 A method says what it learns from: whether it reads demonstrations, which reward relabels each
-SAC batch (:func:`dip_core.mixing.relabel` is the one place a reward enters a batch), whether its
+SAC batch (:func:`dip_core.learner.mixing.relabel` is the one place a reward enters a batch), whether its
 batches mix in demo transitions, whether it bootstraps through termination, whether it learns a
 reward model from preferences (the store, reward rounds, the labeler), and whether it trains in
 the env at all (BC fits the demos only). The trainer, the config and the CLI read these fields and
@@ -10,7 +10,7 @@ never test a method's name.
 To add a method, add one :class:`Method` to ``METHODS`` (with its reward function) and a test.
 
 Example:
-    >>> from dip_core.methods import method
+    >>> from dip_core.run.methods import method
     >>> m = method("sqil")
     >>> m.uses_demos, m.learns_reward, m.env_loop
     (True, False, True)
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from dip_core.mixing import RewardFn, env_reward, model_reward, sqil_reward
+from dip_core.learner.mixing import RewardFn, env_reward, model_reward, sqil_reward
 
 
 @dataclasses.dataclass(frozen=True)

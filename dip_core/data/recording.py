@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
-from dip_core.demos import (
+from dip_core.data.demos import (
     MANIFEST_NAME,
     DatasetError,
     DemoWriter,

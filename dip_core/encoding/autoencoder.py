@@ -49,7 +49,7 @@ from PIL import Image
 from torch import nn
 from tqdm.auto import tqdm
 
-from dip_core.demos import write_atomic
+from dip_core.data.demos import write_atomic
 from dip_core.versioned import read_versioned, validate
 
 logger = logging.getLogger(__name__)

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dip_core.pairs import PreferenceData
+from dip_core.reward.pairs import PreferenceData
 
 MAX_TRAIN_PAIRS = 2000
 """Auto pairs a probe is fitted on (a random subset of the training ones beyond this)."""

@@ -21,7 +21,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from dip_core.replay import Batch, as_float32
+from dip_core.learner.replay import Batch, as_float32
 
 
 class _Sampler(Protocol):

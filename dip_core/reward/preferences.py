@@ -31,18 +31,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dip_core import metric_keys
-from dip_core.config import TrainConfig
-from dip_core.diagnostics import (
+from dip_core.learner.replay import DemoBuffer, EmbeddingReplay
+from dip_core.reward.diagnostics import (
     holdout_agent_segments,
     holdout_by_origin,
     holdout_mask,
     reward_diagnostics,
     spearman,
 )
-from dip_core.replay import DemoBuffer, EmbeddingReplay
-from dip_core.reward_model import PreferencePairs, RewardModel, train_reward
-from dip_core.shortcuts import shortcut_metrics
+from dip_core.reward.model import PreferencePairs, RewardModel, train_reward
+from dip_core.reward.shortcuts import shortcut_metrics
+from dip_core.run import metric_keys
+from dip_core.run.config import TrainConfig
 from dip_core.store import PreferenceData, PreferenceStore, SegmentIn
 
 DIAGNOSTIC_HOLDOUT = 0.1

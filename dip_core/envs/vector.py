@@ -3,7 +3,7 @@ processes or in Ray actors.
 
 ``step_async`` / ``step_wait`` let the trainer run its SAC updates while the envs step
 (``mode="async"``). ``mode="sync"`` steps them in this process when ``step_wait`` is called (used
-by tests that patch the env); ``mode="ray"`` steps them in Ray actors (``dip_core.vector_ray``,
+by tests that patch the env); ``mode="ray"`` steps them in Ray actors (``dip_core.envs.vector_ray``,
 ``pip install -e ".[ray]"``) as async does in worker processes. All give the same results for the
 same seed.
 
@@ -28,16 +28,13 @@ from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
 from typing import Any, Literal
 
-import gymnasium as gym
 import numpy as np
 
 from dip_core.envs import EnvConfig
-from dip_core.lifeline import die_with_parent, parent_death_signal_ok
+from dip_core.envs.local import STEP_FIELDS, LocalEnvs
+from dip_core.run.lifeline import die_with_parent, parent_death_signal_ok
 
 VectorMode = Literal["sync", "async", "ray"]
-
-STEP_FIELDS = ("terminated", "truncated", "task_reward", "died")
-"""The per-env arrays of a step besides the frames (``final_obs`` is a list)."""
 
 
 class EnvWorkerDied(RuntimeError):
@@ -65,45 +62,6 @@ class BatchStep:
         return self.terminated | self.truncated
 
 
-class _Envs:
-    """``n`` envs in this process with same-step autoreset (what one worker runs)."""
-
-    def __init__(self, cfg: EnvConfig, n: int) -> None:
-        fns = [cfg.make for _ in range(n)]
-        self.venv = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-
-    def reset(self, seed: int) -> np.ndarray:
-        obs, _ = self.venv.reset(seed=seed)
-        return np.asarray(obs)
-
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
-        """The next observations (reset frames where an episode ended) and the rest of the step:
-        ``terminated``, ``truncated``, ``task_reward`` and ``final_obs`` (frames of the ended
-        episodes, in the order of their indices)."""
-        obs, _, terminated, truncated, info = self.venv.step(actions)
-        task_reward = np.asarray(info["task_reward"], np.float32).copy()
-        ended = np.flatnonzero(np.asarray(terminated) | np.asarray(truncated))
-        final_obs = []
-        died = np.zeros(len(task_reward), bool)
-        if ended.size:
-            final: dict[str, Any] = info["final_info"]
-            for i in ended:
-                final_obs.append(np.asarray(info["final_obs"][i]))
-                task_reward[i] = final["task_reward"][i]
-                died[i] = "died" in final and bool(final["died"][i])
-        rest = {
-            "terminated": np.asarray(terminated, bool),
-            "truncated": np.asarray(truncated, bool),
-            "task_reward": task_reward,
-            "died": died,
-            "final_obs": final_obs,
-        }
-        return np.asarray(obs), rest
-
-    def close(self) -> None:
-        self.venv.close()
-
-
 def _worker(
     conn: Connection,
     cfg: EnvConfig,
@@ -117,7 +75,7 @@ def _worker(
     Ctrl-C in a terminal reaches every process of the group: the worker leaves it to the
     trainer, which finishes its step and checkpoints before it closes the workers. ``parent``:
     the trainer's pid and whether to ask for the parent-death signal; the worker ends with it
-    (:func:`dip_core.lifeline.die_with_parent`), even killed while this waits on a step."""
+    (:func:`dip_core.run.lifeline.die_with_parent`), even killed while this waits on a step."""
     if parent is not None:
         die_with_parent(*parent)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -125,7 +83,7 @@ def _worker(
     frames = np.ndarray(shape, np.uint8, buffer=shm.buf)
     envs = None
     try:
-        envs = _Envs(cfg, n)
+        envs = LocalEnvs(cfg, n)
         conn.send(("ready", None))
         while True:
             cmd, arg = conn.recv()
@@ -230,7 +188,7 @@ def _pool(cfg: EnvConfig, num_envs: int, mode: VectorMode, workers: int):
     if mode == "async":
         return _WorkerPool(cfg, num_envs, workers)
     if mode == "ray":
-        from dip_core.vector_ray import RayPool  # imports Ray: only for this mode
+        from dip_core.envs.vector_ray import RayPool  # imports Ray: only for this mode
 
         return RayPool(cfg, num_envs, workers)
     return None
@@ -253,7 +211,7 @@ class EnvBatch:
         self.num_envs = num_envs
         self.mode = mode
         self._pool = _pool(cfg, num_envs, mode, workers)
-        self._local = _Envs(cfg, num_envs) if mode == "sync" else None
+        self._local = LocalEnvs(cfg, num_envs) if mode == "sync" else None
         self._pending: np.ndarray | None = None
 
     def reset(self, seed: int) -> np.ndarray:

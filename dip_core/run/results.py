@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from dip_core.envs import EnvConfig
-from dip_core.evaluate import EvalResult
+from dip_core.run.evaluate import EvalResult
 from dip_core.task import TaskSpec
 
 EVAL_KINDS = (

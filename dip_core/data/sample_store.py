@@ -8,7 +8,7 @@ segments are paired with each other as agent-vs-agent ``query`` pairs. Embedding
 
 Example (takes a few seconds)::
 
-    python -m dip_core.sample_store /tmp/prefs.sqlite && dip-rl label --store /tmp/prefs.sqlite
+    python -m dip_core.data.sample_store /tmp/prefs.sqlite && dip-rl label --store /tmp/prefs.sqlite
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
+from dip_core.data.recording import rollout
 from dip_core.envs.treechop.env import TreeChopConfig, TreeChopEnv
 from dip_core.envs.treechop.expert import TreeChopExpert
-from dip_core.recording import rollout
 from dip_core.store import PreferenceStore, SegmentIn
 
 

@@ -27,8 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dip_core.nets import EnsembleMLP, seeded_generator
-from dip_core.pairs import PreferencePairs
+from dip_core.learner.nets import EnsembleMLP, seeded_generator
+from dip_core.reward.pairs import PreferencePairs
 
 logger = logging.getLogger(__name__)
 

@@ -14,7 +14,7 @@ Per slot: ``emb`` float16 (D,), ``act`` uint8, ``valid`` / ``terminated`` / ``tr
 ``died`` (the termination was the agent's death) bool,
 ``env_reward`` float32 (the task reward; only the SAC baseline reads it) and ``model_reward``
 float32 (the current reward model's reward of the transition, for DIP-RL; derived data, not
-saved: :func:`dip_core.mixing.refresh_rewards` rebuilds it). That is ``2 * D + 12`` bytes per
+saved: :func:`dip_core.learner.mixing.refresh_rewards` rebuilds it). That is ``2 * D + 12`` bytes per
 slot, plus one tail slot per episode: with D = 50 about **113 bytes per transition, ~113 MB per
 million** (``BYTES_PER_TRANSITION_D50``); with the default step inputs of TreeChop (D = 655:
 648 patch codes and 7 extra dims) ~1.3 GB per million. Frames are never stored.
@@ -137,7 +137,7 @@ class _StepRings:
 
     def gather(self, idx: np.ndarray, *, half: bool = False) -> Batch:
         """The transitions at flat slots ``idx``. With ``half`` the embeddings stay float16, as
-        stored (:func:`dip_core.mixing.sample_mixed` merges two sources before converting)."""
+        stored (:func:`dip_core.learner.mixing.sample_mixed` merges two sources before converting)."""
         # Rows taken by flat index from the (env * slot)-flattened arrays: the same values as
         # indexing with (env, slot), in about half the time.
         env, slot = self._split(idx)

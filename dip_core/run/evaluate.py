@@ -14,9 +14,9 @@ import dataclasses
 
 import numpy as np
 
+from dip_core.encoding.step_encoder import as_step_encoder
 from dip_core.envs import EnvConfig
 from dip_core.envs.seeds import Split
-from dip_core.step_encoder import as_step_encoder
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,7 +67,7 @@ def evaluate(
     split: Split = "heldout",
 ) -> EvalResult:
     """Roll out ``policy`` (``act(z, greedy=, rng=)``) on embeddings from ``encoder`` (a
-    :class:`~dip_core.step_encoder.StepEncoder`, or any ``encode(frames)``).
+    :class:`~dip_core.encoding.step_encoder.StepEncoder`, or any ``encode(frames)``).
 
     All episodes run side by side in one batch of envs (one encoder and policy call per step).
     """

@@ -33,7 +33,7 @@ DIAGNOSTICS = (
     "acc_auto_holdout", "acc_human_holdout", "spearman", "auc_has_log", "agent_preferred",
     "n_auto_holdout", "n_human_holdout", "n_segments",
 )  # fmt: skip
-"""Fields of ``dip_core.diagnostics.RewardDiagnostics``, each written as ``reward/<field>``:
+"""Fields of ``dip_core.reward.diagnostics.RewardDiagnostics``, each written as ``reward/<field>``:
 the last round's checks on held-out data, and how many pairs or segments each rests on."""
 
 

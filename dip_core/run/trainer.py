@@ -2,7 +2,7 @@
 
 Read top to bottom: set-up (encoder, demos, agent, buffers), the env loop (act, step, encode once,
 store embeddings), SAC updates on mixed replay + demo batches relabelled by the method's reward
-function (:mod:`dip_core.mixing`), DIP-RL reward rounds (:mod:`dip_core.preferences`), checkpoints.
+function (:mod:`dip_core.learner.mixing`), DIP-RL reward rounds (:mod:`dip_core.reward.preferences`), checkpoints.
 
 Only the SAC baseline's reward function (``mixing.env_reward``), the simulated teacher and the
 evaluation read the task reward. The replay keeps it beside each transition and the store keeps a
@@ -25,30 +25,30 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from dip_core import metric_keys
-from dip_core.autoencoder import load_encoder
-from dip_core.config import TrainConfig, save_config
-from dip_core.demos import demo_score, open_run_demos
-from dip_core.devices import resolve as resolve_device
-from dip_core.evaluate import EvalResult, evaluate
-from dip_core.mixing import (
+from dip_core.data.demos import demo_score, open_run_demos
+from dip_core.encoding.autoencoder import load_encoder
+from dip_core.encoding.step_encoder import run_encoder
+from dip_core.envs.vector import BatchStep, EnvBatch, EnvWorkerDied
+from dip_core.learner.mixing import (
     refresh_rewards,
     relabel,
     rewards_of,
     sample_mixed,
     through_terminal,
 )
-from dip_core.preferences import PreferenceRounds, round_offset
-from dip_core.provenance import code_record
-from dip_core.replay import DemoBuffer, EmbeddingReplay
-from dip_core.results import EVAL_KINDS, TrainResult, eval_key, worlds_record
-from dip_core.reward_model import RewardModel
-from dip_core.runs import MetricsLog, RunDir
-from dip_core.sac import DiscreteSAC
-from dip_core.step_encoder import run_encoder
+from dip_core.learner.replay import DemoBuffer, EmbeddingReplay
+from dip_core.learner.sac import DiscreteSAC
+from dip_core.reward.model import RewardModel
+from dip_core.reward.preferences import PreferenceRounds, round_offset
+from dip_core.reward.teacher import SimulatedTeacher
+from dip_core.run import metric_keys
+from dip_core.run.config import TrainConfig, save_config
+from dip_core.run.devices import resolve as resolve_device
+from dip_core.run.evaluate import EvalResult, evaluate
+from dip_core.run.provenance import code_record
+from dip_core.run.results import EVAL_KINDS, TrainResult, eval_key, worlds_record
+from dip_core.run.runs import MetricsLog, RunDir
 from dip_core.store import Segment
-from dip_core.teacher import SimulatedTeacher
-from dip_core.vector import BatchStep, EnvBatch, EnvWorkerDied
 
 logger = logging.getLogger(__name__)
 
@@ -107,7 +107,7 @@ class Trainer:
         """Per-step task rewards of demo and agent episodes by name. EVALUATION ONLY: read by
         a myopic simulated teacher, never by the learner."""
         self.demo_score: dict[str, float | int] | None = None
-        """The demos' own score (:func:`dip_core.demos.demo_score`), for the summary."""
+        """The demos' own score (:func:`dip_core.data.demos.demo_score`), for the summary."""
         self.demos, self.demo_frames = self._load_demos() if cfg.uses_demos else (None, [])
         # Room for every step plus one tail slot per episode end: nothing is overwritten.
         capacity = int(cfg.total_steps * 1.25) + 100 * cfg.num_envs

@@ -18,19 +18,19 @@ from pydantic import (
     model_validator,
 )
 
-from dip_core import paths
-from dip_core.autoencoder import AEConfig
-from dip_core.demos import write_atomic
-from dip_core.devices import Device
+from dip_core.data.demos import write_atomic
+from dip_core.encoding.autoencoder import AEConfig
 from dip_core.envs import EnvConfig
 from dip_core.envs.seeds import Split
 from dip_core.envs.treechop.env import TreeChopConfig
-from dip_core.methods import Method, method
-from dip_core.provenance import code_record
+from dip_core.learner.sac import SACConfig
 from dip_core.registration import CRAFTER_IDS, TREECHOP_ID, WOODPICKAXE_ID
-from dip_core.reward_model import PatchWindow, RewardConfig
-from dip_core.sac import SACConfig
-from dip_core.teacher import TeacherConfig
+from dip_core.reward.model import PatchWindow, RewardConfig
+from dip_core.reward.teacher import TeacherConfig
+from dip_core.run import paths
+from dip_core.run.devices import Device
+from dip_core.run.methods import Method, method
+from dip_core.run.provenance import code_record
 from dip_core.versioned import read_versioned, validate
 
 TREECHOP_REWARD_VIEW = (
@@ -133,7 +133,7 @@ class TrainConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     method: str = "dip"
-    """A method of :mod:`dip_core.methods`: dip (DIP-RL), sqil (demo 1 / agent 0), sac (task
+    """A method of :mod:`dip_core.run.methods`: dip (DIP-RL), sqil (demo 1 / agent 0), sac (task
     reward: the only one that sees it) or bc."""
     seed: int = 0
     total_steps: int = Field(20_000, ge=1)
@@ -184,14 +184,14 @@ class TrainConfig(BaseModel):
     batch's lowest reward forever (``mixing.through_terminal``), so dying never pays."""
     changed_flag: bool = True
     """Append one input dim, 1.0 where the step changed the frame's embedding (and at an
-    episode's first step), for the agent and the reward model alike (``dip_core.step_encoder``):
+    episode's first step), for the agent and the reward model alike (``dip_core.encoding.step_encoder``):
     a memoryless greedy policy otherwise repeats an action that changes nothing. With
     ``previous_action`` (TreeChop, 20k steps, 3 seeds, held-out worlds; docs/design.md): DIP-RL
     sampled 3.43 -> 3.68 logs, greedy 2.66 -> 3.58; the flag alone: 3.53, greedy 3.00. The
     fixed-world table keeps both off."""
     previous_action: bool = True
     """Append a one-hot of the action that led to each frame (zeros at an episode's first step)
-    to the embedding the agent and the reward model read (``dip_core.step_encoder``)."""
+    to the embedding the agent and the reward model read (``dip_core.encoding.step_encoder``)."""
     bc_steps: int = Field(5000, ge=1)
     """BC: actor gradient steps on the demos."""
     checkpoint_every: int = Field(10_000, ge=100)

@@ -23,10 +23,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dip_core.config import TrainConfig, load_config, saved_code
-from dip_core.provenance import code_record
-from dip_core.ray_init import connect, import_ray
-from dip_core.trainer import Trainer
+from dip_core.run.config import TrainConfig, load_config, saved_code
+from dip_core.run.provenance import code_record
+from dip_core.run.ray_init import connect, import_ray
+from dip_core.run.trainer import Trainer
 
 
 def _same_config(run_dir: Path, cfg: TrainConfig) -> bool:
