@@ -224,7 +224,7 @@ class LabelerServer:
                 self._sessions[client.client_id] = session
             session.recall(saved.result())
         session.show_next()
-        session.refresh_status()
+        session.refresh_status(plot=False)  # the plot follows with the first periodic refresh
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         with self._sessions_lock:

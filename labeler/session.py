@@ -191,24 +191,30 @@ class LabelSession:
     def _build_status_panel(self) -> None:
         gui = self.client.gui
         panel = gui.add_panel()
-        metric = self.ctx.metric
-        with panel.add_tab("Status"):
+        self._status_tab = panel.add_tab("Status")
+        with self._status_tab:
             self.gui_status = gui.add_markdown("")
             # A button, not a folder: a closed folder reads as an empty text box.
             self.gui_research_toggle = gui.add_button(RESEARCH_BUTTON[False], color="gray")
             self.gui_research_toggle.on_click(self._on_research)
             self.gui_research = gui.add_markdown("", visible=False)
-            self.gui_plot = gui.add_uplot(
+        self.gui_plot: viser.GuiUplotHandle | None = None
+        """The training run's metric per episode; made by a periodic refresh, not while the
+        page is first drawn (:meth:`refresh_status`)."""
+        panel.dock_right()
+        panel.set_width(STATUS_WIDTH_PX)
+
+    def _make_plot(self) -> viser.GuiUplotHandle:
+        metric = self.ctx.metric
+        with self._status_tab:
+            return self.client.gui.add_uplot(
                 data=(np.zeros(1), np.zeros(1)),
                 series=({"label": "episode"}, {"label": metric, "stroke": "#2f9e44", "width": 2}),
                 title=f"{metric.capitalize()} per training episode",
                 scales={"x": {"time": False}},
                 axes=({"label": "episode"}, {"label": metric}),
                 aspect=1.6,
-                visible=False,
             )
-        panel.dock_right()
-        panel.set_width(STATUS_WIDTH_PX)
 
     # ------------------------------------------------------------------ queries
 
@@ -589,8 +595,10 @@ class LabelSession:
 
     # ------------------------------------------------------------------ status and lifetime
 
-    def refresh_status(self) -> None:
-        """Redraw the status panel from the store and the metrics file."""
+    def refresh_status(self, plot: bool = True) -> None:
+        """Redraw the status panel from the store and the metrics file. ``plot=False`` (a tab
+        just connected) leaves the episode plot to the next periodic refresh: drawing a plot
+        (Viser's uPlot) made a returning labeller's first pair appear ~90 ms later."""
         training = self.ctx.metrics.poll() if self.ctx.metrics is not None else None
         person = self.ctx.person_counts(self.labeler_id)
         stats = self.ctx.stats()
@@ -610,10 +618,11 @@ class LabelSession:
                 self._phase_note = phase_note
                 self._render_header()
             logs = training.episode_returns if training is not None else ()
-            if len(logs) >= 2:
+            if len(logs) >= 2 and (plot or self.gui_plot is not None):
+                if self.gui_plot is None:
+                    self.gui_plot = self._make_plot()
                 x = np.arange(1, len(logs) + 1, dtype=np.float64)
                 self.gui_plot.data = (x, np.asarray(logs, np.float64))
-                self.gui_plot.visible = True
 
     def poll(self) -> None:
         """Periodic work: show a query if idle, renew a lease that is getting old."""

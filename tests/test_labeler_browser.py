@@ -263,6 +263,7 @@ def test_page_shows_two_clips_and_records_named_label(browser, mixed) -> None:
     page.get_by_text("The reward model agrees with people: 62% of 8 answered pairs").wait_for(
         timeout=READY_TIMEOUT_MS
     )
+    page.get_by_text("Logs per training episode").wait_for(timeout=READY_TIMEOUT_MS)
     assert page.get_by_text("Logs per training episode").count() == 1
 
 
