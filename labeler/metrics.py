@@ -68,6 +68,8 @@ class TrainingStatus:
     """Newest ``reward/acc_auto_holdout``: accuracy on held-out auto-labelled pairs."""
     human_pairs: int | None = None
     """Person-labelled pairs behind ``acc_human``."""
+    answers_trained: int | None = None
+    """Newest ``reward/answers_trained``: people's answers the last refit trained on."""
     n_auto_holdout: int | None = None
     """Held-out auto pairs behind ``acc_auto_holdout``."""
     n_human_holdout: int | None = None

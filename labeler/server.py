@@ -53,7 +53,8 @@ from dip_core.task import TaskSpec
 from labeler.context import SessionContext
 from labeler.gate import InviteGate, is_loopback
 from labeler.metrics import MetricsTail
-from labeler.session import LabelSession, saved_identity
+from labeler.names import saved_identity
+from labeler.session import LabelSession
 from labeler.upstream import start_viser
 from labeler.viewlog import ViewLog, views_path
 

@@ -17,7 +17,6 @@ committed to the store before the next query is leased and shown.
 from __future__ import annotations
 
 import dataclasses
-import html
 import logging
 import threading
 import time
@@ -29,6 +28,7 @@ import viser
 from dip_core.store import Query, StoreError
 from labeler.clips import PairFrames
 from labeler.context import SessionContext
+from labeler.header import ENDED, MIRROR, PHASE_HEADLINES, RESEARCH_BUTTON, header_html
 from labeler.names import check_name, generated_id
 from labeler.page_script import (
     ANSWERS,
@@ -49,44 +49,15 @@ from labeler.viewlog import ViewRecord
 
 logger = logging.getLogger(__name__)
 
-RECALL_TIMEOUT_S = 5.0
-"""How long a new tab's session waits for the browser to say whom it remembers."""
 ANSWER_GUARD_S = 0.3
 """A new pair takes no answer in its first 0.3 s: the second click of a double click (~100-200 ms
 apart at human speed) must not answer a pair the person has not seen."""
+FAREWELL_TIMEOUT_S = 3.0
+"""How long a stopping server waits for a tab to confirm it has the last message."""
 MAIN_WIDTH_PX, STATUS_WIDTH_PX = 2200, 1000
 """Widths asked for the left panel (clips and answers) and the status panel on the right: more
 than any screen, so Viser shares the window between them in this ratio (at 1280 px: ~800 and
 ~360) and keeps only its minimum strip of 3-D viewport, which the page draws as a gutter."""
-PHASE_HEADLINES = {
-    "last_round_done": "This run has had its last reward round: your answers are stored for the "
-    "next run or an export, but this run will not train on them.",
-    "evaluating": "This run is in its final evaluation: your answers are stored for the next run "
-    "or an export, but this run will not train on them.",
-    "finished": "This run has finished: your answers are stored for the next run or an export.",
-}
-ENDED = {
-    "finished": "This run has finished and its labeler has stopped. Every answer this page "
-    "confirmed as Recorded is in the store; there is nothing left to do here, and you can close "
-    "this tab.",
-    "stopped": "The labeler has stopped. Every answer this page confirmed as Recorded is in the "
-    "store. This page comes back by itself if the labeler is started again.",
-}
-"""What a tab says once the server has gone (:meth:`LabelSession.farewell`), by whether the run
-had finished."""
-FAREWELL_TIMEOUT_S = 3.0
-"""How long a stopping server waits for a tab to confirm it has the last message."""
-RESEARCH_BUTTON = {
-    False: "For the researcher: the reward model ▸",
-    True: "For the researcher: the reward model ▾",
-}
-"""The status panel's button that shows (``False``: the figures are hidden) or hides them."""
-_MIRROR = {"left": "right", "right": "left", "equal": "equal", "skip": "skip"}
-_KIND_TEXT = {
-    "query": "agent vs agent: only a person can answer",
-    "added": "added pair: only a person can answer",
-    "auto": "demo vs agent: review the auto label",
-}
 
 
 @dataclasses.dataclass
@@ -101,17 +72,6 @@ class Shown:
     auto_revealed: bool = False
     shown_monotonic: float = dataclasses.field(default_factory=time.monotonic)
     """When the pair appeared (monotonic clock), for the answer guard."""
-
-
-def saved_identity(client: viser.ClientHandle, invites: bool) -> str | None:
-    """The name (or, invite-only, the invite token) a tab's browser keeps for this labeler;
-    ``None`` for a first visit, a tab that left or blocked storage."""
-    key = INVITE_STORAGE_KEY if invites else NAME_STORAGE_KEY
-    try:
-        return client.local_storage.get_item(key, timeout=RECALL_TIMEOUT_S)
-    except (RuntimeError, TimeoutError) as exc:
-        logger.info("labeler: no saved identity for a new tab (%s)", exc)
-        return None
 
 
 class LabelSession:
@@ -317,7 +277,7 @@ class LabelSession:
 
     def _answer(self, choice_shown: str) -> None:
         shown = self._shown
-        if shown is None or choice_shown not in _MIRROR:
+        if shown is None or choice_shown not in MIRROR:
             return
         if time.monotonic() - shown.shown_monotonic < ANSWER_GUARD_S:
             self.dropped_clicks += 1  # e.g. the second click of a double click
@@ -325,7 +285,7 @@ class LabelSession:
         if self.ctx.invites and self.ctx.store.invitee(self._invite) != self.labeler_id:
             self._leave("Your invite was revoked or replaced: this answer was not recorded.")
             return
-        choice = _MIRROR[choice_shown] if shown.flipped else choice_shown
+        choice = MIRROR[choice_shown] if shown.flipped else choice_shown
         answered_at = time.time()
         try:
             label_id = self.ctx.store.submit_label(
@@ -352,7 +312,7 @@ class LabelSession:
         self, shown: Shown, label_id: int, choice_shown: str, choice: str, answered_at: float
     ) -> None:
         demo = shown.query.demo_side
-        demo_shown = None if demo is None else (_MIRROR[demo] if shown.flipped else demo)
+        demo_shown = None if demo is None else (MIRROR[demo] if shown.flipped else demo)
         self.ctx.views.append(
             ViewRecord(
                 label_id=label_id,
@@ -373,7 +333,7 @@ class LabelSession:
         text = f"Recorded for pair {shown.query.pair_id}: {choice_shown}"
         auto = shown.query.auto_choice
         if auto is not None:
-            auto_shown = _MIRROR[auto] if shown.flipped else auto
+            auto_shown = MIRROR[auto] if shown.flipped else auto
             verdict = "agree" if auto_shown == choice_shown else "disagree"
             text += f" (auto label: {auto_shown}, the demo side; you {verdict})"
         return text
@@ -402,58 +362,10 @@ class LabelSession:
     # ------------------------------------------------------------------ rendering
 
     def _render_header(self) -> None:
-        saved = self._last_feedback.startswith("Recorded")
-        style = (
-            "background:#d3f9d8;color:#2b8a3e;padding:3px 6px;border-radius:4px"
-            if saved
-            else "color:#555"
-        )
-        note = (
-            f'<div class="dip-feedback" style="{style};font-size:0.9em">'
-            f"{'&#10003; ' if saved else ''}{html.escape(self._last_feedback)}</div>"
-        )
-        if self._phase_note:
-            note = (
-                '<div class="dip-phase" style="background:#fff3bf;padding:4px 6px;'
-                f'border-radius:4px;margin-bottom:4px">{html.escape(self._phase_note)}</div>' + note
-            )
-        shown = self._shown
-        if self._ended is not None:
-            self.gui_header.content = (
-                '<div class="dip-ended" style="background:#e7f5ff;color:#1864ab;padding:6px 8px;'
-                f'border-radius:4px;margin-bottom:4px">{html.escape(self._ended)}</div>'
-                + (note if saved else "")
-            )
-            return
-        if not self.identified:
-            self.gui_header.content = (
-                '<p class="dip-who"><b>Who is labelling?</b> Open your personal invite link, or'
-                f' paste its code under "{INVITE_FIELD}" and press <i>{INVITE_BUTTON}</i>. Your'
-                " answers are stored under the invite's name.</p>"
-                if self.ctx.invites
-                else '<p class="dip-who"><b>Who is labelling?</b> Type your name under'
-                f' "{NAME_FIELD}" and press <i>{NAME_BUTTON}</i> to start. Your answers are'
-                " stored under it; this browser remembers it.</p>"
-            )
-            return
-        if shown is None:
-            self.gui_header.content = (
-                f"{note}<p><b>Nothing to label right now.</b> New pairs appear here as the "
-                "trainer adds them.</p>"
-            )
-            return
-        query = shown.query
-        auto = "Auto label hidden until you answer."
-        if query.auto_choice is None:
-            auto = "No auto label: agent vs agent."
-        elif shown.auto_revealed:
-            auto_shown = _MIRROR[query.auto_choice] if shown.flipped else query.auto_choice
-            auto = f"Auto label: <b>{auto_shown}</b> is better (the demo is on the {auto_shown})."
-        self.gui_header.content = (
-            f'{note}<div data-pair-id="{query.pair_id}" data-token="{shown.token}">'
-            f"<b>Pair {query.pair_id}</b> &middot; {_KIND_TEXT.get(query.kind, query.kind)}"
-            f'<br><span style="font-size:0.9em">{auto}</span></div>'
-        )
+        self.gui_header.content = header_html(
+            feedback=self._last_feedback, phase_note=self._phase_note, ended=self._ended,
+            identified=self.identified, invites=self.ctx.invites, shown=self._shown,
+        )  # fmt: skip
 
     def _render_clip(self) -> None:
         """Draw the shown pair at the current step, playing or held (:mod:`labeler.player`)."""

@@ -70,9 +70,11 @@ def status_markdown(
         lines.append("**Your answers last used:** not yet (at the run's next reward round)")
     else:
         stamp = time.strftime("%H:%M:%S", time.localtime(training.retrained_at))
+        used = training.answers_trained
         lines.append(
             "**Your answers last used:** the reward model retrained at "
             f"{stamp} ({_ago(max(0.0, now - training.retrained_at))})"
+            + ("" if used is None else f", on {used} answers from people")
         )
     return "  \n".join(lines)
 

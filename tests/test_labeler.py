@@ -78,7 +78,12 @@ def test_metrics_tail_reads_new_lines_only_and_handles_partial_and_bad_lines(tmp
     assert tail.poll().acc_human is None, "a missing file is not an error"
     lines = [
         {"step": 10, "episode/logs": 2},
-        {"step": 20, "reward/acc_human": 0.75, "reward/retrained_at": 1000.0},
+        {
+            "step": 20,
+            "reward/acc_human": 0.75,
+            "reward/retrained_at": 1000.0,
+            "reward/answers_trained": 12,
+        },
         "not json",
         {"step": 30, "episode/logs": [1, 3.5, "x", float("nan")]},
     ]
@@ -86,6 +91,7 @@ def test_metrics_tail_reads_new_lines_only_and_handles_partial_and_bad_lines(tmp
     path.write_text(text + '\n{"step": 40, "reward/acc')  # last line half-written
     status = tail.poll()
     assert (status.step, status.acc_human, status.retrained_at) == (30, 0.75, 1000.0)
+    assert status.answers_trained == 12
     assert status.episode_returns == (2.0, 1.0, 3.5)
     with path.open("a") as f:
         f.write('_human": 0.5}\n')
@@ -165,6 +171,10 @@ def test_status_text_with_training(tmp_path) -> None:
     research = researcher_markdown(store.stats(), training)
     assert "agrees with people:** 80% of 15 answered pairs it trained on; no held-out" in research
     assert "(30 s ago)" in text and "Training step:** 500" in research
+    assert "answers from people" not in text, "no count in the metrics: none shown"
+    used = dataclasses.replace(training, answers_trained=15)
+    shown = status_markdown("bob", PersonCounts(0, None), store.stats(), used, now=1030.0)
+    assert "retrained at" in shown and "(30 s ago), on 15 answers from people" in shown
     assert "auto label on no pairs yet; no held-out agent segments yet" in research
     assert "last reward round" not in text
     assert "agrees" not in text and "Spearman" not in text + research  # a labeller's words

@@ -343,7 +343,7 @@ class PreferenceRounds:
             "reward/auto_ties": caught_up,
             "reward/pu_prior": prior,
             "reward/reviews": reviews,
-            "reward/answers_trained": int(
+            metric_keys.ANSWERS_TRAINED: int(
                 ((data.label_source != "auto") & ~held & ~stopping).sum()
             ),
             metric_keys.RETRAINED_AT: time.time(),

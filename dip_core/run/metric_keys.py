@@ -25,6 +25,9 @@ ACC_HUMAN = "reward/acc_human"
 """Reward-model accuracy on the pairs people (or a teacher) labelled, in [0, 1]."""
 HUMAN_PAIRS = "reward/human_pairs"
 """How many pairs ``reward/acc_human`` rests on."""
+ANSWERS_TRAINED = "reward/answers_trained"
+"""How many answers of people (or a teacher) the last refit trained on (all of them: they are
+never held out)."""
 RETRAINED_AT = "reward/retrained_at"
 """Unix seconds when the reward model last finished retraining."""
 HOLDOUT_ACC = "reward/holdout_acc"
@@ -46,6 +49,7 @@ STATUS_KEYS: dict[str, tuple[str, type]] = {
     RETRAINED_AT: ("retrained_at", float),
     HOLDOUT_ACC: ("holdout_acc", float),
     HUMAN_PAIRS: ("human_pairs", int),
+    ANSWERS_TRAINED: ("answers_trained", int),
     **{diagnostic_key(f): (f, int if f.startswith("n_") else float) for f in DIAGNOSTICS},
 }
 """What the labeler's status panel reads: metrics key -> (``TrainingStatus`` field, type)."""
