@@ -182,7 +182,9 @@ def test_revoking_an_invite_closes_its_open_connection(served) -> None:
                     await asyncio.wait_for(ws.recv(), timeout=30)
             return time.monotonic() - t0
 
-    asyncio.run(run())  # closed (the recv raised), not timed out
+    # closed (the recv raised, well before its 30 s timeout): the gate rechecks its open
+    # connections every few seconds
+    assert asyncio.run(run()) < 25
     response, body = _get(server.url, f"/?invite={token}")
     assert response.status == 403 and b"no longer valid" in body, "the refusal says why"
     response, body = _get(server.url, "/dip-invite-check", {"Cookie": f"{COOKIE}={token}"})

@@ -360,7 +360,7 @@ def test_name_survives_a_server_restart_and_undo_stays_personal(
         _wait_for(lambda: {r[4] for r in _live_human_labels(second.store_path)} == {"hal"})
         time.sleep(ANSWER_GUARD_S + 0.1)
         _button(page, "Undo last answer").click()  # ivy has nothing left to undo
-        time.sleep(1.0)
+        page.get_by_text("Nothing to undo.").wait_for(timeout=READY_TIMEOUT_MS)  # handled
         assert {r[4] for r in _live_human_labels(second.store_path)} == {"hal"}, (
             "undo never touches another person's labels"
         )
@@ -851,10 +851,11 @@ def test_clips_hold_after_playing_through_and_the_next_pair_plays(browser, templ
         page = _open(browser, server.url)
         first = _current(page)
         page.locator('.dip-pair[data-playing="1"]').wait_for(timeout=READY_TIMEOUT_MS)
-        started = time.monotonic()
         page.locator('.dip-pair[data-playing="0"]').wait_for(timeout=READY_TIMEOUT_MS)
         steps = len(page.locator(".dip-step > div").all())
-        assert time.monotonic() - started >= 0.8 * 2 * steps / 10.0  # two loops at 10 steps/s
+        # held only once the session has played both loops (its own count of steps played,
+        # not a clock read from here)
+        assert _session(server)._played >= 2 * steps
         assert page.locator(".dip-pair").get_attribute("data-frame") == "0"
         _button(page, "Play").wait_for(timeout=READY_TIMEOUT_MS)
         held = page.evaluate(_STEP_SHOWN_JS)
