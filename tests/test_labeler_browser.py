@@ -134,7 +134,9 @@ def _open(browser, url: str, context=None, name: str | None = "tester"):
 
 
 def _button(page, name: str):
-    return page.get_by_role("button", name=name, exact=True)
+    """The button named ``name``: the one under the clips where the page has both it and the
+    server's button it presses (until the page's script hides the latter, both show)."""
+    return page.get_by_role("button", name=name, exact=True).first
 
 
 def _set_name(page, name: str) -> None:
