@@ -442,6 +442,8 @@ _URL_WORD = st.text("abcdefghijklmnopqrstuvwxyz", min_size=1, max_size=8)
     encoded=st.booleans(),
 )
 @example("postgresql", "u", "A?B", "h", None, "db", "?application_name=me@lab", False)
+@example("postgresql", "a", "@A?", "a", None, None, None, False)  # an empty first reading
+@example("postgresql", "a", "@A/", "a", None, None, None, False)
 @example("postgresql", "u", "P@SS", "h", 5432, "db", "?application_name=me@lab", False)
 @example("postgresql", "u", "A/B", "h", 5432, None, "?x=a/b", False)
 def test_a_url_is_shown_without_its_password(

@@ -168,7 +168,7 @@ def test_method_registry_drives_config_and_trainer() -> None:
         TrainConfig(method="ppo")
     assert method("bc").env_loop is False
     # The trainer, config and CLI read the record's fields; none tests a method's name.
-    for name in ("trainer.py", "config.py", "cli/train.py"):
+    for name in ("run/trainer.py", "run/config.py", "cli/train.py"):
         text = (ROOT / "dip_core" / name).read_text()
         for m in METHODS:
             assert f'method == "{m}"' not in text and f'method != "{m}"' not in text, name

@@ -51,9 +51,11 @@ def check_url(url: str) -> None:
 def _password_span(url: str) -> tuple[int, int] | None:
     """Where the password of ``scheme://user:password@host...`` lies in ``url`` (None: it has
     none). Read generously, so that a password written with characters a URL reserves (``@``,
-    ``/``, ``?``, ``#``, unencoded) is still all of it: it runs from the first ``:`` after the
-    user to the first ``@`` that a host follows (text up to the next ``/``, ``?``, ``#`` or the
-    end that holds no ``@``), so an ``@`` in the query does not end or extend it."""
+    ``/``, ``?``, ``#``, unencoded) is still all of it. It runs from the first ``:`` after the
+    user to an ``@`` that a host follows (text up to the next ``/``, ``?``, ``#`` or the end
+    that holds no ``@``): of those that leave a password at all, the last that leaves one with
+    no ``/`` in it (a ``/`` after the host starts the path, whose query may hold an ``@``), else
+    the first."""
     scheme = url.find("://")
     if scheme < 0:
         return None
@@ -65,13 +67,15 @@ def _password_span(url: str) -> tuple[int, int] | None:
     first_at = url.find("@", colon)
     if first_at < 0 or (slash >= 0 and url[colon + 1 : slash].isdigit() and first_at > slash):
         return None  # host:port/..., an '@' only in the path or query
+    hosts = []  # each '@' that a host follows
     at = first_at
     while at >= 0:
-        host = re.split(r"[/?#]", url[at + 1 :], maxsplit=1)[0]
-        if "@" not in host:
-            return colon + 1, at
+        if "@" not in re.split(r"[/?#]", url[at + 1 :], maxsplit=1)[0]:
+            hosts.append(at)
         at = url.find("@", at + 1)
-    return None  # unreachable: the last '@' is always followed by a host
+    some = [a for a in hosts if a > colon + 1] or hosts  # an empty password only if nothing else
+    plain = [a for a in some if "/" not in url[colon + 1 : a]]
+    return colon + 1, (plain[-1] if plain else some[0])
 
 
 def display(url: str) -> str:
