@@ -197,3 +197,29 @@ def test_temperature_tunes_the_entropy_of_agent_rows() -> None:
     with torch.no_grad():
         ent = -(logp.exp() * logp).sum(-1)
     assert abs(float(ent[:20].mean() - ent.mean())) > 0.01
+
+
+def test_value_clip_keeps_targets_within_what_the_rewards_allow() -> None:
+    """A target critic whose values have run away (scaled up 1,000 times) is clipped to the
+    rewards' bounds, and a fresh one is left alone; a relabel forgets the rewards seen."""
+    from types import SimpleNamespace
+
+    cfg = SACConfig(hidden=16, batch_size=32, gamma=0.9, value_clip=True)
+    agent = DiscreteSAC(4, 3, cfg, seed=0)
+    g = torch.Generator().manual_seed(0)
+    batch = SimpleNamespace(
+        z=torch.randn(32, 4, generator=g), a=torch.randint(0, 3, (32,), generator=g),
+        r=torch.randn(32, generator=g), z_next=torch.randn(32, 4, generator=g),
+        done=torch.zeros(32),
+    )  # fmt: skip
+    assert agent.update(batch)["charts/values_clipped"] == 0.0, "in range: untouched"
+    with torch.no_grad():
+        for p in agent.q_target.parameters():
+            p.mul_(1000.0)
+    assert agent.update(batch)["charts/values_clipped"] > 0.9
+    hi = (float(batch.r.max()) + agent.alpha * np.log(3)) / (1 - cfg.gamma)
+    assert float(agent._r_hi) == float(batch.r.max()) and hi < 40
+    agent.reset_value_range()
+    assert float(agent._r_lo) == float("inf") and float(agent._r_hi) == float("-inf")
+    plain = DiscreteSAC(4, 3, SACConfig(hidden=16, batch_size=32), seed=0)
+    assert "charts/values_clipped" not in plain.update(batch), "off by default"

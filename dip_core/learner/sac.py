@@ -51,6 +51,13 @@ class SACConfig(pydantic.BaseModel):
     """Target entropy = ratio * log|A|. docs/design.md: 0.5 worked, 0.3 hurt, 0.89 is CleanRL's."""
     max_grad_norm: float | None = pydantic.Field(None, gt=0)
     """Clip gradient norm of actor and critic (None: no clipping)."""
+    value_clip: bool = False
+    """Clip each bootstrapped soft value to what the rewards allow: between the smallest reward
+    seen since the last relabel over ``1 - gamma`` and the largest plus the entropy bonus's
+    most (``alpha * log(actions)``) over ``1 - gamma``. A critic whose targets feed on its own
+    extrapolations can climb past any value the rewards could give (a WoodPickaxe DIP-RL run's
+    mean Q went 4 -> 308 between 50k and 100k steps, its critic loss 1 -> 54,563); within
+    those bounds it cannot. Inactive while the values stay in range."""
     entropy_rows: Literal["all", "agent"] = "all"
     """Which batch rows the temperature tunes the entropy of: ``all`` (every row) or ``agent``
     (replay rows only, when a batch has any: the policy's own states, not the demos'). Tried on
@@ -97,6 +104,12 @@ class DiscreteSAC:
         )
         self._target_params = list(self.q_target.parameters())
         self.updates = 0
+        self.reset_value_range()
+
+    def reset_value_range(self) -> None:
+        """Forget the rewards seen (``value_clip``): call when every stored reward changed."""
+        self._r_lo = torch.tensor(math.inf, device=self.device)
+        self._r_hi = torch.tensor(-math.inf, device=self.device)
 
     @property
     def alpha(self) -> float:
@@ -120,6 +133,13 @@ class DiscreteSAC:
             logp_next = F.log_softmax(self._logits(batch.z_next), dim=-1)
             q_next = self.q_target(batch.z_next).min(dim=0).values
             v_next = (logp_next.exp() * (q_next - alpha * logp_next)).sum(-1)
+            if c.value_clip:  # no tensor leaves the device: no sync per update
+                self._r_lo = torch.minimum(self._r_lo, r.min())
+                self._r_hi = torch.maximum(self._r_hi, r.max())
+                lo = self._r_lo / (1.0 - c.gamma)
+                hi = (self._r_hi + alpha * math.log(self.n_actions)) / (1.0 - c.gamma)
+                clipped = ((v_next < lo) | (v_next > hi)).float().mean()
+                v_next = torch.minimum(torch.maximum(v_next, lo), hi)
             target = r + c.gamma * (1.0 - batch.done) * v_next
         q = self.q(z)  # (2, B, A)
         q_taken = q.gather(2, a.view(1, -1, 1).expand(2, -1, 1)).squeeze(2)  # (2, B)
@@ -157,6 +177,8 @@ class DiscreteSAC:
             "charts/alpha", "charts/entropy", "charts/q_mean"
         ]  # fmt: skip
         metrics = dict(zip(names, values, strict=True))
+        if c.value_clip:
+            metrics["charts/values_clipped"] = float(clipped)
         if not c.autotune:
             del metrics["losses/alpha"]
         return metrics

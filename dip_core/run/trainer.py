@@ -350,6 +350,7 @@ class Trainer:
         assert self.reward_model is not None and self.demos is not None
         refresh_rewards(self.replay, self.reward_model)
         refresh_rewards(self.demos, self.reward_model)
+        self.agent.reset_value_range()  # the rewards it saw are gone
 
     def _model_rewards(self, z: np.ndarray, actions: np.ndarray) -> np.ndarray | None:
         """The current reward model's rewards of new transitions (DIP-RL, once it has one)."""
