@@ -495,6 +495,7 @@ def _base_config(args: argparse.Namespace) -> TrainConfig:
         overrides["changed_flag"] = False  # and the frame-only input
         overrides["previous_action"] = False
         overrides["reward.pu_prior"] = 0.0  # and the paper's auto labels
+        overrides["sac.value_clip"] = False  # and its unclipped values
     if args.encoder:
         overrides["encoder"] = args.encoder
     if args.ae_steps is not None:

@@ -223,3 +223,17 @@ def test_value_clip_keeps_targets_within_what_the_rewards_allow() -> None:
     assert float(agent._r_lo) == float("inf") and float(agent._r_hi) == float("-inf")
     plain = DiscreteSAC(4, 3, SACConfig(hidden=16, batch_size=32), seed=0)
     assert "charts/values_clipped" not in plain.update(batch), "off by default"
+
+
+def test_a_run_saved_before_value_clipping_keeps_its_unclipped_values(tmp_path) -> None:
+    import json
+
+    from dip_core.run.config import TrainConfig, load_config, save_config
+
+    save_config(TrainConfig(), tmp_path)
+    assert load_config(tmp_path).sac.value_clip is True  # the default now
+    path = tmp_path / "config.json"
+    saved = json.loads(path.read_text())
+    del saved["config"]["sac"]["value_clip"]  # as a run folder written before the field
+    path.write_text(json.dumps(saved))
+    assert load_config(tmp_path).sac.value_clip is False, "a resumed old run trains as it did"

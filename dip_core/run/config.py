@@ -214,11 +214,13 @@ class TrainConfig(BaseModel):
     """Where the encoder, SAC, the evaluation and the autoencoder's pre-training compute:
     ``cpu``, ``cuda``, or ``auto`` (CUDA when this torch has a device). The reward model's fit
     stays on the CPU. Results on CPU do not depend on this setting."""
-    sac: SACConfig = SACConfig(hidden=128, gamma=0.95)
+    sac: SACConfig = SACConfig(hidden=128, gamma=0.95, value_clip=True)
     """Discrete SAC; 128 hidden units (not 256) cost a third per update on a CPU core (256 gave
     the same 2.74 held-out logs). Discount 0.95, not 0.99: on procedural worlds SAC with the task
     reward declined after 16k steps at 0.99 (held-out 2.74 at 40k) and kept improving at 0.95
-    (3.69), one seed each; the fixed-world table keeps 0.99."""
+    (3.69), one seed each; the fixed-world table keeps 0.99. Values clipped to what the rewards
+    allow (``value_clip``): without it a 100k-step WoodPickaxe DIP-RL run's critic diverged
+    (held-out success 0%; with it 39% sampled, 47% greedy, seed 0)."""
     reward: RewardConfig = RewardConfig(
         reward_l2=1.0,
         hidden=128,
@@ -353,4 +355,7 @@ def load_config(run_dir: str | Path) -> TrainConfig:
         # Runs saved before positive-unlabelled auto labels trained on "demo better" alone.
         if isinstance(data.get("reward"), dict):
             data["reward"] = {"pu_prior": 0.0} | data["reward"]
+        # Runs saved before value clipping bootstrapped unclipped values.
+        if isinstance(data.get("sac"), dict):
+            data["sac"] = {"value_clip": False} | data["sac"]
     return validate(TrainConfig, data, path, where="config")
