@@ -54,8 +54,9 @@ from _common import (
     run_calls,
     with_overrides,
 )
-from treechop import expert_summary, learning_curve
+from treechop import data_config, expert_summary, learning_curve
 
+from dip_core.cli.ae import data_seeds
 from dip_core.cli.train import prepare
 from dip_core.data.recording import episodes_to_record, record_demos
 from dip_core.encoding.autoencoder import load_encoder
@@ -204,8 +205,8 @@ def _mean(values: list[float | None]) -> float | None:
 def aggregate(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
     """Mean over seeds of one method's figures."""
 
-    def ev(kind: str) -> float | None:
-        return _mean([(s[f"eval_heldout_{kind}"] or {}).get("mean_logs") for s in per_seed])
+    def ev(kind: str, split: str = "heldout") -> float | None:
+        return _mean([(s.get(f"eval_{split}_{kind}") or {}).get("mean_logs") for s in per_seed])
 
     sources = sorted({k for s in per_seed for k in (s["labels_by_source"] or {})})
     return {
@@ -214,6 +215,8 @@ def aggregate(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
         "mean_logs": _mean([s["training_mean_logs"] for s in per_seed]),
         "eval_sampled_mean_logs": ev("sampled"),
         "eval_greedy_mean_logs": ev("greedy"),
+        "validation_sampled_mean_logs": ev("sampled", "validation"),
+        "validation_greedy_mean_logs": ev("greedy", "validation"),
         "spearman": _mean([s["spearman"] for s in per_seed]),
         "auc_has_log": _mean([s["auc_has_log"] for s in per_seed]),
         "answers_trained_on": _mean([s.get("answers_trained_on") for s in per_seed]),
@@ -392,6 +395,9 @@ def plot(
 
 def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data-seeds", action="store_true",
+                   help="each seed records its own demos and diverse frames and pre-trains its"
+                   " own encoder (folders <demos>-d<seed>, ...)")  # fmt: skip
     p.add_argument("--setting", choices=tuple(SETTINGS), default="default",
                    help="; ".join(f"{k}: {v.why}" for k, v in SETTINGS.items()))  # fmt: skip
     p.add_argument("--steps", type=int, default=20_000, help="env steps per run")
@@ -452,6 +458,21 @@ def _check_encoder(cfg: TrainConfig) -> None:
         ) from exc
 
 
+def _prepare_data(cfg: TrainConfig, setting: Setting, data_seed: int | None) -> None:
+    """Record the setting's demos and pre-train the encoder, where missing: the shared ones
+    (``data_seed`` None) or seed ``data_seed``'s own (``--data-seeds``)."""
+    if data_seed is not None:
+        cfg = data_config(cfg, data_seed, True)
+    _check_encoder(cfg)
+    if setting.demo_episodes is not None:  # the setting's own demonstrator
+        if (n := episodes_to_record(cfg.demos, setting.demo_episodes)) is not None:
+            record_demos(
+                cfg.demos, config=cfg.env, episodes=n, noise=setting.demo_noise,
+                seed=data_seeds(data_seed or 0)[0], min_success=0.0,
+            )  # poor by design: no demo reaches 4 logs  # fmt: skip
+    prepare(cfg, data_seed=data_seed)
+
+
 def main() -> None:
     args = _parse_args()
     overrides: dict[str, Any] = {"total_steps": args.steps, "eval_episodes": args.eval_episodes}
@@ -465,20 +486,16 @@ def main() -> None:
     )  # fmt: skip
     if args.no_sqil:
         configs.pop("sqil")
-    _check_encoder(base)
-    if setting.demo_episodes is not None:  # the setting's own demonstrator
-        if (n := episodes_to_record(base.demos, setting.demo_episodes)) is not None:
-            record_demos(
-                base.demos, config=base.env, episodes=n, noise=setting.demo_noise, min_success=0.0
-            )  # poor by design: no demo reaches 4 logs
-    prepare(configs["dip-auto"])
+    data_seeds = list(range(args.seeds)) if args.data_seeds else [None]
+    for data_seed in data_seeds:
+        _prepare_data(configs["dip-auto"], setting, data_seed)
     if args.ray:
         base.env.prepare()  # the worlds, once, rather than in every run at the same time
     args.out.mkdir(parents=True, exist_ok=True)
     calls = {
         f"{method}-s{seed}": partial(
             run_one,
-            cfg.model_copy(update={"seed": seed}),
+            data_config(cfg, seed, args.data_seeds),
             args.out / f"{method}-s{seed}",
             fresh=args.fresh,
             progress=not args.ray,
@@ -543,6 +560,7 @@ def main() -> None:
         "eval_episodes": args.eval_episodes,
         "queries_per_round": dip.queries_per_round,
         "encoder": base.encoder,
+        "data_seeds": args.data_seeds,
         "results": results,
         "heldout_sampled_per_seed": {
             m: [r["sampled_mean"] for r in rows] for m, rows in per_seed.items()

@@ -34,6 +34,7 @@ from _common import parse_set, print_json_last, with_overrides
 from dip_core.encoding.autoencoder import load_encoder
 from dip_core.reward.diagnostics import holdout_mask
 from dip_core.reward.model import RewardModel, train_reward
+from dip_core.reward.schedule import AUTO_SEGMENT_STEPS
 from dip_core.run.config import TrainConfig
 from dip_core.store import PreferenceStore, SegmentIn
 
@@ -63,7 +64,7 @@ def _add_pairs(
 def bench(cfg: TrainConfig, n: int, repeats: int, folder: Path) -> dict[str, float]:
     dim, grid = _shape(cfg)
     n_actions = len(cfg.env.task().action_names)
-    length = cfg.dip.segment_length
+    length = AUTO_SEGMENT_STEPS if cfg.dip.segment_length == "auto" else cfg.dip.segment_length
     rng = np.random.default_rng(0)
     with PreferenceStore.open(folder / f"store-{n}.sqlite") as store:
         _add_pairs(store, n, length, dim, n_actions, rng, 0)

@@ -496,6 +496,7 @@ def _base_config(args: argparse.Namespace) -> TrainConfig:
         overrides["previous_action"] = False
         overrides["reward.pu_prior"] = 0.0  # and the paper's auto labels
         overrides["sac.value_clip"] = False  # and its unclipped values
+        overrides["dip.segment_length"] = 10  # and its segments
     if args.encoder:
         overrides["encoder"] = args.encoder
     if args.ae_steps is not None:

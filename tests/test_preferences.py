@@ -245,3 +245,28 @@ def test_reviews_of_demo_vs_agent_pairs_move_the_prior_of_every_auto_label(
         assert prior() == (pytest.approx(want), 30)
         still = cfg.model_copy(update={"dip": DipConfig(prior_from_reviews=0)})
         assert prior(still) == (0.5, 30)
+
+
+def test_auto_segments_are_ten_steps_or_short_enough_for_three_quarters_of_the_demos() -> None:
+    from dip_core.learner.replay import DemoBuffer
+    from dip_core.reward.schedule import auto_segment_length
+
+    assert auto_segment_length([15, 16, 17, 30]) == 10  # long demos: the usual 10 steps
+    short = [4, 5, 6, 6, 7, 8, 8, 9, 11, 13]  # MultiRoom-like demos
+    length = auto_segment_length(short)
+    assert length == 6 and np.mean(np.array(short) >= length) >= 0.75
+    assert auto_segment_length([1, 1, 1]) == 2  # never a one-step segment
+    lengths = [4, 7, 3]
+    demos = DemoBuffer.from_episodes(
+        [np.zeros((t + 1, 2), np.float32) for t in lengths],
+        [np.zeros(t, np.int64) for t in lengths],
+    )
+    np.testing.assert_array_equal(demos.episode_lengths, lengths)
+    cfg = TrainConfig()
+    assert cfg.dip.segment_length == "auto"
+    rounds = PreferenceRounds(cfg, None, None, demos, [], np.random.default_rng(0))
+    assert rounds.segment_length == 3  # the 25th percentile of 3, 4, 7
+    fixed = TrainConfig(dip=DipConfig(segment_length=5))
+    assert (
+        PreferenceRounds(fixed, None, None, demos, [], np.random.default_rng(0)).segment_length == 5
+    )

@@ -359,7 +359,7 @@ def test_a_reviewing_teacher_also_answers_demo_vs_agent_pairs(tmp_path: Path) ->
 
 def test_rounds_ask_the_questions_a_teacher_budget_needs_or_train_says_why_not() -> None:
     from dip_core.cli.train import supply_shortfall
-    from dip_core.reward.preferences import label_supply, queries_for_round, round_steps
+    from dip_core.reward.schedule import label_supply, queries_for_round, round_steps
     from dip_core.run.config import DipConfig, TrainConfig
 
     cfg = TrainConfig(total_steps=20_000, teacher=make_teacher("oracle", budget=200))

@@ -223,9 +223,9 @@ def prepare(cfg: TrainConfig, *, encoder: bool = True, data_seed: int | None = N
 
 def supply_shortfall(cfg: TrainConfig) -> str | None:
     """Why the teacher cannot spend its budget in this run (None: it can). Rounds add the
-    queries a teacher needs (:func:`~dip_core.reward.preferences.queries_for_round`), at most half the
+    queries a teacher needs (:func:`~dip_core.reward.schedule.queries_for_round`), at most half the
     clip pool's segments each; a budget beyond that cap is not spendable."""
-    from dip_core.reward.preferences import label_supply, round_steps
+    from dip_core.reward.schedule import label_supply, round_steps
 
     supply, budget = label_supply(cfg)
     if cfg.teacher is None or budget <= supply:

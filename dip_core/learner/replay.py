@@ -417,6 +417,12 @@ class DemoBuffer(_StepRings):
         buf.episode_starts = np.asarray(starts, dtype=np.int64)
         return buf
 
+    @property
+    def episode_lengths(self) -> np.ndarray:
+        """Actions of each episode, int64 (n_episodes,) (an episode holds ``T + 1`` slots)."""
+        ends = np.append(self.episode_starts[1:], int(self.valid.sum()) + len(self.episode_starts))
+        return (ends - self.episode_starts - 1).astype(np.int64)
+
     def save(self, path: str | Path, extra: dict[str, np.ndarray] | None = None) -> Path:
         return super().save(path, {"episode_starts": self.episode_starts} | (extra or {}))
 

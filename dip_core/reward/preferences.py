@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import math
 import time
 from pathlib import Path
 
@@ -40,6 +39,11 @@ from dip_core.reward.diagnostics import (
     spearman,
 )
 from dip_core.reward.model import PreferencePairs, RewardModel, train_reward
+from dip_core.reward.schedule import (
+    AUTO_SEGMENT_STEPS,
+    auto_segment_length,
+    queries_for_round,
+)
 from dip_core.reward.shortcuts import shortcut_metrics
 from dip_core.run import metric_keys
 from dip_core.run.config import TrainConfig
@@ -51,63 +55,6 @@ pair touching one is the diagnostics' held-out set."""
 STOPPING_HOLDOUT = 0.1
 """Share of the other pairs (another fixed hash) kept for the fit's early stopping: the same
 pairs every round, so a warm-started model is never scored on pairs it trained on before."""
-
-
-def round_offset(rounds_done: int, every: int, growth: float) -> int:
-    """Env steps from the first reward round to round ``rounds_done + 1``: the gaps are
-    ``every``, ``every * growth``, ``every * growth**2``, ... (``growth`` 1: evenly spaced)."""
-    if growth == 1.0:
-        return rounds_done * every
-    return int(round(every * (growth**rounds_done - 1) / (growth - 1)))
-
-
-def round_steps(cfg: TrainConfig) -> list[int]:
-    """Env steps of a run's reward rounds."""
-    d, steps, k = cfg.dip, [], 0
-    while (at := d.first_round_at + round_offset(k, d.reward_every, d.reward_every_growth)) <= (
-        cfg.total_steps
-    ):
-        steps.append(at)
-        k += 1
-    return steps
-
-
-def teacher_allowance(cfg: TrainConfig, step: int) -> int:
-    """Answers the run's teacher may have given by env step ``step`` (its rate, capped by its
-    budget); 0 without a teacher."""
-    t = cfg.teacher
-    if t is None:
-        return 0
-    return min(t.budget, math.floor(step * t.labels_per_1000_steps / 1000 + 1e-9))
-
-
-def queries_for_round(cfg: TrainConfig, round_index: int, supplied: int) -> int:
-    """Agent-vs-agent queries round ``round_index`` (0-based) adds: ``dip.queries_per_round``,
-    or more where a teacher could otherwise run out of questions before the next round. By the
-    next round (the run's end after the last) the teacher may answer
-    :func:`teacher_allowance` pairs; ``supplied`` pairs were made for it before this round
-    (queries, and the review pairs it answers). A round adds at most half the clip pool's
-    segments (each query takes two)."""
-    d, steps = cfg.dip, round_steps(cfg)
-    n = d.queries_per_round
-    if cfg.teacher is not None and round_index < len(steps):
-        until = steps[round_index + 1] if round_index + 1 < len(steps) else cfg.total_steps
-        reviews = d.review_pairs_per_round if cfg.teacher.reviews else 0
-        n = max(n, teacher_allowance(cfg, until) - supplied - reviews)
-    return min(n, d.clip_pool // 2)
-
-
-def label_supply(cfg: TrainConfig) -> tuple[int, int]:
-    """(pairs a teacher or person can answer over the run, the teacher's spendable budget).
-    Each round adds :func:`queries_for_round` agent-vs-agent queries, and
-    ``review_pairs_per_round`` demo-vs-agent pairs with clips where the teacher reviews them.
-    (Pairs are added only while the clip pool holds enough agent segments.)"""
-    d, rounds = cfg.dip, len(round_steps(cfg))
-    reviews = d.review_pairs_per_round if cfg.teacher is not None and cfg.teacher.reviews else 0
-    supplied = 0
-    for k in range(rounds):
-        supplied += queries_for_round(cfg, k, supplied) + reviews
-    return supplied, teacher_allowance(cfg, cfg.total_steps)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,6 +102,14 @@ class PreferenceRounds:
         self.demos = demos
         self.demo_frames = demo_frames
         self.rng = rng
+        length = cfg.dip.segment_length
+        if length != "auto":
+            self.segment_length = int(length)
+        elif demos is None:
+            self.segment_length = AUTO_SEGMENT_STEPS
+        else:
+            self.segment_length = auto_segment_length(demos.episode_lengths)
+        """Steps per segment (``dip.segment_length``, ``"auto"`` resolved on the demos)."""
         self.pool: collections.deque[AgentClip] = collections.deque(maxlen=cfg.dip.clip_pool)
         self.rounds = 0
         self._probe: tuple[np.ndarray, np.ndarray] | None = None
@@ -174,7 +129,7 @@ class PreferenceRounds:
         task_reward: np.ndarray,
     ) -> None:
         """Cut one random window of a finished agent episode into the clip pool."""
-        length = self.cfg.dip.segment_length
+        length = self.segment_length
         if len(act) < length:
             return
         start = int(self.rng.integers(0, len(act) - length + 1))
@@ -193,7 +148,7 @@ class PreferenceRounds:
     def save_pool(self, path: Path) -> None:
         """Write the clip pool (a checkpoint keeps it: a resumed run can ask people at once)."""
         clips = list(self.pool)
-        length = self.cfg.dip.segment_length
+        length = self.segment_length
         frame = self.demo_frames[0].shape[1:] if self.demo_frames else (0, 0, 3)
         np.savez_compressed(
             path,
@@ -225,7 +180,7 @@ class PreferenceRounds:
 
     # ------------------------------------------------------------------ segments
     def _demo_segments(self, n: int, with_clips: bool) -> list[SegmentIn]:
-        length = self.cfg.dip.segment_length
+        length = self.segment_length
         emb, act, refs = self.demos.sample_segments(n, length, self.rng)
         task_return = self.demos.env_rewards(refs, length).sum(1)  # evaluation only
         slots = refs % self.demos.slots_per_env
@@ -253,7 +208,7 @@ class PreferenceRounds:
     ) -> list[SegmentIn]:
         """``n`` agent segments: random windows, or (``steps``) windows starting at those steps
         of their episodes (``dip.pairing="same_step"``)."""
-        length = self.cfg.dip.segment_length
+        length = self.segment_length
         refs = None if steps is None else self._same_step_refs(replay, steps, length)
         if refs is None:
             emb, act, refs = replay.sample_segments(n, length, self.rng)
@@ -357,6 +312,7 @@ class PreferenceRounds:
         )  # fmt: skip
         self._set_review_priorities(review)
         self._set_query_priorities()
+        metrics["reward/segment_length"] = float(self.segment_length)
         metrics["reward/seconds"] = time.perf_counter() - t0
         return metrics
 

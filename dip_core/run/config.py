@@ -66,10 +66,20 @@ class DipConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    segment_length: int = Field(10, ge=2)
-    """Steps per preference segment. A segment lies within one episode, and on procedural
-    worlds the expert needs a median 15 steps: with 20 (BASALT 2021 NotYourRL) only 8 of 25
-    demos were long enough to give a demo segment; with 10 all are."""
+    segment_length: int | Literal["auto"] = "auto"
+    """Steps per preference segment; ``"auto"``: 10, or fewer where demos are short (see
+    :func:`dip_core.reward.schedule.auto_segment_length`). A segment lies within one episode.
+    On procedural TreeChop worlds the expert needs a median 15 steps: with 20 (BASALT 2021
+    NotYourRL) only 8 of 25 demos were long enough to give a demo segment; with 10 all are. On
+    MiniGrid MultiRoom-N2-S4 it needs a median 8, and 10 left 17 of 25 demos out."""
+
+    @field_validator("segment_length")
+    @classmethod
+    def _segment_length_at_least_two(cls, v: int | str) -> int | str:
+        if isinstance(v, int) and v < 2:
+            raise ValueError('a segment needs at least 2 steps (or "auto")')
+        return v
+
     reward_every: int = Field(2500, ge=100)
     """Env steps between reward rounds (auto-label new pairs, retrain from the store)."""
     reward_every_growth: float = Field(1.0, ge=1.0)

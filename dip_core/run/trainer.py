@@ -39,7 +39,8 @@ from dip_core.learner.mixing import (
 from dip_core.learner.replay import DemoBuffer, EmbeddingReplay
 from dip_core.learner.sac import DiscreteSAC
 from dip_core.reward.model import RewardModel
-from dip_core.reward.preferences import PreferenceRounds, round_offset
+from dip_core.reward.preferences import PreferenceRounds
+from dip_core.reward.schedule import round_offset
 from dip_core.reward.teacher import SimulatedTeacher
 from dip_core.run import metric_keys
 from dip_core.run.config import TrainConfig, save_config
