@@ -98,3 +98,62 @@ def test_a_run_saved_before_the_step_inputs_reads_frames_only(tmp_path) -> None:
     path.write_text(json.dumps(saved))
     old = load_config(tmp_path)
     assert not old.changed_flag and not old.previous_action
+
+
+def test_revisits_count_the_episodes_earlier_showings_of_a_frame() -> None:
+    from dip_core.encoding.step_encoder import REVISIT_CAP, Visits
+
+    enc = StepEncoder(_encoder(), changed_flag=True, previous_action=4, revisits=True)
+    d = AE.embedding_dim
+    assert enc.latent_dim == d + 4 + 1 + 1
+    frames, actions = _frames(), np.array([3, 0, 2, 1])  # frames a, a, b, b, a
+    z = enc.encode_episode(frames, actions)
+    assert (z[:, d + 4] * REVISIT_CAP).tolist() == [0.0, 1.0, 0.0, 1.0, 2.0]
+    assert z[:, -1].tolist() == [1.0, 0.0, 1.0, 0.0, 1.0]  # 'changed' stays the last dim
+    # step by step, two episodes side by side, each with its own memory
+    visits = [Visits(), Visits()]
+    first = enc.encode(frames[[0, 2]], visits)  # episode 0 shows a, episode 1 shows b
+    again = enc.encode_next(frames[[1, 3]], first, actions[:2], visits)  # a again, b again
+    assert (again[:, d + 4] * REVISIT_CAP).tolist() == [1.0, 1.0]
+    np.testing.assert_array_equal(again[0], z[1])
+    fresh = enc.encode(frames[[0]], [Visits()])  # a new episode forgets
+    assert fresh[0, d + 4] == 0.0
+    many = [Visits()]
+    for _ in range(REVISIT_CAP + 3):
+        last = enc.encode(frames[[0]], many)
+    assert last[0, d + 4] == 1.0  # saturates at the cap
+    with pytest.raises(ValueError, match="one Visits per frame"):
+        enc.encode(frames[:2])
+
+
+def test_evaluation_counts_revisits_per_episode() -> None:
+    from dip_core.encoding.step_encoder import REVISIT_CAP, run_encoder
+    from dip_core.envs.treechop.env import TreeChopConfig
+    from dip_core.run.config import TrainConfig
+    from dip_core.run.evaluate import evaluate
+
+    cfg = TrainConfig(revisits=True)
+    enc = run_encoder(_encoder(), cfg, 6)
+    d = AE.embedding_dim
+    assert enc.revisits and enc.latent_dim == d + 6 + 2
+
+    class Still:
+        """Always 'noop', checking each step's revisit input against its own count of the
+        frames each episode showed before."""
+
+        def __init__(self) -> None:
+            self.history: list[list[np.ndarray]] = [[], []]
+            self.seen: list[float] = []
+
+        def act(self, z, *, greedy, rng):
+            for row, past in zip(z, self.history, strict=True):
+                before = sum(bool(np.abs(p - row[:d]).max() < 1e-6) for p in past)
+                assert row[d + 6] == min(before, REVISIT_CAP) / REVISIT_CAP
+                past.append(row[:d].copy())
+                self.seen.append(float(row[d + 6]))
+            return np.zeros(len(z), np.int64)
+
+    policy = Still()
+    result = evaluate(policy, enc, TreeChopConfig(max_steps=8), episodes=2, greedy=True, seed=0)
+    assert result.lengths == (8, 8)
+    assert max(policy.seen) > 0  # standing still shows a frame again

@@ -168,6 +168,23 @@ def test_the_step_inputs_reach_replay_demos_and_evaluation(assets, tmp_path: Pat
     assert summary["eval_heldout_greedy"]["episodes"] == 2
 
 
+def test_revisits_reach_replay_and_start_at_zero_in_each_episode(assets, tmp_path: Path) -> None:
+    cfg = small_config(assets, method="dip", revisits=True, total_steps=400, eval_episodes=1)
+    trainer = Trainer(cfg, tmp_path / "run", progress=False)
+    trainer.train()
+    d, n_act = TINY_AE.latent_dim, 6
+    assert trainer.agent.emb_dim == d + n_act + 2
+    emb, valid = trainer.replay.emb, trainer.replay.valid
+    revisit = emb[..., d + n_act][valid].astype(np.float32)
+    assert revisit.min() == 0.0 and revisit.max() > 0.0  # random play comes back to frames
+    # An episode's first slot (no previous action) has never been seen before.
+    starts = valid & (emb[..., d : d + n_act].sum(-1) == 0)
+    assert starts.any() and (emb[..., d + n_act][starts] == 0).all()
+    # An unchanged frame is a revisit.
+    still = valid & (emb[..., -1] == 0)
+    assert (emb[..., d + n_act][still] > 0).all()
+
+
 def test_sac_baseline_does_read_task_reward(
     assets, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

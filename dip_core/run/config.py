@@ -202,6 +202,10 @@ class TrainConfig(BaseModel):
     previous_action: bool = True
     """Append a one-hot of the action that led to each frame (zeros at an episode's first step)
     to the embedding the agent and the reward model read (``dip_core.encoding.step_encoder``)."""
+    revisits: bool = False
+    """Append how often the episode showed this frame before (``dip_core.encoding.step_encoder``),
+    for the agent and the reward model alike: a memoryless greedy policy that goes round a loop
+    of one or two states (forward into a wall, left-right-left) sees the count climb."""
     bc_steps: int = Field(5000, ge=1)
     """BC: actor gradient steps on the demos."""
     checkpoint_every: int = Field(10_000, ge=100)

@@ -14,7 +14,7 @@ import dataclasses
 
 import numpy as np
 
-from dip_core.encoding.step_encoder import as_step_encoder
+from dip_core.encoding.step_encoder import Visits, as_step_encoder
 from dip_core.envs import EnvConfig
 from dip_core.envs.seeds import Split
 
@@ -86,7 +86,8 @@ def evaluate(
     returns = np.zeros(episodes, np.float64)
     lengths = np.zeros(episodes, np.int64)
     step_encoder = as_step_encoder(encoder)
-    z = step_encoder.encode(obs)
+    visits = [Visits() for _ in range(episodes)]
+    z = step_encoder.encode(obs, visits)
     while alive.any():
         idx = np.flatnonzero(alive)
         actions = policy.act(z[idx], greedy=greedy, rng=rng)
@@ -100,7 +101,9 @@ def evaluate(
         going = alive[idx]
         if going.any():
             idx = idx[going]
-            z[idx] = step_encoder.encode_next(obs[idx], z[idx], actions[going])
+            z[idx] = step_encoder.encode_next(
+                obs[idx], z[idx], actions[going], [visits[i] for i in idx]
+            )
     for env in envs:
         env.close()
     return EvalResult(

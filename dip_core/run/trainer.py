@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from dip_core.data.demos import demo_score, open_run_demos
 from dip_core.encoding.autoencoder import load_encoder
-from dip_core.encoding.step_encoder import run_encoder
+from dip_core.encoding.step_encoder import Visits, run_encoder
 from dip_core.envs.vector import BatchStep, EnvBatch, EnvWorkerDied
 from dip_core.learner.mixing import (
     refresh_rewards,
@@ -242,7 +242,8 @@ class Trainer:
         cfg, n = self.cfg, self.cfg.num_envs
         # A resumed run starts fresh episodes (env state is not checkpointed).
         obs = envs.reset(seed=cfg.seed * 1_000_003 + len(self.episode_returns))
-        z = self.encoder.encode(obs)
+        visits = [Visits() for _ in range(n)]  # each env's episode so far (``revisits``)
+        z = self.encoder.encode(obs, visits)
         traces = [_EpisodeTrace(frames=[o]) for o in obs]
         recent: deque[float] = deque(self.episode_returns[-20:], maxlen=20)
         ep_return = np.zeros(n)
@@ -274,11 +275,13 @@ class Trainer:
                 if self._stop.is_set():  # the SIGTERM that stops the run reached the worker too:
                     break  # every step so far is stored; the one under way is lost
                 raise
-            z_final = self.encoder.encode_next(step.next_obs, z, actions)
+            z_final = self.encoder.encode_next(step.next_obs, z, actions, visits)
             z_next = z_final.copy()
             ended = np.flatnonzero(step.ended)
             if ended.size:
-                z_next[ended] = self.encoder.encode(step.obs[ended])
+                for i in ended:
+                    visits[i] = Visits()
+                z_next[ended] = self.encoder.encode(step.obs[ended], [visits[i] for i in ended])
             done = _StepDone(z, actions, z_final, step)
             z = z_next
             self.step += n
