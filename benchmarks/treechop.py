@@ -494,6 +494,7 @@ def _base_config(args: argparse.Namespace) -> TrainConfig:
         overrides["reward.view"] = [w.model_dump() for w in INVENTORY_REWARD_VIEW]
         overrides["changed_flag"] = False  # and the frame-only input
         overrides["previous_action"] = False
+        overrides["revisits"] = False
         overrides["reward.pu_prior"] = 0.0  # and the paper's auto labels
         overrides["sac.value_clip"] = False  # and its unclipped values
         overrides["dip.segment_length"] = 10  # and its segments

@@ -93,11 +93,11 @@ def test_a_run_saved_before_the_step_inputs_reads_frames_only(tmp_path) -> None:
     assert load_config(tmp_path).changed_flag and load_config(tmp_path).previous_action
     path = tmp_path / "config.json"
     saved = json.loads(path.read_text())
-    for key in ("changed_flag", "previous_action"):
+    for key in ("changed_flag", "previous_action", "revisits"):
         del saved["config"][key]  # as a run folder written before these fields existed
     path.write_text(json.dumps(saved))
     old = load_config(tmp_path)
-    assert not old.changed_flag and not old.previous_action
+    assert not old.changed_flag and not old.previous_action and not old.revisits
 
 
 def test_revisits_count_the_episodes_earlier_showings_of_a_frame() -> None:

@@ -366,6 +366,8 @@ def load_config(run_dir: str | Path) -> TrainConfig:
     if isinstance(data, dict):
         # Runs saved before the step inputs existed read frames only (their nets' input size).
         data = {"changed_flag": False, "previous_action": False} | data
+        # Runs saved before the revisit input had none.
+        data = {"revisits": False} | data
         # Runs saved before positive-unlabelled auto labels trained on "demo better" alone.
         if isinstance(data.get("reward"), dict):
             data["reward"] = {"pu_prior": 0.0} | data["reward"]
