@@ -139,11 +139,11 @@ def test_stored_rewards_are_the_current_reward_models(assets, tmp_path: Path) ->
 
 def test_the_step_inputs_reach_replay_demos_and_evaluation(assets, tmp_path: Path) -> None:
     cfg = small_config(assets, eval_episodes=2, eval_train_episodes=0)
-    assert cfg.changed_flag and cfg.previous_action  # the defaults
+    assert cfg.changed_flag and cfg.previous_action and cfg.revisits  # the defaults
     trainer = Trainer(cfg, tmp_path / "run", progress=False)
     trainer.train()
     d, n_act = TINY_AE.latent_dim, 6
-    assert trainer.agent.emb_dim == d + n_act + 1 and trainer.replay.emb.shape[-1] == d + n_act + 1
+    assert trainer.agent.emb_dim == d + n_act + 2 and trainer.replay.emb.shape[-1] == d + n_act + 2
     emb, valid = trainer.replay.emb, trainer.replay.valid
     flags = emb[..., -1][valid].astype(np.float32)
     assert set(np.unique(flags).tolist()) == {0.0, 1.0}  # random play stands still at times
@@ -169,7 +169,7 @@ def test_the_step_inputs_reach_replay_demos_and_evaluation(assets, tmp_path: Pat
 
 
 def test_revisits_reach_replay_and_start_at_zero_in_each_episode(assets, tmp_path: Path) -> None:
-    cfg = small_config(assets, method="dip", revisits=True, total_steps=400, eval_episodes=1)
+    cfg = small_config(assets, method="dip", total_steps=400, eval_episodes=1)  # revisits: default
     trainer = Trainer(cfg, tmp_path / "run", progress=False)
     trainer.train()
     d, n_act = TINY_AE.latent_dim, 6

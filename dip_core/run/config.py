@@ -202,10 +202,14 @@ class TrainConfig(BaseModel):
     previous_action: bool = True
     """Append a one-hot of the action that led to each frame (zeros at an episode's first step)
     to the embedding the agent and the reward model read (``dip_core.encoding.step_encoder``)."""
-    revisits: bool = False
+    revisits: bool = True
     """Append how often the episode showed this frame before (``dip_core.encoding.step_encoder``),
     for the agent and the reward model alike: a memoryless greedy policy that goes round a loop
-    of one or two states (forward into a wall, left-right-left) sees the count climb."""
+    of one or two states (forward into a wall, left-right-left) sees the count climb. DIP-RL,
+    3 data seeds, validation (docs/design.md, "Going round in circles"): DoorKey-8x8 success
+    91% -> 95% sampled, 34% -> 94% greedy; TreeChop 20k steps 3.43 -> 3.55 logs, greedy 2.62 ->
+    3.29. The
+    fixed-world table keeps it off."""
     bc_steps: int = Field(5000, ge=1)
     """BC: actor gradient steps on the demos."""
     checkpoint_every: int = Field(10_000, ge=100)
