@@ -208,8 +208,7 @@ class TrainConfig(BaseModel):
     of one or two states (forward into a wall, left-right-left) sees the count climb. DIP-RL,
     3 data seeds, validation (docs/design.md, "Going round in circles"): DoorKey-8x8 success
     91% -> 95% sampled, 34% -> 94% greedy; TreeChop 20k steps 3.43 -> 3.55 logs, greedy 2.62 ->
-    3.29. The
-    fixed-world table keeps it off."""
+    3.29. The fixed-world table keeps it off."""
     bc_steps: int = Field(5000, ge=1)
     """BC: actor gradient steps on the demos."""
     checkpoint_every: int = Field(10_000, ge=100)
