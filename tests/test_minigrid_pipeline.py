@@ -75,7 +75,8 @@ def test_every_method_trains_and_evaluates_on_heldout_layouts(assets, name: str)
         "DoorKey-6x6 repeats layouts: some were passed over"
     )
     shown = cli("eval", str(run), "--episodes", "2", "--split", "heldout", "--device", "cpu")
-    assert "mean return" in shown and "reach 0.1" in shown, shown
+    assert "mean return" in shown and "reach 0.1" in shown and "stuck" in shown, shown
+    assert 0 <= held["stuck"] <= held["episodes"]
     if METHODS[name].learns_reward:
         with PreferenceStore.open(run / "store.sqlite", create=False) as store:
             task = store.task()

@@ -157,3 +157,33 @@ def test_evaluation_counts_revisits_per_episode() -> None:
     result = evaluate(policy, enc, TreeChopConfig(max_steps=8), episodes=2, greedy=True, seed=0)
     assert result.lengths == (8, 8)
     assert max(policy.seen) > 0  # standing still shows a frame again
+
+
+def test_evaluation_counts_the_episodes_that_ended_going_round_in_circles() -> None:
+    from dip_core.envs.treechop.env import TreeChopConfig
+    from dip_core.run.evaluate import STUCK_FRAMES, STUCK_WINDOW, evaluate
+
+    enc = StepEncoder(_encoder(), changed_flag=True)
+    d = AE.embedding_dim
+
+    class Pace:
+        """Episode 0 stands still ('noop'); episode 1 walks left and right, a two-frame loop
+        once it is against nothing; both keep their own record of the frames they saw."""
+
+        def __init__(self) -> None:
+            self.frames: list[list[bytes]] = [[], []]
+            self.t = 0
+
+        def act(self, z, *, greedy, rng):
+            for row, seen in zip(z, self.frames, strict=True):
+                seen.append(np.round(row[:d].astype(np.float64) / 1e-3).astype(np.int64).tobytes())
+            self.t += 1
+            return np.array([0, 1 + self.t % 2], np.int64)  # noop; left, right, left, ...
+
+    policy = Pace()
+    steps = STUCK_WINDOW + 10
+    result = evaluate(policy, enc, TreeChopConfig(max_steps=steps), episodes=2, greedy=True, seed=0)
+    expected = tuple(len(set(seen[-STUCK_WINDOW:])) for seen in policy.frames)
+    assert result.last_frames == expected
+    assert result.stuck(threshold=4) == sum(n <= STUCK_FRAMES for n in expected)
+    assert result.stuck(threshold=0) == 0  # every episode 'succeeded'

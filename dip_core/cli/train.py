@@ -476,7 +476,7 @@ def _eval(args: argparse.Namespace) -> int:
     from dip_core.encoding.step_encoder import run_encoder
     from dip_core.learner.sac import DiscreteSAC
     from dip_core.run.devices import resolve as resolve_device
-    from dip_core.run.evaluate import evaluate
+    from dip_core.run.evaluate import STUCK_FRAMES, STUCK_WINDOW, evaluate
     from dip_core.run.runs import RunDir
 
     cfg = load_config(args.run)
@@ -508,11 +508,16 @@ def _eval(args: argparse.Namespace) -> int:
     m, reach = task.metric, f"reach {_threshold(task)}"
     print(
         f"{'worlds':<9} {'actions':<8} {'episodes':>8} {f'mean {m}':>11} {'max':>5}"
-        f" {reach:>9} {'mean steps':>10}"
+        f" {reach:>9} {'mean steps':>10} {'stuck':>5}"
     )
     for split, name, r in rows:
         print(
             f"{split:<9} {name:<8} {len(r.returns):>8} {r.mean_return:>11.2f} {r.max_return:>5g}"
             f" {100 * r.success_rate(task.success_threshold):>8.0f}% {np.mean(r.lengths):>10.1f}"
+            f" {r.stuck(task.success_threshold):>5}"
         )
+    print(
+        f"stuck: episodes that missed {reach} and showed at most {STUCK_FRAMES} distinct frames"
+        f" in their last {STUCK_WINDOW} steps (a loop)"
+    )
     return 0

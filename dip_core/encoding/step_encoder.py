@@ -42,6 +42,11 @@ class _Encoder(Protocol):
     def encode(self, frames: np.ndarray) -> np.ndarray: ...
 
 
+def frame_key(z: np.ndarray) -> bytes:
+    """A frame embedding (D,) as a key: equal for embeddings of the same frame."""
+    return np.round(np.asarray(z, np.float64) / CHANGE_TOLERANCE).astype(np.int64).tobytes()
+
+
 class Visits:
     """The frames one episode has shown so far, by their embedding (for ``revisits``)."""
 
@@ -50,7 +55,7 @@ class Visits:
 
     def see(self, z: np.ndarray) -> int:
         """Count frame embedding ``z`` (D,) as seen; how often it was seen before."""
-        key = np.round(np.asarray(z, np.float64) / CHANGE_TOLERANCE).astype(np.int64).tobytes()
+        key = frame_key(z)
         before = self._seen[key]
         self._seen[key] = before + 1
         return before

@@ -10,13 +10,20 @@ policies stuck at 2-3 logs while sampled ones finished, and evaluation reports b
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 
 import numpy as np
 
-from dip_core.encoding.step_encoder import Visits, as_step_encoder
+from dip_core.encoding.step_encoder import Visits, as_step_encoder, frame_key
 from dip_core.envs import EnvConfig
 from dip_core.envs.seeds import Split
+
+STUCK_WINDOW = 30
+"""Steps at an episode's end that :meth:`EvalResult.stuck` looks at."""
+STUCK_FRAMES = 2
+"""At most this many distinct frames over those steps is going round in circles (one frame:
+e.g. walking into a wall; two: e.g. left, right, left)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,6 +38,9 @@ class EvalResult:
     world_seeds: tuple[int, ...] = ()
     """World of each episode."""
     split: Split = "heldout"
+    last_frames: tuple[int, ...] = ()
+    """Distinct frames each episode showed in its last :data:`STUCK_WINDOW` steps (fewer
+    steps: its length)."""
 
     @property
     def mean_return(self) -> float:
@@ -43,6 +53,17 @@ class EvalResult:
     def success_rate(self, threshold: float) -> float:
         """Share of episodes whose metric reached ``threshold``."""
         return float(np.mean([x >= threshold for x in self.returns])) if self.returns else 0.0
+
+    def stuck(self, threshold: float) -> int:
+        """Episodes that missed ``threshold`` and went round at most :data:`STUCK_FRAMES`
+        frames over their last :data:`STUCK_WINDOW` steps: a policy in a loop, not one that
+        ran out of time while still exploring."""
+        return sum(
+            ret < threshold and length >= STUCK_WINDOW and frames <= STUCK_FRAMES
+            for ret, length, frames in zip(
+                self.returns, self.lengths, self.last_frames, strict=True
+            )
+        )
 
 
 def eval_worlds(env_config: EnvConfig, split: Split, episodes: int, seed: int) -> list[int]:
@@ -88,10 +109,13 @@ def evaluate(
     step_encoder = as_step_encoder(encoder)
     visits = [Visits() for _ in range(episodes)]
     z = step_encoder.encode(obs, visits)
+    inner = step_encoder.inner.latent_dim
+    recent = [collections.deque(maxlen=STUCK_WINDOW) for _ in range(episodes)]
     while alive.any():
         idx = np.flatnonzero(alive)
         actions = policy.act(z[idx], greedy=greedy, rng=rng)
         for j, i in enumerate(idx):
+            recent[i].append(frame_key(z[i, :inner]))
             o, _, terminated, truncated, info = envs[i].step(int(actions[j]))
             obs[i] = o
             lengths[i] += 1
@@ -112,4 +136,5 @@ def evaluate(
         greedy=greedy,
         world_seeds=tuple(worlds),
         split=split,
+        last_frames=tuple(len(set(r)) for r in recent),
     )

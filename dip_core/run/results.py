@@ -59,6 +59,7 @@ class TrainResult:
                 f"mean_{m}": r.mean_return,
                 f"max_{m}": r.max_return,
                 "success": r.success_rate(self.task.success_threshold),
+                "stuck": r.stuck(self.task.success_threshold),
                 "episodes": len(r.returns),
                 "worlds": len(set(r.world_seeds)),
             }  # fmt: skip
