@@ -321,11 +321,11 @@ def print_table(results: dict[str, dict[str, Any]], comparison: dict[str, Any], 
                 f"  {selection}: smallest budget tried that beats auto-only: {best} labels,"
                 f" by {c['margin_at_min_budget']:+.2f} logs/episode (sampled eval)"
             )
-    short = [m for m, f in results.items() if f["labels_by_source"] is not None
-             and "-b" in m and f["queries"] < int(m.rsplit("-b", 1)[1])]  # fmt: skip
+    short = [m for m, f in results.items() if f["labels_by_source"] is not None and "-b" in m
+             and f["labels_by_source"].get("teacher", 0) < int(m.rsplit("-b", 1)[1])]  # fmt: skip
     if short:
         print(
-            f"  note: {', '.join(short)} had fewer queries than their budget (a round draws at most"
+            f"  note: {', '.join(short)} gave fewer answers than their budget (a round draws at most"
             " half the clip pool, one clip per finished episode): raise --steps or lower"
             " dip.reward_every"
         )
