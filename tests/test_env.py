@@ -251,6 +251,25 @@ def test_env_batch_reports_a_worker_error() -> None:
         envs.close()
 
 
+def test_a_worker_that_died_between_steps_is_reported_as_such() -> None:
+    """A worker killed (e.g. by the SIGTERM that stops a run) before the next step is sent:
+    step_async says which worker died, not a bare BrokenPipeError."""
+    from dip_core.envs.vector import EnvBatch, EnvWorkerDied
+
+    envs = EnvBatch(TreeChopConfig(), 2, "async", workers=2)
+    try:
+        envs.reset(seed=0)
+        worker = envs._pool.procs[1]
+        worker.kill()
+        worker.join(timeout=30)
+        with pytest.raises(EnvWorkerDied, match="env worker 1 died"):
+            for _ in range(3):  # the first send may still fit in the dead pipe's buffer
+                envs.step_async(np.array([0, 0]))
+                envs.step_wait()
+    finally:
+        envs.close()
+
+
 def test_world_cache_fills_even_when_workers_cannot_start(tmp_path) -> None:
     # a script read from stdin cannot be re-imported by spawned workers: the bank falls back
     script = (

@@ -410,6 +410,15 @@ def test_no_message_shows_a_password(tmp_path, pg_cluster, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["export"]
 
 
+def test_a_url_that_does_not_parse_is_refused_in_one_line(capsys):
+    url = "postgresql://us[er:Secret9@h:5432/prefs"  # an unencoded '[' in the user name
+    with pytest.raises(StoreError, match=r"not a URL that can be read .*'\[' is %5B") as exc:
+        store_urls.parse_location(url)
+    assert "Secret9" not in str(exc.value)
+    rc, said = _main(capsys, "train", "--store", url)
+    assert rc == 2 and "not a URL that can be read" in said and "Secret9" not in said, said
+
+
 def test_a_url_without_a_database_name_says_so(pg_cluster, capsys):
     for url in (f"postgresql://postgres@127.0.0.1:{pg_cluster.port}", "postgresql://h:5432/"):
         with pytest.raises(StoreError, match=r"the URL names no database; add one after the host"):
@@ -446,6 +455,8 @@ _URL_WORD = st.text("abcdefghijklmnopqrstuvwxyz", min_size=1, max_size=8)
 @example("postgresql", "a", "@A/", "a", None, None, None, False)
 @example("postgresql", "u", "P@SS", "h", 5432, "db", "?application_name=me@lab", False)
 @example("postgresql", "u", "A/B", "h", 5432, None, "?x=a/b", False)
+@example("postgresql", "a", ":@A[/", "a", None, None, None, False)  # urlsplit: "Invalid IPv6 URL"
+@example("postgresql", "a", "A[", "a", None, "db", None, False)
 def test_a_url_is_shown_without_its_password(
     scheme, user, password, host, port, database, query, encoded
 ):

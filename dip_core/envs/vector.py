@@ -154,8 +154,13 @@ class _WorkerPool:
         return np.concatenate(self.frames)  # a copy: the workers overwrite their buffers
 
     def step_async(self, actions: np.ndarray) -> None:
-        for conn, chunk in zip(self.conns, self.chunks, strict=True):
-            conn.send(("step", actions[chunk]))
+        for i, (conn, chunk) in enumerate(zip(self.conns, self.chunks, strict=True)):
+            try:
+                conn.send(("step", actions[chunk]))
+            except (BrokenPipeError, ConnectionResetError):  # it died before the step was sent
+                self.procs[i].join(timeout=1)
+                code = self.procs[i].exitcode
+                raise EnvWorkerDied(f"env worker {i} died (exit code {code})") from None
 
     def step_wait(self) -> tuple[np.ndarray, dict[str, Any]]:
         parts = [self._receive(i) for i in range(len(self.chunks))]

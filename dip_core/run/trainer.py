@@ -262,7 +262,12 @@ class Trainer:
                 actions = self.rng.integers(0, len(self.task.action_names), n)
             else:
                 actions = self.agent.act(z, greedy=False, rng=self.rng)
-            envs.step_async(actions)
+            try:
+                envs.step_async(actions)
+            except EnvWorkerDied:
+                if self._stop.is_set():  # the SIGTERM that stops the run reached the worker first
+                    break
+                raise
             # While the worker steps the envs: store the previous step, then the SAC updates.
             if done is not None:
                 self._record(done, traces, recent, ep_return, bar)

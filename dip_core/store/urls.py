@@ -34,17 +34,24 @@ def parse_location(text: str) -> str | Path:
 def check_url(url: str) -> None:
     """Refuse a ``postgresql://`` URL that names no database (the server would pick one named
     after the user, which is seldom what was meant) or whose password would be cut short."""
-    if database_name(url) == "" and "dbname=" not in url.partition("?")[2]:
-        raise StoreError(
-            f"{display(url)}: the URL names no database; add one after the host, as in"
-            " postgresql://USER:PASSWORD@HOST:PORT/DATABASE (create it first with createdb"
-            " DATABASE)"
-        )
     reserved = reserved_in_password(url)
     if reserved is not None:
         raise StoreError(
             f"{display(url)}: the password holds {reserved!r}, which ends a URL's password;"
             f" write it percent-encoded ({reserved!r} is {quote(reserved, safe='')})"
+        )
+    try:
+        database = database_name(url)
+    except ValueError as exc:  # e.g. an unencoded '[' in the password: "Invalid IPv6 URL"
+        raise StoreError(
+            f"{display(url)}: not a URL that can be read ({exc}); write any of"
+            " @ / ? # [ ] in the user name or password percent-encoded (e.g. '[' is %5B)"
+        ) from None
+    if database == "" and "dbname=" not in url.partition("?")[2]:
+        raise StoreError(
+            f"{display(url)}: the URL names no database; add one after the host, as in"
+            " postgresql://USER:PASSWORD@HOST:PORT/DATABASE (create it first with createdb"
+            " DATABASE)"
         )
 
 
