@@ -42,9 +42,10 @@ class _Encoder(Protocol):
     def encode(self, frames: np.ndarray) -> np.ndarray: ...
 
 
-def frame_key(z: np.ndarray) -> bytes:
-    """A frame embedding (D,) as a key: equal for embeddings of the same frame."""
-    return np.round(np.asarray(z, np.float64) / CHANGE_TOLERANCE).astype(np.int64).tobytes()
+def frame_keys(z: np.ndarray) -> list[bytes]:
+    """Frame embeddings (B, D) as keys, one per row: equal for embeddings of the same frame."""
+    grid = np.round(np.asarray(z, np.float64) / CHANGE_TOLERANCE).astype(np.int64)
+    return [row.tobytes() for row in grid]
 
 
 class Visits:
@@ -53,9 +54,8 @@ class Visits:
     def __init__(self) -> None:
         self._seen: collections.Counter[bytes] = collections.Counter()
 
-    def see(self, z: np.ndarray) -> int:
-        """Count frame embedding ``z`` (D,) as seen; how often it was seen before."""
-        key = frame_key(z)
+    def see(self, key: bytes) -> int:
+        """Count the frame of :func:`frame_keys` key ``key`` as seen; how often it was before."""
         before = self._seen[key]
         self._seen[key] = before + 1
         return before
@@ -97,7 +97,8 @@ class StepEncoder:
                 "StepEncoder: revisits needs one Visits per frame's episode"
                 f" ({len(z)} frames, {'no' if visits is None else len(visits)} Visits)"
             )
-        seen = np.array([v.see(row) for v, row in zip(visits, z, strict=True)], np.float32)
+        keys = frame_keys(z)  # one rounding for the batch, not one per row
+        seen = np.array([v.see(k) for v, k in zip(visits, keys, strict=True)], np.float32)
         return np.minimum(seen, REVISIT_CAP) / REVISIT_CAP
 
     def _extend(
@@ -155,6 +156,7 @@ class StepEncoder:
             return z
         changed = np.ones(len(z), bool)
         changed[1:] = np.abs(z[1:] - z[:-1]).max(axis=1) > CHANGE_TOLERANCE
+        # One episode: the same Visits for every frame, in order.
         seen = self._revisit_column(z, [Visits()] * len(z)) if self.revisits else None
         out = self._extend(z, changed, None, seen)
         if self.previous_action:

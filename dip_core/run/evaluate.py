@@ -15,7 +15,7 @@ import dataclasses
 
 import numpy as np
 
-from dip_core.encoding.step_encoder import Visits, as_step_encoder, frame_key
+from dip_core.encoding.step_encoder import Visits, as_step_encoder, frame_keys
 from dip_core.envs import EnvConfig
 from dip_core.envs.seeds import Split
 
@@ -114,8 +114,9 @@ def evaluate(
     while alive.any():
         idx = np.flatnonzero(alive)
         actions = policy.act(z[idx], greedy=greedy, rng=rng)
+        keys = frame_keys(z[idx, :inner])
         for j, i in enumerate(idx):
-            recent[i].append(frame_key(z[i, :inner]))
+            recent[i].append(keys[j])
             o, _, terminated, truncated, info = envs[i].step(int(actions[j]))
             obs[i] = o
             lengths[i] += 1

@@ -264,21 +264,18 @@ class Trainer:
                 actions = self.agent.act(z, greedy=False, rng=self.rng)
             try:
                 envs.step_async(actions)
-            except EnvWorkerDied:
-                if self._stop.is_set():  # the SIGTERM that stops the run reached the worker first
-                    break
-                raise
-            # While the worker steps the envs: store the previous step, then the SAC updates.
-            if done is not None:
-                self._record(done, traces, recent, ep_return, bar)
-                done = None
-            prev = self.step
-            self._maybe_update(prev, prev + n)
-            try:
+                # While the worker steps the envs: store the previous step, then the SAC updates.
+                if done is not None:
+                    self._record(done, traces, recent, ep_return, bar)
+                    done = None
+                prev = self.step
+                self._maybe_update(prev, prev + n)
                 step = envs.step_wait()
             except EnvWorkerDied:
-                if self._stop.is_set():  # the SIGTERM that stops the run reached the worker too:
-                    break  # every step so far is stored; the one under way is lost
+                # The SIGTERM that stops the run reached the worker too: every step so far is
+                # stored (a step not yet recorded is, after the loop); the one under way is lost.
+                if self._stop.is_set():
+                    break
                 raise
             z_final = self.encoder.encode_next(step.next_obs, z, actions, visits)
             z_next = z_final.copy()
