@@ -39,6 +39,7 @@ import argparse
 import dataclasses
 import json
 import math
+import re
 import warnings
 from functools import partial
 from pathlib import Path
@@ -60,6 +61,7 @@ from dip_core.cli.ae import data_seeds
 from dip_core.cli.train import prepare
 from dip_core.data.recording import episodes_to_record, record_demos
 from dip_core.encoding.autoencoder import load_encoder
+from dip_core.reward.teacher import PRESETS as TEACHER_PRESETS
 from dip_core.reward.teacher import make_teacher
 from dip_core.run.config import TrainConfig
 from dip_core.run.runs import MetricsLog
@@ -140,23 +142,43 @@ def method_configs(
     teacher_name: str = "oracle",
     selections: tuple[str, ...] = SELECTIONS,
     reviews: bool = False,
+    extra_teachers: tuple[str, ...] = (),
 ) -> dict[str, TrainConfig]:
+    """``dip-auto``, ``dip-<selection>-b<budget>`` per budget and selection (``teacher_name``),
+    ``dip-<selection>-b<largest>-<teacher>`` for each of ``extra_teachers`` (the largest budget
+    only), and ``sqil``."""
     dip = with_overrides(
         base, {"method": "dip"} | dip_settings(base, max(budgets), label_by, factor, reviews)
     )
+    runs = [(teacher_name, b, "") for b in budgets]
+    runs += [(t, max(budgets), f"-{t}") for t in extra_teachers]
     configs = {"dip-auto": dip}
-    for budget in budgets:
+    for name, budget, suffix in runs:
         for selection in selections:
             teacher = make_teacher(
-                teacher_name,
+                name,
                 budget=budget,
                 selection=selection,
                 labels_per_1000_steps=teacher_rate(budget, base.total_steps, label_by),
                 reviews=reviews,
             )
-            configs[f"dip-{selection}-b{budget}"] = dip.model_copy(update={"teacher": teacher})
+            configs[f"dip-{selection}-b{budget}{suffix}"] = dip.model_copy(
+                update={"teacher": teacher}
+            )
     configs["sqil"] = with_overrides(base, {"method": "sqil"})
     return configs
+
+
+def method_budget(method: str) -> int | None:
+    """The teacher budget in a method name (``dip-disagreement-b200-noisy`` -> 200), or None."""
+    m = re.fullmatch(r"dip-[a-z]+-b(\d+)(-[a-z]+)?", method)
+    return int(m.group(1)) if m else None
+
+
+def method_teacher(method: str, default: str) -> str | None:
+    """The teacher preset in a method name (``default`` when it names none), or None."""
+    m = re.fullmatch(r"dip-[a-z]+-b\d+(?:-([a-z]+))?", method)
+    return (m.group(1) or default) if m else None
 
 
 # ----------------------------------------------------------------------------- per-run figures
@@ -321,8 +343,9 @@ def print_table(results: dict[str, dict[str, Any]], comparison: dict[str, Any], 
                 f"  {selection}: smallest budget tried that beats auto-only: {best} labels,"
                 f" by {c['margin_at_min_budget']:+.2f} logs/episode (sampled eval)"
             )
-    short = [m for m, f in results.items() if f["labels_by_source"] is not None and "-b" in m
-             and f["labels_by_source"].get("teacher", 0) < int(m.rsplit("-b", 1)[1])]  # fmt: skip
+    short = [m for m, f in results.items() if (b := method_budget(m)) is not None
+             and f["labels_by_source"] is not None
+             and f["labels_by_source"].get("teacher", 0) < b]  # fmt: skip
     if short:
         print(
             f"  note: {', '.join(short)} gave fewer answers than their budget (a round draws at most"
@@ -390,6 +413,67 @@ def plot(
     return path
 
 
+def by_answers(
+    per_seed: dict[str, list[dict[str, Any]]], budgets: list[int], teacher: str, selection: str
+) -> list[dict[str, Any]]:
+    """Held-out sampled score per seed against the teacher's budget (0: auto-only), one row per
+    point, for ``selection``: the budget sweep of ``teacher`` and each other teacher's point."""
+    rows = []
+    for method, seeds in per_seed.items():
+        budget = 0 if method == "dip-auto" else method_budget(method)
+        if budget is None or (budget and not method.startswith(f"dip-{selection}-")):
+            continue
+        rows.append({
+            "method": method,
+            "teacher": None if budget == 0 else method_teacher(method, teacher),
+            "budget": budget,
+            "per_seed": [r["sampled_mean"] for r in seeds],
+            "answers_trained_on": [r.get("answers_trained_on") for r in seeds],
+        })  # fmt: skip
+    return sorted(rows, key=lambda r: (r["budget"], r["teacher"] or ""))
+
+
+def plot_answers(
+    points: list[dict[str, Any]], levels: dict[str, float | None], path: Path, args, metric: str
+) -> Path:
+    """Held-out score against the number of answers: the mean over seeds (line for the main
+    teacher, markers for the others) with each seed as a dot, and the demonstrator's and the
+    expert's scores as horizontal lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.8), dpi=110)
+    main = [r for r in points if r["teacher"] in (None, args.teacher)]
+    xs = [r["budget"] for r in main]
+    means = [_mean(r["per_seed"]) for r in main]
+    ax.plot(xs, means, "o-", lw=2, c="C0", label=f"{args.teacher} teacher (mean of seeds)")
+    for r in main:
+        ax.scatter([r["budget"]] * len(r["per_seed"]), r["per_seed"], s=12, c="C0", alpha=0.4)
+    for i, r in enumerate(x for x in points if x["teacher"] not in (None, args.teacher)):
+        c, shift = f"C{i + 1}", (i + 1) * 0.02 * max(xs)
+        ax.scatter([r["budget"] + shift], [_mean(r["per_seed"])], marker="D", s=40, c=c,
+                   label=f"{r['teacher']} teacher")  # fmt: skip
+        ax.scatter([r["budget"] + shift] * len(r["per_seed"]), r["per_seed"], s=12, c=c, alpha=0.4)
+    styles = {"demonstrator": ("--", "0.4"), "expert": (":", "k")}
+    for name, value in levels.items():
+        if value is not None:
+            ls, c = styles[name]
+            ax.axhline(value, ls=ls, c=c, lw=1.2, label=f"{name} {value:.2f}")
+    ax.set_xticks(sorted({r["budget"] for r in points}))
+    ax.set_xlabel("teacher answers (budget)")
+    ax.set_ylabel(f"held-out {metric}, sampled")
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    ax.set_title(f"TreeChop ({args.setting}): held-out score vs answers ({args.seeds} seeds)")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 # ----------------------------------------------------------------------------- main
 
 
@@ -405,6 +489,9 @@ def _parse_args() -> argparse.Namespace:
     p.add_argument(
         "--teacher", default="oracle", help="simulated teacher preset (oracle, noisy, ...)"
     )
+    p.add_argument("--extra-teachers", default="",
+                   help="comma list of more teacher presets, each at the largest budget only"
+                   " (e.g. noisy,coin: B-Pref's mistake teacher, the oracle that flips ties)")  # fmt: skip
     p.add_argument("--selections", default=",".join(SELECTIONS),
                    help="query selections to run, comma list of uniform, disagreement")  # fmt: skip
     p.add_argument("--budget", default="100",
@@ -438,6 +525,12 @@ def _parse_args() -> argparse.Namespace:
     if args.query_factor < 1:
         p.error("--query-factor: >= 1")
     args.selections = tuple(x.strip() for x in args.selections.split(",") if x.strip())
+    args.extra_teachers = tuple(
+        t for x in args.extra_teachers.split(",") if (t := x.strip()) and t != args.teacher
+    )
+    for t in (args.teacher, *args.extra_teachers):
+        if t not in TEACHER_PRESETS:
+            p.error(f"--teacher/--extra-teachers {t!r}: choose among {sorted(TEACHER_PRESETS)}")
     if not args.selections or set(args.selections) - set(SELECTIONS):
         p.error(f"--selections: a comma list of {SELECTIONS}")
     return args
@@ -482,7 +575,7 @@ def main() -> None:
     base = with_overrides(TrainConfig(), setting.overrides | overrides | parse_set(args.set))
     configs = method_configs(
         base, args.budgets, args.label_by, args.query_factor, args.teacher, args.selections,
-        reviews=args.reviews,
+        reviews=args.reviews, extra_teachers=args.extra_teachers,
     )  # fmt: skip
     if args.no_sqil:
         configs.pop("sqil")
@@ -547,6 +640,12 @@ def main() -> None:
     )
     print_failures(errors)
     png = plot(curves, spearman, grid, args.out / "human_value.png", args)
+    answers = {sel: by_answers(per_seed, args.budgets, args.teacher, sel) for sel in args.selections}
+    answers_png = None
+    if answers.get(args.selections[-1]):
+        answers_png = plot_answers(
+            answers[args.selections[-1]], levels, args.out / "human_value_answers.png", args, metric
+        )
     dip = configs["dip-auto"].dip
     payload = {
         "benchmark": "human_value",
@@ -569,7 +668,9 @@ def main() -> None:
             m: [r.get("answers_trained_on") for r in rows] for m, rows in per_seed.items()
         },
         "comparison": comparison,
+        "heldout_by_answers": answers,
         "png": str(png),
+        "answers_png": None if answers_png is None else str(answers_png),
         "ray": args.ray,
         "runs_seconds": args.runs_seconds,
         "failed": errors,
@@ -584,7 +685,7 @@ def main() -> None:
     }
     out_json = args.out / "human_value.json"
     out_json.write_text(json.dumps(full, indent=2))
-    print(f"\nwrote {png} and {out_json}")
+    print(f"\nwrote {png}{f', {answers_png}' if answers_png else ''} and {out_json}")
     print_json_last(payload)
     if errors:
         raise SystemExit(1)
