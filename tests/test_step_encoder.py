@@ -187,3 +187,38 @@ def test_evaluation_counts_the_episodes_that_ended_going_round_in_circles() -> N
     assert result.last_frames == expected
     assert result.stuck(threshold=4) == sum(n <= STUCK_FRAMES for n in expected)
     assert result.stuck(threshold=0) == 0  # every episode 'succeeded'
+
+
+def test_evaluation_takes_an_encoder_that_hands_back_the_frames_themselves() -> None:
+    """A policy on raw pixels (the PPO reference) goes through ``encode(frames)`` alone: the
+    encoder has no ``latent_dim``, and frames, not embedding rows, tell revisits apart."""
+    from dip_core.envs.treechop.env import TreeChopConfig
+    from dip_core.run.evaluate import STUCK_WINDOW, evaluate
+
+    class Pixels:
+        def encode(self, frames: np.ndarray) -> np.ndarray:
+            return frames
+
+    class Still:
+        """Always 'noop', keeping its own record of the frames each episode showed."""
+
+        def __init__(self) -> None:
+            self.shapes: set[tuple[int, ...]] = set()
+            self.frames: list[list[bytes]] = [[], []]
+
+        def act(self, frames, *, greedy, rng):
+            self.shapes.add(frames.shape[1:])
+            for frame, seen in zip(frames, self.frames, strict=True):
+                seen.append(frame.tobytes())
+            return np.zeros(len(frames), np.int64)
+
+    policy = Still()
+    steps = STUCK_WINDOW + 5
+    result = evaluate(
+        policy, Pixels(), TreeChopConfig(max_steps=steps), episodes=2, greedy=True, seed=0
+    )
+    assert result.lengths == (steps, steps)
+    assert len(policy.shapes) == 1 and len(next(iter(policy.shapes))) == 3  # (H, W, C) frames
+    expected = tuple(len(set(seen[-STUCK_WINDOW:])) for seen in policy.frames)
+    assert result.last_frames == expected
+    assert max(expected) < STUCK_WINDOW // 2  # standing still shows few frames (cows move)

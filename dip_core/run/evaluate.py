@@ -109,12 +109,12 @@ def evaluate(
     step_encoder = as_step_encoder(encoder)
     visits = [Visits() for _ in range(episodes)]
     z = step_encoder.encode(obs, visits)
-    inner = step_encoder.inner.latent_dim
+    inner = getattr(step_encoder.inner, "latent_dim", None)  # None: an encoder of any shape
     recent = [collections.deque(maxlen=STUCK_WINDOW) for _ in range(episodes)]
     while alive.any():
         idx = np.flatnonzero(alive)
         actions = policy.act(z[idx], greedy=greedy, rng=rng)
-        keys = frame_keys(z[idx, :inner])
+        keys = frame_keys(z[idx, :inner] if inner is not None else z[idx].reshape(len(idx), -1))
         for j, i in enumerate(idx):
             recent[i].append(keys[j])
             o, _, terminated, truncated, info = envs[i].step(int(actions[j]))
