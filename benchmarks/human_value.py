@@ -640,7 +640,9 @@ def main() -> None:
     )
     print_failures(errors)
     png = plot(curves, spearman, grid, args.out / "human_value.png", args)
-    answers = {sel: by_answers(per_seed, args.budgets, args.teacher, sel) for sel in args.selections}
+    answers = {
+        sel: by_answers(per_seed, args.budgets, args.teacher, sel) for sel in args.selections
+    }
     answers_png = None
     if answers.get(args.selections[-1]):
         answers_png = plot_answers(

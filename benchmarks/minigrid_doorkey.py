@@ -1,10 +1,11 @@
-"""MiniGrid DoorKey on procedural layouts: random, expert, BC, SAC (env reward), SQIL and DIP-RL.
+"""MiniGrid DoorKey on procedural layouts: random, expert, BC, SAC (env reward), SQIL, DIP-RL, PPO.
 
 The same harness as ``benchmarks/treechop.py`` (every flag of it works here, ``--env`` for other
 MiniGrid or BabyAI envs), with these defaults: ``MiniGrid-DoorKey-8x8-v0`` with a 200-step time
-limit, 40k env steps, 3 seeds, each with its own demos (25, BFS expert, noise 0.1), diverse
-frames and encoder (``--data-seeds``), evaluated on 100 validation and 100 held-out layouts kept
-apart from the training ones by content. Frames are the agent's own view (the family's
+limit, 40k env steps (200k for PPO on the env reward: its updates are cheap), 3 seeds, each
+with its own demos (25, BFS expert, noise 0.1), diverse frames and encoder (``--data-seeds``),
+evaluated on 100 validation and 100 held-out layouts kept apart from the training ones by
+content. Frames are the agent's own view (the family's
 default). The metric is the env's own return (``1 - 0.9 * steps / max_steps`` on reaching the
 goal, else 0), so the JSON keys are ``heldout_sampled_mean_return`` and friends; an episode
 succeeds at 0.1 (any success scores at least that).
@@ -24,8 +25,8 @@ from treechop import main
 DEFAULTS = [
     "--env", "MiniGrid-DoorKey-8x8-v0",
     "--env-kwargs", '{"max_steps": 200}',
-    "--methods", "random,expert,bc,sac,sqil,dip",
     "--steps", "40000",
+    "--ppo-steps", "200000",
     "--seeds", "3",
     "--data-seeds",
     "--validation-episodes", "100",

@@ -426,6 +426,9 @@ def _parse_args() -> argparse.Namespace:
     p.add_argument("--env-kwargs", default=None, metavar="JSON", help="the env's kwargs")
     p.add_argument("--steps", type=int, default=40_000, help="env steps per run (not BC)")
     p.add_argument("--seeds", type=int, default=1)
+    p.add_argument("--ppo-steps", type=int, default=None,
+                   help="env steps for the PPO reference (default --steps; its updates are"
+                   " cheap, so it can be given more); the curves show the first --steps")  # fmt: skip
     p.add_argument("--methods", default=None,
                    help=f"comma list of {METHODS} (default: all)")  # fmt: skip
     p.add_argument("--worlds", choices=("procedural", "fixed"), default="procedural",
@@ -451,6 +454,8 @@ def _parse_args() -> argparse.Namespace:
     add_sweep_arguments(p)
     args = p.parse_args()
     check_sweep_arguments(p, args)
+    if args.ppo_steps is not None and args.ppo_steps < 1:
+        p.error("--ppo-steps: at least 1")
     asked = args.methods is not None
     args.methods = [m.strip() for m in (args.methods or ",".join(METHODS)).split(",") if m.strip()]
     unknown = sorted(set(args.methods) - set(METHODS))
@@ -549,6 +554,8 @@ def _calls(args: argparse.Namespace, base: TrainConfig) -> dict[str, Callable[[]
             cfg = with_overrides(data, {"method": "sac" if method == "ppo" else method})
             run_dir = args.out / name
             if method == "ppo":
+                if args.ppo_steps is not None:
+                    cfg = with_overrides(cfg, {"total_steps": args.ppo_steps})
                 calls[name] = partial(ppo_summary, cfg, run_dir, fresh=args.fresh)
             else:
                 calls[name] = partial(
@@ -595,6 +602,7 @@ def main() -> None:
         "benchmark": "treechop" if args.env == TREECHOP_ID else args.env,
         "metric": m,
         "steps": args.steps,
+        "ppo_steps": args.ppo_steps or args.steps,
         "seeds": args.seeds,
         "worlds": worlds_record(base.env),
         "eval_episodes": args.eval_episodes,
