@@ -1,0 +1,63 @@
+"""``benchmarks/human_value.py``: the runs a sweep of budgets and teachers makes, and the
+held-out-score-vs-answers figures it reports."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+import human_value as hv  # noqa: E402
+
+from dip_core.run.config import TrainConfig  # noqa: E402
+
+
+def test_a_budget_sweep_with_other_teachers_makes_one_run_per_point() -> None:
+    base = TrainConfig(total_steps=20_000)
+    configs = hv.method_configs(
+        base, [25, 200], 0.75, 2.0, "oracle", ("disagreement",), extra_teachers=("noisy",)
+    )
+    assert list(configs) == [
+        "dip-auto", "dip-disagreement-b25", "dip-disagreement-b200",
+        "dip-disagreement-b200-noisy", "sqil",
+    ]  # fmt: skip
+    assert configs["dip-auto"].teacher is None
+    assert configs["dip-disagreement-b25"].teacher.budget == 25
+    noisy = configs["dip-disagreement-b200-noisy"].teacher
+    assert (noisy.name, noisy.budget, noisy.mistake) == ("noisy", 200, 0.1)
+    # the teacher is the only difference between the DIP-RL runs
+    plain = {k: v for k, v in configs["dip-auto"].model_dump().items() if k != "teacher"}
+    for name in ("dip-disagreement-b25", "dip-disagreement-b200-noisy"):
+        assert {k: v for k, v in configs[name].model_dump().items() if k != "teacher"} == plain
+    assert [hv.method_budget(m) for m in configs] == [None, 25, 200, 200, None]
+    assert [hv.method_teacher(m, "oracle") for m in configs] == [
+        None, "oracle", "oracle", "noisy", None
+    ]  # fmt: skip
+
+
+def test_scores_by_answers_start_at_auto_only_and_keep_each_teacher_apart() -> None:
+    def seeds(*values):
+        return [{"sampled_mean": v, "answers_trained_on": 7} for v in values]
+
+    per_seed = {
+        "dip-auto": seeds(1.0, 1.2),
+        "dip-uniform-b50": seeds(9.0, 9.0),  # another selection: not in this curve
+        "dip-disagreement-b200": seeds(2.0, 2.4),
+        "dip-disagreement-b50": seeds(1.5, 1.7),
+        "dip-disagreement-b200-noisy": seeds(1.9, 2.1),
+        "sqil": seeds(0.5, 0.5),
+    }
+    rows = hv.by_answers(per_seed, [50, 200], "oracle", "disagreement")
+    assert [(r["budget"], r["teacher"]) for r in rows] == [
+        (0, None), (50, "oracle"), (200, "noisy"), (200, "oracle")
+    ]  # fmt: skip
+    assert rows[0]["per_seed"] == [1.0, 1.2] and rows[-1]["per_seed"] == [2.0, 2.4]
+    assert rows[1]["answers_trained_on"] == [7, 7]
+
+
+@pytest.mark.parametrize("bad", ["dip-auto", "sqil", "dip-disagreement-bx"])
+def test_names_without_a_budget_have_none(bad: str) -> None:
+    assert hv.method_budget(bad) is None and hv.method_teacher(bad, "oracle") is None
