@@ -26,7 +26,7 @@ from dip_core.reward.teacher import PRESETS, make_teacher
 from dip_core.run import metric_keys
 from dip_core.run.config import DipConfig, TrainConfig, load_config
 from dip_core.run.runs import MetricsLog
-from dip_core.run.trainer import Trainer
+from dip_core.run.trainer import REFIT_MIN_STEPS, Trainer
 from dip_core.store import PreferenceStore
 
 TINY_AE = AEConfig(arch="conv", num_filters=8, num_layers=2, latent_dim=16, steps=1)
@@ -300,6 +300,31 @@ def _cli_run(cfg: TrainConfig, tmp_path: Path) -> tuple[list[str], Path, dict[st
     run = tmp_path / "run"
     cmd = _cli("--config", str(tmp_path / "cfg.json"), "--run-dir", str(run))
     return cmd, run, dict(os.environ, OMP_NUM_THREADS="1")
+
+
+def test_new_answers_refit_the_reward_before_the_next_round(assets, tmp_path: Path) -> None:
+    """``dip.refit_answers``: the teacher's answers to the first round's queries reach a fit
+    (and the agent's rewards) between rounds, not only at the next round."""
+    cfg = small_config(
+        assets, total_steps=2200, teacher=make_teacher("oracle", labels_per_1000_steps=50),
+        teacher_every=100,
+        dip=DipConfig(first_round_at=500, reward_every=1500, pairs_per_round=24, clip_pool=8,
+                      refit_answers=1),
+    )  # fmt: skip
+    trainer = Trainer(cfg, tmp_path / "run", progress=False)
+    trainer.train()
+    rows = MetricsLog.read(tmp_path / "run" / "metrics.jsonl")
+    rounds = [r for r in rows if "reward/round" in r]
+    refits = [r for r in rows if "reward/refits" in r]
+    assert [r["step"] for r in rounds] == [500, 2000]
+    assert rounds[0][metric_keys.ANSWERS_TRAINED] == 0  # no answers before the first queries
+    assert refits, "no refit between the rounds"
+    first = refits[0]
+    assert 500 + REFIT_MIN_STEPS <= first["step"] <= 2000 - REFIT_MIN_STEPS
+    assert first["step"] % REFIT_MIN_STEPS == 0 and first["reward/refits"] == 1
+    assert first[metric_keys.ANSWERS_TRAINED] >= 1  # the answer it was for is in the fit
+    assert "reward/round" not in first  # a refit is no round: the schedule stays
+    assert trainer.rounds.refits == len(refits)
 
 
 @pytest.mark.parametrize("preset", sorted(PRESETS))

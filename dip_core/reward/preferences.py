@@ -112,6 +112,8 @@ class PreferenceRounds:
         """Steps per segment (``dip.segment_length``, ``"auto"`` resolved on the demos)."""
         self.pool: collections.deque[AgentClip] = collections.deque(maxlen=cfg.dip.clip_pool)
         self.rounds = 0
+        self.refits = 0
+        """Fits between rounds (:meth:`refit`)."""
         self._probe: tuple[np.ndarray, np.ndarray] | None = None
         """Fixed probe segments (embeddings, actions) for the reward-drift metric."""
         self._probe_returns: np.ndarray | None = None
@@ -270,6 +272,41 @@ class PreferenceRounds:
         held, stopping = self.fit_masks(data, records)
         # Scored before the refit, on pairs the model has not trained on yet.
         agent_preferred = self._agent_preferred(bulk)
+        metrics = self._fit(data, records, held, stopping)
+        self.rounds += 1
+        metrics |= {"reward/round": self.rounds, "reward/agent_preferred": agent_preferred}
+        metrics |= catch_up | self._drift(demo_segs, agent_segs)
+        metrics |= self._human_accuracy(data)
+        metrics |= self._diagnostics(data, held, records)
+        metrics |= shortcut_metrics(
+            data, held, n_actions=self.model.n_actions, state_dims=self.model.state_index,
+            rng=np.random.default_rng([self.cfg.seed, self.rounds, 41]),  # not the run's stream
+        )  # fmt: skip
+        self._set_review_priorities(review)
+        self._set_query_priorities()
+        metrics["reward/segment_length"] = float(self.segment_length)
+        metrics["reward/seconds"] = time.perf_counter() - t0
+        return metrics
+
+    def refit(self) -> dict[str, float]:
+        """Retrain the reward model on the store as it is, between rounds (``dip.refit_answers``:
+        new answers of people arrived); adds no pairs and does not count as a round. Returns
+        the fit's metrics (``reward/refits`` counts these)."""
+        t0 = time.perf_counter()
+        data = self.store.preference_data(human_weight=self.cfg.dip.human_weight)
+        records = self.store.pairs(data.pair_ids)
+        held, stopping = self.fit_masks(data, records)
+        metrics = self._fit(data, records, held, stopping)
+        self.refits += 1
+        self._set_query_priorities()
+        return metrics | {"reward/refits": self.refits, "reward/seconds": time.perf_counter() - t0}
+
+    def _fit(
+        self, data: PreferenceData, records: list, held: np.ndarray, stopping: np.ndarray
+    ) -> dict[str, float]:
+        """Fit the reward model on ``data`` (less the ``held`` and ``stopping`` hold-outs);
+        the fit's metrics."""
+        d = self.cfg.dip
         threads = torch.get_num_threads()
         torch.set_num_threads(max(threads, d.fit_threads))
         targets, caught_up = self._auto_targets(data)
@@ -284,9 +321,8 @@ class PreferenceRounds:
             self._serve(served, data, ~held & ~stopping)
         finally:
             torch.set_num_threads(threads)
-        self.rounds += 1
-        metrics = {
-            "reward/round": self.rounds,
+        answers = data.label_source != "auto"
+        return {
             "reward/pairs": len(data.target),
             "reward/train_acc": report.train_accuracy,
             metric_keys.HOLDOUT_ACC: report.holdout_accuracy
@@ -294,27 +330,12 @@ class PreferenceRounds:
             else float("nan"),
             "reward/iterations": report.iterations,
             "reward/fit_seconds": report.seconds,
-            "reward/agent_preferred": agent_preferred,
             "reward/auto_ties": caught_up,
             "reward/pu_prior": prior,
             "reward/reviews": reviews,
-            metric_keys.ANSWERS_TRAINED: int(
-                ((data.label_source != "auto") & ~held & ~stopping).sum()
-            ),
+            metric_keys.ANSWERS_TRAINED: int((answers & ~held & ~stopping).sum()),
             metric_keys.RETRAINED_AT: time.time(),
         }
-        metrics |= catch_up | self._drift(demo_segs, agent_segs)
-        metrics |= self._human_accuracy(data)
-        metrics |= self._diagnostics(data, held, records)
-        metrics |= shortcut_metrics(
-            data, held, n_actions=self.model.n_actions, state_dims=self.model.state_index,
-            rng=np.random.default_rng([self.cfg.seed, self.rounds, 41]),  # not the run's stream
-        )  # fmt: skip
-        self._set_review_priorities(review)
-        self._set_query_priorities()
-        metrics["reward/segment_length"] = float(self.segment_length)
-        metrics["reward/seconds"] = time.perf_counter() - t0
-        return metrics
 
     def pu_prior(self, data: PreferenceData, records: list) -> tuple[float, int]:
         """(The positive-unlabelled prior this round's fit uses, the reviews it counted): see

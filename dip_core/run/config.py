@@ -97,6 +97,11 @@ class DipConfig(BaseModel):
     """Recent agent segments kept with frames (one cut from each finished episode)."""
     human_weight: float = Field(1.0, gt=0)
     """Weight of a human (or teacher) label in the reward loss, relative to an auto label."""
+    refit_answers: int = Field(0, ge=0)
+    """Refit the reward model between rounds once this many new answers of people (or the
+    teacher) have arrived since the last fit, so they reach the agent without waiting for the
+    next round (at most every 500 env steps, and not when a round is that close; a refit adds
+    no pairs and is no round). 0: answers wait for the next round."""
     clip_cap_mb: float = Field(256.0, gt=0)
     """Cap on the store's clip bytes (oldest clips not referenced by people are evicted)."""
     auto_confidence: float = Field(1.0, gt=0.5, le=1)

@@ -51,6 +51,10 @@ from dip_core.run.results import EVAL_KINDS, TrainResult, eval_key, worlds_recor
 from dip_core.run.runs import MetricsLog, RunDir
 from dip_core.store import Segment
 
+REFIT_MIN_STEPS = 500
+"""Env steps between a reward fit and a refit for new answers (``dip.refit_answers``), and the
+least distance to the next round at which a refit still runs."""
+
 logger = logging.getLogger(__name__)
 
 
@@ -171,6 +175,8 @@ class Trainer:
         self.rounds = PreferenceRounds(
             self.cfg, self.store, self.reward_model, self.demos, self.demo_frames, self.rng
         )
+        self._answers_at_fit = self.store.answer_count()  # a resumed run: those are in its fit
+        self._last_fit_step = 0
         if self.cfg.teacher is not None:
             # Its own generator: the teacher's coin flips do not shift the learner's randomness.
             self.teacher = SimulatedTeacher(
@@ -332,6 +338,11 @@ class Trainer:
             answered = self.teacher.maybe_label(self.store, self.step)
             if answered:
                 self.metrics.write(self.step, {"teacher/labels": len(answered)})
+        if self.step // REFIT_MIN_STEPS > prev // REFIT_MIN_STEPS and self._refit_due():
+            self.metrics.write(self.step, self.rounds.refit())
+            self._answers_at_fit = self.store.answer_count()
+            self._last_fit_step = self.step
+            self._refresh_rewards()
         due_by_time = time.monotonic() - self._last_checkpoint >= cfg.checkpoint_seconds
         if self.step // cfg.checkpoint_every > prev // cfg.checkpoint_every or due_by_time:
             self._checkpoint()
@@ -344,11 +355,25 @@ class Trainer:
     def _round_due(self) -> bool:
         return self.rounds is not None and self.step >= self._next_round
 
+    def _refit_due(self) -> bool:
+        """``dip.refit_answers`` new answers since the last fit, which was at least
+        ``REFIT_MIN_STEPS`` ago, and no round within ``REFIT_MIN_STEPS``."""
+        need = self.cfg.dip.refit_answers
+        if need == 0 or self.rounds is None or self.rounds.rounds == 0:
+            return False
+        if self.step - self._last_fit_step < REFIT_MIN_STEPS:
+            return False
+        if self._next_round - self.step < REFIT_MIN_STEPS:
+            return False  # the round brings them in soon enough
+        return self.store.answer_count() - self._answers_at_fit >= need
+
     def _reward_round(self) -> None:
         """Retrain the reward model (a round of preferences.py) and relabel every stored
         transition with it."""
         assert self.rounds is not None
         metrics = self.rounds.run(self.replay, self.step)
+        self._answers_at_fit = self.store.answer_count()
+        self._last_fit_step = self.step
         self._refresh_rewards()
         self.metrics.write(self.step, metrics)
 

@@ -13,6 +13,7 @@ from collections.abc import Sequence
 
 from dip_core.store.reads import (
     LABEL_COLUMNS,
+    load_answer_count,
     load_last_update,
     load_person_counts,
     load_stats,
@@ -177,6 +178,11 @@ class StoreMeta:
         is the same, :meth:`stats` and :meth:`person_counts` are too. One row read, where
         :meth:`stats` scans the store (~0.2 s at 20,000 pairs)."""
         return self._read(lambda: load_last_update(self._conn))
+
+    def answer_count(self) -> int:
+        """Answers of people and the teacher ever given (skips and re-answers included): one
+        count, where :meth:`stats` scans the store."""
+        return self._read(lambda: load_answer_count(self._conn))
 
     def person_counts(self, labeler_id: str) -> PersonCounts:
         """``labeler_id``'s live answers (and everyone's), for a labeller's status panel."""

@@ -226,6 +226,13 @@ def load_stats(conn: sqlite3.Connection) -> StoreStats:
     )
 
 
+def load_answer_count(conn: sqlite3.Connection) -> int:
+    """Answers people (and the teacher) ever gave, skips and re-answers included: it grows with
+    each new one (call inside a read transaction)."""
+    sql = "SELECT count(*) FROM labels WHERE kind = 'label' AND source != 'auto'"
+    return int(conn.execute(sql).fetchone()[0])
+
+
 def load_last_update(conn: sqlite3.Connection) -> str | None:
     """The stamp every write transaction leaves in ``meta`` (``None`` before the first write)."""
     row = conn.execute("SELECT value FROM meta WHERE key = 'last_update'").fetchone()
