@@ -169,16 +169,20 @@ def method_configs(
     return configs
 
 
+_TEACHER_RUN = re.compile(r"dip-[a-z]+-b(\d+)(?:-([a-z]+))?")
+"""A teacher run's name: ``dip-<selection>-b<budget>[-<teacher>]``."""
+
+
 def method_budget(method: str) -> int | None:
     """The teacher budget in a method name (``dip-disagreement-b200-noisy`` -> 200), or None."""
-    m = re.fullmatch(r"dip-[a-z]+-b(\d+)(-[a-z]+)?", method)
+    m = _TEACHER_RUN.fullmatch(method)
     return int(m.group(1)) if m else None
 
 
 def method_teacher(method: str, default: str) -> str | None:
     """The teacher preset in a method name (``default`` when it names none), or None."""
-    m = re.fullmatch(r"dip-[a-z]+-b\d+(?:-([a-z]+))?", method)
-    return (m.group(1) or default) if m else None
+    m = _TEACHER_RUN.fullmatch(method)
+    return (m.group(2) or default) if m else None
 
 
 # ----------------------------------------------------------------------------- per-run figures
@@ -414,7 +418,7 @@ def plot(
 
 
 def by_answers(
-    per_seed: dict[str, list[dict[str, Any]]], budgets: list[int], teacher: str, selection: str
+    per_seed: dict[str, list[dict[str, Any]]], teacher: str, selection: str
 ) -> list[dict[str, Any]]:
     """Held-out sampled score per seed against the teacher's budget (0: auto-only), one row per
     point, for ``selection``: the budget sweep of ``teacher`` and each other teacher's point."""
@@ -640,9 +644,7 @@ def main() -> None:
     )
     print_failures(errors)
     png = plot(curves, spearman, grid, args.out / "human_value.png", args)
-    answers = {
-        sel: by_answers(per_seed, args.budgets, args.teacher, sel) for sel in args.selections
-    }
+    answers = {sel: by_answers(per_seed, args.teacher, sel) for sel in args.selections}
     answers_png = None
     if answers.get(args.selections[-1]):
         answers_png = plot_answers(

@@ -50,7 +50,7 @@ def test_scores_by_answers_start_at_auto_only_and_keep_each_teacher_apart() -> N
         "dip-disagreement-b200-noisy": seeds(1.9, 2.1),
         "sqil": seeds(0.5, 0.5),
     }
-    rows = hv.by_answers(per_seed, [50, 200], "oracle", "disagreement")
+    rows = hv.by_answers(per_seed, "oracle", "disagreement")
     assert [(r["budget"], r["teacher"]) for r in rows] == [
         (0, None), (50, "oracle"), (200, "noisy"), (200, "oracle")
     ]  # fmt: skip

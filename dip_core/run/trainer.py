@@ -339,10 +339,7 @@ class Trainer:
             if answered:
                 self.metrics.write(self.step, {"teacher/labels": len(answered)})
         if self.step // REFIT_MIN_STEPS > prev // REFIT_MIN_STEPS and self._refit_due():
-            self.metrics.write(self.step, self.rounds.refit())
-            self._answers_at_fit = self.store.answer_count()
-            self._last_fit_step = self.step
-            self._refresh_rewards()
+            self._reward_round(refit=True)
         due_by_time = time.monotonic() - self._last_checkpoint >= cfg.checkpoint_seconds
         if self.step // cfg.checkpoint_every > prev // cfg.checkpoint_every or due_by_time:
             self._checkpoint()
@@ -367,12 +364,13 @@ class Trainer:
             return False  # the round brings them in soon enough
         return self.store.answer_count() - self._answers_at_fit >= need
 
-    def _reward_round(self) -> None:
-        """Retrain the reward model (a round of preferences.py) and relabel every stored
-        transition with it."""
+    def _reward_round(self, *, refit: bool = False) -> None:
+        """Retrain the reward model (a round of preferences.py, or with ``refit`` a fit on the
+        store as it is) and relabel every stored transition with it."""
         assert self.rounds is not None
-        metrics = self.rounds.run(self.replay, self.step)
-        self._answers_at_fit = self.store.answer_count()
+        answers = self.store.answer_count()  # before the fit: a later answer waits for the next
+        metrics = self.rounds.refit() if refit else self.rounds.run(self.replay, self.step)
+        self._answers_at_fit = answers
         self._last_fit_step = self.step
         self._refresh_rewards()
         self.metrics.write(self.step, metrics)
