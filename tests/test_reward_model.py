@@ -74,6 +74,24 @@ def test_disagreement_larger_off_distribution(trained) -> None:
     assert float(d_far.mean()) > 2 * float(d_near.mean())
 
 
+def test_pessimism_takes_the_members_disagreement_off_the_reward(trained) -> None:
+    model, _ = trained
+    cautious = RewardModel(D, A, CFG.model_copy(update={"pessimism": 1.0}), seed=0)
+    cautious.load_state_dict(model.state_dict())
+    for scale, rng in ((1.0, 9), (6.0, 9)):
+        emb, act = segments(200, False, np.random.default_rng(rng), scale)
+        z, a = torch.from_numpy(emb.reshape(-1, D)), torch.from_numpy(act.reshape(-1))
+        members = model.raw_members(z, a)
+        spread = members.std(0) / model.norm_std
+        expected = model.reward(z, a) - spread
+        assert torch.allclose(cautious.reward(z, a), expected, atol=1e-5)
+        if scale > 1:  # off the data the members disagree more, so the reward drops more
+            assert float((model.reward(z, a) - cautious.reward(z, a)).mean()) > 2 * near_cut
+        else:
+            near_cut = float((model.reward(z, a) - cautious.reward(z, a)).mean())
+            assert near_cut > 0
+
+
 def test_l2_penalty_bounds_reward_magnitude() -> None:
     data = demo_vs_random(300, np.random.default_rng(2))
     peak = {}

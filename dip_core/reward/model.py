@@ -107,6 +107,11 @@ class RewardConfig(pydantic.BaseModel):
     pairs. Once the model separates demos from agent segments as well as a ``pu_prior`` share
     of demo-like agent segments allows, auto pairs stop pushing, so an agent that acts like the
     demos is not pushed apart from them on cues that have nothing to do with the task."""
+    pessimism: float = pydantic.Field(0.0, ge=0)
+    """The agent's reward is the ensemble mean minus ``pessimism`` times the members' std (in
+    the standardised scale): where the members disagree, the state is one the preference data
+    says little about, and a reward that pays there can be optimised away from the task. 0: the
+    mean (the paper). Diagnostics, query selection and the fit read the mean either way."""
     view: tuple[PatchWindow, ...] | None = None
     """Patches of a patch encoder's embedding the model sees (``None``: the whole embedding). A
     window around the agent keeps the reward on what the agent does: with the whole frame, a
@@ -222,8 +227,14 @@ class RewardModel(nn.Module):
 
     @torch.no_grad()
     def reward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        """Normalised ensemble-mean reward (B,) for ``z`` (B, D) float and ``a`` (B,) int."""
-        return self._normalise(self.raw_members(z, a).mean(0))
+        """Normalised ensemble-mean reward (B,) for ``z`` (B, D) float and ``a`` (B,) int, less
+        ``cfg.pessimism`` times the members' standardised std."""
+        members = self.raw_members(z, a)
+        r = self._normalise(members.mean(0))
+        if self.cfg.pessimism > 0 and members.shape[0] > 1:
+            scale = self.norm_std if self.cfg.normalise else 1.0
+            r = r - self.cfg.pessimism * members.std(0) / scale
+        return r
 
     @torch.no_grad()
     def segment_returns(
