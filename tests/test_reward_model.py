@@ -78,18 +78,15 @@ def test_pessimism_takes_the_members_disagreement_off_the_reward(trained) -> Non
     model, _ = trained
     cautious = RewardModel(D, A, CFG.model_copy(update={"pessimism": 1.0}), seed=0)
     cautious.load_state_dict(model.state_dict())
-    for scale, rng in ((1.0, 9), (6.0, 9)):
-        emb, act = segments(200, False, np.random.default_rng(rng), scale)
+    cuts = []
+    for scale in (1.0, 6.0):
+        emb, act = segments(200, False, np.random.default_rng(9), scale)
         z, a = torch.from_numpy(emb.reshape(-1, D)), torch.from_numpy(act.reshape(-1))
-        members = model.raw_members(z, a)
-        spread = members.std(0) / model.norm_std
-        expected = model.reward(z, a) - spread
-        assert torch.allclose(cautious.reward(z, a), expected, atol=1e-5)
-        if scale > 1:  # off the data the members disagree more, so the reward drops more
-            assert float((model.reward(z, a) - cautious.reward(z, a)).mean()) > 2 * near_cut
-        else:
-            near_cut = float((model.reward(z, a) - cautious.reward(z, a)).mean())
-            assert near_cut > 0
+        spread = model.raw_members(z, a).std(0) / model.norm_std
+        assert torch.allclose(cautious.reward(z, a), model.reward(z, a) - spread, atol=1e-5)
+        cuts.append(float((model.reward(z, a) - cautious.reward(z, a)).mean()))
+    # off the data the members disagree more, so the reward drops more there
+    assert 0 < cuts[0] and 2 * cuts[0] < cuts[1], cuts
 
 
 def test_l2_penalty_bounds_reward_magnitude() -> None:
