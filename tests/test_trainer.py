@@ -639,3 +639,20 @@ def test_a_run_on_a_postgresql_store_trains_into_it(assets, tmp_path: Path, pg_c
         assert store.stats().pairs_by_kind.get("auto", 0) >= 2 * cfg.dip.pairs_per_round
         assert store.task() is not None
     pg_cluster.drop_database(url.rsplit("/", 1)[1])
+
+
+def test_the_counts_diagnosis_sorts_every_step_of_a_run_by_wood_held(assets, tmp_path) -> None:
+    run = tmp_path / "run"
+    Trainer(small_config(assets), run, progress=False).train()
+    done = subprocess.run(
+        [sys.executable, "benchmarks/treechop_counts.py", str(run), "--episodes", "2",
+         "--split", "train"],
+        cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    groups = out["groups"]
+    assert sum(g["steps"] for g in groups.values()) == round(out["mean_steps"] * 2)
+    assert set(groups) <= {f"{side}-{n}" for side in ("tree", "free") for n in range(4)}
+    for g in groups.values():
+        assert abs(sum(g["action_share"].values()) - 1) < 0.01 and len(g["reward"]) == 6

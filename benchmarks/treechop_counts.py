@@ -1,0 +1,123 @@
+"""What a TreeChop run's policy does at each wood count, and what its learned reward pays there.
+
+Rolls the run's last checkpoint out (sampled actions, or ``--greedy``) on validation worlds and
+sorts every step by the wood the player holds (0-3) and by whether it faces a tree. Per group it
+prints how often the policy took each action and the reward model's mean reward for each action
+in those states. A reward that pays less for holding more wood shows here as a policy that stops
+chopping at some count: facing a tree, it no longer takes ``do``.
+
+    python benchmarks/treechop_counts.py runs/<run> [--episodes 20] [--split validation]
+
+The last stdout line is one JSON object: per group its steps, the policy's action shares and
+the mean reward per action.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dip_core.cli.train import load_config
+from dip_core.encoding.autoencoder import load_encoder
+from dip_core.encoding.step_encoder import Visits, as_step_encoder, run_encoder
+from dip_core.learner.sac import DiscreteSAC
+from dip_core.reward.model import RewardModel
+from dip_core.run.evaluate import eval_worlds
+from dip_core.run.runs import RunDir
+
+
+def _parse_args() -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("run", type=Path, help="a finished (or checkpointed) TreeChop run folder")
+    p.add_argument("--episodes", type=int, default=20, help="episodes, one world each")
+    p.add_argument("--split", choices=("validation", "train"), default="validation")
+    p.add_argument("--greedy", action="store_true", help="argmax actions instead of sampled")
+    p.add_argument("--seed", type=int, default=0)
+    return p.parse_args()
+
+
+def _faces_tree(info: dict, tree: int) -> bool:
+    semantic, (x, y), (dx, dy) = info["semantic"], info["player_pos"], info["facing"]
+    ax, ay = int(x) + int(dx), int(y) + int(dy)
+    inside = 0 <= ax < semantic.shape[0] and 0 <= ay < semantic.shape[1]
+    return bool(inside and semantic[ax, ay] == tree)
+
+
+def main() -> None:
+    args = _parse_args()
+    torch.set_num_threads(1)
+    cfg = load_config(args.run)
+    if cfg.env.task().metric != "logs":
+        raise SystemExit(f"{args.run}: a TreeChop run is needed (its metric is logs)")
+    run = RunDir(args.run)
+    ckpt = run.latest_checkpoint()
+    if ckpt is None:
+        raise SystemExit(f"{args.run}: no checkpoint yet (checkpoints/latest.json)")
+    names = cfg.env.task().action_names
+    inner = load_encoder(run.encoder_of(cfg.encoder))
+    encoder = as_step_encoder(run_encoder(inner, cfg, len(names)))
+    agent = DiscreteSAC(encoder.latent_dim, len(names), cfg.sac, "cpu", seed=cfg.seed)
+    agent.load_state_dict(torch.load(ckpt / "agent.pt", map_location="cpu", weights_only=True))
+    reward = RewardModel(
+        encoder.latent_dim, len(names), cfg.reward, seed=cfg.seed, patch_grid=inner.patch_grid
+    )
+    reward.load_state_dict(torch.load(ckpt / "reward.pt", map_location="cpu", weights_only=True))
+
+    rng = np.random.default_rng(args.seed)
+    counts: dict[str, np.ndarray] = {}
+    rewards: dict[str, list[np.ndarray]] = {}
+    logs, steps = [], []
+    all_actions = torch.arange(len(names))
+    for i, world in enumerate(eval_worlds(cfg.env, args.split, args.episodes, args.seed)):
+        env = cfg.env.make(split=args.split, expert=True)
+        obs, info = env.reset(seed=args.seed * 100_003 + i, options={"world_seed": world})
+        tree = env.material_ids["tree"]
+        visits = [Visits()]
+        z = encoder.encode(obs[None], visits)
+        held, t, done = 0, 0, False
+        while not done:
+            group = f"{'tree' if _faces_tree(info, tree) else 'free'}-{min(held, 3)}"
+            action = int(agent.act(z, greedy=args.greedy, rng=rng)[0])
+            with torch.no_grad():
+                r = reward.reward(torch.from_numpy(z).expand(len(names), -1), all_actions)
+            counts.setdefault(group, np.zeros(len(names), np.int64))[action] += 1
+            rewards.setdefault(group, []).append(r.numpy())
+            obs, _, terminated, truncated, info = env.step(action)
+            held, t, done = held + int(info["task_reward"]), t + 1, terminated or truncated
+            if not done:
+                z = encoder.encode_next(obs[None], z, np.array([action]), visits)
+        env.close()
+        logs.append(held)
+        steps.append(t)
+
+    mode = "greedy" if args.greedy else "sampled"
+    print(f"{args.run}: {args.episodes} {args.split} episodes, {mode} actions, checkpoint "
+          f"{ckpt.name}: {np.mean(logs):.2f} logs in {np.mean(steps):.1f} steps")  # fmt: skip
+    print(f"{'state':<8} {'steps':>6}  {'share of each action':<42}  mean reward of each action")
+    print(f"{'':<8} {'':>6}  {' '.join(f'{n[:6]:>6}' for n in names):<42}")
+    groups = {}
+    for key in sorted(counts, key=lambda k: (k.split("-")[0] != "tree", k)):
+        n = int(counts[key].sum())
+        share = counts[key] / n
+        mean_r = np.mean(rewards[key], axis=0).astype(np.float64)
+        groups[key] = {
+            "steps": n,
+            "action_share": dict(zip(names, np.round(share, 3).tolist(), strict=True)),
+            "reward": dict(zip(names, np.round(mean_r, 3).tolist(), strict=True)),
+        }
+        print(f"{key:<8} {n:>6}  {' '.join(f'{s:>6.2f}' for s in share):<42}  "
+              f"{' '.join(f'{r:>6.2f}' for r in mean_r)}")  # fmt: skip
+    print("state: 'tree' facing a tree, 'free' not; the number is the wood held (3: 3 or more)")
+    print(json.dumps({
+        "benchmark": "treechop_counts", "run": str(args.run), "split": args.split,
+        "actions": mode, "episodes": args.episodes, "mean_logs": float(np.mean(logs)),
+        "mean_steps": float(np.mean(steps)), "groups": groups,
+    }))  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
