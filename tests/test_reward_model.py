@@ -254,3 +254,28 @@ def test_pu_auto_labels_stop_pushing_demo_like_agent_segments_below_the_demos():
     assert gaps[0.5] < 0.9 * gaps[0.0], (
         gaps
     )  # seed 0: 1.03 against 1.24 (seeds 1-2: 0.95, 1.10 against 1.32, 1.25)
+
+
+def test_treechop_reward_view_reads_no_inventory_count() -> None:
+    """Two frames that differ only in the wood count: the default reward view gives the model
+    the same input for both, so it cannot pay for holding a count."""
+    from dip_core.encoding.autoencoder import FrozenEncoder, make_encoder
+    from dip_core.envs.treechop.env import TreeChopEnv
+    from dip_core.run.config import TrainConfig
+
+    env = TreeChopEnv(worlds="fixed")
+    env.reset(seed=0)
+    for obj in list(env._world.objects):  # nothing that moves between the two frames
+        if obj is not env._player:
+            env._world.remove(obj)
+    two, *_ = env.step(0)
+    env._player.inventory["wood"] = 3
+    three, *_ = env.step(0)
+    assert not np.array_equal(two, three)
+    cfg = TrainConfig()
+    torch.manual_seed(0)
+    encoder = FrozenEncoder(make_encoder(cfg.ae), cfg.ae)
+    z = torch.from_numpy(encoder.encode(np.stack([two, three])))
+    model = RewardModel(z.shape[1], A, cfg.reward, seed=0, patch_grid=encoder.patch_grid)
+    assert not torch.equal(z[0], z[1]), "the embedding shows the count"
+    assert torch.equal(model.view(z[:1]), model.view(z[1:])), "the reward's view does not"

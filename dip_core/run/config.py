@@ -33,23 +33,24 @@ from dip_core.run.methods import Method, method
 from dip_core.run.provenance import code_record
 from dip_core.versioned import read_versioned, validate
 
-TREECHOP_REWARD_VIEW = (
-    PatchWindow(rows=(2, 5), cols=(3, 6)),
-    PatchWindow(rows=(7, 8), cols=(5, 6)),
-)
+TREECHOP_REWARD_VIEW = (PatchWindow(rows=(2, 5), cols=(3, 6)),)
 """The reward model's view of a TreeChop frame (9x9 patches of 7 px): the 3x3 patches around the
-player (row 3, column 4) and the inventory's wood patch (row 7, column 5). Not the rest of the
-inventory rows: health, food, drink and energy fall with time, so they tell a 15-step demo from
-a late agent step without saying anything about chopping trees."""
+player (row 3, column 4), no inventory. A per-step reward that reads an inventory count can pay
+for holding a count: on one data seed the learned reward paid less in every state holding 3 logs
+than in those holding 2, and the agent stopped at 2 and wandered (docs/design.md, "No counts in
+the reward's view"). Chopping is in the view without the count: the tree faced and the ``do``.
+The vitals were left out before for the same reason: they fall with time, so they tell a
+15-step demo from a late agent step."""
 WOODPICKAXE_REWARD_VIEW = (
     PatchWindow(rows=(2, 5), cols=(3, 6)),
     PatchWindow(rows=(7, 8), cols=(5, 6)),
     PatchWindow(rows=(8, 9), cols=(1, 2)),
 )
-"""The reward model's view of a WoodPickaxe frame: TreeChop's (the 3x3 patches around the player,
-which are also the cells where a table counts as nearby for crafting, and the wood count) and the
+"""The reward model's view of a WoodPickaxe frame: the 3x3 patches around the player (also the
+cells where a table counts as nearby for crafting), the wood count (row 7, column 5) and the
 inventory's wood-pickaxe patch (row 8, column 1: Crafter draws item ``i`` of its inventory at
-row ``7 + i // 9``, column ``i % 9``, and the wood pickaxe is item 10)."""
+row ``7 + i // 9``, column ``i % 9``, and the wood pickaxe is item 10). The chain's stages are
+counts, so the count stays here, though TreeChop showed a count can be paid for holding."""
 CRAFTER_REWARD_VIEWS = {TREECHOP_ID: TREECHOP_REWARD_VIEW, WOODPICKAXE_ID: WOODPICKAXE_REWARD_VIEW}
 """Each Crafter task's default reward view."""
 INVENTORY_REWARD_VIEW = (
