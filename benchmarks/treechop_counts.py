@@ -21,13 +21,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dip_core.cli.train import load_config
-from dip_core.encoding.autoencoder import load_encoder
-from dip_core.encoding.step_encoder import Visits, as_step_encoder, run_encoder
-from dip_core.learner.sac import DiscreteSAC
+from dip_core.cli.train import load_policy
+from dip_core.encoding.step_encoder import Visits, as_step_encoder
 from dip_core.reward.model import RewardModel
 from dip_core.run.evaluate import eval_worlds
-from dip_core.run.runs import RunDir
 
 
 def _parse_args() -> argparse.Namespace:
@@ -50,20 +47,13 @@ def _faces_tree(info: dict, tree: int) -> bool:
 def main() -> None:
     args = _parse_args()
     torch.set_num_threads(1)
-    cfg = load_config(args.run)
+    cfg, ckpt, policy_encoder, agent = load_policy(args.run, "cpu")
     if cfg.env.task().metric != "logs":
         raise SystemExit(f"{args.run}: a TreeChop run is needed (its metric is logs)")
-    run = RunDir(args.run)
-    ckpt = run.latest_checkpoint()
-    if ckpt is None:
-        raise SystemExit(f"{args.run}: no checkpoint yet (checkpoints/latest.json)")
     names = cfg.env.task().action_names
-    inner = load_encoder(run.encoder_of(cfg.encoder))
-    encoder = as_step_encoder(run_encoder(inner, cfg, len(names)))
-    agent = DiscreteSAC(encoder.latent_dim, len(names), cfg.sac, "cpu", seed=cfg.seed)
-    agent.load_state_dict(torch.load(ckpt / "agent.pt", map_location="cpu", weights_only=True))
+    encoder = as_step_encoder(policy_encoder)
     reward = RewardModel(
-        encoder.latent_dim, len(names), cfg.reward, seed=cfg.seed, patch_grid=inner.patch_grid
+        encoder.latent_dim, len(names), cfg.reward, seed=cfg.seed, patch_grid=encoder.patch_grid
     )
     reward.load_state_dict(torch.load(ckpt / "reward.pt", map_location="cpu", weights_only=True))
 

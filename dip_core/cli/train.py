@@ -469,28 +469,35 @@ def format_summary(s: dict, cfg: TrainConfig) -> str:
     return "\n".join(lines)
 
 
-def _eval(args: argparse.Namespace) -> int:
+def load_policy(run_path: str | Path, device: str | None = None):
+    """A run's config, last checkpoint folder, step encoder and SAC agent (``device``: the
+    run's own by default). Raises ``FileNotFoundError`` before the first checkpoint."""
     import torch
 
     from dip_core.encoding.autoencoder import load_encoder
     from dip_core.encoding.step_encoder import run_encoder
     from dip_core.learner.sac import DiscreteSAC
     from dip_core.run.devices import resolve as resolve_device
-    from dip_core.run.evaluate import STUCK_FRAMES, STUCK_WINDOW, evaluate
     from dip_core.run.runs import RunDir
 
-    cfg = load_config(args.run)
-    task = cfg.env.task()
-    run = RunDir(args.run)
+    cfg = load_config(run_path)
+    run = RunDir(run_path)
     ckpt = run.latest_checkpoint()
     if ckpt is None:
-        raise FileNotFoundError(f"{args.run}: no checkpoint yet (checkpoints/latest.json)")
-    device = resolve_device(args.device or cfg.device)
-    n_actions = len(task.action_names)
+        raise FileNotFoundError(f"{run_path}: no checkpoint yet (checkpoints/latest.json)")
+    device = resolve_device(device or cfg.device)
+    n_actions = len(cfg.env.task().action_names)
     encoder = run_encoder(load_encoder(run.encoder_of(cfg.encoder), device=device), cfg, n_actions)
     agent = DiscreteSAC(encoder.latent_dim, n_actions, cfg.sac, device, seed=cfg.seed)
-    state = torch.load(ckpt / "agent.pt", map_location=device, weights_only=True)
-    agent.load_state_dict(state)
+    agent.load_state_dict(torch.load(ckpt / "agent.pt", map_location=device, weights_only=True))
+    return cfg, ckpt, encoder, agent
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from dip_core.run.evaluate import STUCK_FRAMES, STUCK_WINDOW, evaluate
+
+    cfg, ckpt, encoder, agent = load_policy(args.run, args.device)
+    task = cfg.env.task()
     splits = ("heldout", "train") if args.split == "both" else (args.split,)
     rows = []
     for split in splits:
