@@ -1,4 +1,4 @@
-"""What a TreeChop run's policy does at each wood count, and what its learned reward pays there.
+"""What a Crafter run's policy does at each wood count, and what its learned reward pays there.
 
 Rolls the run's last checkpoint out (sampled actions, or ``--greedy``) on validation worlds and
 sorts every step by the wood the player holds (0-3) and by whether it faces a tree. Per group it
@@ -6,16 +6,23 @@ prints how often the policy took each action and the reward model's mean reward 
 in those states. A reward that pays less for holding more wood shows here as a policy that stops
 chopping at some count: facing a tree, it no longer takes ``do``.
 
+TreeChop runs (metric ``logs``) and WoodPickaxe runs (metric ``stages``) are both read. On
+WoodPickaxe the wood held is the inventory's (a table and a pickaxe use some), a group's name
+ends in ``-table`` where a placed table stands within one cell of the player (where the pickaxe
+can be made), and every episode's end (stages, wood held, tables placed) is counted: a policy
+that hoards wood without placing a table, or stalls at 2 wood, shows there.
+
     python benchmarks/treechop_counts.py runs/<run> [--episodes 20] [--split validation]
 
 The last stdout line is one JSON object: per group its steps, the policy's action shares and
-the mean reward per action.
+the mean reward per action (and on WoodPickaxe the episodes' ends).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +36,8 @@ from dip_core.run.evaluate import eval_worlds
 
 def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("run", type=Path, help="a finished (or checkpointed) TreeChop run folder")
+    p.add_argument("run", type=Path,
+                   help="a finished (or checkpointed) TreeChop or WoodPickaxe run folder")  # fmt: skip
     p.add_argument("--episodes", type=int, default=20, help="episodes, one world each")
     p.add_argument("--split", choices=("validation", "train"), default="validation")
     p.add_argument("--greedy", action="store_true", help="argmax actions instead of sampled")
@@ -44,12 +52,24 @@ def _faces_tree(info: dict, tree: int) -> bool:
     return bool(inside and semantic[ax, ay] == tree)
 
 
+def _table_near(info: dict, table: int) -> bool:
+    """A table within one cell of the player, diagonals included (where a pickaxe can be made)."""
+    semantic, (x, y) = info["semantic"], info["player_pos"]
+    x, y = int(x), int(y)
+    return bool((semantic[max(0, x - 1) : x + 2, max(0, y - 1) : y + 2] == table).any())
+
+
 def main() -> None:
     args = _parse_args()
     torch.set_num_threads(1)
     cfg, ckpt, policy_encoder, agent = load_policy(args.run, "cpu")
-    if cfg.env.task().metric != "logs":
-        raise SystemExit(f"{args.run}: a TreeChop run is needed (its metric is logs)")
+    metric = cfg.env.task().metric
+    if metric not in ("logs", "stages"):
+        raise SystemExit(
+            f"{args.run}: a TreeChop (metric logs) or WoodPickaxe (metric stages) run is needed,"
+            f" this one's metric is {metric}"
+        )
+    chain = metric == "stages"
     names = cfg.env.task().action_names
     encoder = as_step_encoder(policy_encoder)
     reward = RewardModel(
@@ -60,33 +80,40 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     counts: dict[str, np.ndarray] = {}
     rewards: dict[str, list[np.ndarray]] = {}
-    logs, steps = [], []
+    scores, steps, ends = [], [], Counter()
     all_actions = torch.arange(len(names))
     for i, world in enumerate(eval_worlds(cfg.env, args.split, args.episodes, args.seed)):
         env = cfg.env.make(split=args.split, expert=True)
         obs, info = env.reset(seed=args.seed * 100_003 + i, options={"world_seed": world})
-        tree = env.material_ids["tree"]
+        tree, table = env.material_ids["tree"], env.material_ids["table"]
         visits = [Visits()]
         z = encoder.encode(obs[None], visits)
-        held, t, done = 0, 0, False
+        score, t, done = 0, 0, False
         while not done:
+            held = info["wood"] if chain else score  # TreeChop: every log collected is held
             group = f"{'tree' if _faces_tree(info, tree) else 'free'}-{min(held, 3)}"
+            if chain and _table_near(info, table):
+                group += "-table"
             action = int(agent.act(z, greedy=args.greedy, rng=rng)[0])
             with torch.no_grad():
                 r = reward.reward(torch.from_numpy(z).expand(len(names), -1), all_actions)
             counts.setdefault(group, np.zeros(len(names), np.int64))[action] += 1
             rewards.setdefault(group, []).append(r.numpy())
             obs, _, terminated, truncated, info = env.step(action)
-            held, t, done = held + int(info["task_reward"]), t + 1, terminated or truncated
+            score, t, done = score + int(info["task_reward"]), t + 1, terminated or truncated
             if not done:
                 z = encoder.encode_next(obs[None], z, np.array([action]), visits)
         env.close()
-        logs.append(held)
+        scores.append(score)
         steps.append(t)
+        if chain:
+            ends[f"stages {info['stages']}, wood {info['wood']}, tables {info['tables']}"] += 1
 
     mode = "greedy" if args.greedy else "sampled"
     print(f"{args.run}: {args.episodes} {args.split} episodes, {mode} actions, checkpoint "
-          f"{ckpt.name}: {np.mean(logs):.2f} logs in {np.mean(steps):.1f} steps")  # fmt: skip
+          f"{ckpt.name}: {np.mean(scores):.2f} {metric} in {np.mean(steps):.1f} steps")  # fmt: skip
+    if chain:
+        print("episode ends: " + "; ".join(f"{n} x {end}" for end, n in ends.most_common()))
     print(f"{'state':<8} {'steps':>6}  {'share of each action':<42}  mean reward of each action")
     print(f"{'':<8} {'':>6}  {' '.join(f'{n[:6]:>6}' for n in names):<42}")
     groups = {}
@@ -101,11 +128,13 @@ def main() -> None:
         }
         print(f"{key:<8} {n:>6}  {' '.join(f'{s:>6.2f}' for s in share):<42}  "
               f"{' '.join(f'{r:>6.2f}' for r in mean_r)}")  # fmt: skip
-    print("state: 'tree' facing a tree, 'free' not; the number is the wood held (3: 3 or more)")
+    print("state: 'tree' facing a tree, 'free' not; the number is the wood held (3: 3 or more)"
+          + ("; '-table': a table within one cell" if chain else ""))  # fmt: skip
     print(json.dumps({
         "benchmark": "treechop_counts", "run": str(args.run), "split": args.split,
-        "actions": mode, "episodes": args.episodes, "mean_logs": float(np.mean(logs)),
-        "mean_steps": float(np.mean(steps)), "groups": groups,
+        "actions": mode, "episodes": args.episodes, "metric": metric,
+        f"mean_{metric}": float(np.mean(scores)), "mean_steps": float(np.mean(steps)),
+        "groups": groups, **({"ends": dict(ends)} if chain else {}),
     }))  # fmt: skip
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -187,9 +188,11 @@ def assets(tmp_path_factory) -> dict[str, Path]:
     return {"root": root, "demos": demos, "diverse": diverse, "ae": ae}
 
 
-@pytest.mark.parametrize("name", list(METHODS))
-def test_every_method_trains_and_evaluates_on_heldout_worlds(assets, name: str) -> None:
+def train_small(assets, name: str) -> tuple[Path, str]:
+    """A 500-step run of method ``name`` on the module's data (reused when it has finished)."""
     run = assets["root"] / f"run-{name}"
+    if (run / "summary.json").exists():
+        return run, ""
     sets = {
         "demos": str(assets["demos"]), "diverse": str(assets["diverse"]),
         "encoder": str(assets["ae"]), "eval_episodes": 4, "eval_train_episodes": 2,
@@ -202,6 +205,13 @@ def test_every_method_trains_and_evaluates_on_heldout_worlds(assets, name: str) 
         "train", *ENV, "--method", name, "--steps", "500", "--run-dir", str(run), "--quiet",
         *[a for kv in args for a in ("--set", kv)],
     )  # fmt: skip
+    return run, out
+
+
+@pytest.mark.parametrize("name", list(METHODS))
+def test_every_method_trains_and_evaluates_on_heldout_worlds(assets, name: str) -> None:
+    shutil.rmtree(assets["root"] / f"run-{name}", ignore_errors=True)
+    run, out = train_small(assets, name)
     assert f"of {WOODPICKAXE_ID}" in out and "stages" in out and "reach 3" in out, out
     summary = json.loads((run / "summary.json").read_text())
     assert summary["task"]["env_id"] == WOODPICKAXE_ID and summary["task"]["metric"] == "stages"
@@ -234,3 +244,31 @@ def test_every_method_trains_and_evaluates_on_heldout_worlds(assets, name: str) 
             assert server._ctx.question == "Which clip gets closer to making a wood pickaxe?"
         finally:
             server.stop()
+
+
+def test_the_counts_diagnosis_sorts_a_woodpickaxe_run_by_wood_and_table(assets) -> None:
+    """``benchmarks/treechop_counts.py`` on a WoodPickaxe run groups steps by the inventory's
+    wood and a table within one cell, and counts every episode's end (stages, wood, tables)."""
+    run, _ = train_small(assets, "dip")
+    done = subprocess.run(
+        [sys.executable, "benchmarks/treechop_counts.py", str(run), "--episodes", "2",
+         "--split", "train"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out["metric"] == "stages" and 0 <= out["mean_stages"] <= 3
+    groups = out["groups"]
+    assert sum(g["steps"] for g in groups.values()) == round(out["mean_steps"] * 2)
+    names = {
+        f"{side}-{n}{t}" for side in ("tree", "free") for n in range(4) for t in ("", "-table")
+    }
+    assert set(groups) <= names
+    for g in groups.values():
+        assert abs(sum(g["action_share"].values()) - 1) < 0.01
+        assert list(g["reward"]) == list(ACTION_NAMES)
+    assert sum(out["ends"].values()) == 2
+    for end in out["ends"]:
+        stages, wood, tables = (int(part.split()[1]) for part in end.split(", "))
+        assert 0 <= stages <= 3 and wood >= 0 and tables >= 0
