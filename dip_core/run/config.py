@@ -255,7 +255,7 @@ class TrainConfig(BaseModel):
     )
     """Reward model; fewer iterations than a from-scratch fit, since each round warm-starts
     (patience 2 of 4 checks, so early stopping can fire). It sees the 3x3 patches around the
-    player and the wood count (``TREECHOP_REWARD_VIEW``). Auto labels are positive-unlabelled
+    player, no inventory (``TREECHOP_REWARD_VIEW``). Auto labels are positive-unlabelled
     (``pu_prior=0.5``): with "demo better" on every auto pair the reward kept pushing the agent's
     successes below the demos and the policy declined with training (TreeChop, 100k steps,
     validation worlds, 3 seeds; docs/design.md, "A reward that lets the agent catch up")."""
