@@ -1,6 +1,6 @@
 """The value of human labels: DIP-RL with auto labels only vs. auto + simulated teacher labels.
 
-On TreeChop, each via ``Trainer`` in its own run folder under ``--out``
+On TreeChop (or WoodPickaxe: ``--setting woodpickaxe``), each via ``Trainer`` in its own run folder under ``--out``
 (``<method>-s<seed>``; a finished run with the same config is reused, an unfinished one resumes):
 
 - ``dip-auto``: DIP-RL, automatic demo-vs-agent labels only;
@@ -14,13 +14,13 @@ agent-vs-agent queries are created (``dip.queries_per_round``, ``--query-factor`
 largest budget over the rounds before ``--label-by`` of the run, so ``disagreement`` has a
 choice) and the teacher's rate spends its budget by ``--label-by`` of the run.
 
-Per method: final evaluation on the held-out worlds (mean logs, sampled and greedy), mean logs
-per training episode,
+Per method: final evaluation on the held-out worlds (the task's metric: mean logs, or stages on
+WoodPickaxe; sampled and greedy), the metric's mean per training episode,
 the last reward round's rank correlation of learned vs task return on held-out agent segments
 (``reward/spearman``) and AUC for "segment holds a log" (``reward/auc_has_log``), and the store's
 label counts by source. Then the question it answers: teacher minus auto-only, per selection and
-budget, in final sampled eval mean and mean training logs, and the smallest budget tried that
-beats auto-only. Writes ``human_value.json`` and ``human_value.png`` (logs per training episode
+budget, in final sampled eval mean and the training episodes' mean, and the smallest budget tried that
+beats auto-only. Writes ``human_value.json`` and ``human_value.png`` (the metric per training episode
 and Spearman vs env step) into ``--out``; the last stdout line is one JSON object with the figures.
 ``--ray`` trains the runs at once as Ray tasks, as in ``treechop.py`` (a failed run is listed and
 the others finish).
@@ -30,6 +30,7 @@ the others finish).
         --set dip.first_round_at=500 --set dip.reward_every=500 --set learning_starts=300
     python benchmarks/human_value.py --steps 40000 --seeds 3 --budget 50,200,800
     python benchmarks/human_value.py --setting poor-demonstrator --seeds 3 --reviews --budget 200
+    python benchmarks/human_value.py --setting woodpickaxe --steps 30000 --data-seeds --reviews
     python benchmarks/human_value.py --steps 40000 --seeds 3 --ray   # the runs at once, on Ray
 """
 
@@ -61,6 +62,7 @@ from dip_core.cli.ae import data_seeds
 from dip_core.cli.train import prepare
 from dip_core.data.recording import episodes_to_record, record_demos
 from dip_core.encoding.autoencoder import load_encoder
+from dip_core.envs import TREECHOP_ID, WOODPICKAXE_ID, env_data
 from dip_core.reward.teacher import PRESETS as TEACHER_PRESETS
 from dip_core.reward.teacher import make_teacher
 from dip_core.run.config import TrainConfig
@@ -81,6 +83,8 @@ class Setting:
     """Demos to record into the setting's own folder (None: the default demos)."""
     demo_noise: float = 0.1
     """The demonstrator's random-action rate (the default demos: 0.1)."""
+    env: str = TREECHOP_ID
+    """The task (a Crafter task id)."""
 
 
 SETTINGS = {
@@ -101,10 +105,24 @@ SETTINGS = {
         demo_episodes=20,
         demo_noise=0.8,
     ),
+    "woodpickaxe": Setting(
+        why="WoodPickaxe (wood, a table, a wood pickaxe; 100-step limit) with its default demos:"
+        " 25 scripted-expert demos (noise 0.1). Auto-only DIP-RL makes the pickaxe in well under"
+        " half of the held-out worlds, so there is room for answers to count.",
+        overrides={},
+        env=WOODPICKAXE_ID,
+    ),
 }
 
 
 # ----------------------------------------------------------------------------- configs
+
+
+def setting_config(setting: Setting, overrides: dict[str, Any]) -> TrainConfig:
+    """The base config of every run of ``setting``: its task's defaults, then its overrides,
+    then ``overrides`` (the command line's)."""
+    base = TrainConfig.model_validate({"env": env_data(setting.env)})
+    return with_overrides(base, setting.overrides | overrides)
 
 
 def rounds_before(cfg: TrainConfig, step: float) -> int:
@@ -228,21 +246,22 @@ def _mean(values: list[float | None]) -> float | None:
     return float(np.mean(vals)) if vals else None
 
 
-def aggregate(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
-    """Mean over seeds of one method's figures."""
+def aggregate(per_seed: list[dict[str, Any]], metric: str = "logs") -> dict[str, Any]:
+    """Mean over seeds of one method's figures; the task's ``metric`` names its keys."""
+    m = f"mean_{metric}"
 
     def ev(kind: str, split: str = "heldout") -> float | None:
-        return _mean([(s.get(f"eval_{split}_{kind}") or {}).get("mean_logs") for s in per_seed])
+        return _mean([(s.get(f"eval_{split}_{kind}") or {}).get(m) for s in per_seed])
 
     sources = sorted({k for s in per_seed for k in (s["labels_by_source"] or {})})
     return {
         "seeds": len(per_seed),
         "training_episodes": _mean([s["training_episodes"] for s in per_seed]),
-        "mean_logs": _mean([s["training_mean_logs"] for s in per_seed]),
-        "eval_sampled_mean_logs": ev("sampled"),
-        "eval_greedy_mean_logs": ev("greedy"),
-        "validation_sampled_mean_logs": ev("sampled", "validation"),
-        "validation_greedy_mean_logs": ev("greedy", "validation"),
+        m: _mean([s[f"training_{m}"] for s in per_seed]),
+        f"eval_sampled_{m}": ev("sampled"),
+        f"eval_greedy_{m}": ev("greedy"),
+        f"validation_sampled_{m}": ev("sampled", "validation"),
+        f"validation_greedy_{m}": ev("greedy", "validation"),
         "spearman": _mean([s["spearman"] for s in per_seed]),
         "auc_has_log": _mean([s["auc_has_log"] for s in per_seed]),
         "answers_trained_on": _mean([s.get("answers_trained_on") for s in per_seed]),
@@ -262,6 +281,7 @@ def compare(
     per_seed: dict[str, list[dict]],
     budgets: list[int],
     selections: tuple[str, ...] = SELECTIONS,
+    metric: str = "logs",
 ) -> dict[str, Any]:
     """Teacher minus auto-only per selection and budget (mean over the seeds both finished of
     paired differences), and the smallest budget tried whose sampled eval mean beats auto-only."""
@@ -281,14 +301,14 @@ def compare(
         rows = []
         for budget in budgets:
             m = f"dip-{selection}-b{budget}"
-            d_eval, d_train = diff(m, "sampled_mean"), diff(m, "training_mean_logs")
+            d_eval, d_train = diff(m, "sampled_mean"), diff(m, f"training_mean_{metric}")
             rows.append({
                 "budget": budget,
                 "teacher_labels": ((results.get(m) or {}).get("labels_by_source") or {}).get(
                     "teacher", 0
                 ),
                 "d_eval_sampled": d_eval,
-                "d_train_mean_logs": d_train,
+                f"d_train_mean_{metric}": d_train,
                 "beats_auto": d_eval is not None and d_eval > 0,
             })  # fmt: skip
         beating = [r for r in rows if r["beats_auto"]]
@@ -303,6 +323,12 @@ def compare(
 # ----------------------------------------------------------------------------- output
 
 
+def task_name(args) -> str:
+    """The setting's task, as tables and plots name it (``dip_core/WoodPickaxe-v0`` ->
+    ``WoodPickaxe``)."""
+    return SETTINGS[args.setting].env.split("/")[-1].removesuffix("-v0")
+
+
 def _f(value: float | None, fmt: str = ".2f") -> str:
     return "-" if value is None else f"{value:{fmt}}"
 
@@ -311,12 +337,15 @@ def _signed(value: float | None) -> str:
     return "-" if value is None else f"{value:+.2f}"
 
 
-def print_table(results: dict[str, dict[str, Any]], comparison: dict[str, Any], args) -> None:
+def print_table(
+    results: dict[str, dict[str, Any]], comparison: dict[str, Any], args, metric: str = "logs"
+) -> None:
+    m = f"mean_{metric}"
     print(
-        f"\nTreeChop ({args.setting}), {args.steps} env steps per run, {args.seeds} seed(s), teacher {args.teacher!r},"
+        f"\n{task_name(args)} ({args.setting}), {args.steps} env steps per run, {args.seeds} seed(s), teacher {args.teacher!r},"
         f" eval {args.eval_episodes} episodes each (mean over seeds)"
     )
-    head = (f"{'method':<26} {'eval sampled':>12} {'eval greedy':>11} {'logs/ep train':>13}"
+    head = (f"{'method':<26} {'eval sampled':>12} {'eval greedy':>11} {metric + '/ep train':>13}"
             f" {'spearman':>8} {'auc log':>7} {'queries':>7} {'time s':>6}  labels by source")  # fmt: skip
     print(head)
     print("-" * (len(head) + 10))
@@ -325,19 +354,22 @@ def print_table(results: dict[str, dict[str, Any]], comparison: dict[str, Any], 
         labels_s = "-" if labels is None else ", ".join(f"{k} {v:.0f}" for k, v in labels.items())
         queries = "-" if labels is None else _f(f["queries"], ".0f")
         print(
-            f"{method:<26} {_f(f['eval_sampled_mean_logs']):>12}"
-            f" {_f(f['eval_greedy_mean_logs']):>11} {_f(f['mean_logs']):>13}"
+            f"{method:<26} {_f(f[f'eval_sampled_{m}']):>12}"
+            f" {_f(f[f'eval_greedy_{m}']):>11} {_f(f[m]):>13}"
             f" {_f(f['spearman']):>8} {_f(f['auc_has_log']):>7} {queries:>7}"
             f" {_f(f['seconds'], '.0f'):>6}  {labels_s}"
         )
-    print("\nteacher minus auto-only DIP-RL (eval: final sampled mean logs; train: mean logs/ep)")
+    print(
+        f"\nteacher minus auto-only DIP-RL (eval: final sampled mean {metric}; train: mean"
+        f" {metric}/ep)"
+    )
     for selection, c in comparison.items():
         for r in c["by_budget"]:
             verdict = "beats" if r["beats_auto"] else "does not beat"
             print(
                 f"  {selection:<12} budget {r['budget']:>5} ({r['teacher_labels']:.0f} teacher"
                 f" labels): eval {_signed(r['d_eval_sampled'])}, train"
-                f" {_signed(r['d_train_mean_logs'])} -> {verdict} auto-only"
+                f" {_signed(r[f'd_train_mean_{metric}'])} -> {verdict} auto-only"
             )
         best = c["min_budget_beating_auto"]
         if best is None:
@@ -345,7 +377,7 @@ def print_table(results: dict[str, dict[str, Any]], comparison: dict[str, Any], 
         else:
             print(
                 f"  {selection}: smallest budget tried that beats auto-only: {best} labels,"
-                f" by {c['margin_at_min_budget']:+.2f} logs/episode (sampled eval)"
+                f" by {c['margin_at_min_budget']:+.2f} {metric}/episode (sampled eval)"
             )
     short = [m for m, f in results.items() if (b := method_budget(m)) is not None
              and f["labels_by_source"] is not None
@@ -372,6 +404,7 @@ def plot(
     grid: np.ndarray,
     path: Path,
     args,
+    metric: str = "logs",
 ) -> Path:
     import matplotlib
 
@@ -385,7 +418,7 @@ def plot(
         (line,) = ax1.plot(grid, _nanmean(per_seed), style, lw=2, label=method)
         colors[method] = line.get_color()
     ax1.set_xlabel("env step")
-    ax1.set_ylabel(f"logs per training episode (mean of last {args.smooth})")
+    ax1.set_ylabel(f"{metric} per training episode (mean of last {args.smooth})")
     ax1.set_xlim(0, grid[-1])
     ax1.set_ylim(bottom=0)
     ax1.set_title("Learning curves")
@@ -410,7 +443,7 @@ def plot(
     ax2.grid(alpha=0.3)
     ax2.legend(loc="lower right", fontsize=8)
     seeds = f"{args.seeds} seed{'s' if args.seeds != 1 else ''}"
-    fig.suptitle(f"TreeChop: auto-only vs auto + {args.teacher} teacher labels ({seeds})")
+    fig.suptitle(f"{task_name(args)}: auto-only vs auto + {args.teacher} teacher labels ({seeds})")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -471,7 +504,9 @@ def plot_answers(
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
-    ax.set_title(f"TreeChop ({args.setting}): held-out score vs answers ({args.seeds} seeds)")
+    ax.set_title(
+        f"{task_name(args)} ({args.setting}): held-out score vs answers ({args.seeds} seeds)"
+    )
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -576,7 +611,7 @@ def main() -> None:
     if args.encoder:
         overrides["encoder"] = args.encoder
     setting = SETTINGS[args.setting]
-    base = with_overrides(TrainConfig(), setting.overrides | overrides | parse_set(args.set))
+    base = setting_config(setting, overrides | parse_set(args.set))
     configs = method_configs(
         base, args.budgets, args.label_by, args.query_factor, args.teacher, args.selections,
         reviews=args.reviews, extra_teachers=args.extra_teachers,
@@ -625,25 +660,25 @@ def main() -> None:
                 }
             )
         per_seed[method] = rows
-        results[method] = aggregate(rows)
+        results[method] = aggregate(rows, metric)
         runs = [args.out / f"{method}-s{s}" for s in seeds]
         curves[method] = np.stack([learning_curve(r, grid, args.smooth, metric) for r in runs])
         if cfg.method == "dip":
             spearman[method] = [r["spearman_curve"] for r in rows]
-    comparison = compare(results, per_seed, args.budgets, args.selections)
+    comparison = compare(results, per_seed, args.budgets, args.selections, metric)
     # the demonstrator's own score, and the expert's, on the same held-out worlds
     levels = {
         "demonstrator": expert_summary(base, noise=setting.demo_noise),
         "expert": expert_summary(base, noise=0.0),
     }
     levels = {k: (v["eval_heldout_sampled"] or {}).get(f"mean_{metric}") for k, v in levels.items()}
-    print_table(results, comparison, args)
+    print_table(results, comparison, args, metric)
     print(
         f"  held-out, the demonstrator (noise {setting.demo_noise}): {_f(levels['demonstrator'])}"
         f" {metric}; the expert (noise 0): {_f(levels['expert'])}"
     )
     print_failures(errors)
-    png = plot(curves, spearman, grid, args.out / "human_value.png", args)
+    png = plot(curves, spearman, grid, args.out / "human_value.png", args, metric)
     answers = {sel: by_answers(per_seed, args.teacher, sel) for sel in args.selections}
     answers_png = None
     if answers.get(args.selections[-1]):

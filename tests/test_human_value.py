@@ -61,3 +61,18 @@ def test_scores_by_answers_start_at_auto_only_and_keep_each_teacher_apart() -> N
 @pytest.mark.parametrize("bad", ["dip-auto", "sqil", "dip-disagreement-bx"])
 def test_names_without_a_budget_have_none(bad: str) -> None:
     assert hv.method_budget(bad) is None and hv.method_teacher(bad, "oracle") is None
+
+
+def test_the_woodpickaxe_setting_runs_that_task_and_reports_its_stages() -> None:
+    base = hv.setting_config(hv.SETTINGS["woodpickaxe"], {"total_steps": 30_000})
+    assert base.env.id == "dip_core/WoodPickaxe-v0" and base.total_steps == 30_000
+    assert base.env.task().metric == "stages"
+    assert hv.setting_config(hv.SETTINGS["poor-demonstrator"], {}).env.max_steps == 40
+    seed = {
+        "training_episodes": 10, "training_mean_stages": 1.5, "seconds": 5.0,
+        "eval_heldout_sampled": {"mean_stages": 2.0}, "eval_heldout_greedy": {"mean_stages": 1.0},
+        "spearman": None, "auc_has_log": None, "labels_by_source": None, "pairs_by_kind": None,
+    }  # fmt: skip
+    agg = hv.aggregate([seed, seed | {"eval_heldout_sampled": {"mean_stages": 3.0}}], "stages")
+    assert agg["eval_sampled_mean_stages"] == 2.5 and agg["mean_stages"] == 1.5
+    assert agg["eval_greedy_mean_stages"] == 1.0 and "eval_sampled_mean_logs" not in agg
