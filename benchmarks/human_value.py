@@ -56,7 +56,7 @@ from _common import (
     run_calls,
     with_overrides,
 )
-from treechop import data_config, expert_summary, learning_curve
+from treechop import data_config, expert_summary, learning_curve, task_label
 
 from dip_core.cli.ae import data_seeds
 from dip_core.cli.train import prepare
@@ -324,9 +324,8 @@ def compare(
 
 
 def task_name(args) -> str:
-    """The setting's task, as tables and plots name it (``dip_core/WoodPickaxe-v0`` ->
-    ``WoodPickaxe``)."""
-    return SETTINGS[args.setting].env.split("/")[-1].removesuffix("-v0")
+    """The setting's task, as tables and plots name it."""
+    return task_label(SETTINGS[args.setting].env)
 
 
 def _f(value: float | None, fmt: str = ".2f") -> str:

@@ -374,6 +374,14 @@ def print_table(
               " cue alone (0.5: the cue gives nothing away), last reward round")  # fmt: skip
 
 
+def task_label(env_id: str) -> str:
+    """An env id as tables and plots name it: the project's own tasks without the package and
+    version (``dip_core/WoodPickaxe-v0`` -> ``WoodPickaxe``), any other env as it is."""
+    if env_id in CRAFTER_IDS:
+        return env_id.removeprefix("dip_core/").removesuffix("-v0")
+    return env_id
+
+
 def plot_curves(
     curves: dict[str, np.ndarray],
     grid: np.ndarray,
@@ -408,10 +416,9 @@ def plot_curves(
     ax.set_ylim(0, top)
     ax.set_xlim(0, grid[-1])
     seeds = max((len(c) for c in curves.values()), default=0)
-    name = task.env_id
-    if name in CRAFTER_IDS:  # the project's own tasks: TreeChop, WoodPickaxe
-        name = name.removeprefix("dip_core/").removesuffix("-v0")
-    ax.set_title(f"{name} learning curves (mean over {seeds} seed{'s' if seeds != 1 else ''})")
+    ax.set_title(
+        f"{task_label(task.env_id)} learning curves (mean over {seeds} seed{'s' if seeds != 1 else ''})"
+    )
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()

@@ -30,6 +30,7 @@ import torch
 
 from dip_core.cli.train import load_policy
 from dip_core.encoding.step_encoder import Visits, as_step_encoder
+from dip_core.envs.woodpickaxe.recipes import table_nearby
 from dip_core.reward.model import RewardModel
 from dip_core.run.evaluate import eval_worlds
 
@@ -50,13 +51,6 @@ def _faces_tree(info: dict, tree: int) -> bool:
     ax, ay = int(x) + int(dx), int(y) + int(dy)
     inside = 0 <= ax < semantic.shape[0] and 0 <= ay < semantic.shape[1]
     return bool(inside and semantic[ax, ay] == tree)
-
-
-def _table_near(info: dict, table: int) -> bool:
-    """A table within one cell of the player, diagonals included (where a pickaxe can be made)."""
-    semantic, (x, y) = info["semantic"], info["player_pos"]
-    x, y = int(x), int(y)
-    return bool((semantic[max(0, x - 1) : x + 2, max(0, y - 1) : y + 2] == table).any())
 
 
 def main() -> None:
@@ -92,7 +86,7 @@ def main() -> None:
         while not done:
             held = info["wood"] if chain else score  # TreeChop: every log collected is held
             group = f"{'tree' if _faces_tree(info, tree) else 'free'}-{min(held, 3)}"
-            if chain and _table_near(info, table):
+            if chain and table_nearby(info["semantic"] == table, info["player_pos"]):
                 group += "-table"
             action = int(agent.act(z, greedy=args.greedy, rng=rng)[0])
             with torch.no_grad():

@@ -23,7 +23,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dip_core.envs.treechop.expert import TreeChopExpert
-from dip_core.envs.woodpickaxe.recipes import ACTION_NAMES, PICKAXE_WOOD, WOOD_NEEDED
+from dip_core.envs.woodpickaxe.recipes import (
+    ACTION_NAMES,
+    PICKAXE_WOOD,
+    WOOD_NEEDED,
+    table_nearby,
+)
 
 if TYPE_CHECKING:  # the env builds its expert: importing it here would be a cycle
     from dip_core.envs.woodpickaxe.env import WoodPickaxeEnv
@@ -99,7 +104,7 @@ class WoodPickaxeExpert:
         if tables.any():
             if wood < PICKAXE_WOOD:
                 return self._chopper.plan(semantic, pos, facing)
-            if tables[max(x - 1, 0) : x + 2, max(y - 1, 0) : y + 2].any():
+            if table_nearby(tables, (x, y)):
                 return _MAKE
             return self._step_to(semantic, (x, y), _near(tables))
         if wood < WOOD_NEEDED:

@@ -3,6 +3,7 @@ what the env and its scripted expert share."""
 
 from __future__ import annotations
 
+import numpy as np
 from crafter import constants
 
 from dip_core.envs.treechop import actions as treechop
@@ -24,3 +25,10 @@ PICKAXE_WOOD = _wood(constants.make["wood_pickaxe"]["uses"], "wood pickaxe")
 """Wood a wood pickaxe uses (it also needs a table ``nearby``: within one cell)."""
 WOOD_NEEDED = TABLE_WOOD + PICKAXE_WOOD
 """Wood the whole chain uses: the first stage."""
+
+
+def table_nearby(tables: np.ndarray, cell) -> bool:
+    """Whether a ``tables`` cell (a mask of the semantic map) lies within one cell of ``cell``,
+    diagonals included: Crafter's ``nearby`` for making a wood pickaxe."""
+    x, y = int(cell[0]), int(cell[1])
+    return bool(tables[max(x - 1, 0) : x + 2, max(y - 1, 0) : y + 2].any())
