@@ -226,10 +226,11 @@ def test_a_run_saved_before_positive_unlabelled_labels_keeps_the_papers_auto_lab
     assert load_config(tmp_path).reward.pu_prior == 0.0, "a resumed old run trains as it did"
 
 
-def test_pu_auto_labels_stop_pushing_demo_like_agent_segments_below_the_demos():
+def _style_cue_gap(prior: float, mode: str = "nnpu") -> float:
     """Demo segments carry a style cue (feature 1) that no agent segment has; half the agent
-    segments do the task (feature 0) as the demos do. With "demo better" on every auto pair the
-    fit prices those agent segments far below the demos; the PU loss leaves them closer."""
+    segments do the task (feature 0) as the demos do. Fit on auto pairs; return the demos' lead
+    over the good agent segments, in units of the good ones' lead over the bad ones (what the
+    task is worth)."""
     rng = np.random.default_rng(0)
     n, length, dim = 1000, 5, 6
     demo = rng.normal(size=(n, length, dim)).astype(np.float32)
@@ -240,20 +241,41 @@ def test_pu_auto_labels_stop_pushing_demo_like_agent_segments_below_the_demos():
     agent[good, :, 0] += 2.0
     act = np.zeros((n, length), np.int64)
     pairs = PreferencePairs(demo, act, agent, act, np.ones(n, np.float32), np.ones(n, np.float32))
-    gaps = {}
-    for prior in (0.0, 0.5):
-        cfg = RewardConfig(pu_prior=prior, max_iters=1500, normalise=False, reward_l2=0.1)
-        model = RewardModel(dim, 2, cfg, seed=0)
-        train_reward(model, pairs, auto=np.ones(n, bool))
-        r_demo = model.segment_returns(demo, act).numpy()
-        r_agent = model.segment_returns(agent, act).numpy()
-        # demo minus good agent, in units of good agent minus bad agent (what the task is worth)
-        gaps[prior] = (r_demo.mean() - r_agent[good].mean()) / (
-            r_agent[good].mean() - r_agent[~good].mean()
-        )
-    assert gaps[0.5] < 0.9 * gaps[0.0], (
-        gaps
-    )  # seed 0: 1.03 against 1.24 (seeds 1-2: 0.95, 1.10 against 1.32, 1.25)
+    cfg = RewardConfig(pu_prior=prior, pu_mode=mode, max_iters=1500, normalise=False, reward_l2=0.1)
+    model = RewardModel(dim, 2, cfg, seed=0)
+    train_reward(model, pairs, auto=np.ones(n, bool))
+    r_demo = model.segment_returns(demo, act).numpy()
+    r_agent = model.segment_returns(agent, act).numpy()
+    return float(
+        (r_demo.mean() - r_agent[good].mean()) / (r_agent[good].mean() - r_agent[~good].mean())
+    )
+
+
+def test_pu_auto_labels_stop_pushing_demo_like_agent_segments_below_the_demos():
+    """With "demo better" on every auto pair the fit prices the good agent segments far below
+    the demos; the PU loss leaves them closer."""
+    paper, pu = _style_cue_gap(0.0), _style_cue_gap(0.5)
+    assert pu < 0.9 * paper, (paper, pu)  # seed 0: 1.03 against 1.24
+
+
+def test_reliable_pu_mode_leaves_the_most_demo_like_agent_segments_unpushed():
+    """``pu_mode="reliable"`` trains only on the auto pairs the model separates best: the good
+    agent segments, the closest to the demos, are spared, and the style cue is worth less
+    than the task."""
+    paper, reliable = _style_cue_gap(0.0), _style_cue_gap(0.5, "reliable")
+    assert reliable < 0.8 * paper, (paper, reliable)
+
+
+def test_reliable_weights_skip_the_prior_share_of_auto_pairs_with_the_smallest_margins():
+    from dip_core.reward.model import _reliable
+
+    left = torch.tensor([[5.0, 1.0, 3.0, 0.0, 2.0]])  # demo side on the left but for pair 3
+    right = torch.tensor([[0.0, 0.5, 0.0, 4.0, 0.0]])
+    target = torch.tensor([[1.0, 1.0, 1.0, 0.0, 1.0]])
+    auto = torch.tensor([[True, True, True, True, False]])  # pair 4: a person's label
+    w = _reliable(left, right, target, auto, 0.5)
+    # margins demo-agent: 5, 0.5, 3, 4 over the auto pairs: the two smallest (0.5, 3) skip
+    assert w.tolist() == [[1.0, 0.0, 0.0, 1.0, 1.0]]
 
 
 def test_treechop_reward_view_reads_no_inventory_count() -> None:

@@ -107,6 +107,14 @@ class RewardConfig(pydantic.BaseModel):
     pairs. Once the model separates demos from agent segments as well as a ``pu_prior`` share
     of demo-like agent segments allows, auto pairs stop pushing, so an agent that acts like the
     demos is not pushed apart from them on cues that have nothing to do with the task."""
+    pu_mode: Literal["nnpu", "reliable"] = "nnpu"
+    """How ``pu_prior`` reads the auto pairs. ``nnpu``: the non-negative PU estimate above (it
+    bounds the auto pairs' mean loss, so the model may still rank every agent segment below
+    every demo, with small margins). ``reliable``: in each minibatch the ``pu_prior`` share of
+    auto pairs whose agent segment the model rates closest to its demo segment (or above it)
+    does not train; the rest, the reliable "demo better" pairs, train as ordinary pairs (the
+    two-step PU recipe: fit on the unlabelled samples that look least like positives). The
+    agent segments the model already finds most demo-like are never pushed down."""
     pessimism: float = pydantic.Field(0.0, ge=0)
     """The agent's reward is the ensemble mean minus ``pessimism`` times the members' std (in
     the standardised scale): where the members disagree, the state is one the preference data
@@ -411,7 +419,9 @@ def train_reward(
         target = train.target[idx]
         bce = F.binary_cross_entropy_with_logits(ret_left - ret_right, target, reduction="none")
         w = train.weight[idx]
-        if pu:
+        if pu and cfg.pu_mode == "reliable":
+            w = w * _reliable(ret_left, ret_right, target, is_auto[idx], cfg.pu_prior)
+        elif pu:
             bce = _pu_loss(ret_left, ret_right, bce, target, is_auto[idx], cfg.pu_prior, gen)
         loss = (bce * w).sum(-1) / w.sum(-1).clamp_min(1e-8) + cfg.reward_l2 * sq.mean(-1)
         opt.zero_grad(set_to_none=True)
@@ -430,6 +440,24 @@ def train_reward(
         model.net.load_state_dict(best[1])
     model.eval()
     return _report(model, train, hold, it, stopped, time.perf_counter() - t0)
+
+
+@torch.no_grad()
+def _reliable(
+    ret_left: torch.Tensor,
+    ret_right: torch.Tensor,
+    target: torch.Tensor,
+    auto: torch.Tensor,
+    prior: float,
+) -> torch.Tensor:
+    """Weights (k, B) for ``pu_mode="reliable"``: 0 on the ``prior`` share (rounded down) of each
+    member's auto pairs with the smallest demo-minus-agent margin, 1 on every other pair."""
+    demo_left = target > 0.5
+    margin = torch.where(demo_left, ret_left - ret_right, ret_right - ret_left)
+    margin = torch.where(auto, margin, torch.full_like(margin, float("inf")))
+    skip_n = torch.floor(prior * auto.sum(-1, keepdim=True).float())
+    rank = margin.argsort(-1).argsort(-1)  # 0: the agent segment closest to its demo
+    return (~(auto & (rank < skip_n))).to(ret_left.dtype)
 
 
 def _pu_loss(
