@@ -114,7 +114,9 @@ class RewardConfig(pydantic.BaseModel):
     auto pairs whose agent segment the model rates closest to its demo segment (or above it)
     does not train; the rest, the reliable "demo better" pairs, train as ordinary pairs (the
     two-step PU recipe: fit on the unlabelled samples that look least like positives). The
-    agent segments the model already finds most demo-like are never pushed down."""
+    agent segments the model already finds most demo-like are never pushed down. Measured on
+    WoodPickaxe (100k steps, 2 data seeds): it collapsed below the default (docs/woodpickaxe.md),
+    so ``nnpu`` stays."""
     pessimism: float = pydantic.Field(0.0, ge=0)
     """The agent's reward is the ensemble mean minus ``pessimism`` times the members' std (in
     the standardised scale): where the members disagree, the state is one the preference data
