@@ -13,9 +13,17 @@ can be made), and every episode's end (stages, wood held, tables placed) is coun
 that hoards wood without placing a table, or stalls at 2 wood, shows there.
 
     python benchmarks/treechop_counts.py runs/<run> [--episodes 20] [--split validation]
+    python benchmarks/treechop_counts.py runs/<run> --expert 0.1   # the scripted expert instead
+
+It also prints what the learned reward paid for the actions taken: the mean per step and the
+discounted return per episode (the run's discount). With ``--expert NOISE`` the task's scripted
+expert plays instead of the policy, on the same worlds, so the two figures say whether the
+learned reward pays the task more than what the policy does: if the policy's per-step reward
+is the higher, the policy is optimising the learned reward well and the reward's optimum is
+not the task.
 
 The last stdout line is one JSON object: per group its steps, the policy's action shares and
-the mean reward per action (and on WoodPickaxe the episodes' ends).
+the mean reward per action (and on WoodPickaxe the episodes' ends), and the two reward figures.
 """
 
 from __future__ import annotations
@@ -43,6 +51,9 @@ def _parse_args() -> argparse.Namespace:
     p.add_argument("--split", choices=("validation", "train"), default="validation")
     p.add_argument("--greedy", action="store_true", help="argmax actions instead of sampled")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--expert", type=float, default=None, metavar="NOISE",
+                   help="roll out the task's scripted expert with this noise instead of the"
+                   " policy")  # fmt: skip
     return p.parse_args()
 
 
@@ -75,12 +86,17 @@ def main() -> None:
     counts: dict[str, np.ndarray] = {}
     rewards: dict[str, list[np.ndarray]] = {}
     scores, steps, ends = [], [], Counter()
+    paid, returns, gamma = [], [], cfg.sac.gamma
     all_actions = torch.arange(len(names))
     for i, world in enumerate(eval_worlds(cfg.env, args.split, args.episodes, args.seed)):
         env = cfg.env.make(split=args.split, expert=True)
         obs, info = env.reset(seed=args.seed * 100_003 + i, options={"world_seed": world})
         tree, table = env.material_ids["tree"], env.material_ids["table"]
+        expert = (
+            None if args.expert is None else cfg.env.make_expert(env, noise=args.expert, rng=rng)
+        )
         visits = [Visits()]
+        ret = 0.0
         z = encoder.encode(obs[None], visits)
         score, t, done = 0, 0, False
         while not done:
@@ -88,9 +104,14 @@ def main() -> None:
             group = f"{'tree' if _faces_tree(info, tree) else 'free'}-{min(held, 3)}"
             if chain and table_nearby(info["semantic"] == table, info["player_pos"]):
                 group += "-table"
-            action = int(agent.act(z, greedy=args.greedy, rng=rng)[0])
+            if expert is None:
+                action = int(agent.act(z, greedy=args.greedy, rng=rng)[0])
+            else:
+                action = int(expert.act(info))
             with torch.no_grad():
                 r = reward.reward(torch.from_numpy(z).expand(len(names), -1), all_actions)
+            paid.append(float(r[action]))
+            ret += gamma**t * float(r[action])
             counts.setdefault(group, np.zeros(len(names), np.int64))[action] += 1
             rewards.setdefault(group, []).append(r.numpy())
             obs, _, terminated, truncated, info = env.step(action)
@@ -100,12 +121,17 @@ def main() -> None:
         env.close()
         scores.append(score)
         steps.append(t)
+        returns.append(ret)
         if chain:
             ends[f"stages {info['stages']}, wood {info['wood']}, tables {info['tables']}"] += 1
 
     mode = "greedy" if args.greedy else "sampled"
+    if args.expert is not None:
+        mode = f"the scripted expert's (noise {args.expert})"
     print(f"{args.run}: {args.episodes} {args.split} episodes, {mode} actions, checkpoint "
           f"{ckpt.name}: {np.mean(scores):.2f} {metric} in {np.mean(steps):.1f} steps")  # fmt: skip
+    print(f"learned reward of the actions taken: {np.mean(paid):.3f} per step, discounted return"
+          f" {np.mean(returns):.2f} per episode (discount {gamma})")  # fmt: skip
     if chain:
         print("episode ends: " + "; ".join(f"{n} x {end}" for end, n in ends.most_common()))
     print(f"{'state':<8} {'steps':>6}  {'share of each action':<42}  mean reward of each action")
@@ -128,6 +154,7 @@ def main() -> None:
         "benchmark": "treechop_counts", "run": str(args.run), "split": args.split,
         "actions": mode, "episodes": args.episodes, "metric": metric,
         f"mean_{metric}": float(np.mean(scores)), "mean_steps": float(np.mean(steps)),
+        "reward_per_step": float(np.mean(paid)), "discounted_return": float(np.mean(returns)),
         "groups": groups, **({"ends": dict(ends)} if chain else {}),
     }))  # fmt: skip
 

@@ -272,3 +272,15 @@ def test_the_counts_diagnosis_sorts_a_woodpickaxe_run_by_wood_and_table(assets) 
     for end in out["ends"]:
         stages, wood, tables = (int(part.split()[1]) for part in end.split(", "))
         assert 0 <= stages <= 3 and wood >= 0 and tables >= 0
+    assert np.isfinite(out["reward_per_step"]) and np.isfinite(out["discounted_return"])
+    # --expert: the scripted expert plays the same worlds instead, under the run's reward
+    done = subprocess.run(
+        [sys.executable, "benchmarks/treechop_counts.py", str(run), "--episodes", "2",
+         "--split", "train", "--expert", "0"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    expert = json.loads(done.stdout.strip().splitlines()[-1])
+    assert expert["mean_stages"] == 3 and expert["ends"] == {"stages 3, wood 0, tables 1": 2}
+    assert expert["reward_per_step"] != out["reward_per_step"]
