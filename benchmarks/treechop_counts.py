@@ -111,7 +111,7 @@ def main() -> None:
             with torch.no_grad():
                 r = reward.reward(torch.from_numpy(z).expand(len(names), -1), all_actions)
             paid.append(float(r[action]))
-            ret += gamma**t * float(r[action])
+            ret += gamma**t * paid[-1]
             counts.setdefault(group, np.zeros(len(names), np.int64))[action] += 1
             rewards.setdefault(group, []).append(r.numpy())
             obs, _, terminated, truncated, info = env.step(action)

@@ -250,14 +250,18 @@ def test_the_counts_diagnosis_sorts_a_woodpickaxe_run_by_wood_and_table(assets) 
     """``benchmarks/treechop_counts.py`` on a WoodPickaxe run groups steps by the inventory's
     wood and a table within one cell, and counts every episode's end (stages, wood, tables)."""
     run, _ = train_small(assets, "dip")
-    done = subprocess.run(
-        [sys.executable, "benchmarks/treechop_counts.py", str(run), "--episodes", "2",
-         "--split", "train"],
-        cwd=ROOT, capture_output=True, text=True, timeout=300,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-    )  # fmt: skip
-    assert done.returncode == 0, done.stderr[-3000:]
-    out = json.loads(done.stdout.strip().splitlines()[-1])
+
+    def counts(*flags: str) -> dict:
+        done = subprocess.run(
+            [sys.executable, "benchmarks/treechop_counts.py", str(run), "--episodes", "2",
+             "--split", "train", *flags],
+            cwd=ROOT, capture_output=True, text=True, timeout=300,
+            env={**os.environ, "PYTHONPATH": str(ROOT)},
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr[-3000:]
+        return json.loads(done.stdout.strip().splitlines()[-1])
+
+    out = counts()
     assert out["metric"] == "stages" and 0 <= out["mean_stages"] <= 3
     groups = out["groups"]
     assert sum(g["steps"] for g in groups.values()) == round(out["mean_steps"] * 2)
@@ -274,13 +278,6 @@ def test_the_counts_diagnosis_sorts_a_woodpickaxe_run_by_wood_and_table(assets) 
         assert 0 <= stages <= 3 and wood >= 0 and tables >= 0
     assert np.isfinite(out["reward_per_step"]) and np.isfinite(out["discounted_return"])
     # --expert: the scripted expert plays the same worlds instead, under the run's reward
-    done = subprocess.run(
-        [sys.executable, "benchmarks/treechop_counts.py", str(run), "--episodes", "2",
-         "--split", "train", "--expert", "0"],
-        cwd=ROOT, capture_output=True, text=True, timeout=300,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-    )  # fmt: skip
-    assert done.returncode == 0, done.stderr[-3000:]
-    expert = json.loads(done.stdout.strip().splitlines()[-1])
+    expert = counts("--expert", "0")
     assert expert["mean_stages"] == 3 and expert["ends"] == {"stages 3, wood 0, tables 1": 2}
     assert expert["reward_per_step"] != out["reward_per_step"]

@@ -444,6 +444,14 @@ def train_reward(
     return _report(model, train, hold, it, stopped, time.perf_counter() - t0)
 
 
+def _demo_agent(
+    ret_left: torch.Tensor, ret_right: torch.Tensor, target: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """An auto pair's returns as (demo side, agent side): the demo is the side ``target`` prefers."""
+    demo_left = target > 0.5
+    return torch.where(demo_left, ret_left, ret_right), torch.where(demo_left, ret_right, ret_left)
+
+
 @torch.no_grad()
 def _reliable(
     ret_left: torch.Tensor,
@@ -454,9 +462,8 @@ def _reliable(
 ) -> torch.Tensor:
     """Weights (k, B) for ``pu_mode="reliable"``: 0 on the ``prior`` share (rounded down) of each
     member's auto pairs with the smallest demo-minus-agent margin, 1 on every other pair."""
-    demo_left = target > 0.5
-    margin = torch.where(demo_left, ret_left - ret_right, ret_right - ret_left)
-    margin = torch.where(auto, margin, torch.full_like(margin, float("inf")))
+    r_demo, r_agent = _demo_agent(ret_left, ret_right, target)
+    margin = torch.where(auto, r_demo - r_agent, torch.full_like(r_demo, float("inf")))
     skip_n = torch.floor(prior * auto.sum(-1, keepdim=True).float())
     rank = margin.argsort(-1).argsort(-1)  # 0: the agent segment closest to its demo
     return (~(auto & (rank < skip_n))).to(ret_left.dtype)
@@ -481,9 +488,7 @@ def _pu_loss(
     ``mean_auto l(R_demo - R_agent) - prior * mean l(R_demo_i - R_demo_perm[i])``, floored at 0,
     and the demo-like share trains as ties, ``prior * mean bce(R_demo_i - R_demo_perm[i], 0.5)``.
     """
-    demo_left = target > 0.5
-    r_demo = torch.where(demo_left, ret_left, ret_right)
-    r_agent = torch.where(demo_left, ret_right, ret_left)
+    r_demo, r_agent = _demo_agent(ret_left, ret_right, target)
     perm = torch.randperm(r_demo.shape[-1], generator=gen)
     both = (auto & auto[..., perm]).float()  # demo pairs need two auto pairs' demo sides
     a = auto.float()
