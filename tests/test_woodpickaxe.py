@@ -111,6 +111,21 @@ def test_the_reward_view_shows_the_chain() -> None:
     assert tree.reward.view == TREECHOP_REWARD_VIEW and tree.demos == "datasets/treechop_demos"
 
 
+def test_woodpickaxe_keeps_a_sharper_policy_unless_told_otherwise() -> None:
+    pickaxe = TrainConfig.model_validate({"env": {"id": WOODPICKAXE_ID}})
+    assert pickaxe.sac.target_entropy_ratio == 0.3
+    assert pickaxe.sac.gamma == 0.95 and pickaxe.sac.value_clip, "the rest stays the project's"
+    told = TrainConfig.model_validate(
+        {"env": {"id": WOODPICKAXE_ID}, "sac": {"target_entropy_ratio": 0.5, "lr": 1e-3}}
+    )
+    assert told.sac.target_entropy_ratio == 0.5 and told.sac.lr == 1e-3
+    assert TrainConfig().sac.target_entropy_ratio == 0.5  # TreeChop
+    other = TrainConfig.model_validate({"env": {"id": "MiniGrid-DoorKey-8x8-v0"}})
+    assert other.sac.target_entropy_ratio == 0.5
+    saved = TrainConfig.model_validate_json(told.model_dump_json())
+    assert saved.sac.target_entropy_ratio == 0.5, "a saved run's setting is kept on reload"
+
+
 def test_task_record_and_the_same_worlds_as_treechop() -> None:
     cfg = env_config(WOODPICKAXE_ID, {"max_steps": 80})
     task = cfg.task()

@@ -53,6 +53,14 @@ row ``7 + i // 9``, column ``i % 9``, and the wood pickaxe is item 10). The chai
 counts, so the count stays here, though TreeChop showed a count can be paid for holding."""
 CRAFTER_REWARD_VIEWS = {TREECHOP_ID: TREECHOP_REWARD_VIEW, WOODPICKAXE_ID: WOODPICKAXE_REWARD_VIEW}
 """Each Crafter task's default reward view."""
+TASK_SAC_DEFAULTS: dict[str, dict[str, Any]] = {WOODPICKAXE_ID: {"target_entropy_ratio": 0.3}}
+"""SAC settings a task gets unless its config sets them. WoodPickaxe's policy keeps less entropy
+(0.3 x log 8 nats, not 0.5): at 0.5 the learned reward paid the expert's play more per step
+than the policy's own, so the shortfall was the learner's (and a random ``place_table`` spends
+wood the pickaxe needs). DIP-RL, 100k steps, 3 data seeds, validation worlds: pickaxe made
+in 63% of episodes (greedy 64%) against 46% (54%), better on every seed. Not every task's: on
+TreeChop, MiniGrid MultiRoom and DoorKey-8x8 level, on SimpleCrossingS11N5 worse (77% against
+83%) (docs/woodpickaxe.md, "A sharper policy, for WoodPickaxe only")."""
 INVENTORY_REWARD_VIEW = (
     PatchWindow(rows=(2, 5), cols=(3, 6)),
     PatchWindow(rows=(7, 9), cols=(0, 9)),
@@ -272,8 +280,9 @@ class TrainConfig(BaseModel):
         """Fill what a partial config leaves out: a group given in part (``--set sac.lr=...``)
         keeps this config's defaults for its other fields, and an env other than TreeChop gets
         its own dataset folders and, unless set, its reward view (another Crafter task: its own,
-        ``CRAFTER_REWARD_VIEWS``; any other env: the whole frame) and its family's autoencoder
-        patch size (Crafter tasks keep TreeChop's)."""
+        ``CRAFTER_REWARD_VIEWS``; any other env: the whole frame), its SAC settings
+        (``TASK_SAC_DEFAULTS``) and its family's autoencoder patch size (Crafter tasks keep
+        TreeChop's)."""
         if not isinstance(data, dict):
             return data
         data = dict(data)
@@ -287,6 +296,9 @@ class TrainConfig(BaseModel):
             if isinstance(data.get("reward", {}), dict):
                 own = CRAFTER_REWARD_VIEWS[env_id] if crafter else None
                 data["reward"] = {"view": own, **data.get("reward", {})}
+            own_sac = TASK_SAC_DEFAULTS.get(env_id)
+            if own_sac and isinstance(data.get("sac", {}), dict):
+                data["sac"] = {**own_sac, **data.get("sac", {})}
             if not crafter and isinstance(data.get("ae", {}), dict) and isinstance(env, dict):
                 data["ae"] = {"patch_size": _patch_size(env), **data.get("ae", {})}
         for name, field in cls.model_fields.items():
