@@ -63,11 +63,19 @@ def test_names_without_a_budget_have_none(bad: str) -> None:
     assert hv.method_budget(bad) is None and hv.method_teacher(bad, "oracle") is None
 
 
+def test_the_poor_demonstrator_setting_shows_the_reward_the_wood_count() -> None:
+    poor = hv.setting_config(hv.SETTINGS["poor-demonstrator"], {})
+    assert poor.env.max_steps == 40
+    cells = {(r, c) for w in poor.reward.view for r in range(*w.rows) for c in range(*w.cols)}
+    assert (7, 5) in cells and (3, 4) in cells, "poor demos: the player's 3x3 and the wood count"
+    default = hv.setting_config(hv.SETTINGS["default"], {})
+    assert all(w.rows[1] <= 7 for w in default.reward.view), "good demos: no inventory"
+
+
 def test_the_woodpickaxe_setting_runs_that_task_and_reports_its_stages() -> None:
     base = hv.setting_config(hv.SETTINGS["woodpickaxe"], {"total_steps": 30_000})
     assert base.env.id == "dip_core/WoodPickaxe-v0" and base.total_steps == 30_000
     assert base.env.task().metric == "stages"
-    assert hv.setting_config(hv.SETTINGS["poor-demonstrator"], {}).env.max_steps == 40
     seed = {
         "training_episodes": 10, "training_mean_stages": 1.5, "seconds": 5.0,
         "eval_heldout_sampled": {"mean_stages": 2.0}, "eval_heldout_greedy": {"mean_stages": 1.0},
