@@ -63,17 +63,14 @@ from dip_core.cli.train import prepare
 from dip_core.data.recording import episodes_to_record, record_demos
 from dip_core.encoding.autoencoder import load_encoder
 from dip_core.envs import TREECHOP_ID, WOODPICKAXE_ID, env_data
-from dip_core.reward.model import PatchWindow
 from dip_core.reward.teacher import PRESETS as TEACHER_PRESETS
 from dip_core.reward.teacher import make_teacher
-from dip_core.run.config import TREECHOP_REWARD_VIEW, TrainConfig
+from dip_core.run.config import TREECHOP_REWARD_VIEW, WOOD_COUNT_PATCH, TrainConfig
 from dip_core.run.runs import MetricsLog
 from dip_core.run.sweep import run_one
 from dip_core.store import PreferenceStore
 
 SELECTIONS = ("uniform", "disagreement")
-WOOD_COUNT = PatchWindow(rows=(7, 8), cols=(5, 6))
-"""The inventory's wood count in a TreeChop frame (row 7, column 5 of the 9x9 patches)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,7 +104,7 @@ SETTINGS = {
             "env.max_steps": 40,
             "demos": "datasets/treechop_demos_poor",
             "encoder": "runs/autoencoder-poor",
-            "reward.view": [w.model_dump() for w in (*TREECHOP_REWARD_VIEW, WOOD_COUNT)],
+            "reward.view": [w.model_dump() for w in (*TREECHOP_REWARD_VIEW, WOOD_COUNT_PATCH)],
         },
         demo_episodes=20,
         demo_noise=0.8,

@@ -41,9 +41,11 @@ than in those holding 2, and the agent stopped at 2 and wandered (docs/design.md
 the reward's view"). Chopping is in the view without the count: the tree faced and the ``do``.
 The vitals were left out before for the same reason: they fall with time, so they tell a
 15-step demo from a late agent step."""
+WOOD_COUNT_PATCH = PatchWindow(rows=(7, 8), cols=(5, 6))
+"""The inventory's wood count in a Crafter frame (row 7, column 5 of the 9x9 patches)."""
 WOODPICKAXE_REWARD_VIEW = (
     PatchWindow(rows=(2, 5), cols=(3, 6)),
-    PatchWindow(rows=(7, 8), cols=(5, 6)),
+    WOOD_COUNT_PATCH,
     PatchWindow(rows=(8, 9), cols=(1, 2)),
 )
 """The reward model's view of a WoodPickaxe frame: the 3x3 patches around the player (also the
