@@ -111,17 +111,23 @@ def test_the_reward_view_shows_the_chain() -> None:
     assert tree.reward.view == TREECHOP_REWARD_VIEW and tree.demos == "datasets/treechop_demos"
 
 
-def test_woodpickaxe_keeps_a_sharper_policy_unless_told_otherwise() -> None:
+def test_woodpickaxe_keeps_a_sharper_policy_and_more_updates_unless_told_otherwise() -> None:
     pickaxe = TrainConfig.model_validate({"env": {"id": WOODPICKAXE_ID}})
-    assert pickaxe.sac.target_entropy_ratio == 0.3
+    assert pickaxe.sac.target_entropy_ratio == 0.3 and pickaxe.update_every == 2
     assert pickaxe.sac.gamma == 0.95 and pickaxe.sac.value_clip, "the rest stays the project's"
     told = TrainConfig.model_validate(
         {"env": {"id": WOODPICKAXE_ID}, "sac": {"target_entropy_ratio": 0.5, "lr": 1e-3}}
     )
     assert told.sac.target_entropy_ratio == 0.5 and told.sac.lr == 1e-3
-    assert TrainConfig().sac.target_entropy_ratio == 0.5  # TreeChop
+    assert told.update_every == 2, "a group given in part does not drop the task's other settings"
+    fewer = TrainConfig.model_validate({"env": {"id": WOODPICKAXE_ID}, "update_every": 4})
+    assert fewer.update_every == 4 and fewer.sac.target_entropy_ratio == 0.3
+    tree = TrainConfig()
+    assert tree.sac.target_entropy_ratio == 0.5 and tree.update_every == 4  # TreeChop
     other = TrainConfig.model_validate({"env": {"id": "MiniGrid-DoorKey-8x8-v0"}})
-    assert other.sac.target_entropy_ratio == 0.5
+    assert other.sac.target_entropy_ratio == 0.5 and other.update_every == 4
+    saved = TrainConfig.model_validate_json(fewer.model_dump_json())
+    assert saved.update_every == 4, "a saved run's setting is kept on reload"
     saved = TrainConfig.model_validate_json(told.model_dump_json())
     assert saved.sac.target_entropy_ratio == 0.5, "a saved run's setting is kept on reload"
 

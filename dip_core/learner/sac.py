@@ -49,7 +49,7 @@ class SACConfig(pydantic.BaseModel):
     """Initial (autotune) or fixed temperature."""
     target_entropy_ratio: float = pydantic.Field(0.5, gt=0, le=1)
     """Target entropy = ratio * log|A|. docs/design.md: 0.5 worked on TreeChop, 0.3 hurt there once
-    and is level now; 0.89 is CleanRL's. WoodPickaxe's default is 0.3 (``TASK_SAC_DEFAULTS``)."""
+    and is level now; 0.89 is CleanRL's. WoodPickaxe's default is 0.3 (``run.config.TASK_DEFAULTS``)."""
     max_grad_norm: float | None = pydantic.Field(None, gt=0)
     """Clip gradient norm of actor and critic (None: no clipping)."""
     value_clip: bool = False

@@ -55,14 +55,22 @@ row ``7 + i // 9``, column ``i % 9``, and the wood pickaxe is item 10). The chai
 counts, so the count stays here, though TreeChop showed a count can be paid for holding."""
 CRAFTER_REWARD_VIEWS = {TREECHOP_ID: TREECHOP_REWARD_VIEW, WOODPICKAXE_ID: WOODPICKAXE_REWARD_VIEW}
 """Each Crafter task's default reward view."""
-TASK_SAC_DEFAULTS: dict[str, dict[str, Any]] = {WOODPICKAXE_ID: {"target_entropy_ratio": 0.3}}
-"""SAC settings a task gets unless its config sets them. WoodPickaxe's policy keeps less entropy
-(0.3 x log 8 nats, not 0.5): at 0.5 the learned reward paid the expert's play more per step
-than the policy's own, so the shortfall was the learner's (and a random ``place_table`` spends
-wood the pickaxe needs). DIP-RL, 100k steps, 3 data seeds, validation worlds: pickaxe made
-in 63% of episodes (greedy 64%) against 46% (54%), better on every seed. Not every task's: on
-TreeChop, MiniGrid MultiRoom and DoorKey-8x8 level, on SimpleCrossingS11N5 worse (77% against
-83%) (docs/woodpickaxe.md, "A sharper policy, for WoodPickaxe only")."""
+TASK_DEFAULTS: dict[str, dict[str, Any]] = {
+    WOODPICKAXE_ID: {"update_every": 2, "sac": {"target_entropy_ratio": 0.3}},
+}
+"""Settings a task gets unless its config sets them (a group's fields one by one). WoodPickaxe,
+where the learned reward paid the expert's play more per step than the policy's own, so the
+shortfall was the learner's (DIP-RL, 100k steps, 3 data seeds, validation worlds; docs/woodpickaxe.md):
+
+- ``sac.target_entropy_ratio`` 0.3 (0.3 x log 8 nats, not 0.5; a random ``place_table`` also
+  spends wood the pickaxe needs): pickaxe made in 63% of episodes (greedy 64%) against 46%
+  (54%), better on every seed. Not every task's: on TreeChop, MiniGrid MultiRoom and
+  DoorKey-8x8 level, on SimpleCrossingS11N5 worse (77% against 83%).
+- ``update_every`` 2 (twice the SAC updates per env step): 77% (75%) against 63% (64%), better
+  on every seed, at about twice the training time. Not every task's: on TreeChop (20k steps)
+  level, 3.59 logs (greedy 3.43) against 3.58 (3.28); on MiniGrid (40k steps) level or worse,
+  DoorKey-8x8 93% (85%) against 95% (94%), SimpleCrossingS11N5 80% (71%) against 83% (73%)
+  (docs/woodpickaxe.md, "Twice the updates, for WoodPickaxe only")."""
 INVENTORY_REWARD_VIEW = (
     PatchWindow(rows=(2, 5), cols=(3, 6)),
     PatchWindow(rows=(7, 9), cols=(0, 9)),
@@ -198,7 +206,8 @@ class TrainConfig(BaseModel):
     learning_starts: int = Field(1000, ge=0)
     """Env steps of uniform random play before the policy acts and updates begin."""
     update_every: int = Field(4, ge=1)
-    """Env steps (summed over envs) per SAC update."""
+    """Env steps (summed over envs) per SAC update. WoodPickaxe's default is 2
+    (``TASK_DEFAULTS``)."""
     bootstrap_terminal: bool = True
     """Imitation methods (dip, sqil): bootstrap through the 4-log termination, so a positive
     imitation reward does not teach the agent to avoid finishing. The SAC baseline always
@@ -282,8 +291,8 @@ class TrainConfig(BaseModel):
         """Fill what a partial config leaves out: a group given in part (``--set sac.lr=...``)
         keeps this config's defaults for its other fields, and an env other than TreeChop gets
         its own dataset folders and, unless set, its reward view (another Crafter task: its own,
-        ``CRAFTER_REWARD_VIEWS``; any other env: the whole frame), its SAC settings
-        (``TASK_SAC_DEFAULTS``) and its family's autoencoder patch size (Crafter tasks keep
+        ``CRAFTER_REWARD_VIEWS``; any other env: the whole frame), its own settings
+        (``TASK_DEFAULTS``) and its family's autoencoder patch size (Crafter tasks keep
         TreeChop's)."""
         if not isinstance(data, dict):
             return data
@@ -298,9 +307,11 @@ class TrainConfig(BaseModel):
             if isinstance(data.get("reward", {}), dict):
                 own = CRAFTER_REWARD_VIEWS[env_id] if crafter else None
                 data["reward"] = {"view": own, **data.get("reward", {})}
-            own_sac = TASK_SAC_DEFAULTS.get(env_id)
-            if own_sac and isinstance(data.get("sac", {}), dict):
-                data["sac"] = {**own_sac, **data.get("sac", {})}
+            for key, own in TASK_DEFAULTS.get(env_id, {}).items():
+                if not isinstance(own, dict):
+                    data.setdefault(key, own)
+                elif isinstance(data.get(key, {}), dict):
+                    data[key] = {**own, **data.get(key, {})}
             if not crafter and isinstance(data.get("ae", {}), dict) and isinstance(env, dict):
                 data["ae"] = {"patch_size": _patch_size(env), **data.get("ae", {})}
         for name, field in cls.model_fields.items():
