@@ -171,9 +171,9 @@ class TrainConfig(BaseModel):
     reward: the only one that sees it) or bc."""
     seed: int = 0
     total_steps: int = Field(20_000, ge=1)
-    """Env steps of training (BC: gradient steps are ``bc_steps`` instead). On procedural worlds
-    DIP-RL, SQIL and even SAC on the task reward peak at 15-20k steps and then decline
-    (docs/benchmarks.md), so the default stops at 20k."""
+    """Env steps of training (BC: gradient steps are ``bc_steps`` instead). 20k is a choice for
+    time: on procedural TreeChop DIP-RL's score does not fall from 20k to 100k steps, and 20k
+    train in under two minutes on 2 cores (docs/design.md, "Run length")."""
     num_envs: int = Field(8, ge=1)
     """Envs stepped together in this process (batched encoder and policy calls)."""
     vector: Literal["sync", "async", "ray"] = "async"
