@@ -56,9 +56,17 @@ counts, so the count stays here, though TreeChop showed a count can be paid for 
 CRAFTER_REWARD_VIEWS = {TREECHOP_ID: TREECHOP_REWARD_VIEW, WOODPICKAXE_ID: WOODPICKAXE_REWARD_VIEW}
 """Each Crafter task's default reward view."""
 TASK_DEFAULTS: dict[str, dict[str, Any]] = {
+    TREECHOP_ID: {"demo_fraction": 0.1},
     WOODPICKAXE_ID: {"update_every": 2, "sac": {"target_entropy_ratio": 0.3}},
 }
-"""Settings a task gets unless its config sets them (a group's fields one by one). WoodPickaxe,
+"""Settings a task gets unless its config sets them (a group's fields one by one).
+
+TreeChop: ``demo_fraction`` 0.1 (DIP-RL, 20k steps, 3 data seeds, validation worlds): 3.76 logs
+(greedy 3.37) against 3.58 (3.28) at 0.25, better on every seed; not every task's: on MiniGrid
+(40k steps, validation) DoorKey-8x8 92% (83%) against 95% (94%), SimpleCrossingS11N5 69% (47%)
+against 83% (73%) (docs/design.md, "The slow seed is its demos").
+
+WoodPickaxe,
 where the learned reward paid the expert's play more per step than the policy's own, so the
 shortfall was the learner's (DIP-RL, 100k steps, 3 data seeds, validation worlds; docs/woodpickaxe.md):
 
@@ -201,8 +209,9 @@ class TrainConfig(BaseModel):
     """Autoencoder settings used when it has to be trained."""
     demo_fraction: float = Field(0.25, ge=0, le=1)
     """Share of demo transitions in each SAC batch (the SAC baseline uses none). 0.25, not 0.5:
-    on procedural worlds (20k steps, 3 seeds) DIP-RL's held-out logs went 3.34 -> 3.50 and its
-    greedy policy's 2.50 -> 2.89; the fixed-world table keeps 0.5."""
+    on procedural TreeChop (20k steps, 3 seeds) DIP-RL's held-out logs went 3.34 -> 3.50 and
+    its greedy policy's 2.50 -> 2.89; the fixed-world table keeps 0.5. TreeChop itself now takes
+    0.1 (``TASK_DEFAULTS``); MiniGrid learnt less with less."""
     learning_starts: int = Field(1000, ge=0)
     """Env steps of uniform random play before the policy acts and updates begin."""
     update_every: int = Field(4, ge=1)
@@ -289,16 +298,22 @@ class TrainConfig(BaseModel):
     @classmethod
     def _defaults(cls, data: Any) -> Any:
         """Fill what a partial config leaves out: a group given in part (``--set sac.lr=...``)
-        keeps this config's defaults for its other fields, and an env other than TreeChop gets
-        its own dataset folders and, unless set, its reward view (another Crafter task: its own,
-        ``CRAFTER_REWARD_VIEWS``; any other env: the whole frame), its own settings
-        (``TASK_DEFAULTS``) and its family's autoencoder patch size (Crafter tasks keep
+        keeps this config's defaults for its other fields, a task its own settings
+        (``TASK_DEFAULTS``), and an env other than TreeChop its own dataset folders and, unless
+        set, its reward view (another Crafter task: its own, ``CRAFTER_REWARD_VIEWS``; any other
+        env: the whole frame) and its family's autoencoder patch size (Crafter tasks keep
         TreeChop's)."""
         if not isinstance(data, dict):
             return data
         data = dict(data)
         env = data.get("env")
         env_id = env.get("id", TREECHOP_ID) if isinstance(env, dict) else getattr(env, "id", None)
+        env_id = TREECHOP_ID if env is None else env_id
+        for key, own in TASK_DEFAULTS.get(env_id, {}).items():
+            if not isinstance(own, dict):
+                data.setdefault(key, own)
+            elif isinstance(data.get(key, {}), dict):
+                data[key] = {**own, **data.get(key, {})}
         if env_id is not None and env_id != TREECHOP_ID:
             crafter = env_id in CRAFTER_IDS
             view = "full" if crafter else _frame_view(env)
@@ -307,11 +322,6 @@ class TrainConfig(BaseModel):
             if isinstance(data.get("reward", {}), dict):
                 own = CRAFTER_REWARD_VIEWS[env_id] if crafter else None
                 data["reward"] = {"view": own, **data.get("reward", {})}
-            for key, own in TASK_DEFAULTS.get(env_id, {}).items():
-                if not isinstance(own, dict):
-                    data.setdefault(key, own)
-                elif isinstance(data.get(key, {}), dict):
-                    data[key] = {**own, **data.get(key, {})}
             if not crafter and isinstance(data.get("ae", {}), dict) and isinstance(env, dict):
                 data["ae"] = {"patch_size": _patch_size(env), **data.get("ae", {})}
         for name, field in cls.model_fields.items():
