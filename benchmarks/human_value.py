@@ -105,8 +105,6 @@ SETTINGS = {
             "demos": "datasets/treechop_demos_poor",
             "encoder": "runs/autoencoder-poor",
             "reward.view": [w.model_dump() for w in (*TREECHOP_REWARD_VIEW, WOOD_COUNT_PATCH)],
-            # The share its tables were measured at, before TreeChop's own default became 0.1.
-            "demo_fraction": 0.25,
         },
         demo_episodes=20,
         demo_noise=0.8,

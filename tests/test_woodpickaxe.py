@@ -132,16 +132,23 @@ def test_woodpickaxe_keeps_a_sharper_policy_and_more_updates_unless_told_otherwi
     assert saved.sac.target_entropy_ratio == 0.5, "a saved run's setting is kept on reload"
 
 
-def test_crafter_tasks_take_a_smaller_demo_share_unless_told_otherwise() -> None:
-    assert TrainConfig().demo_fraction == 0.1
-    for crafter in ({"id": "dip_core/TreeChop-v0"}, TreeChopConfig(), {"id": WOODPICKAXE_ID}):
-        assert TrainConfig.model_validate({"env": crafter}).demo_fraction == 0.1, crafter
-    assert TrainConfig(demo_fraction=0.5).demo_fraction == 0.5, "a config that sets it keeps it"
-    grid = TrainConfig.model_validate({"env": {"id": "MiniGrid-DoorKey-8x8-v0"}})
-    assert grid.demo_fraction == 0.25, "the project's default elsewhere"
-    saved = TrainConfig.model_validate_json(TrainConfig(demo_fraction=0.25).model_dump_json())
+def test_woodpickaxe_takes_a_smaller_demo_share_unless_told_otherwise() -> None:
+    pickaxe = TrainConfig.model_validate({"env": {"id": WOODPICKAXE_ID}})
+    assert pickaxe.demo_fraction == 0.1
+    assert pickaxe.model_copy(update={"method": "sqil"}).effective_demo_fraction == 0.1
+    told = TrainConfig.model_validate({"env": {"id": WOODPICKAXE_ID}, "demo_fraction": 0.5})
+    assert told.demo_fraction == 0.5, "a config that sets it keeps it"
+    for env in (
+        {"id": "dip_core/TreeChop-v0"},
+        TreeChopConfig(),
+        {"id": "MiniGrid-DoorKey-8x8-v0"},
+    ):
+        assert TrainConfig.model_validate({"env": env}).demo_fraction == 0.25, env
+    assert TrainConfig().demo_fraction == 0.25
+    saved = TrainConfig.model_validate_json(
+        pickaxe.model_copy(update={"demo_fraction": 0.25}).model_dump_json()
+    )
     assert saved.demo_fraction == 0.25, "a saved run's share is kept on reload"
-    assert TrainConfig(method="sqil").effective_demo_fraction == 0.1
 
 
 def test_task_record_and_the_same_worlds_as_treechop() -> None:

@@ -56,17 +56,16 @@ counts, so the count stays here, though TreeChop showed a count can be paid for 
 CRAFTER_REWARD_VIEWS = {TREECHOP_ID: TREECHOP_REWARD_VIEW, WOODPICKAXE_ID: WOODPICKAXE_REWARD_VIEW}
 """Each Crafter task's default reward view."""
 TASK_DEFAULTS: dict[str, dict[str, Any]] = {
-    TREECHOP_ID: {"demo_fraction": 0.1},
     WOODPICKAXE_ID: {"demo_fraction": 0.1, "update_every": 2, "sac": {"target_entropy_ratio": 0.3}},
 }
 """Settings a task gets unless its config sets them (a group's fields one by one).
 
-Both Crafter tasks: ``demo_fraction`` 0.1, a tenth of each SAC batch from the demos (DIP-RL,
-3 data seeds, validation worlds). TreeChop, 20k steps: 3.76 logs (greedy 3.37) against 3.58
-(3.28) at 0.25, better on every seed; WoodPickaxe, 100k steps: pickaxe made in 82% of episodes
-(greedy 81%) against 77% (75%), better on every seed sampled. Not every task's: on MiniGrid
-(40k steps) DoorKey-8x8 92% (83%) against 95% (94%), SimpleCrossingS11N5 69% (47%) against 83%
-(73%) (docs/design.md, "The slow seed is its demos").
+WoodPickaxe: ``demo_fraction`` 0.1, a tenth of each SAC batch from the demos (DIP-RL, 100k
+steps, 3 data seeds, validation worlds): pickaxe made in 82% of episodes (greedy 81%) against
+77% (75%) at 0.25, better on every seed sampled. Not every task's: TreeChop gained at 20k
+steps (3.76 logs against 3.58) but one data seed declined from 40k on (100k: 3.42 against
+3.76); MiniGrid (40k steps) learnt less, DoorKey-8x8 92% (83%) against 95% (94%),
+SimpleCrossingS11N5 69% (47%) against 83% (73%) (docs/design.md, "The slow seed is its demos").
 
 WoodPickaxe,
 where the learned reward paid the expert's play more per step than the policy's own, so the
@@ -212,8 +211,8 @@ class TrainConfig(BaseModel):
     demo_fraction: float = Field(0.25, ge=0, le=1)
     """Share of demo transitions in each SAC batch (the SAC baseline uses none). 0.25, not 0.5:
     on procedural TreeChop (20k steps, 3 seeds) DIP-RL's held-out logs went 3.34 -> 3.50 and
-    its greedy policy's 2.50 -> 2.89; the fixed-world table keeps 0.5. The Crafter tasks now take
-    0.1 (``TASK_DEFAULTS``); MiniGrid learnt less with less."""
+    its greedy policy's 2.50 -> 2.89; the fixed-world table keeps 0.5. WoodPickaxe takes 0.1
+    (``TASK_DEFAULTS``)."""
     learning_starts: int = Field(1000, ge=0)
     """Env steps of uniform random play before the policy acts and updates begin."""
     update_every: int = Field(4, ge=1)
