@@ -58,16 +58,7 @@ CRAFTER_REWARD_VIEWS = {TREECHOP_ID: TREECHOP_REWARD_VIEW, WOODPICKAXE_ID: WOODP
 TASK_DEFAULTS: dict[str, dict[str, Any]] = {
     WOODPICKAXE_ID: {"demo_fraction": 0.1, "update_every": 2, "sac": {"target_entropy_ratio": 0.3}},
 }
-"""Settings a task gets unless its config sets them (a group's fields one by one).
-
-WoodPickaxe: ``demo_fraction`` 0.1, a tenth of each SAC batch from the demos (DIP-RL, 100k
-steps, 3 data seeds, validation worlds): pickaxe made in 82% of episodes (greedy 81%) against
-77% (75%) at 0.25, better on every seed sampled. Not every task's: TreeChop gained at 20k
-steps (3.76 logs against 3.58) but one data seed declined from 40k on (100k: 3.42 against
-3.76); MiniGrid (40k steps) learnt less, DoorKey-8x8 92% (83%) against 95% (94%),
-SimpleCrossingS11N5 69% (47%) against 83% (73%) (docs/design.md, "The slow seed is its demos").
-
-WoodPickaxe,
+"""Settings a task gets unless its config sets them (a group's fields one by one). WoodPickaxe,
 where the learned reward paid the expert's play more per step than the policy's own, so the
 shortfall was the learner's (DIP-RL, 100k steps, 3 data seeds, validation worlds; docs/woodpickaxe.md):
 
@@ -79,7 +70,12 @@ shortfall was the learner's (DIP-RL, 100k steps, 3 data seeds, validation worlds
   on every seed, at about twice the training time. Not every task's: on TreeChop (20k steps)
   level, 3.59 logs (greedy 3.43) against 3.58 (3.28); on MiniGrid (40k steps) level or worse,
   DoorKey-8x8 93% (85%) against 95% (94%), SimpleCrossingS11N5 80% (71%) against 83% (73%)
-  (docs/woodpickaxe.md, "Twice the updates, for WoodPickaxe only")."""
+  (docs/woodpickaxe.md, "Twice the updates, for WoodPickaxe only").
+- ``demo_fraction`` 0.1 (a tenth of each SAC batch from the demos): 82% (81%) against 77% (75%),
+  better on every seed sampled. Not every task's: TreeChop gained at 20k steps (3.76 logs
+  against 3.58) but one data seed declined from 40k on (100k: 3.42 against 3.76); on MiniGrid
+  (40k steps) DoorKey-8x8 92% (83%) against 95% (94%), SimpleCrossingS11N5 69% (47%) against
+  83% (73%) (docs/design.md, "The slow seed is its demos")."""
 INVENTORY_REWARD_VIEW = (
     PatchWindow(rows=(2, 5), cols=(3, 6)),
     PatchWindow(rows=(7, 9), cols=(0, 9)),
