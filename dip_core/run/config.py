@@ -295,22 +295,16 @@ class TrainConfig(BaseModel):
     @classmethod
     def _defaults(cls, data: Any) -> Any:
         """Fill what a partial config leaves out: a group given in part (``--set sac.lr=...``)
-        keeps this config's defaults for its other fields, a task its own settings
-        (``TASK_DEFAULTS``), and an env other than TreeChop its own dataset folders and, unless
-        set, its reward view (another Crafter task: its own, ``CRAFTER_REWARD_VIEWS``; any other
-        env: the whole frame) and its family's autoencoder patch size (Crafter tasks keep
+        keeps this config's defaults for its other fields, and an env other than TreeChop gets
+        its own dataset folders and, unless set, its reward view (another Crafter task: its own,
+        ``CRAFTER_REWARD_VIEWS``; any other env: the whole frame), its own settings
+        (``TASK_DEFAULTS``) and its family's autoencoder patch size (Crafter tasks keep
         TreeChop's)."""
         if not isinstance(data, dict):
             return data
         data = dict(data)
         env = data.get("env")
         env_id = env.get("id", TREECHOP_ID) if isinstance(env, dict) else getattr(env, "id", None)
-        env_id = TREECHOP_ID if env is None else env_id
-        for key, own in TASK_DEFAULTS.get(env_id, {}).items():
-            if not isinstance(own, dict):
-                data.setdefault(key, own)
-            elif isinstance(data.get(key, {}), dict):
-                data[key] = {**own, **data.get(key, {})}
         if env_id is not None and env_id != TREECHOP_ID:
             crafter = env_id in CRAFTER_IDS
             view = "full" if crafter else _frame_view(env)
@@ -319,6 +313,11 @@ class TrainConfig(BaseModel):
             if isinstance(data.get("reward", {}), dict):
                 own = CRAFTER_REWARD_VIEWS[env_id] if crafter else None
                 data["reward"] = {"view": own, **data.get("reward", {})}
+            for key, own in TASK_DEFAULTS.get(env_id, {}).items():
+                if not isinstance(own, dict):
+                    data.setdefault(key, own)
+                elif isinstance(data.get(key, {}), dict):
+                    data[key] = {**own, **data.get(key, {})}
             if not crafter and isinstance(data.get("ae", {}), dict) and isinstance(env, dict):
                 data["ae"] = {"patch_size": _patch_size(env), **data.get("ae", {})}
         for name, field in cls.model_fields.items():
