@@ -7,7 +7,9 @@ On TreeChop (or WoodPickaxe: ``--setting woodpickaxe``), each via ``Trainer`` in
 - ``dip-uniform-b<B>`` / ``dip-disagreement-b<B>``: the same run plus the ``oracle`` simulated
   teacher answering ``B`` agent-vs-agent queries, picked at random or by reward-ensemble
   disagreement (PEBBLE); the same budget for both selections;
-- ``sqil``: the SQIL baseline (demo 1 / agent 0), no reward model.
+- ``sqil``: the SQIL baseline (demo 1 / agent 0), no reward model;
+- ``sac`` (``--sac``): SAC on the task reward, no demos: what the run length allows a learner
+  that sees the reward, beside the expert, whose level no learner may reach in so few steps.
 
 Every DIP-RL run gets the same ``dip`` settings, so the teacher is the only difference: enough
 agent-vs-agent queries are created (``dip.queries_per_round``, ``--query-factor`` times the
@@ -165,10 +167,11 @@ def method_configs(
     selections: tuple[str, ...] = SELECTIONS,
     reviews: bool = False,
     extra_teachers: tuple[str, ...] = (),
+    sac: bool = False,
 ) -> dict[str, TrainConfig]:
     """``dip-auto``, ``dip-<selection>-b<budget>`` per budget and selection (``teacher_name``),
     ``dip-<selection>-b<largest>-<teacher>`` for each of ``extra_teachers`` (the largest budget
-    only), and ``sqil``."""
+    only), ``sqil``, and with ``sac`` SAC on the task reward."""
     dip = with_overrides(
         base, {"method": "dip"} | dip_settings(base, max(budgets), label_by, factor, reviews)
     )
@@ -188,6 +191,8 @@ def method_configs(
                 update={"teacher": teacher}
             )
     configs["sqil"] = with_overrides(base, {"method": "sqil"})
+    if sac:
+        configs["sac"] = with_overrides(base, {"method": "sac"})
     return configs
 
 
@@ -417,7 +422,7 @@ def plot(
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 4.8), dpi=110)
     colors = {}
     for method, per_seed in curves.items():
-        style = "--" if method == "sqil" else "-"
+        style = "--" if method in ("sqil", "sac") else "-"
         (line,) = ax1.plot(grid, _nanmean(per_seed), style, lw=2, label=method)
         colors[method] = line.get_color()
     ax1.set_xlabel("env step")
@@ -478,7 +483,7 @@ def plot_answers(
 ) -> Path:
     """Held-out score against the number of answers: the mean over seeds (line for the main
     teacher, markers for the others) with each seed as a dot, and the demonstrator's and the
-    expert's scores as horizontal lines."""
+    expert's scores (and, with ``--sac``, SAC's on the task reward) as horizontal lines."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -496,11 +501,12 @@ def plot_answers(
         ax.scatter([r["budget"] + shift], [_mean(r["per_seed"])], marker="D", s=40, c=c,
                    label=f"{r['teacher']} teacher")  # fmt: skip
         ax.scatter([r["budget"] + shift] * len(r["per_seed"]), r["per_seed"], s=12, c=c, alpha=0.4)
-    styles = {"demonstrator": ("--", "0.4"), "expert": (":", "k")}
+    styles = {"demonstrator": ("--", "0.4", "demonstrator"), "expert": (":", "k", "expert"),
+              "sac": ("-.", "C3", "SAC on the task reward")}  # fmt: skip
     for name, value in levels.items():
         if value is not None:
-            ls, c = styles[name]
-            ax.axhline(value, ls=ls, c=c, lw=1.2, label=f"{name} {value:.2f}")
+            ls, c, label = styles[name]
+            ax.axhline(value, ls=ls, c=c, lw=1.2, label=f"{label} {value:.2f}")
     ax.set_xticks(sorted({r["budget"] for r in points}))
     ax.set_xlabel("teacher answers (budget)")
     ax.set_ylabel(f"held-out {metric}, sampled")
@@ -546,6 +552,9 @@ def _parse_args() -> argparse.Namespace:
                    help="queries created per label of budget (> 1: disagreement has a choice)")  # fmt: skip
     p.add_argument("--smooth", type=int, default=20, help="episodes in the curves' moving mean")
     p.add_argument("--no-sqil", action="store_true", help="skip the SQIL baseline")
+    p.add_argument("--sac", action="store_true",
+                   help="add SAC on the task reward (no demos): the score this run length allows"
+                   " a learner that sees the reward")  # fmt: skip
     p.add_argument("--reviews", action="store_true",
                    help="the teacher reviews demo-vs-agent pairs (the ones the model doubts"
                    " first) besides agent-vs-agent queries")  # fmt: skip
@@ -617,7 +626,7 @@ def main() -> None:
     base = setting_config(setting, overrides | parse_set(args.set))
     configs = method_configs(
         base, args.budgets, args.label_by, args.query_factor, args.teacher, args.selections,
-        reviews=args.reviews, extra_teachers=args.extra_teachers,
+        reviews=args.reviews, extra_teachers=args.extra_teachers, sac=args.sac,
     )  # fmt: skip
     if args.no_sqil:
         configs.pop("sqil")
@@ -675,10 +684,13 @@ def main() -> None:
         "expert": expert_summary(base, noise=0.0),
     }
     levels = {k: (v["eval_heldout_sampled"] or {}).get(f"mean_{metric}") for k, v in levels.items()}
+    if "sac" in results:
+        levels["sac"] = results["sac"][f"eval_sampled_mean_{metric}"]
     print_table(results, comparison, args, metric)
     print(
         f"  held-out, the demonstrator (noise {setting.demo_noise}): {_f(levels['demonstrator'])}"
         f" {metric}; the expert (noise 0): {_f(levels['expert'])}"
+        + (f"; SAC on the task reward: {_f(levels['sac'])}" if "sac" in levels else "")
     )
     print_failures(errors)
     png = plot(curves, spearman, grid, args.out / "human_value.png", args, metric)
@@ -694,6 +706,7 @@ def main() -> None:
         "setting": args.setting,
         "heldout_demonstrator": levels["demonstrator"],
         "heldout_expert": levels["expert"],
+        "heldout_sac": levels.get("sac"),
         "steps": args.steps,
         "seeds": args.seeds,
         "budgets": args.budgets,

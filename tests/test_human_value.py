@@ -38,6 +38,18 @@ def test_a_budget_sweep_with_other_teachers_makes_one_run_per_point() -> None:
     ]  # fmt: skip
 
 
+def test_the_sac_row_sees_the_task_reward_in_the_settings_env_and_nothing_else_changes() -> None:
+    base = hv.setting_config(hv.SETTINGS["poor-demonstrator"], {"total_steps": 20_000})
+    configs = hv.method_configs(base, [200], 0.75, 2.0, "oracle", ("disagreement",), sac=True)
+    assert list(configs)[-1] == "sac" and "sac" not in hv.method_configs(base, [200], 0.75, 2.0)
+    sac = configs["sac"]
+    assert (sac.method, sac.teacher) == ("sac", None)
+    assert sac.env == configs["dip-auto"].env and sac.env.max_steps == 40  # the setting's env
+    assert {k: v for k, v in sac.model_dump().items() if k != "method"} == {
+        k: v for k, v in configs["sqil"].model_dump().items() if k != "method"
+    }
+
+
 def test_scores_by_answers_start_at_auto_only_and_keep_each_teacher_apart() -> None:
     def seeds(*values):
         return [{"sampled_mean": v, "answers_trained_on": 7} for v in values]
