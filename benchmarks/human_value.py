@@ -501,12 +501,12 @@ def plot_answers(
         ax.scatter([r["budget"] + shift], [_mean(r["per_seed"])], marker="D", s=40, c=c,
                    label=f"{r['teacher']} teacher")  # fmt: skip
         ax.scatter([r["budget"] + shift] * len(r["per_seed"]), r["per_seed"], s=12, c=c, alpha=0.4)
-    styles = {"demonstrator": ("--", "0.4", "demonstrator"), "expert": (":", "k", "expert"),
-              "sac": ("-.", "C3", "SAC on the task reward")}  # fmt: skip
+    styles = {"demonstrator": ("--", "0.4"), "expert": (":", "k"), "sac": ("-.", "C3")}
+    names = {"sac": "SAC on the task reward"}
     for name, value in levels.items():
         if value is not None:
-            ls, c, label = styles[name]
-            ax.axhline(value, ls=ls, c=c, lw=1.2, label=f"{label} {value:.2f}")
+            ls, c = styles[name]
+            ax.axhline(value, ls=ls, c=c, lw=1.2, label=f"{names.get(name, name)} {value:.2f}")
     ax.set_xticks(sorted({r["budget"] for r in points}))
     ax.set_xlabel("teacher answers (budget)")
     ax.set_ylabel(f"held-out {metric}, sampled")
